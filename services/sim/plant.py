@@ -1,0 +1,392 @@
+"""Procedural potted plants: leaf, leaflet, stem and petiole geometry sampled as dense surface points.
+
+A plant lives in its own world frame: Z up, origin at the centre of the pot's soil surface,
+metres. Every leaf is a parametric surface (midrib coordinate x, lateral coordinate y, height
+z = droop + cupping) sampled on a regular grid whose spacing is finer than the camera's pixel
+footprint, so point splatting renders it without holes. The same grid is the leaf's own raster
+for ground truth (distance to its true outline in millimetres, including parts hidden by
+other leaves).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+__all__ = [
+    "LeafSpec",
+    "TubeSpec",
+    "PlantWorld",
+    "SurfacePoints",
+    "DIFFICULTIES",
+    "generate_world",
+    "sample_leaf",
+    "sample_tube",
+]
+
+DIFFICULTIES = ("easy", "medium", "hard")
+
+# Point kinds in SurfacePoints.kind
+KIND_LEAF = 1
+KIND_STEM = 2
+
+
+@dataclass(frozen=True)
+class LeafSpec:
+    """One simple leaf or one leaflet of a compound leaf."""
+
+    instance_id: int
+    base_m: tuple[float, float, float]
+    azimuth_rad: float  # direction of the midrib in the XY plane
+    elevation_rad: float  # midrib angle above horizontal at the base
+    roll_rad: float  # twist about the midrib
+    length_m: float
+    half_width_m: float
+    shape: str  # "ovate" | "elliptic" | "lanceolate"
+    droop_per_m: float  # z -= droop * x^2 (tip bends down)
+    cup_per_m: float  # z += cup * y^2 (edges up when > 0)
+    teeth: int  # serration teeth along one side (0: entire margin)
+    serration: float  # relative depth of the teeth
+    colour_bgr: tuple[float, float, float]
+    texture_seed: int
+    compound_parent: int | None = None  # id of the compound leaf this leaflet belongs to
+
+
+@dataclass(frozen=True)
+class TubeSpec:
+    """A stem, petiole or rachis: a tube along a quadratic Bezier curve."""
+
+    start_m: tuple[float, float, float]
+    control_m: tuple[float, float, float]
+    end_m: tuple[float, float, float]
+    radius_m: float
+    colour_bgr: tuple[float, float, float]
+
+
+@dataclass
+class PlantWorld:
+    """Everything the renderer and the grasp judge need to know about one plant."""
+
+    seed: int
+    difficulty: str
+    leaves: list[LeafSpec]
+    tubes: list[TubeSpec]
+    pot_radius_m: float
+    pot_height_m: float
+    soil_colour_bgr: tuple[float, float, float]
+    background: str  # "tray" | "soil"
+    light_dir: tuple[float, float, float]  # unit vector towards the light
+    gain: float
+    colour_temperature_bgr: tuple[float, float, float]
+    shadow_strength: float
+    noise_sigma: float
+    camera_height_m: float
+    camera_tilt_deg: tuple[float, float]  # about camera x, about camera y
+    camera_offset_m: tuple[float, float]
+    extra: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class SurfacePoints:
+    """Dense surface samples of a world (all float32 unless noted)."""
+
+    xyz: np.ndarray  # (N, 3) world metres
+    normal: np.ndarray  # (N, 3) world unit normals
+    colour: np.ndarray  # (N, 3) BGR albedo 0..255
+    instance: np.ndarray  # (N,) int32 leaf instance id, 0 for tubes
+    kind: np.ndarray  # (N,) uint8 KIND_LEAF / KIND_STEM
+    edge_mm: np.ndarray  # (N,) distance to the leaf's true outline, mm (0 for tubes)
+
+
+def _half_width_profile(shape: str, s: np.ndarray) -> np.ndarray:
+    """Half-width along the midrib, 0..1, for normalised midrib position s in [0, 1]."""
+    if shape == "ovate":  # widest nearer the base
+        prof = np.power(s, 0.55) * np.power(1.0 - s, 0.95)
+    elif shape == "lanceolate":
+        prof = np.power(s, 0.45) * np.power(1.0 - s, 1.3)
+    else:  # elliptic
+        prof = np.power(s * (1.0 - s), 0.62)
+    return prof / max(float(prof.max()), 1e-9)
+
+
+def _leaf_texture(spec: LeafSpec, size: tuple[int, int]) -> np.ndarray:
+    """A leaf-space albedo texture (rows across the leaf, cols along it), BGR float32."""
+    rng = np.random.default_rng(spec.texture_seed)
+    h, w = size
+    tex = np.empty((h, w, 3), np.float32)
+    tex[:] = spec.colour_bgr
+    # Mottling at several scales: the fine scale gives stereo matching its texture.
+    for cells, amp in ((6, 16.0), (24, 10.0), (96, 9.0), (320, 7.0)):
+        noise = rng.standard_normal((max(2, cells * h // w), cells)).astype(np.float32)
+        tex += amp * cv2.resize(noise, (w, h), interpolation=cv2.INTER_CUBIC)[..., None]
+    ys = np.linspace(-1.0, 1.0, h, dtype=np.float32)[:, None]
+    xs = np.linspace(0.0, 1.0, w, dtype=np.float32)[None, :]
+    midrib = np.exp(-((ys / 0.035) ** 2)) * (1.0 - 0.6 * xs)
+    # Lateral veins run from the midrib towards the margin and the tip.
+    phase = (xs - 0.9 * np.abs(ys)) * 9.0
+    veins = np.exp(-((phase - np.round(phase)) ** 2) / 0.004) * (np.abs(ys) < 0.9)
+    light = 45.0 * midrib + 18.0 * veins
+    tex[..., 0] += 0.4 * light
+    tex[..., 1] += light
+    tex[..., 2] += 0.7 * light
+    return np.clip(tex, 0.0, 255.0)
+
+
+def _rotation(azimuth: float, elevation: float, roll: float) -> np.ndarray:
+    """Leaf frame → world: roll about the midrib, raise by elevation, turn by azimuth."""
+    cr, sr = np.cos(roll), np.sin(roll)
+    ce, se = np.cos(elevation), np.sin(elevation)
+    ca, sa = np.cos(azimuth), np.sin(azimuth)
+    r_roll = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    r_elev = np.array([[ce, 0, -se], [0, 1, 0], [se, 0, ce]])
+    r_az = np.array([[ca, -sa, 0], [sa, ca, 0], [0, 0, 1]])
+    return (r_az @ r_elev @ r_roll).astype(np.float32)
+
+
+def sample_leaf(spec: LeafSpec, spacing_m: float) -> SurfacePoints:
+    """Sample one leaf's surface on a grid of `spacing_m` in leaf space."""
+    n_x = max(8, int(np.ceil(spec.length_m / spacing_m)) + 1)
+    n_y = max(8, int(np.ceil(2.0 * spec.half_width_m * (1.0 + spec.serration) / spacing_m)) + 1)
+    x = np.linspace(0.0, spec.length_m, n_x, dtype=np.float32)
+    half_span = spec.half_width_m * (1.0 + spec.serration)
+    y = np.linspace(-half_span, half_span, n_y, dtype=np.float32)
+    s = x / spec.length_m
+    width = spec.half_width_m * _half_width_profile(spec.shape, s)
+    if spec.teeth > 0:
+        saw = (s * spec.teeth) % 1.0
+        # Teeth point towards the tip and fade out at base and tip.
+        width = width * (1.0 + spec.serration * (saw - 0.5) * np.sqrt(np.clip(np.sin(np.pi * s), 0.0, 1.0)))
+    inside = np.abs(y)[:, None] <= width[None, :]  # (n_y, n_x) leaf-space raster
+    edge_px = cv2.distanceTransform(
+        np.pad(inside.astype(np.uint8), 1), cv2.DIST_L2, cv2.DIST_MASK_PRECISE
+    )[1:-1, 1:-1]
+    iy, ix = np.nonzero(inside)
+    lx, ly = x[ix], y[iy]
+    lz = -spec.droop_per_m * lx * lx + spec.cup_per_m * ly * ly
+    dzdx = -2.0 * spec.droop_per_m * lx
+    dzdy = 2.0 * spec.cup_per_m * ly
+    local = np.stack([lx, ly, lz], axis=1)
+    nloc = np.stack([-dzdx, -dzdy, np.ones_like(lx)], axis=1)
+    nloc /= np.linalg.norm(nloc, axis=1, keepdims=True)
+    rot = _rotation(spec.azimuth_rad, spec.elevation_rad, spec.roll_rad)
+    xyz = local @ rot.T + np.asarray(spec.base_m, np.float32)
+    normal = nloc @ rot.T
+    tex = _leaf_texture(spec, (256, 512))
+    tu = np.clip((lx / spec.length_m) * 511.0, 0, 511).astype(np.int32)
+    tv = np.clip((ly / half_span * 0.5 + 0.5) * 255.0, 0, 255).astype(np.int32)
+    colour = tex[tv, tu]
+    count = len(ix)
+    return SurfacePoints(
+        xyz=xyz.astype(np.float32),
+        normal=normal.astype(np.float32),
+        colour=colour.astype(np.float32),
+        instance=np.full(count, spec.instance_id, np.int32),
+        kind=np.full(count, KIND_LEAF, np.uint8),
+        edge_mm=(edge_px[iy, ix] * spacing_m * 1000.0).astype(np.float32),
+    )
+
+
+def sample_tube(spec: TubeSpec, spacing_m: float, seed: int) -> SurfacePoints:
+    """Sample a tube's surface; only what a camera above can see matters, but sample it all."""
+    p0, p1, p2 = (np.asarray(p, np.float32) for p in (spec.start_m, spec.control_m, spec.end_m))
+    approx_len = float(np.linalg.norm(p1 - p0) + np.linalg.norm(p2 - p1))
+    n_t = max(4, int(np.ceil(approx_len / spacing_m)))
+    n_a = max(8, int(np.ceil(2 * np.pi * spec.radius_m / spacing_m)))
+    t = np.linspace(0.0, 1.0, n_t, dtype=np.float32)[:, None]
+    centre = (1 - t) ** 2 * p0 + 2 * (1 - t) * t * p1 + t**2 * p2
+    tangent = 2 * (1 - t) * (p1 - p0) + 2 * t * (p2 - p1)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
+    helper = np.where(np.abs(tangent[:, 2:3]) < 0.9, [[0, 0, 1]], [[1, 0, 0]]).astype(np.float32)
+    side = np.cross(tangent, helper)
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    up = np.cross(tangent, side)
+    ang = np.linspace(0, 2 * np.pi, n_a, endpoint=False, dtype=np.float32)
+    ca, sa = np.cos(ang)[None, :, None], np.sin(ang)[None, :, None]
+    normal = (ca * side[:, None, :] + sa * up[:, None, :]).reshape(-1, 3)
+    xyz = (centre[:, None, :] + spec.radius_m * (ca * side[:, None, :] + sa * up[:, None, :])).reshape(-1, 3)
+    rng = np.random.default_rng(seed)
+    colour = np.asarray(spec.colour_bgr, np.float32)[None, :] + rng.normal(0, 8.0, (len(xyz), 1)).astype(
+        np.float32
+    )
+    count = len(xyz)
+    return SurfacePoints(
+        xyz=xyz.astype(np.float32),
+        normal=normal.astype(np.float32),
+        colour=np.clip(colour, 0, 255).astype(np.float32),
+        instance=np.zeros(count, np.int32),
+        kind=np.full(count, KIND_STEM, np.uint8),
+        edge_mm=np.zeros(count, np.float32),
+    )
+
+
+_LEAF_GREENS_BGR = ((48, 128, 62), (40, 112, 58), (55, 140, 88), (36, 120, 75), (60, 150, 96), (45, 100, 50))
+
+
+def _leaf_colour(rng: np.random.Generator) -> tuple[float, float, float]:
+    base = np.asarray(_LEAF_GREENS_BGR[rng.integers(len(_LEAF_GREENS_BGR))], np.float64)
+    base = base * rng.uniform(0.85, 1.15) + rng.normal(0, 5, 3)
+    return (float(base[0]), float(base[1]), float(base[2]))
+
+
+def _simple_leaf(
+    rng: np.random.Generator, instance_id: int, base: np.ndarray, azimuth: float, scale: float, **over: object
+) -> LeafSpec:
+    shape = str(rng.choice(["ovate", "elliptic", "lanceolate"], p=[0.5, 0.35, 0.15]))
+    length = float(rng.uniform(0.065, 0.12) * scale)
+    ratio = {"ovate": (0.28, 0.4), "elliptic": (0.22, 0.32), "lanceolate": (0.15, 0.22)}[shape]
+    params: dict[str, object] = dict(
+        instance_id=instance_id,
+        base_m=(float(base[0]), float(base[1]), float(base[2])),
+        azimuth_rad=float(azimuth),
+        elevation_rad=float(rng.uniform(0.05, 0.45)),
+        roll_rad=float(rng.normal(0, 0.12)),
+        length_m=length,
+        half_width_m=float(length * rng.uniform(*ratio)),
+        shape=shape,
+        droop_per_m=float(rng.uniform(1.0, 6.0)),
+        cup_per_m=float(rng.uniform(-6.0, 10.0)),
+        teeth=int(rng.choice([0, 0, 9, 14, 20])),
+        serration=float(rng.uniform(0.04, 0.1)),
+        colour_bgr=_leaf_colour(rng),
+        texture_seed=int(rng.integers(2**31)),
+    )
+    params.update(over)
+    return LeafSpec(**params)  # type: ignore[arg-type]
+
+
+def _compound_leaf(
+    rng: np.random.Generator, first_id: int, base: np.ndarray, azimuth: float, parent_id: int
+) -> tuple[list[LeafSpec], list[TubeSpec]]:
+    """A tomato-like pinnate leaf: a rachis with a terminal leaflet and 1–3 lateral pairs."""
+    rachis_len = float(rng.uniform(0.12, 0.2))
+    elev = float(rng.uniform(0.1, 0.35))
+    direction = np.array([np.cos(azimuth) * np.cos(elev), np.sin(azimuth) * np.cos(elev), np.sin(elev)])
+    tip = base + direction * rachis_len - np.array([0, 0, rng.uniform(0.0, 0.02)])
+    ctrl = base + direction * rachis_len * 0.5 + np.array([0, 0, 0.01])
+    colour = (60.0, 135.0, 105.0)
+    rachis = TubeSpec(tuple(base), tuple(ctrl), tuple(tip), float(rng.uniform(0.0015, 0.0025)), colour)  # type: ignore[arg-type]
+    leaflets: list[LeafSpec] = []
+    tubes = [rachis]
+    next_id = first_id
+    leaf_colour = np.asarray(_leaf_colour(rng))
+    teeth, serration = int(rng.choice([10, 16, 22])), float(rng.uniform(0.06, 0.12))
+
+    def leaflet(at: np.ndarray, ang: float, scale: float) -> None:
+        # Each leaflet sits on a short petiolule, as on a tomato leaf, so neighbours rarely overlap.
+        nonlocal next_id
+        stalk = float(rng.uniform(0.008, 0.015))
+        base = at + np.array([np.cos(ang), np.sin(ang), 0.0]) * stalk + np.array([0, 0, 0.002])
+        tubes.append(TubeSpec(tuple(at), tuple((at + base) / 2), tuple(base), 0.0012, colour))  # type: ignore[arg-type]
+        tint = leaf_colour * rng.uniform(0.94, 1.06, 3)
+        leaflets.append(_simple_leaf(rng, next_id, base, ang, scale, teeth=teeth, serration=serration,
+                                     colour_bgr=(float(tint[0]), float(tint[1]), float(tint[2])),
+                                     compound_parent=parent_id, shape="ovate"))
+        next_id += 1
+
+    leaflet(tip, azimuth, 0.7)  # terminal leaflet
+    pairs = int(rng.integers(1, 3))
+    for k in range(pairs):
+        t = 0.3 + 0.5 * (k / max(pairs - 1, 1)) if pairs > 1 else 0.5
+        at = (1 - t) ** 2 * base + 2 * (1 - t) * t * ctrl + t**2 * tip
+        for sign in (-1.0, 1.0):
+            leaflet(at, azimuth + sign * float(rng.uniform(1.0, 1.4)), 0.55)
+    return leaflets, tubes
+
+
+def _top_m(leaves: list[LeafSpec]) -> float:
+    """Highest point any leaf can reach (its base plus its rise at the base angle)."""
+    return max(leaf.base_m[2] + leaf.length_m * max(np.sin(leaf.elevation_rad), 0.0) for leaf in leaves)
+
+
+def _soil_colour(rng: np.random.Generator) -> tuple[float, float, float]:
+    """Potting-soil browns: red above green above blue."""
+    red = float(rng.uniform(75, 115))
+    return (red * float(rng.uniform(0.42, 0.58)), red * float(rng.uniform(0.66, 0.78)), red)
+
+
+def generate_world(seed: int, difficulty: str = "medium") -> PlantWorld:
+    """A deterministic plant for `seed`; difficulty sets leaf count, overlap and nuisance levels."""
+    if difficulty not in DIFFICULTIES:
+        raise ValueError(f"difficulty must be one of {DIFFICULTIES}, not {difficulty!r}")
+    rng = np.random.default_rng(seed)
+    level = DIFFICULTIES.index(difficulty)
+    n_simple = int(rng.integers(*((3, 6), (5, 9), (7, 12))[level]))
+    n_compound = int(rng.integers(*((0, 1), (0, 2), (1, 3))[level]))
+    n_neighbour = int(rng.integers(*((0, 1), (0, 2), (1, 4))[level]))
+    pot_radius = float(rng.uniform(0.06, 0.09))
+    pot_height = float(rng.uniform(0.1, 0.14))
+    stem_top = float(rng.uniform(0.1, 0.22))
+    stem_colour = (70.0, 140.0, 120.0)
+    tubes = [TubeSpec((0.0, 0.0, 0.0), (0.005, -0.004, stem_top / 2), (0.0, 0.0, stem_top),
+                      float(rng.uniform(0.003, 0.005)), stem_colour)]
+    leaves: list[LeafSpec] = []
+    next_id = 1
+    # Leaves attach along the stem at spread-out azimuths (phyllotaxis-like golden angle).
+    az0 = float(rng.uniform(0, 2 * np.pi))
+    spread = (1.0, 0.75, 0.55)[level]  # denser canopies attach leaves closer to the stem
+    n_attach = n_simple + n_compound
+    compound_slots = set(rng.choice(n_attach, size=n_compound, replace=False).tolist()) if n_compound else set()
+    for k in range(n_attach):
+        azimuth = az0 + k * 2.39996 + float(rng.normal(0, 0.25))
+        height = stem_top * (0.35 + 0.65 * (k + 1) / n_attach) + float(rng.normal(0, 0.01))
+        attach = np.array([0.0, 0.0, height])
+        petiole_len = float(rng.uniform(0.02, 0.06) * spread + 0.01)
+        base = attach + np.array([np.cos(azimuth), np.sin(azimuth), 0.0]) * petiole_len + np.array(
+            [0, 0, rng.uniform(-0.005, 0.015)]
+        )
+        if k in compound_slots:
+            parent = 1000 + k
+            leaflets, compound_tubes = _compound_leaf(rng, next_id, base, azimuth, parent)
+            leaves.extend(leaflets)
+            tubes.extend(compound_tubes)
+            next_id += len(leaflets)
+        else:
+            leaves.append(_simple_leaf(rng, next_id, base, azimuth, 1.0))
+            next_id += 1
+        ctrl = (attach + base) / 2 + np.array([0, 0, 0.01])
+        tubes.append(TubeSpec(tuple(attach), tuple(ctrl), tuple(base), float(rng.uniform(0.0015, 0.0028)), stem_colour))  # type: ignore[arg-type]
+    for _ in range(n_neighbour):
+        # A neighbouring plant's leaf reaching in from outside the view, pointing inwards.
+        ang = float(rng.uniform(0, 2 * np.pi))
+        dist = float(rng.uniform(0.2, 0.28))
+        base = np.array([np.cos(ang) * dist, np.sin(ang) * dist, float(rng.uniform(0.02, 0.15))])
+        leaves.append(_simple_leaf(rng, next_id, base, ang + np.pi + float(rng.normal(0, 0.3)), 1.1))
+        next_id += 1
+    light = np.array([rng.normal(0, 0.4), rng.normal(0, 0.4), 1.0])
+    light /= np.linalg.norm(light)
+    warm = float(rng.uniform(-1, 1)) * (0.06 + 0.05 * level)
+    return PlantWorld(
+        seed=seed,
+        difficulty=difficulty,
+        leaves=leaves,
+        tubes=tubes,
+        pot_radius_m=pot_radius,
+        pot_height_m=pot_height,
+        soil_colour_bgr=_soil_colour(rng),
+        background=str(rng.choice(["tray", "soil"])),
+        light_dir=(float(light[0]), float(light[1]), float(light[2])),
+        gain=float(rng.uniform(*((0.9, 1.1), (0.8, 1.2), (0.65, 1.3))[level])),
+        colour_temperature_bgr=(1.0 - warm, 1.0, 1.0 + warm),
+        shadow_strength=float(rng.uniform(0.2, 0.35 + 0.15 * level)),
+        noise_sigma=float(rng.uniform(1.0, 2.0 + 1.0 * level)),
+        # The gantry images a plant from a height that keeps its tallest leaf in the working range.
+        camera_height_m=max(float(rng.uniform(0.45, 0.55)), _top_m(leaves) + 0.3),
+        camera_tilt_deg=(float(rng.normal(0, 1.0 + 1.5 * level)), float(rng.normal(0, 1.0 + 1.5 * level))),
+        camera_offset_m=(float(rng.normal(0, 0.01)), float(rng.normal(0, 0.01))),
+    )
+
+
+def sample_world(world: PlantWorld, spacing_m: float) -> SurfacePoints:
+    """All surface points of a world's plant (leaves and tubes), concatenated."""
+    parts = [sample_leaf(leaf, spacing_m) for leaf in world.leaves]
+    parts += [sample_tube(t, spacing_m, world.seed + i) for i, t in enumerate(world.tubes)]
+    return SurfacePoints(
+        xyz=np.concatenate([p.xyz for p in parts]),
+        normal=np.concatenate([p.normal for p in parts]),
+        colour=np.concatenate([p.colour for p in parts]),
+        instance=np.concatenate([p.instance for p in parts]),
+        kind=np.concatenate([p.kind for p in parts]),
+        edge_mm=np.concatenate([p.edge_mm for p in parts]),
+    )
