@@ -1,0 +1,345 @@
+"""The HTTP edge every LeafGrasp FastAPI service shares (CONTRACTS.md "HTTP APIs").
+
+An app factory typically does::
+
+    registry = new_registry()
+    app = FastAPI(title="grasp", lifespan=lifespan, responses=ERROR_RESPONSES)
+    install_error_handlers(app)
+    app.include_router(health_router(lambda: {"zenoh": state.zenoh_ok}, registry))
+    auth = require_token(settings.api_token)
+    app.post("/v1/model/rollback", dependencies=[Depends(auth)])(rollback)
+
+Errors leave as ``{"error": {"code", "message"}}``: a LeafGraspError with its own status, request
+validation as 422 ``validation_error``, HTTPException with its status, anything else as a logged
+500 ``internal_error`` that does not leak internals.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hmac
+import inspect
+import logging
+import socket
+import threading
+from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
+from http import HTTPStatus
+from typing import Annotated, Any, Literal
+
+import httpx
+import uvicorn
+from fastapi import APIRouter, Depends, FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    gc_collector,
+    generate_latest,
+    platform_collector,
+    process_collector,
+)
+from pydantic import BaseModel, SecretStr
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from shared.errors import LeafGraspError, Unauthorized
+
+__all__ = [
+    "ERROR_RESPONSES",
+    "ErrorBody",
+    "ErrorDetail",
+    "HealthStatus",
+    "ReadinessStatus",
+    "ValidationIssue",
+    "error_response",
+    "health_router",
+    "install_error_handlers",
+    "new_registry",
+    "require_token",
+    "running_server",
+    "serve",
+]
+
+log = logging.getLogger(__name__)
+
+# --------------------------------------------------------------------------------------------
+# Response models (so that they appear in OpenAPI)
+
+
+class ValidationIssue(BaseModel):
+    loc: str
+    message: str
+
+
+class ErrorDetail(BaseModel):
+    code: str
+    message: str
+    details: list[ValidationIssue] | None = None
+
+
+class ErrorBody(BaseModel):
+    """Every error response: ``{"error": {"code": "<machine_code>", "message": "..."}}``."""
+
+    error: ErrorDetail
+
+
+class HealthStatus(BaseModel):
+    status: Literal["ok"] = "ok"
+
+
+class ReadinessStatus(BaseModel):
+    status: Literal["ready", "not_ready"]
+    checks: dict[str, bool]
+
+
+# Pass as ``FastAPI(responses=ERROR_RESPONSES)`` to document the error shape on every route.
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    401: {"model": ErrorBody, "description": "Missing or wrong bearer token"},
+    422: {"model": ErrorBody, "description": "The request is malformed"},
+    500: {"model": ErrorBody, "description": "The service failed"},
+}
+
+
+def error_response(
+    status: int, code: str, message: str, *, headers: Mapping[str, str] | None = None, **extra: Any
+) -> JSONResponse:
+    detail = ErrorDetail(code=code, message=message, **extra)
+    body = ErrorBody(error=detail).model_dump(mode="json", exclude_none=True)
+    return JSONResponse(body, status_code=status, headers=dict(headers) if headers else None)
+
+
+# --------------------------------------------------------------------------------------------
+# Error handlers
+
+_REALM = 'Bearer realm="leafgrasp"'
+
+
+class _InvalidToken(Unauthorized):
+    """A token was sent but is wrong (RFC 6750 ``error="invalid_token"``)."""
+
+
+async def _on_leafgrasp_error(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, LeafGraspError)
+    headers: dict[str, str] | None = None
+    if isinstance(exc, Unauthorized):
+        headers = {
+            "WWW-Authenticate": _REALM + (', error="invalid_token"' if isinstance(exc, _InvalidToken) else "")
+        }
+    level = logging.ERROR if exc.http_status >= 500 else logging.INFO
+    log.log(
+        level, "%s %s -> %d %s: %s", request.method, request.url.path, exc.http_status, exc.code, exc.message
+    )
+    return error_response(exc.http_status, exc.code, exc.message, headers=headers)
+
+
+def _loc(parts: Any) -> str:
+    return ".".join(str(p) for p in parts) if isinstance(parts, list | tuple) else str(parts)
+
+
+async def _on_validation_error(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, RequestValidationError)
+    issues = [
+        ValidationIssue(loc=_loc(e.get("loc", ())), message=str(e.get("msg", ""))) for e in exc.errors()
+    ]
+    shown = "; ".join(f"{i.loc}: {i.message}" for i in issues[:5])
+    more = f" (and {len(issues) - 5} more)" if len(issues) > 5 else ""
+    return error_response(422, "validation_error", f"invalid request: {shown}{more}", details=issues)
+
+
+async def _on_http_exception(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, StarletteHTTPException)
+    try:
+        code = HTTPStatus(exc.status_code).name.lower()
+    except ValueError:
+        code = f"http_{exc.status_code}"
+    message = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+    return error_response(exc.status_code, code, message, headers=exc.headers)
+
+
+class _UnexpectedErrors:
+    """Turns an exception no handler took into a 500 error body, logged once.
+
+    A pure ASGI middleware rather than an ``Exception`` handler: Starlette re-raises after
+    calling such a handler, which logs every failure twice and breaks in-process test clients.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def send_tracking(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_tracking)
+        except Exception:
+            log.exception("unhandled error in %s %s", scope.get("method"), scope.get("path"))
+            if started:  # too late for an error body; let the server drop the connection
+                raise
+            response = error_response(
+                500, "internal_error", "internal error; the service log has the details"
+            )
+            await response(scope, receive, send)
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    """Map every error to the contract's error body (call once, in the app factory)."""
+    app.add_exception_handler(LeafGraspError, _on_leafgrasp_error)
+    app.add_exception_handler(RequestValidationError, _on_validation_error)
+    app.add_exception_handler(StarletteHTTPException, _on_http_exception)
+    app.add_middleware(_UnexpectedErrors)
+
+
+# --------------------------------------------------------------------------------------------
+# Health, readiness, metrics
+
+Readiness = Callable[[], Mapping[str, bool] | Awaitable[Mapping[str, bool]]]
+
+
+def new_registry(*, process_metrics: bool = True) -> CollectorRegistry:
+    """A Prometheus registry for one app (several apps in one test process must not share one)."""
+    registry = CollectorRegistry(auto_describe=True)
+    if process_metrics:
+        process_collector.ProcessCollector(registry=registry)
+        platform_collector.PlatformCollector(registry=registry)
+        gc_collector.GCCollector(registry=registry)
+    return registry
+
+
+def health_router(readiness: Readiness, registry: CollectorRegistry | None = None) -> APIRouter:
+    """``GET /healthz``, ``GET /readyz`` (503 unless every check is true) and ``GET /metrics``.
+
+    `readiness` must be quick (flags the service keeps, no I/O); it may be async.
+    """
+    reg = registry if registry is not None else new_registry()
+    router = APIRouter(tags=["health"])
+
+    @router.get("/healthz", response_model=HealthStatus, summary="The process is alive")
+    async def healthz() -> HealthStatus:
+        return HealthStatus()
+
+    @router.get(
+        "/readyz",
+        response_model=ReadinessStatus,
+        responses={503: {"model": ReadinessStatus, "description": "A dependency is not ready"}},
+        summary="Every dependency is connected",
+    )
+    async def readyz() -> JSONResponse:
+        try:
+            result = readiness()
+            checks = dict(await result if inspect.isawaitable(result) else result)
+        except Exception:
+            log.exception("readiness check failed")
+            checks = {"readiness_check": False}
+        ready = all(checks.values())
+        body = ReadinessStatus(status="ready" if ready else "not_ready", checks=checks)
+        return JSONResponse(body.model_dump(mode="json"), status_code=200 if ready else 503)
+
+    @router.get("/metrics", response_class=PlainTextResponse, summary="Prometheus metrics")
+    async def metrics() -> Response:
+        return Response(generate_latest(reg), media_type=CONTENT_TYPE_LATEST)
+
+    return router
+
+
+# --------------------------------------------------------------------------------------------
+# Bearer token
+
+_bearer = HTTPBearer(auto_error=False, description="The service's API token (LEAFGRASP_API_TOKEN)")
+
+
+def require_token(token: SecretStr | str | None) -> Callable[..., Awaitable[None]]:
+    """A dependency for mutating routes: checks ``Authorization: Bearer <token>`` when a token
+    is configured, and lets everything through when `token` is None or empty."""
+    secret = token.get_secret_value() if isinstance(token, SecretStr) else token
+    if not secret:
+
+        async def no_token_configured() -> None:
+            return None
+
+        return no_token_configured
+    expected = secret.encode("utf-8")
+
+    async def check_bearer_token(
+        credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+    ) -> None:
+        if credentials is None:
+            raise Unauthorized("this route needs an 'Authorization: Bearer <token>' header")
+        # Constant time: the comparison must not tell how much of a guess was right.
+        if not hmac.compare_digest(credentials.credentials.encode("utf-8"), expected):
+            raise _InvalidToken("the bearer token is not valid")
+
+    return check_bearer_token
+
+
+# --------------------------------------------------------------------------------------------
+# Running uvicorn
+
+
+def _config(app: ASGIApp, host: str, port: int, log_level: str, access_log: bool) -> uvicorn.Config:
+    return uvicorn.Config(
+        app,
+        host=host,
+        port=port,
+        log_level=log_level.lower(),
+        # None: keep `configure_logging`'s handlers instead of uvicorn's own dictConfig.
+        log_config=None,
+        access_log=access_log,
+        ws="none",
+        lifespan="on",
+        server_header=False,
+        timeout_graceful_shutdown=5,
+    )
+
+
+def serve(app: ASGIApp, host: str, port: int, *, log_level: str = "info", access_log: bool = False) -> None:
+    """Serve `app` until SIGTERM/SIGINT (blocking; uvicorn installs the signal handlers)."""
+    uvicorn.Server(_config(app, host, port, log_level, access_log)).run()
+
+
+def _free_port(host: str) -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind((host, 0))
+        port: int = sock.getsockname()[1]
+        return port
+
+
+@contextlib.asynccontextmanager
+async def running_server(
+    app: ASGIApp, port: int | None = None, *, host: str = "127.0.0.1", timeout_s: float = 10.0
+) -> AsyncIterator[str]:
+    """Run `app` under uvicorn in a thread (lifespan included); yields its base URL once
+    ``GET /healthz`` answers 200, and stops it on exit. For tests and local tools."""
+    port = port if port is not None else _free_port(host)
+    server = uvicorn.Server(_config(app, host, port, "warning", False))
+    thread = threading.Thread(target=server.run, name=f"uvicorn {host}:{port}", daemon=True)
+    thread.start()
+    base_url = f"http://{host}:{port}"
+    loop = asyncio.get_running_loop()
+    try:
+        deadline = loop.time() + timeout_s
+        async with httpx.AsyncClient(base_url=base_url, timeout=1.0) as client:
+            while True:
+                if not thread.is_alive():
+                    raise RuntimeError(f"uvicorn on {base_url} exited during startup (port in use?)")
+                with contextlib.suppress(httpx.TransportError):
+                    if (await client.get("/healthz")).status_code == 200:
+                        break
+                if loop.time() > deadline:
+                    raise TimeoutError(f"{base_url}/healthz did not answer 200 within {timeout_s:g} s")
+                await asyncio.sleep(0.02)
+        yield base_url
+    finally:
+        server.should_exit = True
+        await asyncio.to_thread(thread.join, timeout_s)
