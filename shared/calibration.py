@@ -128,8 +128,9 @@ class Rectifier:
 
         size = (raw.width, raw.height)
         k1, k2 = np.array(raw.K1, np.float64), np.array(raw.K2, np.float64)
-        d1, d2 = np.array(raw.D1, np.float64), np.array(raw.D2, np.float64)
-        r, t = np.array(raw.R, np.float64), np.array(raw.T, np.float64)
+        d1 = np.array(raw.D1 or [0.0] * 5, np.float64).reshape(1, -1)
+        d2 = np.array(raw.D2 or [0.0] * 5, np.float64).reshape(1, -1)
+        r, t = np.array(raw.R, np.float64), np.array(raw.T, np.float64).reshape(3, 1)
         r1, r2, p1, p2, _q, _roi1, _roi2 = cv2.stereoRectify(k1, d1, k2, d2, size, r, t, alpha=0)
         maps_left = cv2.initUndistortRectifyMap(k1, d1, r1, p1, size, cv2.CV_16SC2)
         maps_right = cv2.initUndistortRectifyMap(k2, d2, r2, p2, size, cv2.CV_16SC2)

@@ -7,6 +7,7 @@ pydantic model (they travel as the wire header); the maps are numpy arrays (raw 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -54,7 +55,7 @@ class CameraPose(BaseModel):
 class SceneInfo(BaseModel):
     """The header of a LeafScene message."""
 
-    SCHEMA: str = "leafgrasp.scene/1"
+    SCHEMA: ClassVar[str] = "leafgrasp.scene/1"
 
     scene_id: str
     cycle_id: str | None = None

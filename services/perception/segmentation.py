@@ -76,7 +76,9 @@ def excess_green_mask(bgr: np.ndarray, threshold: float, min_brightness: float) 
     b, g, r = img[..., 0], img[..., 1], img[..., 2]
     total = b + g + r
     exg = (2.0 * g - r - b) / np.maximum(total, 1.0)
-    return (exg > threshold) & (total > min_brightness)
+    # Dark brown soil with its blue clipped to zero also has positive excess green; green above
+    # red is what it lacks.
+    return (exg > threshold) & (total > min_brightness) & (g > r)
 
 
 def _disk(radius_px: int) -> np.ndarray:
