@@ -98,6 +98,7 @@ class SurfacePoints:
     instance: np.ndarray  # (N,) int32 leaf instance id, 0 for tubes
     kind: np.ndarray  # (N,) uint8 KIND_LEAF / KIND_STEM
     edge_mm: np.ndarray  # (N,) distance to the leaf's true outline, mm (0 for tubes)
+    midrib_mm: np.ndarray  # (N,) distance across the leaf to its midrib, mm (0 for tubes)
 
 
 def _half_width_profile(shape: str, s: np.ndarray) -> np.ndarray:
@@ -185,6 +186,7 @@ def sample_leaf(spec: LeafSpec, spacing_m: float) -> SurfacePoints:
         instance=np.full(count, spec.instance_id, np.int32),
         kind=np.full(count, KIND_LEAF, np.uint8),
         edge_mm=(edge_px[iy, ix] * spacing_m * 1000.0).astype(np.float32),
+        midrib_mm=(np.abs(ly) * 1000.0).astype(np.float32),
     )
 
 
@@ -218,6 +220,7 @@ def sample_tube(spec: TubeSpec, spacing_m: float, seed: int) -> SurfacePoints:
         instance=np.zeros(count, np.int32),
         kind=np.full(count, KIND_STEM, np.uint8),
         edge_mm=np.zeros(count, np.float32),
+        midrib_mm=np.zeros(count, np.float32),
     )
 
 
@@ -389,4 +392,5 @@ def sample_world(world: PlantWorld, spacing_m: float) -> SurfacePoints:
         instance=np.concatenate([p.instance for p in parts]),
         kind=np.concatenate([p.kind for p in parts]),
         edge_mm=np.concatenate([p.edge_mm for p in parts]),
+        midrib_mm=np.concatenate([p.midrib_mm for p in parts]),
     )

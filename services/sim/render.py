@@ -45,6 +45,7 @@ class RenderedPair:
     stem_mask: np.ndarray  # bool (H, W): stems, petioles, rachises
     normals: np.ndarray  # float32 (H, W, 3): camera-frame unit normal of the visible surface
     edge_mm: np.ndarray  # float32 (H, W): distance to the visible leaf's true outline (mm), NaN off leaves
+    midrib_mm: np.ndarray  # float32 (H, W): distance across the visible leaf to its midrib (mm), NaN off leaves
     points_cam_m: np.ndarray  # float32 (H, W, 3): camera-frame point of the visible surface
 
 
@@ -218,6 +219,7 @@ def render_pair(world: PlantWorld, calib: StereoCalibration, camera: CameraExtri
             n_cam = np.where((n_cam[..., 2:3] > 0), -n_cam, n_cam)  # face the camera
             gt["normals"] = np.where(fg[..., None], n_cam, np.array([0, 0, -1], np.float32)).astype(np.float32)
             gt["edge"] = np.where(fg & (gt["labels"] > 0), pts.edge_mm[winner], np.nan).astype(np.float32)
+            gt["midrib"] = np.where(fg & (gt["labels"] > 0), pts.midrib_mm[winner], np.nan).astype(np.float32)
             gt["points"] = np.where(fg[..., None], cam_xyz[winner], bg_pts).astype(np.float32)
     rng = np.random.default_rng(world.seed ^ 0xC0FFEE)
     temp = np.asarray(world.colour_temperature_bgr, np.float32)
@@ -229,4 +231,5 @@ def render_pair(world: PlantWorld, calib: StereoCalibration, camera: CameraExtri
         img = img * gain * temp
         img = img + rng.normal(0.0, world.noise_sigma, img.shape).astype(np.float32)
         out.append(np.clip(img, 0, 255).astype(np.uint8))
-    return RenderedPair(out[0], out[1], gt["depth"], gt["labels"], gt["stem"], gt["normals"], gt["edge"], gt["points"])
+    return RenderedPair(out[0], out[1], gt["depth"], gt["labels"], gt["stem"], gt["normals"], gt["edge"], gt["midrib"],
+                        gt["points"])

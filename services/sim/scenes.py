@@ -1,7 +1,7 @@
 """Generated stereo scenes with ground truth, and the scene-folder layout of CONTRACTS.md.
 
 A scene folder holds `left.png`, `right.png`, `calib.json` (what `--scenes` reads) plus
-`gt.npz` (depth_m, labels, stem_mask, normals, edge_mm) and `world.json` (what was generated).
+`gt.npz` (depth_m, labels, stem_mask, normals, edge_mm, midrib_mm) and `world.json` (what was generated).
 """
 
 from __future__ import annotations
@@ -47,6 +47,7 @@ class SceneGroundTruth:
     stem_mask: np.ndarray
     normals: np.ndarray
     edge_mm: np.ndarray
+    midrib_mm: np.ndarray
     calibration: StereoCalibration
     world: dict[str, object]
 
@@ -92,6 +93,7 @@ def write_scene_folder(scene: GeneratedScene, out_dir: Path) -> Path:
         stem_mask=scene.pair.stem_mask,
         normals=scene.pair.normals.astype(np.float16),
         edge_mm=scene.pair.edge_mm.astype(np.float16),
+        midrib_mm=scene.pair.midrib_mm.astype(np.float16),
     )
     (folder / "world.json").write_text(json.dumps(_world_summary(scene), indent=1))
     return folder
@@ -105,5 +107,5 @@ def load_ground_truth(folder: Path) -> SceneGroundTruth:
     world = json.loads((folder / "world.json").read_text())
     return SceneGroundTruth(
         arrays["depth_m"], arrays["labels"], arrays["stem_mask"], arrays["normals"].astype(np.float32),
-        arrays["edge_mm"].astype(np.float32), calib, world,
+        arrays["edge_mm"].astype(np.float32), arrays["midrib_mm"].astype(np.float32), calib, world,
     )

@@ -1,0 +1,73 @@
+"""Every constant of the grasp planner, with the paper's values as defaults (DESIGN.md errata applied)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+__all__ = ["LeafWeights", "GraspWeights", "GraspConfig", "ABLATIONS"]
+
+# Names accepted by `--without` / GraspConfig.without.
+ABLATIONS = ("clutter", "distance", "visibility", "flatness", "approach", "edge", "accessibility", "stem",
+             "confidence_weighting")
+
+
+class LeafWeights(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    clutter: float = Field(0.35, ge=0)
+    distance: float = Field(0.35, ge=0)
+    visibility: float = Field(0.30, ge=0)
+
+
+class GraspWeights(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    flatness: float = Field(0.25, ge=0)
+    approach: float = Field(0.40, ge=0)
+    edge: float = Field(0.20, ge=0)
+    accessibility: float = Field(0.15, ge=0)
+
+
+class GraspConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    mode: Literal["hybrid", "geometric", "neural", "static"] = "hybrid"
+    leaf_weights: LeafWeights = Field(default_factory=LeafWeights)
+    grasp_weights: GraspWeights = Field(default_factory=GraspWeights)
+    distance_scale_m: float = Field(0.3, gt=0, description="S_distance = exp(-d_mean / scale)")
+    flatness_alpha: float = Field(5.0, gt=0, description="F = exp(-alpha·|grad depth|), depth per metre")
+    approach_ray_share: float = Field(0.3, ge=0, le=1, description="share of the camera-ray term in A(p); "
+                                      "the rest is the leaf normal against the approach direction")
+    edge_safe_mm: float = Field(5.0, gt=0, description="E = min(1, d_edge / d_safe)")
+    stem_alpha_per_mm: float = Field(0.1, ge=0, description="stem penalty exp(-alpha·d_stem_mm)")
+    accessibility_centre_share: float = Field(0.7, ge=0, le=1)
+    min_leaf_area_cm2: float = Field(4.0, ge=0, description="smaller leaves cannot be gripped")
+    max_leaf_occlusion: float = Field(0.6, ge=0, le=1, description="leaves with less known depth are skipped")
+    leaves_to_try: int = Field(3, ge=1, description="leaves whose candidates validation may fall back to")
+    candidates: int = Field(20, ge=1)
+    candidate_separation_px: float = Field(10.0, ge=0)
+    patch_footprint_m: float = Field(0.04, gt=0, description="side of the square a 32x32 patch covers")
+    cnn_cap: float = Field(0.3, ge=0, le=1, description="w_ML = min(cap, 0.6·C)")
+    cnn_confidence_gain: float = Field(0.6, ge=0)
+    fallback_confidence: float = Field(0.4, ge=0, le=1, description="all C below this → geometric decides")
+    static_cnn_weight: float = Field(0.3, ge=0, le=1, description="static mode: S = (1-w)·S_CV + w·S_ML")
+    gripper_clearance_radius_m: float = Field(0.015, gt=0, description="corridor radius above the point")
+    corridor_margin_m: float = Field(0.005, ge=0, description="something this much above the point blocks it")
+    workspace_depth_m: tuple[float, float] = Field((0.2, 0.8), description="reachable camera depth range")
+    workspace_half_width_m: float = Field(0.25, gt=0, description="reachable |X|, |Y| in the camera frame")
+    kalman_process_noise_m: float = Field(0.003, gt=0)
+    kalman_measurement_noise_m: float = Field(0.004, gt=0)
+    without: frozenset[str] = Field(default_factory=frozenset, description="ablation switches, see ABLATIONS")
+
+    @model_validator(mode="after")
+    def _known_ablations(self) -> GraspConfig:
+        unknown = set(self.without) - set(ABLATIONS)
+        if unknown:
+            raise ValueError(f"unknown ablation(s) {sorted(unknown)}; known: {', '.join(ABLATIONS)}")
+        lo, hi = self.workspace_depth_m
+        if not 0 < lo < hi:
+            raise ValueError("workspace_depth_m must be (near, far) with 0 < near < far")
+        return self
+
+    def uses(self, term: str) -> bool:
+        return term not in self.without

@@ -1,0 +1,59 @@
+"""Leaf selection (paper §3.3.1): clutter, distance and visibility scores, weighted sum, Pareto front."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.grasp.config import GraspConfig
+from shared.calibration import StereoCalibration
+from shared.scene import LeafProperties
+
+__all__ = ["LeafScore", "score_leaves", "pareto_front", "eligible"]
+
+
+@dataclass(frozen=True)
+class LeafScore:
+    leaf: LeafProperties
+    clutter: float
+    distance: float
+    visibility: float
+    total: float
+
+
+def eligible(leaf: LeafProperties, config: GraspConfig) -> bool:
+    """Big enough to grip and with enough known depth to plan on."""
+    return leaf.area_cm2 >= config.min_leaf_area_cm2 and leaf.occlusion_ratio <= config.max_leaf_occlusion
+
+
+def score_leaves(leaves: list[LeafProperties], calib: StereoCalibration, config: GraspConfig) -> list[LeafScore]:
+    """Scores of every leaf, best first. An ablated term keeps its value but weighs nothing."""
+    w = config.leaf_weights
+    w_c = w.clutter if config.uses("clutter") else 0.0
+    w_d = w.distance if config.uses("distance") else 0.0
+    w_v = w.visibility if config.uses("visibility") else 0.0
+    centre = np.array([(calib.width - 1) / 2, (calib.height - 1) / 2])
+    d_max = float(np.hypot(*centre))
+    out = []
+    for leaf in leaves:
+        # Clutter: the SDF of the other leaves at this leaf's centroid against the leaf's own reach.
+        clutter = leaf.clearance_px / max(leaf.clearance_px + leaf.extent_px, 1e-9)
+        distance = float(np.exp(-leaf.mean_distance_m / config.distance_scale_m))
+        d_center = float(np.hypot(*(np.asarray(leaf.centroid_px) - centre)))
+        visibility = 0.0 if leaf.touches_border else 1.0 - d_center / d_max
+        total = w_c * clutter + w_d * distance + w_v * visibility
+        out.append(LeafScore(leaf, clutter, distance, visibility, total))
+    out.sort(key=lambda s: (-s.total, s.leaf.id))
+    return out
+
+
+def pareto_front(scores: list[LeafScore]) -> list[int]:
+    """Ids of leaves no other leaf beats on all three objectives (the weighted-sum pick is among them)."""
+    objs = np.array([[s.clutter, s.distance, s.visibility] for s in scores])
+    front = []
+    for i, s in enumerate(scores):
+        dominated = np.any(np.all(objs >= objs[i], axis=1) & np.any(objs > objs[i], axis=1))
+        if not dominated:
+            front.append(s.leaf.id)
+    return sorted(front)

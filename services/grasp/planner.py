@@ -1,0 +1,156 @@
+"""The grasp planner: LeafScene → GraspPlan (leaf choice, candidates, CNN, fusion, validation, smoothing)."""
+
+from __future__ import annotations
+
+import logging
+import time
+import uuid
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.grasp.candidates import extract_patches, top_candidates
+from services.grasp.cnn import GraspCNN
+from services.grasp.config import GraspConfig
+from services.grasp.decision import decide
+from services.grasp.kalman import PointFilter
+from services.grasp.leaf_selection import eligible, pareto_front, score_leaves
+from services.grasp.score_maps import ScoreMaps, compute_score_maps
+from services.grasp.validation import validate_point
+from shared.plan import Candidate, Grasp, GraspPlan, GraspScores, LeafSummary
+from shared.scene import LeafScene
+
+__all__ = ["GraspPlanner", "PlanResult"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class PlanResult:
+    """The plan plus what the sample log keeps: every scored candidate's patch and pixel."""
+
+    plan: GraspPlan
+    patches: np.ndarray = field(default_factory=lambda: np.zeros((0, 9, 32, 32), np.float32))
+    pixels: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int32))
+    leaf_id: int | None = None
+    chosen_index: int | None = None
+    maps: ScoreMaps | None = None
+
+
+def _approach_direction(scene: LeafScene) -> np.ndarray:
+    """The vertical descent direction in the camera frame (the optical axis when no pose is known)."""
+    pose = scene.info.camera_pose
+    if pose is None or (pose.pitch_deg == 0 and pose.roll_deg == 0):
+        return np.array([0.0, 0.0, 1.0])
+    pitch, roll = np.radians(pose.pitch_deg), np.radians(pose.roll_deg)
+    # A downward camera tilted by pitch (about camera x) and roll (about camera y) sees "down" here:
+    down = np.array([np.sin(roll), -np.sin(pitch) * np.cos(roll), np.cos(pitch) * np.cos(roll)])
+    return down / np.linalg.norm(down)
+
+
+class GraspPlanner:
+    def __init__(self, config: GraspConfig | None = None, cnn: GraspCNN | None = None) -> None:
+        self.config = config or GraspConfig()
+        self.cnn = cnn
+        self._filter = PointFilter(self.config.kalman_process_noise_m, self.config.kalman_measurement_noise_m)
+
+    def with_config(self, config: GraspConfig) -> GraspPlanner:
+        return GraspPlanner(config, self.cnn)
+
+    def plan(self, scene: LeafScene, *, smooth_key: str | None = None) -> PlanResult:
+        """Plan a grasp; `smooth_key` (a plant id) turns on temporal smoothing across calls."""
+        t0 = time.perf_counter()
+        cfg = self.config
+        plan = GraspPlan(scene=scene.info.scene_id, plan_id=uuid.uuid4().hex[:16], cycle_id=scene.info.cycle_id,
+                         plant_id=scene.info.plant_id, status="no_target", mode=cfg.mode,
+                         model_version=self.cnn.version if self.cnn else None)
+        result = PlanResult(plan)
+        try:
+            self._plan_into(scene, result, smooth_key)
+        finally:
+            plan.timing_ms = {**scene.info.timing_ms, "grasp": (time.perf_counter() - t0) * 1000}
+            plan.timing_ms["total"] = plan.timing_ms.get("total", 0.0) + plan.timing_ms["grasp"]
+        logger.info("plan %s scene %s: %s leaf %s (%s)", plan.plan_id, plan.scene, plan.status, plan.leaf_id,
+                    plan.reason or plan.decided_by)
+        return result
+
+    def _plan_into(self, scene: LeafScene, result: PlanResult, smooth_key: str | None) -> None:
+        cfg, plan = self.config, result.plan
+        calib = scene.info.calibration
+        candidates_leaves = [leaf for leaf in scene.leaves if eligible(leaf, cfg)]
+        if not scene.leaves:
+            plan.reason = "no leaves in view"
+            return
+        if not candidates_leaves:
+            plan.reason = f"no leaf of at least {cfg.min_leaf_area_cm2} cm² with enough depth"
+            return
+        ranked = score_leaves(candidates_leaves, calib, cfg)
+        plan.leaves = [LeafSummary(id=s.leaf.id, score=s.total, centroid_m=s.leaf.centroid_m, area_cm2=s.leaf.area_cm2,
+                                   pixels=s.leaf.pixels, touches_border=s.leaf.touches_border, clutter=s.clutter,
+                                   distance=s.distance, visibility=s.visibility) for s in ranked]
+        plan.pareto_front = pareto_front(ranked)
+        approach = _approach_direction(scene)
+        reasons: list[str] = []
+        for leaf_score in ranked[: cfg.leaves_to_try]:
+            leaf = leaf_score.leaf
+            maps = compute_score_maps(scene.depth_m, scene.labels, scene.stem_mask, leaf.id, leaf.bbox_px, calib,
+                                      approach, cfg)
+            pixels = top_candidates(maps, cfg.candidates, cfg.candidate_separation_px)
+            if len(pixels) == 0:
+                reasons.append(f"leaf {leaf.id}: no scored pixel")
+                continue
+            patches = extract_patches(maps, pixels, calib, cfg.patch_footprint_m)
+            s_cv = maps.geometric[pixels[:, 1] - maps.y0, pixels[:, 0] - maps.x0]
+            s_ml = self.cnn.predict(patches) if (self.cnn is not None and cfg.mode != "geometric") else None
+            if s_ml is None and cfg.mode == "neural":
+                plan.status, plan.error = "error", "mode neural needs a GraspPointCNN model"
+                return
+            decision = decide(s_cv, s_ml, cfg)
+            order = np.argsort(-decision.scores, kind="stable")
+            cands = [Candidate(pixel=(int(p[0]), int(p[1])), geometric=float(s_cv[i]),
+                               cnn=None if s_ml is None else float(s_ml[i]),
+                               confidence=None if decision.confidences is None else float(decision.confidences[i]),
+                               weight=float(decision.weights[i]), score=float(decision.scores[i]))
+                     for i, p in enumerate(pixels)]
+            for i in order:
+                u, v = int(pixels[i, 0]), int(pixels[i, 1])
+                point = self._point(scene, u, v)
+                why = validate_point((u, v), point, leaf.id, scene.depth_m, scene.labels, scene.stem_mask, calib, cfg)
+                if why:
+                    cands[i].rejected = why
+                    continue
+                raw = point.copy()
+                if smooth_key is not None:
+                    point = self._filter.update(smooth_key, point)
+                plan.status, plan.leaf_id, plan.decided_by = "ok", leaf.id, decision.decided_by
+                plan.grasp = Grasp(
+                    pixel=(float(u), float(v)),
+                    point_m=(float(point[0]), float(point[1]), float(point[2])),
+                    approach=(float(approach[0]), float(approach[1]), float(approach[2])),
+                    score=float(decision.scores[i]),
+                    scores=GraspScores(geometric=float(s_cv[i]), cnn=None if s_ml is None else float(s_ml[i]),
+                                       cnn_confidence=None if decision.confidences is None
+                                       else float(decision.confidences[i]),
+                                       cnn_weight=float(decision.weights[i])),
+                    leaf_axis_rad=leaf.axis_angle_rad,
+                    point_raw_m=(float(raw[0]), float(raw[1]), float(raw[2])) if smooth_key is not None else None,
+                )
+                plan.candidates = cands
+                result.patches, result.pixels, result.leaf_id, result.chosen_index = patches, pixels, leaf.id, int(i)
+                result.maps = maps
+                return
+            reasons.append(f"leaf {leaf.id}: every candidate failed validation ({cands[int(order[0])].rejected})")
+            plan.candidates = cands
+        plan.reason = "; ".join(reasons)
+
+    @staticmethod
+    def _point(scene: LeafScene, u: int, v: int) -> np.ndarray:
+        calib = scene.info.calibration
+        z = float(scene.depth_m[v, u])
+        if not np.isfinite(z):
+            # The candidate's own pixel may be a stereo hole: use the leaf's depth around it.
+            win = scene.depth_m[max(0, v - 3): v + 4, max(0, u - 3): u + 4]
+            lab = scene.labels[max(0, v - 3): v + 4, max(0, u - 3): u + 4] == scene.labels[v, u]
+            vals = win[lab & np.isfinite(win)]
+            z = float(np.median(vals)) if vals.size else float("nan")
+        return np.array([(u - calib.cx) * z / calib.fx, (v - calib.cy) * z / calib.fy, z])

@@ -1,0 +1,132 @@
+"""Per-pixel grasp score maps over one leaf (paper §3.3.2–3.3.3), vectorised over the leaf's crop.
+
+Maps (all in [0, 1], 0 off the leaf): flatness F = exp(−α·|∇Z|) on metric depth; approach
+alignment A = share·|ray·v| + (1−share)·|n·v| (erratum: the camera ray alone is nearly constant
+for a downward camera, so the local leaf normal against the approach direction v joins it);
+edge E = min(1, d_edge_mm / d_safe_mm); accessibility Acc = 0.7·(1 − d(p,c)/d_max) + 0.3·cosθ;
+stem = 1 − exp(−α·d_stem_mm); geometric = (w·[F, A, E, Acc]) · stem.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from services.grasp.config import GraspConfig
+from shared.calibration import StereoCalibration
+
+__all__ = ["ScoreMaps", "compute_score_maps", "fill_nearest"]
+
+MAP_NAMES = ("flatness", "approach_ray", "approach_normal", "edge", "accessibility", "stem", "geometric")
+
+
+@dataclass
+class ScoreMaps:
+    """Maps over the crop [y0:y1, x0:x1] of the full image, plus the crop's depth and leaf mask."""
+
+    x0: int
+    y0: int
+    mask: np.ndarray  # bool (h, w)
+    depth_m: np.ndarray  # float32 (h, w), NaN unknown
+    maps: dict[str, np.ndarray]  # float32 (h, w) each, MAP_NAMES
+    normal: np.ndarray  # float32 (h, w, 3) local unit normal, camera frame, facing the camera
+    edge_mm: np.ndarray  # float32 (h, w) distance to the leaf's edge in millimetres
+
+    @property
+    def geometric(self) -> np.ndarray:
+        return self.maps["geometric"]
+
+
+def fill_nearest(values: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """Copy every unknown pixel's value from its nearest known pixel (so gradients don't see holes)."""
+    if known.all() or not known.any():
+        return np.where(known, values, 0).astype(np.float32)
+    _, nearest = cv2.distanceTransformWithLabels((~known).astype(np.uint8), cv2.DIST_L2, 3,
+                                                 labelType=cv2.DIST_LABEL_PIXEL)
+    ys, xs = np.nonzero(known)
+    return values[ys, xs].astype(np.float32)[nearest - 1]
+
+
+def compute_score_maps(
+    depth_m: np.ndarray,
+    labels: np.ndarray,
+    stem_mask: np.ndarray,
+    leaf_id: int,
+    bbox: tuple[int, int, int, int],
+    calib: StereoCalibration,
+    approach_cam: np.ndarray,
+    config: GraspConfig,
+    margin_px: int = 24,
+) -> ScoreMaps:
+    h_img, w_img = labels.shape
+    x0, y0 = max(0, bbox[0] - margin_px), max(0, bbox[1] - margin_px)
+    x1, y1 = min(w_img, bbox[2] + margin_px), min(h_img, bbox[3] + margin_px)
+    mask = labels[y0:y1, x0:x1] == leaf_id
+    depth = depth_m[y0:y1, x0:x1]
+    known = mask & np.isfinite(depth)
+    z_leaf = float(np.median(depth[known])) if known.any() else float(config.workspace_depth_m[0])
+    z = fill_nearest(np.where(known, depth, np.nan), known) if known.any() else np.full(mask.shape, z_leaf, np.float32)
+    z = cv2.GaussianBlur(z, (0, 0), 1.5)  # stereo noise would otherwise dominate a pixel-wise gradient
+    px_per_m = calib.fx / np.maximum(z, 1e-3)
+    gx = cv2.Sobel(z, cv2.CV_32F, 1, 0, ksize=3) / 8.0 * px_per_m  # dZ/dX, metres per metre
+    gy = cv2.Sobel(z, cv2.CV_32F, 0, 1, ksize=3) / 8.0 * (calib.fy / np.maximum(z, 1e-3))
+    slope = np.sqrt(gx * gx + gy * gy)
+    flatness = np.exp(-config.flatness_alpha * slope)
+    normal = np.dstack([gx, gy, -np.ones_like(gx)])
+    normal /= np.linalg.norm(normal, axis=2, keepdims=True)
+    v = np.asarray(approach_cam, np.float32)
+    v = v / np.linalg.norm(v)
+    us = (np.arange(x0, x1, dtype=np.float32) - calib.cx) / calib.fx
+    vs = (np.arange(y0, y1, dtype=np.float32) - calib.cy) / calib.fy
+    rx, ry = np.meshgrid(us, vs)
+    ray_norm = np.sqrt(rx * rx + ry * ry + 1.0)
+    approach_ray = np.abs(rx * v[0] + ry * v[1] + v[2]) / ray_norm
+    approach_normal = np.abs(normal @ v)
+    edge_px = cv2.distanceTransform(np.pad(mask.astype(np.uint8), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+    edge_mm = edge_px * (z / calib.fx) * 1000.0
+    edge = np.minimum(1.0, edge_mm / config.edge_safe_mm)
+    centre = np.array([(calib.width - 1) / 2, (calib.height - 1) / 2], np.float32)
+    d_max = float(np.hypot(*centre))
+    px, py = np.meshgrid(np.arange(x0, x1, dtype=np.float32), np.arange(y0, y1, dtype=np.float32))
+    d_centre = np.hypot(px - centre[0], py - centre[1])
+    cos_theta = 1.0 / ray_norm  # angle between the ray to p and the optical (forward) axis
+    share = config.accessibility_centre_share
+    accessibility = share * (1.0 - d_centre / d_max) + (1.0 - share) * cos_theta
+    stem_crop = stem_mask[y0:y1, x0:x1]
+    if stem_crop.any():
+        d_stem_px = cv2.distanceTransform((~stem_crop).astype(np.uint8), cv2.DIST_L2, 5)
+    else:
+        # No stem in the crop: measure to the nearest stem pixel anywhere (or treat it as far away).
+        d_stem_px = np.full(mask.shape, 1e4, np.float32)
+        if stem_mask.any():
+            sy, sx = np.nonzero(stem_mask[:: 4, :: 4])
+            pts = np.stack([sx * 4, sy * 4], axis=1).astype(np.float32)
+            cy_, cx_ = (y0 + y1) / 2, (x0 + x1) / 2
+            nearest = pts[np.argmin(np.hypot(pts[:, 0] - cx_, pts[:, 1] - cy_))]
+            d_stem_px = np.hypot(px - nearest[0], py - nearest[1]).astype(np.float32)
+    d_stem_mm = d_stem_px * (z / calib.fx) * 1000.0
+    stem = 1.0 - np.exp(-config.stem_alpha_per_mm * d_stem_mm)
+    w = config.grasp_weights
+    a_share = config.approach_ray_share
+    approach = a_share * approach_ray + (1.0 - a_share) * approach_normal
+    terms = (
+        (w.flatness if config.uses("flatness") else 0.0) * flatness
+        + (w.approach if config.uses("approach") else 0.0) * approach
+        + (w.edge if config.uses("edge") else 0.0) * edge
+        + (w.accessibility if config.uses("accessibility") else 0.0) * accessibility
+    )
+    geometric = terms * (stem if config.uses("stem") else 1.0)
+    maps = {
+        "flatness": flatness,
+        "approach_ray": approach_ray,
+        "approach_normal": approach_normal,
+        "edge": edge,
+        "accessibility": accessibility,
+        "stem": stem,
+        "geometric": geometric,
+    }
+    for name in maps:
+        maps[name] = np.where(mask, np.clip(maps[name], 0.0, 1.0), 0.0).astype(np.float32)
+    return ScoreMaps(x0, y0, mask, depth, maps, normal.astype(np.float32), edge_mm.astype(np.float32))
