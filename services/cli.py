@@ -13,6 +13,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from shared.errors import BadInput, LeafGraspError
 
@@ -21,7 +22,7 @@ __all__ = ["main"]
 logger = logging.getLogger("leafgrasp")
 
 
-def _perception(args: argparse.Namespace):  # noqa: ANN202 - the import stays lazy
+def make_perception(args: argparse.Namespace) -> Any:
     from services.perception.depth import DepthConfig
     from services.perception.pipeline import Perception, PerceptionConfig
     from services.perception.segmentation import SegmentationConfig
@@ -35,7 +36,7 @@ def cmd_perceive(args: argparse.Namespace) -> int:
     from services.perception.outputs import leaf_table, write_perceive_outputs
     from shared.scene_folders import load_stereo_input, scene_dirs
 
-    perception = _perception(args)
+    perception = make_perception(args)
     if args.scenes:
         ok = failed = 0
         for folder in scene_dirs(args.scenes):
@@ -48,6 +49,10 @@ def cmd_perceive(args: argparse.Namespace) -> int:
                 ok += 1
             except LeafGraspError as exc:
                 print(json.dumps({"scene": folder.name, "status": "error", "error": exc.message}))
+                failed += 1
+            except Exception as exc:  # one scene's internal failure must not abort the batch (CONTRACTS)
+                logger.exception("scene %s failed", folder.name)
+                print(json.dumps({"scene": folder.name, "status": "error", "error": f"internal error: {exc}"}))
                 failed += 1
         print(f"perceived {ok} scenes, {failed} errors", file=sys.stderr)
         return 0
@@ -74,7 +79,7 @@ def cmd_sim_scenes(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_backend_args(p: argparse.ArgumentParser) -> None:
+def add_backend_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--depth", choices=["sgbm", "raft_onnx"], default="sgbm")
     p.add_argument("--segmentation", choices=["classical", "yolo_onnx"], default="classical")
     p.add_argument("--raft-model", type=Path, help="RAFT-Stereo ONNX file (depth raft_onnx)")
@@ -93,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenes", type=Path)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--picture", action="store_true", help="also write perception.png")
-    _add_backend_args(p)
+    add_backend_args(p)
     p.set_defaults(func=cmd_perceive)
 
     sim = sub.add_parser("sim", help="the simulated greenhouse").add_subparsers(dest="sim_command", required=True)
@@ -104,13 +109,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--difficulty", choices=["easy", "medium", "hard"], help="default: mixed")
     p.set_defaults(func=cmd_sim_scenes)
 
-    for register in _EXTRA_COMMANDS:
+    for register in _extra_commands():
         register(sub)
     return parser
 
 
-# Other packages add their sub-commands here (kept as a list so this module stays the composer).
-_EXTRA_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = []  # type: ignore[type-arg]
+def _extra_commands() -> list[Callable[[argparse._SubParsersAction], None]]:  # type: ignore[type-arg]
+    """Sub-commands other packages register (imported lazily so `--help` stays fast)."""
+    from services.grasp.commands import register as register_plan
+    from services.trainer.commands import register as register_train
+
+    return [register_plan, register_train]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -29,7 +29,7 @@ __all__ = [
 class StereoCalibration(BaseModel):
     """A rectified stereo pair: the LEFT rectified camera's pinhole model plus the baseline."""
 
-    model_config = ConfigDict(extra="ignore", frozen=True)
+    model_config = ConfigDict(extra="ignore", frozen=True, allow_inf_nan=False)
 
     width: int = Field(gt=0)
     height: int = Field(gt=0)
@@ -87,7 +87,7 @@ class StereoCalibration(BaseModel):
 class UnrectifiedCalibration(BaseModel):
     """Raw stereoCalibrate output: K1, D1, K2, D2 and the right camera's pose R, T (metres)."""
 
-    model_config = ConfigDict(extra="ignore", frozen=True)
+    model_config = ConfigDict(extra="ignore", frozen=True, allow_inf_nan=False)
 
     width: int = Field(gt=0)
     height: int = Field(gt=0)

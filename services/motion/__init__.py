@@ -1,0 +1,8 @@
+"""Motion: the gantry controller, gripper servo and needle axis behind small interfaces, their
+safety rules (limits, homing, heartbeat lease, e-stop) and the camera→gantry kinematics.
+
+Import the submodules directly (`services.motion.grbl_driver`, …); this package imports nothing
+so that loading one driver never loads the others.
+"""
+
+__all__: list[str] = []

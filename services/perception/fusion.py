@@ -101,12 +101,16 @@ def leaf_properties(
         if len(pts) < 10:
             continue
         fit_pts = pts if len(pts) <= _MAX_FIT_POINTS else pts[rng.choice(len(pts), _MAX_FIT_POINTS, replace=False)]
-        centroid, normal, residual = fit_plane(fit_pts)
-        # Each pixel covers (Z/fx)·(Z/fy) of a fronto-parallel plane; tilt stretches it by 1/|cos|.
+        _, normal, residual = fit_plane(fit_pts)
+        # A pixel's solid angle is (1/fx)(1/fy)·(z/r)³; on a surface at range r whose normal makes
+        # cosine c with the ray that is r²/c of area, i.e. z²/(fx·fy)·(z/r)/c.
         z = pts[:, 2]
-        rays = pts / np.linalg.norm(pts, axis=1, keepdims=True)
-        cos_tilt = np.clip(np.abs(rays @ normal), 0.2, 1.0)
-        area_m2 = float(np.sum(z * z / (calib.fx * calib.fy) / cos_tilt)) * n_pixels / len(pts)
+        r = np.linalg.norm(pts, axis=1)
+        cos_tilt = np.clip(np.abs((pts / r[:, None]) @ normal), 0.2, 1.0)
+        pixel_area = z * z / (calib.fx * calib.fy) * (z / r) / cos_tilt
+        area_m2 = float(np.sum(pixel_area)) * n_pixels / len(pts)
+        # The centroid is the area-weighted mean: on a tilted leaf the near side has fewer pixels.
+        centroid = (pts * pixel_area[:, None]).sum(axis=0) / float(pixel_area.sum())
         ys, xs = np.nonzero(sub_mask)
         cx_px, cy_px = float(xs.mean() + x0), float(ys.mean() + y0)
         centre = np.array([cx_px, cy_px], np.float32)

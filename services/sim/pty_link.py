@@ -1,0 +1,144 @@
+"""A pseudo-terminal that stands in for a USB serial port, with unplug / replug for tests.
+
+The emulator owns the master side; drivers open `path` with pyserial. `path` is a symlink that
+follows the current pty (as /dev/serial/by-id does for a real adapter), so a replugged device
+comes back under the same name with a new pty behind it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import select
+import tempfile
+import threading
+import time
+import tty
+
+__all__ = ["PtyLink"]
+
+log = logging.getLogger(__name__)
+
+_WRITE_GIVE_UP_S = 0.5
+
+
+class PtyLink:
+    """Master side of a pty plus a wake-up pipe, for one emulator thread to `wait` on."""
+
+    def __init__(self, name: str, link_dir: str | None = None) -> None:
+        self._own_dir = link_dir is None
+        self._dir = link_dir or tempfile.mkdtemp(prefix=f"leafgrasp-{name}-")
+        self.path = os.path.join(self._dir, name)
+        self._lock = threading.Lock()
+        self._master: int | None = None
+        self._slave: int | None = None
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        self._closed = False
+        self.plug()
+
+    @property
+    def plugged(self) -> bool:
+        return self._master is not None
+
+    @property
+    def slave_name(self) -> str | None:
+        with self._lock:
+            return None if self._slave is None else os.ttyname(self._slave)
+
+    def plug(self) -> None:
+        """Create a fresh pty and point `path` at it."""
+        with self._lock:
+            if self._master is not None:
+                return
+            master, slave = os.openpty()
+            # Raw mode on the slave: no echo of what we write, no CR/LF translation. The slave fd
+            # stays open for the link's lifetime, otherwise reads on the master fail with EIO
+            # whenever no client has the port open.
+            tty.setraw(slave)
+            os.set_blocking(master, False)
+            tmp = self.path + ".tmp"
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+            os.symlink(os.ttyname(slave), tmp)
+            os.replace(tmp, self.path)
+            self._master, self._slave = master, slave
+        self.wake()
+
+    def unplug(self) -> None:
+        """Close both sides: a client holding the port now gets I/O errors, as on a cable pull."""
+        with self._lock:
+            master, slave = self._master, self._slave
+            self._master = self._slave = None
+        for fd in (master, slave):
+            if fd is not None:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+        self.wake()
+
+    def wake(self) -> None:
+        """Interrupt a `wait` in the emulator thread."""
+        with contextlib.suppress(OSError):
+            os.write(self._wake_w, b"\0")
+
+    def wait(self, timeout_s: float) -> bool:
+        """Block up to `timeout_s` for input or a wake-up; True when input may be readable."""
+        master = self._master
+        fds = [self._wake_r] if master is None else [self._wake_r, master]
+        try:
+            ready, _, _ = select.select(fds, [], [], max(0.0, timeout_s))
+        except (OSError, ValueError):
+            return False
+        if self._wake_r in ready:
+            with contextlib.suppress(BlockingIOError, OSError):
+                os.read(self._wake_r, 4096)
+        return master is not None and master in ready
+
+    def read(self) -> bytes:
+        master = self._master
+        if master is None:
+            return b""
+        try:
+            return os.read(master, 4096)
+        except (BlockingIOError, InterruptedError):
+            return b""
+        except OSError:
+            # EIO while no client holds the slave open on some kernels: nothing to read.
+            return b""
+
+    def write(self, data: bytes) -> None:
+        master = self._master
+        if master is None or not data:
+            return
+        view = memoryview(data)
+        deadline = time.monotonic() + _WRITE_GIVE_UP_S
+        while view:
+            try:
+                n = os.write(master, view)
+            except BlockingIOError:
+                # The client is not reading: wait a little for room, then drop what is left (a
+                # UART with nobody listening loses its output too).
+                if time.monotonic() > deadline:
+                    log.debug("pty %s: client not reading, dropped %d bytes", self.path, len(view))
+                    return
+                select.select([], [master], [], 0.05)
+                continue
+            except OSError as exc:
+                log.debug("pty write failed on %s: %s", self.path, exc)
+                return
+            view = view[n:]
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self.unplug()
+        for fd in (self._wake_r, self._wake_w):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.path)
+        if self._own_dir:
+            with contextlib.suppress(OSError):
+                os.rmdir(self._dir)
