@@ -1,0 +1,178 @@
+"""Typed messages between the services (Zenoh payloads and HTTP bodies), beside scene.py and plan.py.
+
+Each message model names its wire schema in `SCHEMA` (see `shared.wire`); arrays travel as raw
+wire arrays next to the JSON header, never inside it.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import ClassVar, Literal
+
+from pydantic import BaseModel, Field
+
+from shared.calibration import StereoCalibration
+from shared.model_manifest import ModelManifest
+from shared.scene import CameraPose
+
+__all__ = [
+    "StereoFrameInfo",
+    "CaptureRequest",
+    "PlanRequest",
+    "OutcomeKind",
+    "GraspOutcome",
+    "MotionState",
+    "EstopRequest",
+    "SampleRecord",
+    "SampleBatch",
+    "SampleAck",
+    "ModelRelease",
+    "ModelStatus",
+]
+
+
+class StereoFrameInfo(BaseModel):
+    """Header of `…/perception/frame`; arrays `left_bgr`, `right_bgr` (uint8 H×W×3, PNG-encoded on the wire)."""
+
+    SCHEMA: ClassVar[str] = "leafgrasp.frame/1"
+
+    frame_id: str
+    cycle_id: str | None = None
+    plant_id: str | None = None
+    captured_at: datetime
+    calibration: StereoCalibration
+    camera_pose: CameraPose | None = None
+
+
+class CaptureRequest(BaseModel):
+    """Payload of the `…/perception/capture` query: capture now, perceive, answer with a LeafScene."""
+
+    SCHEMA: ClassVar[str] = "leafgrasp.capture/1"
+
+    cycle_id: str
+    plant_id: str | None = None
+    camera_pose: CameraPose | None = None
+
+
+class PlanRequest(BaseModel):
+    """Ask grasp to plan on the scene of this cycle (grasp also plans every published scene)."""
+
+    SCHEMA: ClassVar[str] = "leafgrasp.plan_request/1"
+
+    cycle_id: str
+    plant_id: str | None = None
+
+
+OutcomeKind = Literal["held", "empty", "fault", "no_target"]
+
+
+class GraspOutcome(BaseModel):
+    """Published by motion on `…/motion/outcome` after a cycle; joined to the logged sample by plan_id."""
+
+    SCHEMA: ClassVar[str] = "leafgrasp.outcome/1"
+
+    outcome_id: str
+    plan_id: str | None
+    cycle_id: str
+    gantry_id: str
+    plant_id: str | None = None
+    outcome: OutcomeKind
+    reason: str | None = None
+    gripper_position_ticks: int | None = None
+    gripper_current_ma: float | None = None
+    grasp_point_gantry_m: tuple[float, float, float] | None = None
+    duration_s: float = 0.0
+    at: datetime
+
+
+class MotionState(BaseModel):
+    """Published by motion on `…/motion/state` at 5–10 Hz."""
+
+    SCHEMA: ClassVar[str] = "leafgrasp.motion_state/1"
+
+    gantry_id: str
+    connected: bool
+    homed: bool
+    state: str
+    position_mm: dict[str, float] = Field(default_factory=dict)
+    status_age_s: float | None = None
+    estopped: bool = False
+    job_id: str | None = None
+    at: datetime
+
+
+class EstopRequest(BaseModel):
+    SCHEMA: ClassVar[str] = "leafgrasp.estop/1"
+
+    reason: str
+    source: str = "zenoh"
+
+
+class SampleRecord(BaseModel):
+    """One logged grasp candidate (its 9×32×32 patch travels as wire array `patches[i]`)."""
+
+    sample_id: str = Field(description="stable: <gantry>/<plan_id>/<candidate index>")
+    cursor: int = Field(description="monotonically increasing position in the gantry's sample log")
+    gantry_id: str
+    plan_id: str
+    scene_id: str
+    candidate_index: int
+    chosen: bool
+    geometric: float
+    cnn: float | None = None
+    outcome: OutcomeKind | None = Field(None, description="joined from the GraspOutcome of the plan")
+    label: int | None = Field(None, description="1 held, 0 empty; None while unlabelled or for faults")
+    valid_depth_fraction: float = 1.0
+    created_at: datetime
+
+
+class SampleBatch(BaseModel):
+    """Reply of `…/grasp/samples?after=<cursor>;limit=<n>`; array `patches` [N, 9, 32, 32] float32."""
+
+    SCHEMA: ClassVar[str] = "leafgrasp.sample_batch/1"
+
+    gantry_id: str
+    samples: list[SampleRecord]
+    next_cursor: int
+    more: bool
+
+
+class SampleAck(BaseModel):
+    """Trainer → grasp: samples up to this cursor are stored in the site dataset and may be pruned."""
+
+    SCHEMA: ClassVar[str] = "leafgrasp.sample_ack/1"
+
+    gantry_id: str
+    up_to_cursor: int
+
+
+class ModelRelease(BaseModel):
+    """`leafgrasp/site/models/graspcnn`: manifest + signature; the ONNX bytes travel as array `model`.
+
+    The Ed25519 signature covers `manifest_json` exactly as sent (UTF-8); the manifest carries the
+    model file's sha256, so a valid signature plus a matching hash authenticates the file.
+    """
+
+    SCHEMA: ClassVar[str] = "leafgrasp.model_release/1"
+
+    version: str
+    manifest_json: str
+    signature_hex: str
+    key_id: str
+    released_at: datetime
+
+    def manifest(self) -> ModelManifest:
+        return ModelManifest.model_validate_json(self.manifest_json)
+
+
+class ModelStatus(BaseModel):
+    """Published by grasp on `…/grasp/model`: what it serves, since when, and what it refused."""
+
+    SCHEMA: ClassVar[str] = "leafgrasp.model_status/1"
+
+    gantry_id: str
+    version: str | None
+    since: datetime
+    previous_version: str | None = None
+    last_rejected: str | None = None
+    last_rejection_reason: str | None = None
