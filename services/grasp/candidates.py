@@ -7,7 +7,6 @@ channel order and the depth encoding come from `shared.patch_spec` (the model's 
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 from services.grasp.score_maps import MAP_NAMES, ScoreMaps
@@ -26,7 +25,9 @@ def top_candidates(maps: ScoreMaps, count: int, separation_px: float) -> np.ndar
     on_leaf = np.flatnonzero(flat > 0)
     if on_leaf.size == 0:
         return np.zeros((0, 2), np.int32)
-    pool = on_leaf[np.argsort(-flat[on_leaf], kind="stable")[:_POOL]]
+    if on_leaf.size > _POOL:
+        on_leaf = on_leaf[np.argpartition(-flat[on_leaf], _POOL)[:_POOL]]
+    pool = on_leaf[np.argsort(-flat[on_leaf], kind="stable")]
     ys, xs = np.divmod(pool, score.shape[1])
     pts = np.stack([xs, ys], axis=1).astype(np.float32)
     chosen: list[int] = []
@@ -54,23 +55,30 @@ def extract_patches(maps: ScoreMaps, pixels: np.ndarray, calib: StereoCalibratio
         return out
     known = maps.mask & np.isfinite(maps.depth_m)
     z_fill = float(np.median(maps.depth_m[known])) if known.any() else 0.4
-    depth = np.where(np.isfinite(maps.depth_m), maps.depth_m, np.nan).astype(np.float32)
-    stack = np.dstack([maps.mask.astype(np.float32)] + [maps.maps[name] for name in MAP_NAMES])
     h, w = maps.mask.shape
+    # Channel-first stack with one zero row/column appended: out-of-crop samples index it.
+    stack = np.zeros((len(PATCH_CHANNELS), h + 1, w + 1), np.float32)
+    stack[0, :h, :w] = maps.depth_m
+    stack[0, h, :] = stack[0, :, w] = np.nan
+    stack[1, :h, :w] = maps.mask
+    for c, name in enumerate(MAP_NAMES, start=2):
+        stack[c, :h, :w] = maps.maps[name]
+    cu = pixels[:, 0].astype(np.float32) - maps.x0
+    cv_ = pixels[:, 1].astype(np.float32) - maps.y0
+    iu, iv = np.clip(cu.astype(np.int64), 0, w - 1), np.clip(cv_.astype(np.int64), 0, h - 1)
+    z_c = maps.depth_m[iv, iu]
+    z_c = np.where(np.isfinite(z_c) & (z_c > 0), z_c, z_fill)
+    side_px = footprint_m * calib.fx / z_c  # (K,)
     grid = (np.arange(PATCH_SIZE_PX, dtype=np.float32) + 0.5) / PATCH_SIZE_PX - 0.5
-    for k, (u, v) in enumerate(pixels):
-        cu, cv_ = float(u - maps.x0), float(v - maps.y0)
-        z_c = depth[int(cv_), int(cu)] if 0 <= int(cv_) < h and 0 <= int(cu) < w else np.nan
-        z_c = z_c if np.isfinite(z_c) else z_fill
-        side_px = footprint_m * calib.fx / z_c
-        map_x = np.broadcast_to(cu + grid[None, :] * side_px, (PATCH_SIZE_PX, PATCH_SIZE_PX)).astype(np.float32)
-        map_y = np.broadcast_to(cv_ + grid[:, None] * side_px, (PATCH_SIZE_PX, PATCH_SIZE_PX)).astype(np.float32)
-        # Nearest sampling: masks stay binary and no NaN leaks into neighbours.
-        sampled = [cv2.remap(stack[..., c], map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
-                             borderValue=0) for c in range(stack.shape[2])]
-        d = cv2.remap(depth, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
-        out[k, 0] = encode_relative_depth(d, z_c)
-        out[k, 1:] = np.stack(sampled)
+    # Nearest sampling, all candidates and channels in one gather: masks stay binary, no NaN smears.
+    xs = np.rint(cu[:, None] + grid[None, :] * side_px[:, None]).astype(np.int64)  # (K, 32)
+    ys = np.rint(cv_[:, None] + grid[None, :] * side_px[:, None]).astype(np.int64)
+    xs = np.where((xs >= 0) & (xs < w), xs, w)
+    ys = np.where((ys >= 0) & (ys < h), ys, h)
+    sampled = stack[:, ys[:, :, None], xs[:, None, :]]  # (C, K, 32, 32)
+    out = np.ascontiguousarray(sampled.transpose(1, 0, 2, 3))
+    for k in range(n):
+        out[k, 0] = encode_relative_depth(out[k, 0], float(z_c[k]))
     return out
 
 # The patch layout is the model's contract: fail at import, not with silently shuffled channels.

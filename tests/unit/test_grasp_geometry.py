@@ -1,0 +1,160 @@
+"""Geometric grasp pipeline pieces against shapes whose answers are known."""
+
+import numpy as np
+import pytest
+
+from services.grasp.candidates import extract_patches, top_candidates
+from services.grasp.config import GraspConfig
+from services.grasp.decision import decide
+from services.grasp.kalman import PointFilter
+from services.grasp.leaf_selection import pareto_front, score_leaves
+from services.grasp.score_maps import compute_score_maps
+from services.grasp.validation import validate_point
+from shared.calibration import StereoCalibration
+from shared.patch_spec import PATCH_CHANNELS
+from shared.scene import LeafProperties
+
+CALIB = StereoCalibration(width=640, height=480, fx=600, fy=600, cx=319.5, cy=239.5, baseline_m=0.08)
+
+
+def leaf(leaf_id=1, *, centroid=(320.0, 240.0), clearance=50.0, extent=50.0, dist=0.4, border=False, area=20.0):
+    return LeafProperties(id=leaf_id, pixels=5000, valid_depth_pixels=5000, centroid_px=centroid,
+                          centroid_m=(0.0, 0.0, dist), mean_distance_m=dist, area_cm2=area, normal=(0, 0, -1),
+                          plane_residual_mm=0.1, occlusion_ratio=0.0, touches_border=border, clearance_px=clearance,
+                          extent_px=extent, axis_angle_rad=0.0, bbox_px=(270, 190, 370, 290))
+
+
+def test_leaf_scores_follow_the_paper_formulas():
+    cfg = GraspConfig()
+    (s,) = score_leaves([leaf(clearance=30, extent=90, dist=0.45, centroid=(400.0, 300.0))], CALIB, cfg)
+    assert s.clutter == pytest.approx(30 / 120)
+    assert s.distance == pytest.approx(np.exp(-0.45 / 0.3))
+    d_max = np.hypot(319.5, 239.5)
+    assert s.visibility == pytest.approx(1 - np.hypot(400 - 319.5, 300 - 239.5) / d_max)
+    assert s.total == pytest.approx(0.35 * s.clutter + 0.35 * s.distance + 0.30 * s.visibility)
+    (b,) = score_leaves([leaf(border=True)], CALIB, cfg)
+    assert b.visibility == 0.0
+
+
+def test_isolated_leaf_beats_cluttered_one_and_ablation_changes_the_pick():
+    isolated = leaf(1, clearance=120, extent=40, dist=0.5)
+    cluttered_close = leaf(2, clearance=2, extent=60, dist=0.3)
+    ranked = score_leaves([isolated, cluttered_close], CALIB, GraspConfig())
+    assert ranked[0].leaf.id == 1
+    ranked = score_leaves([isolated, cluttered_close], CALIB, GraspConfig(without=frozenset({"clutter"})))
+    assert ranked[0].leaf.id == 2
+    front = pareto_front(ranked)
+    assert ranked[0].leaf.id in front and set(front) <= {1, 2}
+
+
+def _plane_scene(tilt_deg: float, z0: float = 0.4, radius_px: int = 80):
+    """A disc leaf on a plane tilted about the camera x axis, seen by CALIB."""
+    v, u = np.mgrid[0:CALIB.height, 0:CALIB.width].astype(np.float64)
+    ry = (v - CALIB.cy) / CALIB.fy
+    t = np.tan(np.radians(tilt_deg))
+    # Plane Z = z0 + t·Y with Y = ry·Z  →  Z = z0 / (1 − t·ry)
+    z = (z0 / (1 - t * ry)).astype(np.float32)
+    labels = ((u - 320) ** 2 + (v - 240) ** 2 <= radius_px**2).astype(np.uint16)
+    return z, labels
+
+
+def test_flatness_and_approach_on_tilted_planes():
+    cfg = GraspConfig()
+    stem = np.zeros((CALIB.height, CALIB.width), bool)
+    for tilt in (0.0, 20.0):
+        z, labels = _plane_scene(tilt)
+        maps = compute_score_maps(z, labels, stem, 1, (240, 160, 400, 320), CALIB, np.array([0, 0, 1.0]), cfg)
+        centre = (240 - maps.y0, 320 - maps.x0)
+        assert maps.maps["flatness"][centre] == pytest.approx(np.exp(-5 * np.tan(np.radians(tilt))), abs=0.03)
+        assert maps.maps["approach_normal"][centre] == pytest.approx(np.cos(np.radians(tilt)), abs=0.02)
+        assert maps.maps["approach_ray"][centre] == pytest.approx(1.0, abs=1e-3)
+        # Edge distance grows inwards and saturates at d_safe (5 mm = 7.5 px at 0.4 m and fx 600).
+        assert maps.maps["edge"][centre] == pytest.approx(1.0)
+        rim = (240 - maps.y0, 320 + 79 - maps.x0)
+        assert maps.maps["edge"][rim] < 0.3
+        assert (maps.geometric[~maps.mask] == 0).all()
+
+
+def test_stem_penalty_and_ablation():
+    cfg = GraspConfig()
+    z, labels = _plane_scene(0.0)
+    stem = np.zeros(labels.shape, bool)
+    stem[235:245, 250:330] = True  # a petiole lying across the leaf's left half
+    labels[stem] = 0
+    maps = compute_score_maps(z, labels, stem, 1, (240, 160, 400, 320), CALIB, np.array([0, 0, 1.0]), cfg)
+    near = maps.maps["stem"][250 - maps.y0, 300 - maps.x0]
+    far = maps.maps["stem"][240 - maps.y0, 390 - maps.x0]
+    assert near < 0.5 < far
+    no_stem = compute_score_maps(z, labels, stem, 1, (240, 160, 400, 320), CALIB, np.array([0, 0, 1.0]),
+                                 GraspConfig(without=frozenset({"stem"})))
+    assert no_stem.geometric[250 - maps.y0, 300 - maps.x0] > maps.geometric[250 - maps.y0, 300 - maps.x0]
+
+
+def test_candidates_are_separated_sorted_and_patches_follow_the_spec():
+    cfg = GraspConfig()
+    z, labels = _plane_scene(10.0)
+    stem = np.zeros(labels.shape, bool)
+    maps = compute_score_maps(z, labels, stem, 1, (240, 160, 400, 320), CALIB, np.array([0, 0, 1.0]), cfg)
+    pix = top_candidates(maps, 20, 10.0)
+    assert 1 <= len(pix) <= 20
+    d = np.hypot(*(pix[:, None, :] - pix[None, :, :]).transpose(2, 0, 1))
+    assert (d[~np.eye(len(pix), dtype=bool)] >= 10).all()
+    scores = maps.geometric[pix[:, 1] - maps.y0, pix[:, 0] - maps.x0]
+    assert (np.diff(scores) <= 1e-6).all()
+    patches = extract_patches(maps, pix, CALIB, cfg.patch_footprint_m)
+    assert patches.shape == (len(pix), len(PATCH_CHANNELS), 32, 32) and patches.dtype == np.float32
+    mask = patches[:, PATCH_CHANNELS.index("mask")]
+    assert set(np.unique(mask)) <= {0.0, 1.0}
+    assert np.abs(patches[:, 0, 16, 16]).max() < 0.05  # depth is relative to the centre
+    assert np.isfinite(patches).all()
+
+
+def test_decision_formulas():
+    geo = np.array([0.8, 0.6, 0.4])
+    cnn = np.array([0.95, 0.5, 0.1])
+    d = decide(geo, cnn, GraspConfig())
+    conf = np.abs(cnn - 0.5) * 2
+    w = np.minimum(0.3, 0.6 * conf)
+    np.testing.assert_allclose(d.weights, w, atol=1e-6)
+    np.testing.assert_allclose(d.scores, (1 - w) * geo / 0.8 + w * cnn, atol=1e-6)
+    assert d.decided_by == "hybrid"
+    unsure = decide(geo, np.array([0.55, 0.45, 0.6]), GraspConfig())
+    assert unsure.decided_by == "geometric_fallback" and (unsure.weights == 0).all()
+    static = decide(geo, cnn, GraspConfig(mode="static"))
+    np.testing.assert_allclose(static.scores, 0.7 * geo / 0.8 + 0.3 * cnn)
+    neural = decide(geo, cnn, GraspConfig(mode="neural"))
+    assert int(np.argmax(neural.scores)) == 0 and neural.decided_by == "neural"
+    capped = decide(geo, cnn, GraspConfig(cnn_cap=1.0))
+    assert capped.weights[0] == pytest.approx(0.6 * 0.9)
+    fixed = decide(geo, cnn, GraspConfig(without=frozenset({"confidence_weighting"})))
+    assert (fixed.weights == 0.3).all()
+    assert decide(geo, None, GraspConfig()).decided_by == "geometric_fallback"
+
+
+def test_kalman_smooths_and_resets_per_plant():
+    f = PointFilter(0.001, 0.004)
+    rng = np.random.default_rng(0)
+    truth = np.array([0.01, -0.02, 0.4])
+    est = [f.update("A01", truth + rng.normal(0, 0.004, 3)) for _ in range(30)]
+    assert np.linalg.norm(est[-1] - truth) < 0.004
+    jump = f.update("A02", np.array([0.1, 0.1, 0.5]))
+    np.testing.assert_allclose(jump, [0.1, 0.1, 0.5])
+
+
+def test_validation_refuses_blocked_corridor_and_out_of_workspace():
+    cfg = GraspConfig()
+    z, labels = _plane_scene(0.0)
+    stem = np.zeros(labels.shape, bool)
+    point = np.array([0.0, 0.0, 0.4])
+    assert validate_point((320, 240), point, 1, z, labels, stem, CALIB, cfg) is None
+    z2, labels2 = z.copy(), labels.copy()
+    labels2[230:250, 325:345] = 2  # another leaf 3 cm higher, beside the point
+    z2[230:250, 325:345] = 0.37
+    assert "corridor" in validate_point((320, 240), point, 1, z2, labels2, stem, CALIB, cfg)
+    assert "workspace" in validate_point((320, 240), np.array([0, 0, 0.95]), 1, z, labels, stem, CALIB, cfg)
+    assert "depth" in validate_point((320, 240), np.array([0, 0, np.nan]), 1, z, labels, stem, CALIB, cfg)
+
+
+def test_unknown_ablation_is_refused():
+    with pytest.raises(ValueError, match="unknown ablation"):
+        GraspConfig(without=frozenset({"vibes"}))

@@ -1,0 +1,117 @@
+"""The whole planner on generated scenes and on bad input: it answers ok, no_target or error, never crashes."""
+
+import json
+
+import numpy as np
+import pytest
+
+from services.cli import main
+from services.grasp.cnn import GraspCNN
+from services.grasp.commands import DEFAULT_MODEL_DIR, load_planner
+from services.grasp.config import GraspConfig
+from services.grasp.planner import GraspPlanner
+from services.perception.pipeline import Perception
+from shared.errors import BadInput, ModelError
+from shared.images import write_png
+from shared.scene import LeafScene, SceneInfo
+from tests.unit.test_grasp_geometry import CALIB, leaf
+
+
+@pytest.fixture(scope="module")
+def perceived(small_scenes):
+    perception = Perception()
+    return [perception.perceive(s.pair.left_bgr, s.pair.right_bgr, s.calibration, scene_id=s.name)
+            for s in small_scenes]
+
+
+@pytest.fixture(scope="module")
+def hybrid_planner():
+    return GraspPlanner(GraspConfig(), GraspCNN(DEFAULT_MODEL_DIR))
+
+
+def test_default_model_loads_and_reports_its_version(hybrid_planner):
+    assert hybrid_planner.cnn is not None and hybrid_planner.cnn.version.startswith("graspcnn-")
+    hybrid_planner.cnn.canary()
+
+
+def test_plans_on_generated_scenes_land_on_leaves(perceived, small_scenes, hybrid_planner):
+    ok = 0
+    for scene, truth in zip(perceived, small_scenes, strict=True):
+        plan = hybrid_planner.plan(scene).plan
+        assert plan.status in ("ok", "no_target")
+        if plan.status == "ok":
+            ok += 1
+            u, v = (int(c) for c in plan.grasp.pixel)
+            assert truth.pair.labels[v, u] > 0
+            assert plan.decided_by in ("hybrid", "geometric_fallback")
+            assert plan.timing_ms["grasp"] > 0 and plan.timing_ms["total"] >= plan.timing_ms["grasp"]
+            assert len(plan.candidates) <= 20 and plan.model_version == hybrid_planner.cnn.version
+            assert plan.leaf_id in plan.pareto_front or plan.leaf_id in [leaf.id for leaf in plan.leaves]
+    assert ok >= 2
+
+
+def _scene(leaves, depth, labels):
+    info = SceneInfo(scene_id="t", calibration=CALIB, leaves=leaves, depth_backend="x", segmentation_backend="x")
+    return LeafScene(info, depth, labels, np.zeros(labels.shape, bool), None)
+
+
+def test_empty_scene_tiny_leaf_and_nan_depth_give_no_target(hybrid_planner):
+    shape = (CALIB.height, CALIB.width)
+    empty = hybrid_planner.plan(_scene([], np.full(shape, np.nan, np.float32), np.zeros(shape, np.uint16))).plan
+    assert empty.status == "no_target" and "no leaves" in empty.reason
+    labels = np.zeros(shape, np.uint16)
+    labels[235:245, 315:325] = 1
+    tiny = hybrid_planner.plan(_scene([leaf(area=0.5)], np.full(shape, 0.4, np.float32), labels)).plan
+    assert tiny.status == "no_target" and "cm²" in tiny.reason
+    labels[190:290, 270:370] = 1
+    nan = hybrid_planner.plan(_scene([leaf()], np.full(shape, np.nan, np.float32), labels)).plan
+    assert nan.status == "no_target"
+
+
+def test_neural_mode_without_model_is_an_error_not_a_crash():
+    shape = (CALIB.height, CALIB.width)
+    labels = np.zeros(shape, np.uint16)
+    labels[190:290, 270:370] = 1
+    plan = GraspPlanner(GraspConfig(mode="neural"), None).plan(_scene([leaf()], np.full(shape, 0.4, np.float32), labels))
+    assert plan.plan.status == "error" and "model" in plan.plan.error
+
+
+def test_load_planner_errors(tmp_path):
+    with pytest.raises(ModelError):
+        load_planner("hybrid", [], tmp_path)  # no model there
+    with pytest.raises(BadInput, match="ablation"):
+        load_planner("hybrid", ["nonsense"], None)
+    assert load_planner("geometric", [], tmp_path).cnn is None  # geometric needs no model
+
+
+def test_plan_cli_single_and_batch(tmp_path, small_scenes, capsys):
+    from services.sim.scenes import write_scene_folder
+
+    root = tmp_path / "scenes"
+    for scene in small_scenes[:2]:
+        write_scene_folder(scene, root)
+    bad = root / "scene_bad"
+    bad.mkdir()
+    write_png(bad / "left.png", small_scenes[0].pair.left_bgr)
+    (bad / "right.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really")
+    (bad / "calib.json").write_text(small_scenes[0].calibration.model_dump_json())
+    first = root / small_scenes[0].name
+    code = main(["plan", str(first / "left.png"), str(first / "right.png"), "--calib", str(first / "calib.json"),
+                 "--json"])
+    assert code == 0
+    plan = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert plan["status"] in ("ok", "no_target") and plan["mode"] == "hybrid"
+    assert set(plan["timing_ms"]) >= {"depth", "segmentation", "fusion", "grasp", "total"}
+    if plan["status"] == "ok":
+        assert set(plan["grasp"]) >= {"pixel", "point_m", "approach", "score", "scores"}
+        assert set(plan["grasp"]["scores"]) >= {"geometric", "cnn", "cnn_confidence", "cnn_weight"}
+    out = tmp_path / "results.jsonl"
+    assert main(["plan", "--scenes", str(root), "--mode", "geometric", "--out", str(out),
+                 "--picture", str(tmp_path / "pics")]) == 0
+    lines = [json.loads(x) for x in out.read_text().splitlines()]
+    assert [x["scene"] for x in lines] == sorted(x["scene"] for x in lines)
+    assert lines[-1]["status"] == "error" and "truncated" in lines[-1]["error"]
+    assert all(x["mode"] == "geometric" for x in lines)
+    assert (tmp_path / "pics" / f"{small_scenes[0].name}.png").exists()
+    assert main(["plan", "--scenes", str(root), "--mode", "geometric"]) == 2  # --out missing
+    assert main(["plan", str(first / "left.png"), str(first / "right.png"), "--calib", str(tmp_path / "x.json")]) == 2
