@@ -79,6 +79,12 @@ def cmd_sim_scenes(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_demo(args: argparse.Namespace) -> int:
+    from services.demo_offline import run_offline_demo
+
+    return run_offline_demo(args.out, args.seed, args.difficulty)
+
+
 def add_backend_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--depth", choices=["sgbm", "raft_onnx"], default="sgbm")
     p.add_argument("--segmentation", choices=["classical", "yolo_onnx"], default="classical")
@@ -108,6 +114,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--difficulty", choices=["easy", "medium", "hard"], help="default: mixed")
     p.set_defaults(func=cmd_sim_scenes)
+
+    p = sub.add_parser("demo", help="the main job on the embedded default (simulated greenhouse)")
+    p.add_argument("--offline", action="store_true", help="one scene → perception → plan in this process")
+    p.add_argument("--out", type=Path, default=Path("runs/demo"))
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--difficulty", choices=["easy", "medium", "hard"])
+    p.set_defaults(func=cmd_demo)
 
     for register in _extra_commands():
         register(sub)
