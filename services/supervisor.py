@@ -138,7 +138,7 @@ class Supervisor:
                 proc.send_signal(signal.SIGTERM)
             try:
                 await asyncio.wait_for(proc.wait(), self._grace_s)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 logger.error("%s ignored SIGTERM for %.0f s: killing it", child.spec.name, self._grace_s)
                 with contextlib.suppress(ProcessLookupError):
                     proc.kill()
