@@ -16,6 +16,7 @@ import sys
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import TextIO
 
 import httpx
 
@@ -45,7 +46,7 @@ class _Child:
 
 class Supervisor:
     def __init__(self, specs: Sequence[ChildSpec], *, max_restarts: int = 5, grace_s: float = 8.0,
-                 stream: object = None) -> None:
+                 stream: TextIO | None = None) -> None:
         self._children = [_Child(spec) for spec in specs]
         self._max_restarts = max_restarts
         self._grace_s = grace_s
@@ -68,7 +69,7 @@ class Supervisor:
         prefix = f"[{child.spec.name}] "
         async for raw in child.process.stdout:
             line = raw.decode(errors="replace").rstrip()
-            print(prefix + line, file=self._stream, flush=True)  # type: ignore[call-overload]
+            print(prefix + line, file=self._stream, flush=True)
 
     async def _wait_up(self, child: _Child) -> None:
         spec = child.spec
