@@ -24,9 +24,10 @@ logger = logging.getLogger(__name__)
 
 class DepthConfig(BaseModel):
     backend: str = Field("sgbm", pattern="^(sgbm|raft_onnx)$")
-    min_depth_m: float = Field(0.25, gt=0)
-    max_depth_m: float = Field(0.8, gt=0)
-    downscale: float = Field(0.5, gt=0, le=1.0, description="SGBM runs at this image scale")
+    # The wrist camera images a plant from 0.3–0.7 m; a narrower window is fewer disparities to search.
+    min_depth_m: float = Field(0.28, gt=0)
+    max_depth_m: float = Field(0.75, gt=0)
+    downscale: float = Field(0.4, gt=0, le=1.0, description="SGBM runs at this image scale")
     block_size_px: int = Field(5, ge=1, le=11)
     uniqueness_ratio: int = Field(8, ge=0, le=50)
     lr_max_diff_px: int = Field(1, description="left-right consistency tolerance (processing px)")

@@ -73,7 +73,11 @@ class Perception:
         if seg.labels_small is not None and seg.scale != 1.0:
             small = seg.labels_small
             depth_small = cv2.resize(depth_m, (small.shape[1], small.shape[0]), interpolation=cv2.INTER_NEAREST)
-            leaves = leaf_properties(small, depth_small, calib.scaled(seg.scale), to_full=1.0 / seg.scale)
+            n = int(seg.labels.max())
+            counts = (np.bincount(seg.labels.ravel(), minlength=n + 1),
+                      np.bincount(seg.labels[np.isfinite(depth_m)], minlength=n + 1))
+            leaves = leaf_properties(small, depth_small, calib.scaled(seg.scale), to_full=1.0 / seg.scale,
+                                     full_counts=counts)
         else:
             leaves = leaf_properties(seg.labels, depth_m, calib)
         t4 = time.perf_counter()

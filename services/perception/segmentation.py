@@ -34,7 +34,7 @@ logger = logging.getLogger(__name__)
 
 class SegmentationConfig(BaseModel):
     backend: str = Field("classical", pattern="^(classical|yolo_onnx)$")
-    scale: float = Field(0.5, gt=0, le=1.0, description="classical backend works at this image scale")
+    scale: float = Field(0.4, gt=0, le=1.0, description="classical backend works at this image scale")
     exg_threshold: float = Field(0.1, description="excess-green chromaticity (2g−r−b) above which a pixel is vegetation")
     min_brightness: float = Field(45.0, description="R+G+B below this is too dark to judge colour")
     stem_width_m: float = Field(0.007, gt=0, description="structures thinner than this are stems/petioles")
