@@ -129,10 +129,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _extra_commands() -> list[Callable[[argparse._SubParsersAction], None]]:  # type: ignore[type-arg]
     """Sub-commands other packages register (imported lazily so `--help` stays fast)."""
+    from bench.cli import register as register_bench
     from services.grasp.commands import register as register_plan
     from services.trainer.commands import register as register_train
 
-    return [register_plan, register_train]
+    return [register_plan, register_train, register_bench]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

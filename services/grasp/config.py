@@ -38,7 +38,10 @@ class GraspConfig(BaseModel):
     flatness_alpha: float = Field(5.0, gt=0, description="F = exp(-alpha·|grad depth|), depth per metre")
     approach_ray_share: float = Field(0.3, ge=0, le=1, description="share of the camera-ray term in A(p); "
                                       "the rest is the leaf normal against the approach direction")
-    edge_safe_mm: float = Field(5.0, gt=0, description="E = min(1, d_edge / d_safe)")
+    # The paper's d_safe is 5 mm. Ours is the radius of the open fingers' footprint (half the 30 mm
+    # jaw opening the grasp judge assumes): only then does the whole footprint land on lamina. On
+    # validation scenes (seeds 40000–40039, never the benchmark) 5 mm left OSR at 0.875, 15 mm 0.95.
+    edge_safe_mm: float = Field(15.0, gt=0, description="E = min(1, d_edge / d_safe)")
     stem_alpha_per_mm: float = Field(0.1, ge=0, description="stem penalty exp(-alpha·d_stem_mm)")
     accessibility_centre_share: float = Field(0.7, ge=0, le=1)
     min_leaf_area_cm2: float = Field(4.0, ge=0, description="smaller leaves cannot be gripped")
