@@ -132,8 +132,9 @@ def _extra_commands() -> list[Callable[[argparse._SubParsersAction], None]]:  # 
     from bench.cli import register as register_bench
     from services.grasp.commands import register as register_plan
     from services.trainer.commands import register as register_train
+    from services.up import register as register_up
 
-    return [register_plan, register_train, register_bench]
+    return [register_plan, register_train, register_bench, register_up]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

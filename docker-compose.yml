@@ -1,0 +1,125 @@
+# One site: the Zenoh router, one gantry's services (with the simulated greenhouse standing in for
+# hardware) and the trainer. `leafgrasp up` runs the same services, commands and environment as
+# local processes (tests/unit/test_compose.py keeps the two in agreement).
+#
+# The sim creates the gantry and gripper pseudo-terminals; sim and motion share the host's
+# /dev/pts so motion opens them by the links the sim writes into the shared data volume. On real
+# hardware drop the sim service and map the controllers instead (devices: /dev/ttyACM0, /dev/ttyUSB0)
+# with LEAFGRASP_MOTION_GANTRY_PORT / LEAFGRASP_MOTION_GRIPPER_PORT pointing at them.
+#
+# Set LEAFGRASP_API_TOKEN (16+ characters) in the environment or an .env file: the services bind
+# 0.0.0.0 inside the compose network and refuse to start without a token outside development.
+
+x-service-env: &service-env
+  LEAFGRASP_GANTRY_ID: g1
+  LEAFGRASP_ZENOH_CONNECT: tcp/router:7447
+  LEAFGRASP_ENVIRONMENT: production
+  LEAFGRASP_THREADS: "1"
+  LEAFGRASP_DATA_DIR: /data/g1
+  LEAFGRASP_API_TOKEN: ${LEAFGRASP_API_TOKEN:?set LEAFGRASP_API_TOKEN}
+
+x-healthcheck: &healthcheck
+  interval: 5s
+  timeout: 3s
+  retries: 30
+  start_period: 20s
+
+services:
+  router:
+    image: eclipse/zenoh:1.1.0
+    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    ports: ["7447:7447"]
+    restart: unless-stopped
+
+  sim:
+    build: {context: ., dockerfile: docker/Dockerfile}
+    command: ["python", "-m", "services.sim"]
+    environment:
+      <<: *service-env
+      LEAFGRASP_SIM_HTTP_HOST: 0.0.0.0
+      LEAFGRASP_SIM_HTTP_PORT: "8105"
+      LEAFGRASP_SIM_GANTRY_LINK: /data/g1/sim/gantry
+      LEAFGRASP_SIM_GRIPPER_LINK: /data/g1/sim/gripper
+      LEAFGRASP_SIM_BED_SEED: "1"
+    volumes: ["gantry-data:/data", "/dev/pts:/dev/pts"]
+    healthcheck: {<<: *healthcheck, test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8105/readyz')"]}
+    ports: ["8105:8105"]
+    restart: unless-stopped
+
+  perception:
+    build: {context: ., dockerfile: docker/Dockerfile}
+    command: ["python", "-m", "services.perception"]
+    environment:
+      <<: *service-env
+      LEAFGRASP_PERCEPTION_HTTP_HOST: 0.0.0.0
+      LEAFGRASP_PERCEPTION_HTTP_PORT: "8101"
+      LEAFGRASP_PERCEPTION_CAMERA: sim
+      LEAFGRASP_PERCEPTION_SIM_URL: http://sim:8105
+    volumes: ["gantry-data:/data"]
+    depends_on:
+      router: {condition: service_started}
+      sim: {condition: service_healthy}
+    healthcheck: {<<: *healthcheck, test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8101/readyz')"]}
+    ports: ["8101:8101"]
+    restart: unless-stopped
+
+  grasp:
+    build: {context: ., dockerfile: docker/Dockerfile}
+    command: ["python", "-m", "services.grasp"]
+    environment:
+      <<: *service-env
+      LEAFGRASP_GRASP_HTTP_HOST: 0.0.0.0
+      LEAFGRASP_GRASP_HTTP_PORT: "8102"
+      LEAFGRASP_GRASP_PUBLIC_KEY: /keys/release_signing_key.pub.pem
+    volumes: ["gantry-data:/data", "site-keys:/keys:ro"]
+    depends_on:
+      router: {condition: service_started}
+      perception: {condition: service_healthy}
+    healthcheck: {<<: *healthcheck, test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8102/readyz')"]}
+    ports: ["8102:8102"]
+    restart: unless-stopped
+
+  motion:
+    build: {context: ., dockerfile: docker/Dockerfile}
+    command: ["python", "-m", "services.motion"]
+    environment:
+      <<: *service-env
+      LEAFGRASP_MOTION_HTTP_HOST: 0.0.0.0
+      LEAFGRASP_MOTION_HTTP_PORT: "8103"
+      LEAFGRASP_MOTION_GANTRY_PORT: /data/g1/sim/gantry
+      LEAFGRASP_MOTION_GRIPPER_PORT: /data/g1/sim/gripper
+      LEAFGRASP_MOTION_SIM_URL: http://sim:8105
+    volumes: ["gantry-data:/data", "/dev/pts:/dev/pts"]
+    depends_on:
+      router: {condition: service_started}
+      sim: {condition: service_healthy}
+      grasp: {condition: service_healthy}
+    healthcheck: {<<: *healthcheck, test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8103/readyz')"]}
+    ports: ["8103:8103"]
+    restart: unless-stopped
+
+  trainer:
+    build: {context: ., dockerfile: docker/Dockerfile.trainer}
+    command: ["python", "-m", "services.trainer"]
+    environment:
+      LEAFGRASP_GANTRY_ID: site
+      LEAFGRASP_ZENOH_CONNECT: tcp/router:7447
+      LEAFGRASP_ENVIRONMENT: production
+      LEAFGRASP_THREADS: "1"
+      LEAFGRASP_DATA_DIR: /data/trainer
+      LEAFGRASP_API_TOKEN: ${LEAFGRASP_API_TOKEN:?set LEAFGRASP_API_TOKEN}
+      LEAFGRASP_TRAINER_HTTP_HOST: 0.0.0.0
+      LEAFGRASP_TRAINER_HTTP_PORT: "8104"
+      LEAFGRASP_TRAINER_DATA_DIR: /data/trainer
+      LEAFGRASP_TRAINER_PRIVATE_KEY_PATH: /keys/release_signing_key.pem
+    volumes: ["trainer-data:/data", "site-keys:/keys"]
+    depends_on:
+      router: {condition: service_started}
+    healthcheck: {<<: *healthcheck, test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8104/readyz')"]}
+    ports: ["8104:8104"]
+    restart: unless-stopped
+
+volumes:
+  gantry-data: {}
+  trainer-data: {}
+  site-keys: {}
