@@ -80,9 +80,17 @@ def cmd_sim_scenes(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from services.demo_offline import run_offline_demo
+    if args.offline:
+        from services.demo_offline import run_offline_demo
 
-    return run_offline_demo(args.out, args.seed, args.difficulty)
+        return run_offline_demo(args.out, args.seed, args.difficulty)
+    import asyncio
+
+    from services.demo import run_demo
+
+    if args.plants < 1:
+        raise BadInput("--plants must be at least 1")
+    return asyncio.run(run_demo(args.root, args.out, plants=args.plants, timeout_s=args.timeout_s))
 
 
 def add_backend_args(p: argparse.ArgumentParser) -> None:
@@ -120,6 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("runs/demo"))
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--difficulty", choices=["easy", "medium", "hard"])
+    p.add_argument("--plants", type=int, default=4, help="plants of the simulated bed to sample")
+    p.add_argument("--root", type=Path, default=Path("runs/stack"), help="runtime folder of the stack")
+    p.add_argument("--timeout-s", type=float, default=900.0)
     p.set_defaults(func=cmd_demo)
 
     for register in _extra_commands():
