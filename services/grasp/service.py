@@ -1,0 +1,717 @@
+"""The grasp service's core: LeafScenes in, GraspPlans out, samples to the trainer, models in.
+
+Wires the planner, the model slot and the sample log to Zenoh (the HTTP edge is `app.py`):
+
+- plans every LeafScene on ``…/perception/scene`` and answers ``…/grasp/plan_request``
+  (PlanRequest → the plan of that cycle's latest scene, waiting up to `plan_request_wait_s`
+  for the scene); a scene is planned once per (config revision, model), so a request for a scene
+  that was just planned from the subscription gets that same plan (one plan id per cycle);
+  every plan is published on ``…/grasp/plan``;
+- logs every plan's candidates in the sample log, joins ``…/motion/outcome``, serves
+  ``…/grasp/samples`` (``after=<cursor>;limit=<n>[;include=all]``) and takes
+  ``…/grasp/samples/ack``;
+- takes model releases from ``leafgrasp/site/models/graspcnn`` (and ``…/latest`` at start-up),
+  verified and swapped by the model slot in its own worker thread; publishes ModelStatus on
+  ``…/grasp/model``.
+
+Planning, SQLite and model loading each run on their own single worker thread, so the event loop
+and the Zenoh threads never wait for them, and each kind of work keeps its order.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+import uuid
+from collections import OrderedDict
+from collections.abc import Coroutine
+from concurrent.futures import ThreadPoolExecutor
+from datetime import datetime
+from typing import Any, Literal
+
+import numpy as np
+import zenoh
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from services.grasp.cnn import GraspCNN
+from services.grasp.config import GraspConfig, GraspWeights, LeafWeights
+from services.grasp.model_slot import ModelInfo, ModelSlot, ReleaseRejected
+from services.grasp.planner import GraspPlanner, PlanResult
+from services.grasp.sample_log import LoggedCandidate, SampleLog
+from services.grasp.settings import GraspSettings
+from shared.errors import BadInput, DependencyUnavailable, LeafGraspError, ModelError, NotFound
+from shared.messages import GraspOutcome, ModelStatus, PlanRequest, SampleAck, SampleBatch
+from shared.model_manifest import utc_now
+from shared.plan import GraspPlan, Mode
+from shared.scene import LeafScene, SceneInfo
+from shared.wire import decode, encode
+from shared.zenoh_io import (
+    AsyncQueryable,
+    AsyncSubscriber,
+    QueryRequest,
+    SiteTopic,
+    Topic,
+    client_config,
+    declare_alive,
+    declare_queryable,
+    get,
+    key_for,
+    open_session,
+    site_key,
+)
+
+__all__ = [
+    "PLAN_REQUEST_TOPIC",
+    "SAMPLES_ACK_TOPIC",
+    "ConfigUpdate",
+    "ConfigView",
+    "GraspService",
+    "SampleLogView",
+    "decode_scene",
+    "valid_depth_fractions",
+]
+
+log = logging.getLogger(__name__)
+
+PLAN_REQUEST_TOPIC = "grasp/plan_request"
+SAMPLES_ACK_TOPIC = "grasp/samples/ack"
+SERVICE_NAME = "grasp"
+_RECENT_SCENES = 4  # full-resolution scenes are ~15 MB each
+_RECENT_PLANS = 512
+_PLAN_CACHE = 32
+_DEFAULT_SAMPLE_LIMIT = 100
+
+
+# --------------------------------------------------------------------------------------------
+# HTTP-facing models (app.py uses them as request/response bodies)
+
+
+class ConfigUpdate(BaseModel):
+    """``PUT /v1/config``: the fields given replace the current ones (nested weights merge field
+    by field); fields left out keep their values. Validated as a whole GraspConfig."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    mode: Mode | None = None
+    cnn_cap: float | None = Field(None, ge=0, le=1, description="w_ML = min(cap, 0.6·C)")
+    leaf_weights: LeafWeights | None = None
+    grasp_weights: GraspWeights | None = None
+    without: list[str] | None = Field(None, description="ablation switches (services.grasp.config.ABLATIONS)")
+
+
+class ConfigView(BaseModel):
+    """``GET /v1/config``: the planner settings the next plan uses."""
+
+    mode: Mode
+    cnn_cap: float
+    leaf_weights: LeafWeights
+    grasp_weights: GraspWeights
+    without: list[str]
+    revision: int = Field(description="increases with every accepted PUT")
+    updated_at: datetime
+
+
+class SampleLogView(BaseModel):
+    """``GET /v1/samples/stats``."""
+
+    plans: int
+    pending_candidates: int
+    samples: int
+    labelled_samples: int
+    max_cursor: int
+    acked_cursor: int
+
+
+# --------------------------------------------------------------------------------------------
+# Pure helpers
+
+
+def decode_scene(payload: bytes | bytearray | memoryview) -> LeafScene:
+    """A LeafScene from its wire bytes; BadInput unless its maps match the calibration."""
+    info, arrays = decode(payload, SceneInfo)
+    h, w = info.calibration.height, info.calibration.width
+    want = {"depth_m": np.float32, "labels": np.uint16, "stem_mask": np.bool_}
+    for name, dtype in want.items():
+        arr = arrays.get(name)
+        if arr is None:
+            raise BadInput(f"scene {info.scene_id} has no array {name!r}")
+        if arr.shape != (h, w) or arr.dtype != dtype:
+            raise BadInput(
+                f"scene {info.scene_id}: {name} is {arr.dtype} {arr.shape}, expected {np.dtype(dtype)} {(h, w)}"
+            )
+    left = arrays.get("left_bgr")
+    if left is not None and left.shape != (h, w, 3):
+        left = None  # only used for pictures
+    return LeafScene(info, arrays["depth_m"], arrays["labels"], arrays["stem_mask"], left)
+
+
+def valid_depth_fractions(scene: LeafScene, pixels: np.ndarray, footprint_m: float) -> np.ndarray:
+    """Share of pixels with known depth in each candidate's patch footprint (its square window)."""
+    out = np.zeros(len(pixels), np.float32)
+    calib = scene.info.calibration
+    depth = scene.depth_m
+    h, w = depth.shape
+    for k, (u, v) in enumerate(np.asarray(pixels, dtype=np.int64).reshape(-1, 2)):
+        z = float(depth[min(max(v, 0), h - 1), min(max(u, 0), w - 1)])
+        if not np.isfinite(z) or z <= 0:
+            win = depth[max(0, v - 3) : v + 4, max(0, u - 3) : u + 4]
+            finite = win[np.isfinite(win)]
+            z = float(np.median(finite)) if finite.size else 0.5
+        half = max(1, int(round(0.5 * footprint_m * calib.fx / max(z, 1e-3))))
+        win = depth[max(0, v - half) : v + half + 1, max(0, u - half) : u + half + 1]
+        out[k] = float(np.isfinite(win).mean()) if win.size else 0.0
+    return out
+
+
+def _merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
+    merged = dict(base)
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def _first_error(exc: ValidationError) -> str:
+    first = exc.errors()[0]
+    where = ".".join(str(p) for p in first["loc"]) or "config"
+    return f"{where}: {first['msg']}"
+
+
+# --------------------------------------------------------------------------------------------
+
+
+class _Metrics:
+    def __init__(self, registry: CollectorRegistry) -> None:
+        self.plan_duration = Histogram(
+            "leafgrasp_plan_duration_seconds",
+            "Wall time of one plan (scene decoded to plan chosen), seconds",
+            buckets=(0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0),
+            registry=registry,
+        )
+        self.plans = Counter("leafgrasp_plans_total", "Plans made, by status", ["status"], registry=registry)
+        self.model_info = Gauge(
+            "leafgrasp_model_info", "The GraspPointCNN version served (value 1)", ["version"], registry=registry
+        )
+        self.releases = Counter(
+            "leafgrasp_model_releases_total", "Model releases offered, by result", ["result"], registry=registry
+        )
+        self.scenes = Counter("leafgrasp_scenes_received_total", "LeafScenes received", registry=registry)
+        self.scenes_rejected = Counter(
+            "leafgrasp_scenes_rejected_total", "LeafScenes that could not be decoded", registry=registry
+        )
+        self.samples_logged = Counter(
+            "leafgrasp_samples_logged_total", "Candidates written to the sample log", registry=registry
+        )
+        self.outcomes = Counter(
+            "leafgrasp_outcomes_total", "Grasp outcomes received, by outcome", ["outcome"], registry=registry
+        )
+        for status in ("ok", "no_target", "error"):
+            self.plans.labels(status)
+
+
+class GraspService:
+    """One gantry's grasp service; `start` and `stop` run on the event loop that serves it."""
+
+    def __init__(self, settings: GraspSettings, registry: CollectorRegistry) -> None:
+        self.settings = settings
+        self.gantry_id = settings.gantry_id
+        self.metrics = _Metrics(registry)
+        self.slot = ModelSlot(
+            public_key_path=settings.public_key, num_threads=settings.threads, workdir=settings.model_workdir
+        )
+        self.sample_log: SampleLog | None = None
+        config = GraspConfig(mode=settings.mode)
+        self._config_state: tuple[GraspConfig, int, datetime] = (config, 1, utc_now())
+        self._session: zenoh.Session | None = None
+        self._subscribers: list[AsyncSubscriber] = []
+        self._queryables: list[AsyncQueryable] = []
+        self._token: zenoh.LivelinessToken | None = None
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._log_tasks: set[asyncio.Task[Any]] = set()
+        self._plan_pool = ThreadPoolExecutor(1, thread_name_prefix="grasp-plan")
+        self._log_pool = ThreadPoolExecutor(1, thread_name_prefix="grasp-samples")
+        self._model_pool = ThreadPoolExecutor(1, thread_name_prefix="grasp-model")
+        self._plans: OrderedDict[str, GraspPlan] = OrderedDict()
+        self._latest_plan: GraspPlan | None = None
+        self._scenes: OrderedDict[str, LeafScene] = OrderedDict()
+        self._cycle_scene: OrderedDict[str, str] = OrderedDict()
+        self._scene_arrived: asyncio.Condition | None = None
+        self._plan_tasks: OrderedDict[tuple[str, int, str | None], asyncio.Task[GraspPlan]] = OrderedDict()
+        self._served_version: str | None = None
+        self._stopping = False
+
+    # ---------------------------------------------------------------------------------------
+    # Lifecycle
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        self._scene_arrived = asyncio.Condition()
+        s = self.settings
+        self.sample_log = await loop.run_in_executor(
+            self._log_pool,
+            lambda: SampleLog(
+                s.sample_db_path,
+                self.gantry_id,
+                retention_s=s.sample_retention_s,
+                pending_retention_s=s.pending_retention_s,
+            ),
+        )
+        try:
+            await loop.run_in_executor(self._model_pool, self.slot.load_directory, s.model_dir)
+        except ModelError as exc:
+            # Not fatal: geometric planning works, and a release may still arrive; readyz says so.
+            log.error("model folder %s not served: %s", s.model_dir, exc.message)
+        self._model_changed()
+        self._spawn(self._connect_zenoh(), "grasp zenoh connect")
+        self._spawn(self._prune_forever(), "grasp sample-log prune")
+
+    async def stop(self) -> None:
+        self._stopping = True
+        for q in self._queryables:
+            q.close()
+        for sub in self._subscribers:
+            sub.close()
+        # Plans already made are written to the sample log before it closes.
+        if self._log_tasks:
+            await asyncio.wait(list(self._log_tasks), timeout=10.0)
+        for task in list(self._tasks):
+            task.cancel()
+        for task in list(self._tasks):
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+        if self._log_tasks:  # a plan that finished while the others were cancelled
+            await asyncio.wait(list(self._log_tasks), timeout=10.0)
+        if self._token is not None:
+            with contextlib.suppress(zenoh.ZError):
+                self._token.undeclare()  # type: ignore[no-untyped-call]
+        session, self._session = self._session, None
+        if session is not None:
+            await asyncio.to_thread(session.close)  # type: ignore[arg-type]
+        for pool in (self._plan_pool, self._model_pool, self._log_pool):
+            pool.shutdown(wait=True)
+        if self.sample_log is not None:
+            self.sample_log.close()
+
+    def _spawn(self, coro: Coroutine[Any, Any, Any], name: str) -> asyncio.Task[Any]:
+        task = asyncio.create_task(coro, name=name)
+        self._tasks.add(task)
+        task.add_done_callback(self._task_done)
+        return task
+
+    def _task_done(self, task: asyncio.Task[Any]) -> None:
+        self._tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            log.error("task %s failed", task.get_name(), exc_info=task.exception())
+
+    def _log_done(self, task: asyncio.Task[Any]) -> None:
+        self._log_tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            log.error("writing a plan to the sample log failed", exc_info=task.exception())
+
+    def readiness(self) -> dict[str, bool]:
+        return {"zenoh": self._session is not None and not self._stopping, "model": self.slot.current is not None}
+
+    @property
+    def zenoh_ready(self) -> bool:
+        return self._session is not None
+
+    def key(self, topic: str) -> str:
+        return key_for(self.gantry_id, topic)
+
+    async def _connect_zenoh(self) -> None:
+        config = client_config(self.settings.zenoh_connect, connect_timeout_ms=1000)
+        delay, tries = 0.2, 0
+        while True:
+            try:
+                session = await asyncio.to_thread(open_session, config, attempts=1)
+                break
+            except DependencyUnavailable as exc:
+                tries += 1
+                if tries == 1 or tries % 30 == 0:
+                    log.warning("zenoh router %s not reachable yet (%d tries): %s", self.settings.zenoh_connect,
+                                tries, exc.message)
+                await asyncio.sleep(delay)
+                delay = min(delay * 2, 2.0)
+        if self._stopping:
+            session.close()  # type: ignore[no-untyped-call]
+            return
+        self._declare(session)
+        self._session = session
+        log.info("grasp service on zenoh: gantry %s", self.gantry_id)
+        self._publish_model_status()
+        if self.settings.fetch_latest_release:
+            await self._fetch_latest_release(session)
+
+    def _declare(self, session: zenoh.Session) -> None:
+        scenes = AsyncSubscriber(session, self.key(Topic.PERCEPTION_SCENE), maxsize=2)
+        outcomes = AsyncSubscriber(session, self.key(Topic.MOTION_OUTCOME), maxsize=1024)
+        releases = AsyncSubscriber(session, site_key(SiteTopic.MODELS_GRASPCNN), maxsize=4)
+        acks = AsyncSubscriber(session, self.key(SAMPLES_ACK_TOPIC), maxsize=64)
+        self._subscribers += [scenes, outcomes, releases, acks]
+        self._spawn(self._follow(scenes, self._on_scene), "grasp scenes")
+        self._spawn(self._follow(outcomes, self._on_outcome), "grasp outcomes")
+        self._spawn(self._follow(releases, self._on_release), "grasp releases")
+        self._spawn(self._follow(acks, self._on_ack), "grasp sample acks")
+        self._queryables.append(declare_queryable(session, self.key(PLAN_REQUEST_TOPIC), self._on_plan_request))
+        self._queryables.append(declare_queryable(session, self.key(Topic.GRASP_SAMPLES), self._on_samples_query))
+        self._token = declare_alive(session, self.gantry_id, SERVICE_NAME)
+
+    async def _follow(self, sub: AsyncSubscriber, handle: Any) -> None:
+        async for sample in sub:
+            try:
+                await handle(sample.payload.to_bytes())
+            except LeafGraspError as exc:
+                log.warning("message on %s refused: %s", sub.key_expr, exc.message)
+            except Exception:
+                # One bad message must not stop the stream.
+                log.exception("message on %s could not be handled", sub.key_expr)
+
+    # ---------------------------------------------------------------------------------------
+    # Scenes and plans
+
+    async def _on_scene(self, payload: bytes) -> None:
+        try:
+            scene = decode_scene(payload)
+        except BadInput:
+            self.metrics.scenes_rejected.inc()
+            raise
+        self.metrics.scenes.inc()
+        await self._remember_scene(scene)
+        await self.plan_scene(scene)
+
+    async def _remember_scene(self, scene: LeafScene) -> None:
+        sid = scene.info.scene_id
+        self._scenes[sid] = scene
+        self._scenes.move_to_end(sid)
+        while len(self._scenes) > _RECENT_SCENES:
+            self._scenes.popitem(last=False)
+        if scene.info.cycle_id is not None:
+            self._cycle_scene[scene.info.cycle_id] = sid
+            self._cycle_scene.move_to_end(scene.info.cycle_id)
+            while len(self._cycle_scene) > 64:
+                self._cycle_scene.popitem(last=False)
+        assert self._scene_arrived is not None
+        async with self._scene_arrived:
+            self._scene_arrived.notify_all()
+
+    async def scene_for_cycle(self, cycle_id: str, timeout_s: float) -> LeafScene:
+        """The latest scene of `cycle_id`, waiting up to `timeout_s` for it; NotFound after."""
+        assert self._scene_arrived is not None
+
+        def found() -> bool:
+            sid = self._cycle_scene.get(cycle_id)
+            return sid is not None and sid in self._scenes
+
+        try:
+            async with asyncio.timeout(timeout_s), self._scene_arrived:
+                await self._scene_arrived.wait_for(found)
+        except TimeoutError:
+            raise NotFound(f"no scene of cycle {cycle_id!r} arrived within {timeout_s:g} s") from None
+        return self._scenes[self._cycle_scene[cycle_id]]
+
+    @property
+    def config(self) -> GraspConfig:
+        return self._config_state[0]
+
+    def config_view(self) -> ConfigView:
+        config, rev, at = self._config_state
+        return ConfigView(
+            mode=config.mode,
+            cnn_cap=config.cnn_cap,
+            leaf_weights=config.leaf_weights,
+            grasp_weights=config.grasp_weights,
+            without=sorted(config.without),
+            revision=rev,
+            updated_at=at,
+        )
+
+    def update_config(self, update: ConfigUpdate) -> ConfigView:
+        """Apply a PUT /v1/config; BadInput (422) naming the field when the result is invalid."""
+        config, rev, _ = self._config_state
+        changes = update.model_dump(exclude_unset=True, exclude_none=True)
+        try:
+            new = GraspConfig.model_validate(_merge(config.model_dump(), changes))
+        except ValidationError as exc:
+            raise BadInput(f"invalid config: {_first_error(exc)}", code="invalid_config") from exc
+        if sum(new.leaf_weights.model_dump().values()) <= 0:
+            raise BadInput("invalid config: leaf_weights must not all be zero", code="invalid_config")
+        if sum(new.grasp_weights.model_dump().values()) <= 0:
+            raise BadInput("invalid config: grasp_weights must not all be zero", code="invalid_config")
+        # One tuple assignment: a plan reads either the old or the new settings, never a mix.
+        self._config_state = (new, rev + 1, utc_now())
+        log.info("planner config revision %d: %s", rev + 1, changes)
+        return self.config_view()
+
+    async def plan_scene(self, scene: LeafScene) -> GraspPlan:
+        """Plan `scene` with the current config and model (once per scene, config and model)."""
+        config, rev, _ = self._config_state
+        loaded = self.slot.current
+        key = (scene.info.scene_id, rev, loaded.version if loaded is not None else None)
+        task = self._plan_tasks.get(key)
+        if task is None:
+            task = self._spawn(
+                self._plan(scene, config, loaded.cnn if loaded is not None else None), f"plan {scene.info.scene_id}"
+            )
+            self._plan_tasks[key] = task
+            while len(self._plan_tasks) > _PLAN_CACHE:
+                self._plan_tasks.popitem(last=False)
+        # Shielded: a querier that gives up must not cancel a plan others wait for.
+        return await asyncio.shield(task)
+
+    def _plan_sync(
+        self, scene: LeafScene, config: GraspConfig, cnn: GraspCNN | None
+    ) -> tuple[PlanResult, np.ndarray, float]:
+        t0 = time.perf_counter()
+        result = GraspPlanner(config, cnn).plan(scene)
+        elapsed = time.perf_counter() - t0
+        fractions = valid_depth_fractions(scene, result.pixels, config.patch_footprint_m)
+        return result, fractions, elapsed
+
+    async def _plan(self, scene: LeafScene, config: GraspConfig, cnn: GraspCNN | None) -> GraspPlan:
+        loop = asyncio.get_running_loop()
+        info = scene.info
+        result: PlanResult | None = None
+        fractions = np.zeros(0, np.float32)
+        try:
+            done, fractions, elapsed = await loop.run_in_executor(
+                self._plan_pool, self._plan_sync, scene, config, cnn
+            )
+            result, plan = done, done.plan
+            self.metrics.plan_duration.observe(elapsed)
+        except LeafGraspError as exc:
+            plan = self._error_plan(info, config, cnn, exc.message)
+        except Exception as exc:
+            log.exception("planning scene %s failed", info.scene_id)
+            plan = self._error_plan(info, config, cnn, f"internal error: {type(exc).__name__}")
+        self.metrics.plans.labels(plan.status).inc()
+        self._remember_plan(plan)
+        self._publish(Topic.GRASP_PLAN, encode(plan))
+        log.info(
+            "cycle %s scene %s: plan %s %s leaf %s (%s)",
+            plan.cycle_id,
+            plan.scene,
+            plan.plan_id,
+            plan.status,
+            plan.leaf_id,
+            plan.reason or plan.error or plan.decided_by,
+        )
+        log_task = asyncio.create_task(self._log_plan(plan, result, fractions), name=f"log plan {plan.plan_id}")
+        self._log_tasks.add(log_task)
+        log_task.add_done_callback(self._log_done)
+        return plan
+
+    @staticmethod
+    def _error_plan(info: SceneInfo, config: GraspConfig, cnn: GraspCNN | None, message: str) -> GraspPlan:
+        return GraspPlan(
+            scene=info.scene_id,
+            plan_id=uuid.uuid4().hex[:16],
+            cycle_id=info.cycle_id,
+            plant_id=info.plant_id,
+            status="error",
+            error=message,
+            mode=config.mode,
+            model_version=cnn.version if cnn is not None else None,
+        )
+
+    def _remember_plan(self, plan: GraspPlan) -> None:
+        self._latest_plan = plan
+        self._plans[plan.plan_id] = plan
+        while len(self._plans) > _RECENT_PLANS:
+            self._plans.popitem(last=False)
+
+    async def _log_plan(self, plan: GraspPlan, result: PlanResult | None, fractions: np.ndarray) -> None:
+        sample_log = self.sample_log
+        if sample_log is None:
+            return
+        patches = np.zeros((0, 9, 32, 32), np.float32)
+        cands: list[LoggedCandidate] = []
+        chosen = None
+        if result is not None and result.patches.shape[0] == len(plan.candidates) == len(fractions):
+            patches = result.patches
+            chosen = result.chosen_index
+            cands = [
+                LoggedCandidate(i, c.geometric, c.cnn, float(fractions[i])) for i, c in enumerate(plan.candidates)
+            ]
+        loop = asyncio.get_running_loop()
+        n = await loop.run_in_executor(self._log_pool, sample_log.record_plan, plan, patches, cands, chosen)
+        self.metrics.samples_logged.inc(n)
+
+    def latest_plan(self) -> GraspPlan:
+        if self._latest_plan is None:
+            raise NotFound("no plan has been made yet")
+        return self._latest_plan
+
+    async def get_plan(self, plan_id: str) -> GraspPlan:
+        plan = self._plans.get(plan_id)
+        if plan is None and self.sample_log is not None:
+            loop = asyncio.get_running_loop()
+            plan = await loop.run_in_executor(self._log_pool, self.sample_log.plan, plan_id)
+        if plan is None:
+            raise NotFound(f"no plan {plan_id!r}")
+        return plan
+
+    async def _on_plan_request(self, query: QueryRequest) -> bytes:
+        if query.payload is None:
+            raise BadInput("a plan request needs a PlanRequest payload")
+        request, _ = decode(query.payload, PlanRequest)
+        scene = await self.scene_for_cycle(request.cycle_id, self.settings.plan_request_wait_s)
+        plan = await self.plan_scene(scene)
+        return encode(plan)
+
+    # ---------------------------------------------------------------------------------------
+    # Samples and outcomes
+
+    async def _on_outcome(self, payload: bytes) -> None:
+        outcome, _ = decode(payload, GraspOutcome)
+        if outcome.gantry_id != self.gantry_id:
+            return
+        self.metrics.outcomes.labels(outcome.outcome).inc()
+        assert self.sample_log is not None
+        loop = asyncio.get_running_loop()
+        labelled = await loop.run_in_executor(self._log_pool, self.sample_log.record_outcome, outcome)
+        log.info("cycle %s: outcome %s of plan %s (%d labelled)", outcome.cycle_id, outcome.outcome,
+                 outcome.plan_id, labelled)
+
+    async def _on_ack(self, payload: bytes) -> None:
+        ack, _ = decode(payload, SampleAck)
+        if ack.gantry_id != self.gantry_id:
+            return
+        assert self.sample_log is not None
+        loop = asyncio.get_running_loop()
+        acked = await loop.run_in_executor(self._log_pool, self.sample_log.acknowledge, ack.up_to_cursor)
+        log.info("trainer acknowledged samples up to cursor %d", acked)
+        await loop.run_in_executor(self._log_pool, self.sample_log.prune)
+
+    @staticmethod
+    def _int_param(params: dict[str, str], name: str, default: int, low: int) -> int:
+        raw = params.get(name)
+        if raw is None or raw == "":
+            return default
+        try:
+            value = int(raw)
+        except ValueError:
+            raise BadInput(f"parameter {name} must be an integer, got {raw[:40]!r}") from None
+        if value < low:
+            raise BadInput(f"parameter {name} must be at least {low}, got {value}")
+        return value
+
+    async def samples_batch(self, after: int, limit: int, include: Literal["labelled", "all"]) -> bytes:
+        assert self.sample_log is not None
+        limit = min(limit, self.settings.samples_max_limit)
+        loop = asyncio.get_running_loop()
+        records, patches, next_cursor, more = await loop.run_in_executor(
+            self._log_pool, lambda: self.sample_log.batch(after, limit, labelled_only=include == "labelled")  # type: ignore[union-attr]
+        )
+        batch = SampleBatch(gantry_id=self.gantry_id, samples=records, next_cursor=next_cursor, more=more)
+        return encode(batch, arrays={"patches": patches})
+
+    async def _on_samples_query(self, query: QueryRequest) -> bytes:
+        params = query.parameters
+        after = self._int_param(params, "after", 0, 0)
+        limit = self._int_param(params, "limit", _DEFAULT_SAMPLE_LIMIT, 1)
+        include = params.get("include", "labelled") or "labelled"
+        if include not in ("labelled", "all"):
+            raise BadInput(f"parameter include must be 'labelled' or 'all', got {include[:40]!r}")
+        return await self.samples_batch(after, limit, include)  # type: ignore[arg-type]
+
+    async def sample_stats(self) -> SampleLogView:
+        assert self.sample_log is not None
+        loop = asyncio.get_running_loop()
+        stats = await loop.run_in_executor(self._log_pool, self.sample_log.stats)
+        return SampleLogView(
+            plans=stats.plans,
+            pending_candidates=stats.pending_candidates,
+            samples=stats.samples,
+            labelled_samples=stats.labelled_samples,
+            max_cursor=stats.max_cursor,
+            acked_cursor=stats.acked_cursor,
+        )
+
+    async def _prune_forever(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            if self.sample_log is not None:
+                try:
+                    await loop.run_in_executor(self._log_pool, self.sample_log.prune)
+                except Exception:
+                    log.exception("pruning the sample log failed")
+            await asyncio.sleep(self.settings.prune_interval_s)
+
+    # ---------------------------------------------------------------------------------------
+    # Models
+
+    async def _on_release(self, payload: bytes) -> None:
+        await self.offer_release(payload)
+
+    async def offer_release(self, payload: bytes) -> ModelInfo:
+        """Verify and serve a release (wire bytes); a rejection is recorded, not raised."""
+        loop = asyncio.get_running_loop()
+        before = self.slot.version
+        try:
+            await loop.run_in_executor(self._model_pool, self.slot.offer_payload, payload)
+        except ReleaseRejected:
+            self.metrics.releases.labels("rejected").inc()
+        else:
+            self.metrics.releases.labels("accepted" if self.slot.version != before else "unchanged").inc()
+        self._model_changed()
+        return self.slot.info()
+
+    async def _fetch_latest_release(self, session: zenoh.Session) -> None:
+        try:
+            replies = await get(
+                session, site_key(SiteTopic.MODELS_GRASPCNN_LATEST), timeout_s=self.settings.latest_release_timeout_s
+            )
+        except zenoh.ZError as exc:
+            log.warning("asking for the latest model release failed: %s", exc)
+            return
+        oks = [r for r in replies if r.ok]
+        if not oks:
+            log.info("no latest model release answered; serving %s", self.slot.version)
+        for reply in oks:
+            await self.offer_release(reply.payload)
+
+    async def rollback(self) -> ModelInfo:
+        loop = asyncio.get_running_loop()
+        await loop.run_in_executor(self._model_pool, self.slot.rollback)
+        self._model_changed()
+        return self.slot.info()
+
+    def model_info(self) -> ModelInfo:
+        return self.slot.info()
+
+    def _model_changed(self) -> None:
+        version = self.slot.version
+        if version != self._served_version:
+            if self._served_version is not None:
+                with contextlib.suppress(KeyError):
+                    self.metrics.model_info.remove(self._served_version)
+            if version is not None:
+                self.metrics.model_info.labels(version).set(1)
+            self._served_version = version
+        self._publish_model_status()
+
+    def _publish_model_status(self) -> None:
+        rej = self.slot.last_rejection
+        status = ModelStatus(
+            gantry_id=self.gantry_id,
+            version=self.slot.version,
+            since=self.slot.since or utc_now(),
+            previous_version=self.slot.previous_version,
+            last_rejected=rej.version if rej else None,
+            last_rejection_reason=f"{rej.reason}: {rej.message}" if rej else None,
+        )
+        self._publish(Topic.GRASP_MODEL, encode(status))
+
+    def _publish(self, topic: str, payload: bytes) -> None:
+        session = self._session
+        if session is None:
+            return
+        try:
+            session.put(self.key(topic), payload)
+        except zenoh.ZError as exc:
+            log.warning("publishing on %s failed: %s", topic, exc)
