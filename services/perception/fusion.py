@@ -71,13 +71,13 @@ def _bounding_boxes(labels: np.ndarray, n: int) -> np.ndarray:
 
 def leaf_properties(
     labels: np.ndarray, depth_m: np.ndarray, calib: StereoCalibration, *, to_full: float = 1.0, rng_seed: int = 0,
-    full_counts: tuple[np.ndarray, np.ndarray] | None = None,
+    full_counts: np.ndarray | None = None,
 ) -> list[LeafProperties]:
     """The 3D model of every instance in `labels` (leaves with no usable depth are dropped).
 
     `labels`, `depth_m` and `calib` may be at a working scale; pixel quantities are reported in
-    the full-resolution image, `to_full` times the working scale's; `full_counts` (pixels and
-    pixels with known depth per label, at full resolution) makes the pixel counts exact.
+    the full-resolution image, `to_full` times the working scale's; `full_counts` (pixels per
+    label at full resolution) makes the pixel counts exact.
     """
     h, w = labels.shape
     n = int(labels.max()) if labels.size else 0
@@ -127,8 +127,8 @@ def leaf_properties(
         out.append(
             LeafProperties(
                 id=leaf_id,
-                pixels=int(full_counts[0][leaf_id]) if full_counts else int(round(n_pixels * px2)),
-                valid_depth_pixels=int(full_counts[1][leaf_id]) if full_counts else int(round(len(pts) * px2)),
+                pixels=int(full_counts[leaf_id]) if full_counts is not None else int(round(n_pixels * px2)),
+                valid_depth_pixels=int(round(len(pts) * px2)),
                 centroid_px=((cx_px + 0.5) * to_full - 0.5, (cy_px + 0.5) * to_full - 0.5),
                 centroid_m=(float(centroid[0]), float(centroid[1]), float(centroid[2])),
                 mean_distance_m=float(np.mean(np.linalg.norm(pts, axis=1))),

@@ -74,8 +74,7 @@ class Perception:
             small = seg.labels_small
             depth_small = cv2.resize(depth_m, (small.shape[1], small.shape[0]), interpolation=cv2.INTER_NEAREST)
             n = int(seg.labels.max())
-            counts = (np.bincount(seg.labels.ravel(), minlength=n + 1),
-                      np.bincount(seg.labels[np.isfinite(depth_m)], minlength=n + 1))
+            counts = np.bincount(seg.labels.ravel(), minlength=n + 1)
             leaves = leaf_properties(small, depth_small, calib.scaled(seg.scale), to_full=1.0 / seg.scale,
                                      full_counts=counts)
         else:
