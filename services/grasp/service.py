@@ -77,6 +77,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 PLAN_REQUEST_TOPIC = "grasp/plan_request"
+OUTCOME_DELIVERY_TOPIC = "grasp/outcome"  # confirmed outcome delivery (motion retries until answered)
 SAMPLES_ACK_TOPIC = "grasp/samples/ack"
 SERVICE_NAME = "grasp"
 _RECENT_SCENES = 4  # full-resolution scenes are ~15 MB each
@@ -359,6 +360,9 @@ class GraspService:
         self._spawn(self._follow(acks, self._on_ack), "grasp sample acks")
         self._queryables.append(declare_queryable(session, self.key(PLAN_REQUEST_TOPIC), self._on_plan_request))
         self._queryables.append(declare_queryable(session, self.key(Topic.GRASP_SAMPLES), self._on_samples_query))
+        # Motion delivers every outcome here and retries until this answers: puts alone are lost
+        # while the router is down, and a lost outcome is a lost label.
+        self._queryables.append(declare_queryable(session, self.key(OUTCOME_DELIVERY_TOPIC), self._on_outcome_delivery))
         self._token = declare_alive(session, self.gantry_id, SERVICE_NAME)
 
     async def _follow(self, sub: AsyncSubscriber, handle: Any) -> None:
@@ -576,6 +580,12 @@ class GraspService:
         labelled = await loop.run_in_executor(self._log_pool, self.sample_log.record_outcome, outcome)
         log.info("cycle %s: outcome %s of plan %s (%d labelled)", outcome.cycle_id, outcome.outcome,
                  outcome.plan_id, labelled)
+
+    async def _on_outcome_delivery(self, query: QueryRequest) -> bytes:
+        if query.payload is None:
+            raise BadInput("an outcome delivery needs a GraspOutcome payload")
+        await self._on_outcome(query.payload)  # idempotent: a repeat of a stored outcome changes nothing
+        return b"stored"
 
     async def _on_ack(self, payload: bytes) -> None:
         ack, _ = decode(payload, SampleAck)
