@@ -1,0 +1,158 @@
+"""The trainer's FastAPI app: models, deploy/rollback, gantries, training jobs, health and metrics.
+
+`create_app(settings)` builds the app; its lifespan opens Zenoh, the site dataset and the
+registry (`TrainerService.start`) and closes them on shutdown. Mutating routes need
+``Authorization: Bearer <token>`` when ``LEAFGRASP_TRAINER_API_TOKEN`` (or ``LEAFGRASP_API_TOKEN``)
+is set.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from collections.abc import AsyncIterator
+from typing import Annotated
+
+from fastapi import Body, Depends, FastAPI, Path, Request
+from pydantic import BaseModel, Field
+
+from services.trainer.jobs import JobRecord
+from services.trainer.service import (
+    GantriesPublic,
+    ModelsPublic,
+    ReleasePublic,
+    TrainerMetrics,
+    TrainerService,
+)
+from services.trainer.settings import TrainerSettings
+from shared.errors import DependencyUnavailable
+from shared.http import (
+    ERROR_RESPONSES,
+    ErrorBody,
+    health_router,
+    install_error_handlers,
+    new_registry,
+    require_token,
+)
+
+__all__ = ["JobList", "TrainRequest", "create_app"]
+
+log = logging.getLogger(__name__)
+
+_MAX_VERSION = 2**31 - 1
+
+
+class TrainRequest(BaseModel):
+    note: str | None = Field(None, max_length=500, description="why (recorded in the job)")
+
+
+class JobList(BaseModel):
+    jobs: list[JobRecord]
+
+
+def _service(request: Request) -> TrainerService:
+    service: TrainerService = request.app.state.service
+    if not service.started:
+        raise DependencyUnavailable("the trainer is starting or stopping")
+    return service
+
+
+# Module level: with postponed annotations FastAPI resolves these names in the module's globals.
+Service = Annotated[TrainerService, Depends(_service)]
+Version = Annotated[int, Path(ge=1, le=_MAX_VERSION, description="registry version number")]
+JobId = Annotated[str, Path(max_length=64, description="a job id from POST /v1/train or GET /v1/jobs")]
+
+
+def _responses(*codes: int) -> dict[int | str, dict[str, object]]:
+    described = {
+        404: "Unknown version or job",
+        409: "The current state forbids it (a job is running, nothing to roll back to)",
+        503: "A dependency (Zenoh, the store) is unavailable",
+    }
+    return {code: {"model": ErrorBody, "description": described[code]} for code in codes}
+
+
+def create_app(settings: TrainerSettings | None = None) -> FastAPI:
+    settings = settings or TrainerSettings()
+    metrics_registry = new_registry()
+    service = TrainerService(settings, TrainerMetrics(metrics_registry))
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        try:
+            await service.start()
+        except BaseException:
+            await service.close()
+            raise
+        try:
+            yield
+        finally:
+            await service.close()
+
+    app = FastAPI(
+        title="LeafGrasp trainer",
+        version="1",
+        lifespan=lifespan,
+        responses=ERROR_RESPONSES,
+        description="Site dataset, GraspPointCNN training, evaluation gate, model registry and releases.",
+    )
+    app.state.service = service
+    app.state.settings = settings
+    install_error_handlers(app)
+    app.include_router(health_router(service.readiness, metrics_registry))
+    auth = [Depends(require_token(settings.api_token))]
+
+    @app.get("/v1/models", response_model=ModelsPublic, tags=["models"], responses=_responses(503))
+    async def list_models(service: Service) -> ModelsPublic:
+        """Registered versions with manifests, training metrics, gate evaluations and aliases."""
+        return await service.models()
+
+    @app.post(
+        "/v1/models/{version}/deploy",
+        response_model=ReleasePublic,
+        tags=["models"],
+        dependencies=auth,
+        responses=_responses(404, 503),
+    )
+    async def deploy(version: Version, service: Service) -> ReleasePublic:
+        """Make `version` the champion and release it to every gantry."""
+        return await service.deploy(version)
+
+    @app.post(
+        "/v1/models/rollback",
+        response_model=ReleasePublic,
+        tags=["models"],
+        dependencies=auth,
+        responses=_responses(409, 503),
+    )
+    async def rollback(service: Service) -> ReleasePublic:
+        """Champion ← the previous champion, and release it."""
+        return await service.rollback()
+
+    @app.get("/v1/gantries", response_model=GantriesPublic, tags=["gantries"], responses=_responses(503))
+    async def gantries(service: Service) -> GantriesPublic:
+        """Discovered gantries: liveliness, cursor, samples pulled, throughput, model served."""
+        return await service.gantries()
+
+    @app.post(
+        "/v1/train",
+        response_model=JobRecord,
+        status_code=202,
+        tags=["jobs"],
+        dependencies=auth,
+        responses=_responses(409, 503),
+    )
+    async def train(service: Service, request: Annotated[TrainRequest | None, Body()] = None) -> JobRecord:
+        """Start a training job now (one at a time)."""
+        return service.submit_train(request.note if request else None)
+
+    @app.get("/v1/jobs", response_model=JobList, tags=["jobs"], responses=_responses(503))
+    async def jobs(service: Service) -> JobList:
+        return JobList(jobs=service.job_list())
+
+    @app.get("/v1/jobs/{job_id}", response_model=JobRecord, tags=["jobs"], responses=_responses(404, 503))
+    async def job(job_id: JobId, service: Service) -> JobRecord:
+        """A job's state, phase, epoch/total, metrics and gate decision."""
+        return service.job(job_id)
+
+    return app

@@ -1,0 +1,213 @@
+"""Ed25519 signing of model releases: the trainer holds the site's private key, gantries the public one.
+
+The signature is Ed25519 over the UTF-8 bytes of `ModelRelease.manifest_json` exactly as sent,
+carried as lowercase hex (`signature_hex`); the manifest holds the ONNX file's sha256, so a valid
+signature plus a matching hash authenticates the file. This is the same scheme as
+`services/grasp/signing.py` (written for the grasp side); the two interoperate because both use
+`cryptography`'s Ed25519 on the same bytes.
+
+Key files (`generate_keypair`):
+- private key: PKCS#8 PEM, unencrypted, mode 0600 (``release_signing_key.pem``);
+- public key: SubjectPublicKeyInfo PEM (``release_signing_key.pub.pem``) and the raw 32 bytes
+  (``release_signing_key.pub``). `load_public_key` accepts either file, the raw 32 bytes, their 64
+  hex digits, or PEM text.
+
+`key_id` is the first 16 hex digits of sha256(raw 32-byte public key): it names the key in a
+release so that a gantry holding several public keys (key rotation) can pick the right one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import tempfile
+from pathlib import Path
+
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives import serialization
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+
+from shared.errors import BadInput, Conflict, ModelError
+
+__all__ = [
+    "PRIVATE_KEY_FILENAME",
+    "PUBLIC_KEY_FILENAME",
+    "PUBLIC_KEY_PEM_FILENAME",
+    "ReleaseSigner",
+    "generate_keypair",
+    "key_id",
+    "load_private_key",
+    "load_public_key",
+    "public_key_bytes",
+    "sign_manifest",
+    "verify_manifest",
+]
+
+log = logging.getLogger(__name__)
+
+PRIVATE_KEY_FILENAME = "release_signing_key.pem"
+PUBLIC_KEY_FILENAME = "release_signing_key.pub"  # raw 32 bytes
+PUBLIC_KEY_PEM_FILENAME = "release_signing_key.pub.pem"
+_RAW = serialization.Encoding.Raw
+_RAW_FORMAT = serialization.PublicFormat.Raw
+
+
+def _write_private(path: Path, data: bytes, mode: int) -> None:
+    """Write a new file atomically with `mode` from the start (never readable by others)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        os.fchmod(fd, mode)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        # link + unlink instead of replace: an existing key must never be overwritten.
+        os.link(tmp, path)
+    except FileExistsError:
+        raise Conflict(f"{path} already exists; refusing to overwrite a key") from None
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def generate_keypair(directory: Path) -> tuple[Path, Path]:
+    """Create a new site key pair in `directory`; returns (private PEM path, public PEM path).
+
+    Also writes the raw 32-byte public key (``release_signing_key.pub``). Refuses (Conflict) when a
+    private key already exists there.
+    """
+    directory = Path(directory)
+    private = Ed25519PrivateKey.generate()
+    pem = private.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
+    public = private.public_key()
+    private_path = directory / PRIVATE_KEY_FILENAME
+    _write_private(private_path, pem, 0o600)
+    pub_pem = public.public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
+    pub_pem_path = directory / PUBLIC_KEY_PEM_FILENAME
+    for path, data in ((pub_pem_path, pub_pem), (directory / PUBLIC_KEY_FILENAME, public_key_bytes(public))):
+        path.unlink(missing_ok=True)  # a stale public key beside a new private key would mislead
+        _write_private(path, data, 0o644)
+    log.warning("generated a new release signing key %s in %s", key_id(public), directory)
+    return private_path, pub_pem_path
+
+
+def load_private_key(path: Path) -> Ed25519PrivateKey:
+    """The Ed25519 private key in a PEM (PKCS#8) file; ModelError naming the file otherwise."""
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        raise ModelError(f"{path}: release signing key is missing") from None
+    except OSError as exc:
+        raise ModelError(f"{path}: cannot read the release signing key: {exc}") from exc
+    try:
+        key = serialization.load_pem_private_key(data, password=None)
+    except (ValueError, TypeError) as exc:
+        raise ModelError(f"{path}: not an unencrypted PEM private key: {exc}") from exc
+    if not isinstance(key, Ed25519PrivateKey):
+        raise ModelError(f"{path}: the release signing key must be Ed25519, got {type(key).__name__}")
+    return key
+
+
+def load_public_key(source: Ed25519PublicKey | bytes | str | Path) -> Ed25519PublicKey:
+    """An Ed25519 public key from a key object, raw 32 bytes, 64 hex digits, PEM text/bytes or a
+    file holding any of those. BadInput when it is none of them."""
+    if isinstance(source, Ed25519PublicKey):
+        return source
+    data: bytes
+    if isinstance(source, Path):
+        try:
+            data = source.read_bytes()
+        except OSError as exc:
+            raise BadInput(f"{source}: cannot read public key: {exc}") from exc
+    elif isinstance(source, str):
+        data = source.encode()
+    else:
+        data = bytes(source)
+    if len(data) == 32:
+        return Ed25519PublicKey.from_public_bytes(data)
+    text = data.strip()
+    if len(text) == 64:
+        try:
+            return Ed25519PublicKey.from_public_bytes(bytes.fromhex(text.decode("ascii")))
+        except (ValueError, UnicodeDecodeError):
+            pass
+    if text.startswith(b"-----BEGIN"):
+        try:
+            key = serialization.load_pem_public_key(text)
+        except (ValueError, TypeError) as exc:
+            raise BadInput(f"not a PEM public key: {exc}") from exc
+        if isinstance(key, Ed25519PublicKey):
+            return key
+        raise BadInput(f"public key must be Ed25519, got {type(key).__name__}")
+    raise BadInput("a public key must be raw 32 bytes, 64 hex digits or PEM")
+
+
+def public_key_bytes(key: Ed25519PublicKey | Ed25519PrivateKey) -> bytes:
+    """The raw 32-byte public key (of a private key: its public half)."""
+    public = key.public_key() if isinstance(key, Ed25519PrivateKey) else key
+    return public.public_bytes(_RAW, _RAW_FORMAT)
+
+
+def key_id(public_key: Ed25519PublicKey | Ed25519PrivateKey | bytes | str | Path) -> str:
+    """First 16 hex digits of sha256 over the raw 32-byte public key."""
+    if isinstance(public_key, Ed25519PrivateKey):
+        raw = public_key_bytes(public_key)
+    else:
+        raw = public_key_bytes(load_public_key(public_key))
+    return hashlib.sha256(raw).hexdigest()[:16]
+
+
+def sign_manifest(private_key: Path | Ed25519PrivateKey, manifest_json: str) -> str:
+    """Hex Ed25519 signature over the UTF-8 bytes of `manifest_json` (128 hex digits)."""
+    key = private_key if isinstance(private_key, Ed25519PrivateKey) else load_private_key(private_key)
+    return key.sign(manifest_json.encode("utf-8")).hex()
+
+
+def verify_manifest(
+    public_key: Ed25519PublicKey | bytes | str | Path, manifest_json: str, signature_hex: str
+) -> None:
+    """Raise ModelError unless `signature_hex` is a valid signature of `manifest_json`."""
+    key = load_public_key(public_key)
+    try:
+        signature = bytes.fromhex(signature_hex)
+    except ValueError:
+        raise ModelError("release signature is not hex") from None
+    try:
+        key.verify(signature, manifest_json.encode("utf-8"))
+    except InvalidSignature:
+        raise ModelError(f"release signature does not verify with key {key_id(key)}") from None
+
+
+class ReleaseSigner:
+    """The site's private key, loaded once; signs manifests."""
+
+    def __init__(self, private_key: Ed25519PrivateKey, path: Path | None = None) -> None:
+        self._key = private_key
+        self.path = path
+        self.key_id = key_id(private_key)
+        self.public_key_raw = public_key_bytes(private_key)
+
+    @classmethod
+    def from_file(cls, path: Path, *, create: bool = False) -> ReleaseSigner:
+        """Load `path`; with ``create`` a missing key is generated there first (development only:
+        outside it the key must be provisioned, since gantries must already trust it)."""
+        path = Path(path)
+        if not path.exists():
+            if not create:
+                raise ModelError(
+                    f"{path}: release signing key is missing; provision one (see "
+                    "services.trainer.release_signing.generate_keypair) or run in development"
+                )
+            if path.name != PRIVATE_KEY_FILENAME:
+                raise BadInput(f"a generated key is named {PRIVATE_KEY_FILENAME}; got {path}")
+            generate_keypair(path.parent)
+        return cls(load_private_key(path), path)
+
+    def public_key(self) -> Ed25519PublicKey:
+        return self._key.public_key()
+
+    def sign(self, manifest_json: str) -> str:
+        return sign_manifest(self._key, manifest_json)

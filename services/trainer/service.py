@@ -1,0 +1,484 @@
+"""The trainer service: wires the site dataset, puller, jobs, registry and releases to Zenoh.
+
+Releases: the manifest JSON exactly as stored in the registry, signed with the site's Ed25519 key,
+published as `ModelRelease` with the ONNX bytes as wire array ``model`` (uint8) on
+`leafgrasp/site/models/graspcnn`; the queryable `leafgrasp/site/models/graspcnn/latest` answers
+the current champion's release for late joiners (a put made while the router is down is lost;
+the queryable is how a gantry catches up). The HTTP layer (`app.py`) calls the methods here.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+import zenoh
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from pydantic import BaseModel, Field
+
+from services.trainer.jobs import JobManager, JobRecord
+from services.trainer.puller import PullerConfig, SamplePuller
+from services.trainer.registry import ModelRegistry
+from services.trainer.release_signing import ReleaseSigner
+from services.trainer.settings import TrainerSettings
+from services.trainer.site_dataset import SiteDataset, StoreResult
+from shared.errors import DependencyUnavailable, ModelError, NotFound
+from shared.messages import ModelRelease
+from shared.model_manifest import DataSnapshot, ModelManifest, TrainReport, sha256_bytes
+from shared.wire import encode
+from shared.zenoh_io import (
+    AsyncQueryable,
+    QueryRequest,
+    SiteTopic,
+    client_config,
+    declare_queryable,
+    open_session_async,
+    site_key,
+)
+
+__all__ = [
+    "LATEST_KEY",
+    "RELEASE_KEY",
+    "GantriesPublic",
+    "GantryPublic",
+    "ModelPublic",
+    "ModelsPublic",
+    "ReleasePublic",
+    "TrainerMetrics",
+    "TrainerService",
+    "encode_release",
+]
+
+log = logging.getLogger(__name__)
+
+RELEASE_KEY = site_key(SiteTopic.MODELS_GRASPCNN)
+LATEST_KEY = site_key(SiteTopic.MODELS_GRASPCNN_LATEST)
+# After a gantry appears, wait this long for the others (a router restart brings them all back).
+_REPUBLISH_DELAY_S = 0.5
+
+
+# --------------------------------------------------------------------------------------------
+# Public (HTTP) shapes
+
+
+class GantryPublic(BaseModel):
+    gantry_id: str
+    alive: bool
+    discovered_at: datetime | None = None
+    last_pull_at: datetime | None = None
+    cursor: int = Field(description="persisted: samples up to here are in the site dataset")
+    acked_cursor: int | None = Field(None, description="last cursor acknowledged in this process")
+    samples_stored: int = Field(description="labelled samples of this gantry in the site dataset")
+    duplicates: int = Field(description="re-sent samples ignored (all time)")
+    unlabelled: int = Field(description="samples without a label skipped (all time)")
+    samples_pulled_session: int = Field(description="new samples pulled since the trainer started")
+    samples_per_s: float | None = Field(None, description="pull throughput while pages were flowing")
+    last_error: str | None = None
+    consecutive_failures: int = 0
+    model_version: str | None = Field(None, description="model the gantry's grasp service reports serving")
+    model_since: datetime | None = None
+
+
+class GantriesPublic(BaseModel):
+    gantries: list[GantryPublic]
+    total_samples: int
+    new_samples_since_last_train: int
+    retrain_every_n: int
+
+
+class ModelPublic(BaseModel):
+    version: int
+    model_version: str
+    sha256: str
+    created_at: datetime
+    parent: str | None
+    aliases: list[str]
+    metrics: TrainReport
+    data_snapshot: DataSnapshot
+    evaluation: dict[str, Any] | None = None
+
+
+class ModelsPublic(BaseModel):
+    models: list[ModelPublic]
+    champion: int | None
+    challenger: int | None
+    champion_history: list[int]
+
+
+class ReleasePublic(BaseModel):
+    version: int
+    model_version: str
+    sha256: str
+    key_id: str
+    released_at: datetime
+    champion: int
+
+
+class TrainerMetrics:
+    """The service's Prometheus series (one registry per app)."""
+
+    def __init__(self, registry: CollectorRegistry) -> None:
+        self.samples_pulled = Counter(
+            "leafgrasp_samples_pulled_total",
+            "Labelled samples stored from a gantry",
+            ["gantry"],
+            registry=registry,
+        )
+        self.sample_duplicates = Counter(
+            "leafgrasp_sample_duplicates_total", "Re-sent samples ignored", ["gantry"], registry=registry
+        )
+        self.train_duration = Histogram(
+            "leafgrasp_train_duration_seconds",
+            "Wall time of a training job, data to gate decision (and release)",
+            buckets=(5, 15, 30, 60, 120, 300, 600, 1200, 2400, 3600),
+            registry=registry,
+        )
+        self.model_info = Gauge(
+            "leafgrasp_model_info",
+            "The champion model (value 1)",
+            ["version", "registry_version"],
+            registry=registry,
+        )
+        self.releases = Counter("leafgrasp_releases_total", "Model releases published", registry=registry)
+        self.jobs = Counter(
+            "leafgrasp_train_jobs_total", "Finished training jobs", ["state"], registry=registry
+        )
+
+
+@dataclass(frozen=True)
+class _Release:
+    version: int
+    manifest: ModelManifest
+    payload: bytes
+    released_at: datetime
+    key_id: str
+
+
+def encode_release(
+    manifest_json: str, model_bytes: bytes, signer: ReleaseSigner, released_at: datetime | None = None
+) -> tuple[ModelRelease, bytes]:
+    """The signed `ModelRelease` of a registry version and its wire bytes (array ``model``)."""
+    manifest = ModelManifest.model_validate_json(manifest_json)
+    if sha256_bytes(model_bytes) != manifest.sha256:
+        raise ModelError(f"{manifest.version}: model bytes do not match the manifest's sha256")
+    release = ModelRelease(
+        version=manifest.version,
+        manifest_json=manifest_json,
+        signature_hex=signer.sign(manifest_json),
+        key_id=signer.key_id,
+        released_at=released_at or datetime.now(UTC),
+    )
+    return release, encode(release, arrays={"model": np.frombuffer(model_bytes, dtype=np.uint8)})
+
+
+class TrainerService:
+    """Owns the trainer's stores, Zenoh session and background work; start/close in the loop."""
+
+    def __init__(self, settings: TrainerSettings, metrics: TrainerMetrics) -> None:
+        self.settings = settings
+        self.metrics = metrics
+        self.session: zenoh.Session | None = None
+        self.store: SiteDataset | None = None
+        self.registry: ModelRegistry | None = None
+        self.signer: ReleaseSigner | None = None
+        self.puller: SamplePuller | None = None
+        self.jobs: JobManager | None = None
+        self._latest: AsyncQueryable | None = None
+        self._current: _Release | None = None
+        self._release_lock = threading.Lock()
+        self._republish: asyncio.Task[None] | None = None
+        self.started = False
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def start(self) -> None:
+        s = self.settings
+        s.data_dir.mkdir(parents=True, exist_ok=True)
+        self.store = await asyncio.to_thread(SiteDataset, s.dataset_sqlalchemy_url)
+        self.registry = await asyncio.to_thread(ModelRegistry, s.registry_path)
+        await asyncio.to_thread(self.registry.seed, s.default_model_dir)
+        self.signer = await asyncio.to_thread(
+            ReleaseSigner.from_file, s.private_key_file, create=s.may_generate_key
+        )
+        log.info("release signing key %s (%s)", self.signer.key_id, s.private_key_file)
+        self.session = await open_session_async(client_config(s.zenoh_connect))
+        champion = self.registry.resolve("champion")
+        self._current = await asyncio.to_thread(self._build_release, champion)
+        self._set_model_info(self._current)
+        self._latest = declare_queryable(self.session, LATEST_KEY, self._answer_latest)
+        self.jobs = JobManager(
+            s, self.store, self.registry, self._release_new, on_finished=self._job_finished
+        )
+        self.puller = SamplePuller(
+            self.session,
+            self.store,
+            PullerConfig(
+                page_size=s.pull_page_size,
+                interval_s=s.pull_interval_s,
+                timeout_s=s.pull_timeout_s,
+                backoff_max_s=s.pull_backoff_max_s,
+            ),
+            on_stored=self._stored,
+            on_appeared=self._gantry_appeared if s.republish_on_discovery else None,
+        )
+        await self.puller.start()
+        if s.publish_on_start:
+            await asyncio.to_thread(self._put, self._current)
+        self.started = True
+        log.info("trainer started: champion version %d (%s)", champion, self._current.manifest.version)
+        # Samples that arrived before a restart may already be enough.
+        self.jobs.maybe_trigger()
+
+    async def close(self) -> None:
+        self.started = False
+        if self._republish is not None:
+            self._republish.cancel()
+        if self.puller is not None:
+            await self.puller.close()
+        if self.jobs is not None:
+            await self.jobs.close()
+        if self._latest is not None:
+            self._latest.close()
+        if self.session is not None:
+            await asyncio.to_thread(self.session.close)  # type: ignore[arg-type]
+            self.session = None
+        if self.store is not None:
+            self.store.close()
+
+    def readiness(self) -> dict[str, bool]:
+        zenoh_ok = False
+        if self.session is not None:
+            try:
+                zenoh_ok = bool(self.session.info.routers_zid())
+            except zenoh.ZError:
+                zenoh_ok = False
+        return {
+            "started": self.started,
+            "zenoh": zenoh_ok,
+            "registry": self._current is not None,
+            "signing_key": self.signer is not None,
+        }
+
+    # ------------------------------------------------------------------ callbacks
+
+    def _stored(self, gantry_id: str, result: StoreResult) -> None:
+        if result.inserted:
+            self.metrics.samples_pulled.labels(gantry=gantry_id).inc(result.inserted)
+        if result.duplicates:
+            self.metrics.sample_duplicates.labels(gantry=gantry_id).inc(result.duplicates)
+        if self.jobs is not None:
+            self.jobs.samples_stored(result.inserted)
+
+    def _gantry_appeared(self, gantry_id: str) -> None:
+        """A grasp service (re)appeared: a gantry started, or everyone reconnected after a router
+        restart, and a release put meanwhile was lost. Re-publish the champion once the burst of
+        appearances is over (serving the same version again is a no-op on the gantry)."""
+        if self._republish is None or self._republish.done():
+            self._republish = asyncio.create_task(self._republish_soon(), name="republish champion")
+
+    async def _republish_soon(self) -> None:
+        await asyncio.sleep(_REPUBLISH_DELAY_S)
+        if not self.started:
+            return
+        try:
+            await asyncio.to_thread(self._republish_current)
+        except DependencyUnavailable as exc:
+            log.warning("re-publishing the champion failed: %s", exc.message)
+
+    def _republish_current(self) -> None:
+        # Under the release lock: a release in progress finishes first (it is the champion then).
+        with self._release_lock:
+            if self._current is not None:
+                self._put(self._current)
+
+    def _job_finished(self, job: JobRecord) -> None:
+        self.metrics.jobs.labels(state=job.state).inc()
+        if job.duration_s is not None and job.metrics is not None:
+            self.metrics.train_duration.observe(job.duration_s)
+        if self.jobs is not None:
+            self.jobs.maybe_trigger()
+
+    # ------------------------------------------------------------------ releases
+
+    def _need(self) -> tuple[ModelRegistry, ReleaseSigner]:
+        if self.registry is None or self.signer is None:
+            raise DependencyUnavailable("the trainer is not started")
+        return self.registry, self.signer
+
+    def _build_release(self, version: int) -> _Release:
+        registry, signer = self._need()
+        now = datetime.now(UTC)
+        release, payload = encode_release(
+            registry.manifest_json(version), registry.model_bytes(version), signer, now
+        )
+        return _Release(version, release.manifest(), payload, now, signer.key_id)
+
+    def _put(self, release: _Release) -> None:
+        if self.session is None:
+            raise DependencyUnavailable("no Zenoh session")
+        try:
+            self.session.put(RELEASE_KEY, release.payload)
+        except zenoh.ZError as exc:
+            raise DependencyUnavailable(
+                f"publishing release {release.manifest.version} failed: {exc}"
+            ) from exc
+        self.metrics.releases.inc()
+        log.info(
+            "released %s (registry version %d, %d bytes, key %s)",
+            release.manifest.version,
+            release.version,
+            len(release.payload),
+            release.key_id,
+        )
+
+    def _publish(self, version: int, promote: Callable[[], Any]) -> _Release:
+        """Sign, publish, then move the alias; serialised so that `latest` never goes backwards."""
+        with self._release_lock:
+            release = self._build_release(version)
+            self._put(release)
+            promote()
+            self._current = release
+            self._set_model_info(release)
+            return release
+
+    def _set_model_info(self, release: _Release) -> None:
+        self.metrics.model_info.clear()
+        self.metrics.model_info.labels(
+            version=release.manifest.version, registry_version=str(release.version)
+        ).set(1)
+
+    def _release_new(self, version: int) -> datetime:
+        """For jobs (worker thread): a new version (challenger) is released, then made champion."""
+        registry, _ = self._need()
+        return self._publish(version, lambda: registry.promote(version)).released_at
+
+    def _public(self, release: _Release) -> ReleasePublic:
+        return ReleasePublic(
+            version=release.version,
+            model_version=release.manifest.version,
+            sha256=release.manifest.sha256,
+            key_id=release.key_id,
+            released_at=release.released_at,
+            champion=release.version,
+        )
+
+    async def deploy(self, version: int) -> ReleasePublic:
+        """Make `version` champion and release it (NotFound for an unknown version)."""
+        registry, _ = self._need()
+        await asyncio.to_thread(registry.model_dir, version)
+        release = await asyncio.to_thread(self._publish, version, lambda: registry.promote(version))
+        log.info("deployed version %d", version)
+        return self._public(release)
+
+    async def rollback(self) -> ReleasePublic:
+        """Champion ← the previous champion, released (Conflict when there is none)."""
+        registry, _ = self._need()
+
+        def run() -> _Release:
+            with self._release_lock:
+                history = registry.aliases().champion_history
+                if len(history) < 2:
+                    registry.rollback()  # raises the Conflict with its message
+                previous = history[-2]
+                release = self._build_release(previous)
+                self._put(release)
+                registry.rollback()
+                self._current = release
+                self._set_model_info(release)
+                return release
+
+        release = await asyncio.to_thread(run)
+        log.info("rolled back to version %d", release.version)
+        return self._public(release)
+
+    async def _answer_latest(self, request: QueryRequest) -> bytes:
+        current = self._current
+        if current is None:
+            raise NotFound("no champion model yet")
+        return current.payload
+
+    # ------------------------------------------------------------------ views
+
+    async def models(self) -> ModelsPublic:
+        registry, _ = self._need()
+        versions = await asyncio.to_thread(registry.list)
+        aliases = await asyncio.to_thread(registry.aliases)
+        return ModelsPublic(
+            models=[
+                ModelPublic(
+                    version=v.version,
+                    model_version=v.manifest.version,
+                    sha256=v.manifest.sha256,
+                    created_at=v.manifest.created_at,
+                    parent=v.manifest.parent,
+                    aliases=v.aliases,
+                    metrics=v.manifest.metrics,
+                    data_snapshot=v.manifest.data_snapshot,
+                    evaluation=v.evaluation,
+                )
+                for v in versions
+            ],
+            champion=aliases.champion,
+            challenger=aliases.challenger,
+            champion_history=aliases.champion_history,
+        )
+
+    async def gantries(self) -> GantriesPublic:
+        if self.store is None or self.puller is None or self.jobs is None:
+            raise DependencyUnavailable("the trainer is not started")
+        cursors = {c.gantry_id: c for c in await asyncio.to_thread(self.store.cursors)}
+        states = {st.gantry_id: st for st in self.puller.states()}
+        counts = {g: await asyncio.to_thread(self.store.count, g) for g in sorted(set(cursors) | set(states))}
+        out = []
+        for g in sorted(set(cursors) | set(states)):
+            c = cursors.get(g)
+            st = states.get(g)
+            status = st.model_status if st else None
+            out.append(
+                GantryPublic(
+                    gantry_id=g,
+                    alive=bool(st and st.alive),
+                    discovered_at=st.discovered_at if st else None,
+                    last_pull_at=(
+                        st.last_pull_at if st and st.last_pull_at else (c.last_pull_at if c else None)
+                    ),
+                    cursor=c.cursor if c else 0,
+                    acked_cursor=st.acked_cursor if st else None,
+                    samples_stored=counts[g],
+                    duplicates=c.duplicates if c else 0,
+                    unlabelled=c.unlabelled if c else 0,
+                    samples_pulled_session=st.samples_pulled if st else 0,
+                    samples_per_s=st.samples_per_s if st else None,
+                    last_error=st.last_error if st else None,
+                    consecutive_failures=st.consecutive_failures if st else 0,
+                    model_version=status.version if status else None,
+                    model_since=status.since if status else None,
+                )
+            )
+        return GantriesPublic(
+            gantries=out,
+            total_samples=sum(counts.values()),
+            new_samples_since_last_train=self.jobs.new_samples,
+            retrain_every_n=self.settings.retrain_every_n,
+        )
+
+    def submit_train(self, note: str | None = None) -> JobRecord:
+        if self.jobs is None:
+            raise DependencyUnavailable("the trainer is not started")
+        return self.jobs.submit("manual", note=note)
+
+    def job(self, job_id: str) -> JobRecord:
+        if self.jobs is None:
+            raise DependencyUnavailable("the trainer is not started")
+        return self.jobs.get(job_id)
+
+    def job_list(self) -> list[JobRecord]:
+        if self.jobs is None:
+            raise DependencyUnavailable("the trainer is not started")
+        return self.jobs.list()

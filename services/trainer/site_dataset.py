@@ -1,0 +1,364 @@
+"""The site dataset: every labelled outcome sample pulled from the gantries, and the pull cursors.
+
+SQLAlchemy Core with portable SQL only (no dialect-specific upserts), so one schema runs on
+SQLite (the default, WAL mode) and PostgreSQL (a ``postgresql+psycopg://`` URL; not exercised in
+this repository's tests: no PostgreSQL server runs here). A sample's `sample_id` is its primary
+key, which de-duplicates re-sent pages; a gantry's batch and its cursor are written in ONE
+transaction (at-least-once: the trainer acknowledges the cursor to the gantry only after this
+commit, so a crash in between costs a re-send, never a loss).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import sqlalchemy as sa
+from sqlalchemy.engine import Connection, Engine
+
+from services.trainer.dataset import PatchDataset
+from shared.errors import BadInput, DependencyUnavailable
+from shared.messages import SampleRecord
+from shared.patch_spec import PatchSpec
+
+__all__ = ["GantryCursor", "SiteDataset", "StoreResult", "sqlite_url"]
+
+log = logging.getLogger(__name__)
+
+_SPEC = PatchSpec()
+_PATCH_BYTES = int(np.prod(_SPEC.shape)) * 4
+# SQLite limits bound parameters per statement (32766 on current builds; 999 on old ones).
+_IN_CHUNK = 500
+
+metadata = sa.MetaData()
+
+samples = sa.Table(
+    "samples",
+    metadata,
+    sa.Column("sample_id", sa.String(255), primary_key=True),
+    sa.Column("gantry_id", sa.String(64), nullable=False, index=True),
+    sa.Column("gantry_cursor", sa.BigInteger, nullable=False),
+    sa.Column("plan_id", sa.String(128), nullable=False),
+    sa.Column("scene_id", sa.String(255), nullable=False, index=True),
+    sa.Column("candidate_index", sa.Integer, nullable=False),
+    sa.Column("chosen", sa.Boolean, nullable=False),
+    sa.Column("label", sa.SmallInteger, nullable=False),
+    sa.Column("outcome", sa.String(16), nullable=True),
+    sa.Column("source", sa.String(16), nullable=False),
+    sa.Column("geometric", sa.Float, nullable=False),
+    sa.Column("cnn", sa.Float, nullable=True),
+    sa.Column("valid_depth_fraction", sa.Float, nullable=False),
+    sa.Column("patch", sa.LargeBinary, nullable=False),  # float32 [9, 32, 32], C order, little-endian
+    sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
+    sa.Column("stored_at", sa.DateTime(timezone=True), nullable=False),
+)
+
+cursors = sa.Table(
+    "cursors",
+    metadata,
+    sa.Column("gantry_id", sa.String(64), primary_key=True),
+    sa.Column("cursor", sa.BigInteger, nullable=False),
+    sa.Column("samples_pulled", sa.BigInteger, nullable=False),  # new samples stored
+    sa.Column("duplicates", sa.BigInteger, nullable=False),  # re-sent samples ignored
+    sa.Column("unlabelled", sa.BigInteger, nullable=False),  # samples without a label, skipped
+    sa.Column("last_pull_at", sa.DateTime(timezone=True), nullable=True),
+)
+
+meta = sa.Table(
+    "meta",
+    metadata,
+    sa.Column("key", sa.String(64), primary_key=True),
+    sa.Column("value", sa.String(1024), nullable=False),
+)
+
+
+def sqlite_url(path: Path) -> str:
+    return f"sqlite:///{Path(path)}"
+
+
+@dataclass(frozen=True)
+class StoreResult:
+    inserted: int
+    duplicates: int
+    unlabelled: int
+    cursor: int
+
+
+@dataclass(frozen=True)
+class GantryCursor:
+    gantry_id: str
+    cursor: int
+    samples_pulled: int
+    duplicates: int
+    unlabelled: int
+    last_pull_at: datetime | None
+
+
+def _utc(value: datetime | None) -> datetime | None:
+    if value is None:
+        return None
+    # SQLite hands back naive datetimes; everything stored here was UTC.
+    return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
+
+
+def _label(record: SampleRecord) -> int | None:
+    if record.label in (0, 1):
+        return int(record.label)
+    if record.label is not None:
+        raise BadInput(f"sample {record.sample_id}: label must be 0, 1 or null, got {record.label}")
+    return {"held": 1, "empty": 0}.get(record.outcome or "")
+
+
+class SiteDataset:
+    """The site dataset behind an SQLAlchemy URL. Thread-safe (one engine, short transactions)."""
+
+    def __init__(self, url: str, *, echo: bool = False) -> None:
+        self.url = url
+        self._engine = self._make_engine(url, echo)
+        self._lock = threading.Lock()  # serialises writers in this process (SQLite has one anyway)
+        try:
+            metadata.create_all(self._engine)
+        except sa.exc.OperationalError as exc:
+            raise DependencyUnavailable(f"site dataset {self._safe_url()} unavailable: {exc}") from exc
+        log.info("site dataset at %s (%d samples)", self._safe_url(), self.count())
+
+    @staticmethod
+    def _make_engine(url: str, echo: bool) -> Engine:
+        parsed = sa.engine.make_url(url)
+        kwargs: dict[str, Any] = {"echo": echo, "future": True}
+        if parsed.get_backend_name() == "sqlite":
+            database = parsed.database
+            if database and database != ":memory:":
+                Path(database).parent.mkdir(parents=True, exist_ok=True)
+            kwargs["connect_args"] = {"check_same_thread": False, "timeout": 30}
+            engine = sa.create_engine(url, **kwargs)
+
+            @sa.event.listens_for(engine, "connect")
+            def _pragmas(dbapi_conn: Any, _record: Any) -> None:
+                cur = dbapi_conn.cursor()
+                # WAL: readers (training exports) never block the puller's writes.
+                cur.execute("PRAGMA journal_mode=WAL")
+                cur.execute("PRAGMA synchronous=NORMAL")
+                cur.close()
+
+            return engine
+        kwargs["pool_pre_ping"] = True
+        return sa.create_engine(url, **kwargs)
+
+    @property
+    def engine(self) -> Engine:
+        return self._engine
+
+    def _safe_url(self) -> str:
+        return sa.engine.make_url(self.url).render_as_string(hide_password=True)
+
+    def close(self) -> None:
+        self._engine.dispose()
+
+    # ------------------------------------------------------------------ writing
+
+    def store_batch(
+        self,
+        gantry_id: str,
+        records: Sequence[SampleRecord],
+        patches: npt.NDArray[np.float32],
+        next_cursor: int,
+        *,
+        now: datetime | None = None,
+    ) -> StoreResult:
+        """Store one pulled page and move the gantry's cursor to `next_cursor`, in one transaction.
+
+        Samples already present (same sample_id) are counted as duplicates and left untouched;
+        samples without a label (fault, not yet joined) are skipped and counted. BadInput for
+        a malformed page (nothing is written then).
+        """
+        arr = np.asarray(patches)
+        if arr.shape != (len(records), *_SPEC.shape) or arr.dtype != np.float32:
+            raise BadInput(
+                f"page from {gantry_id}: patches must be float32 [{len(records)}, 9, 32, 32], "
+                f"got {arr.dtype} {list(arr.shape)}"
+            )
+        arr = np.ascontiguousarray(arr, dtype="<f4")
+        now = now or datetime.now(UTC)
+        rows: dict[str, dict[str, Any]] = {}
+        unlabelled = 0
+        in_page_dupes = 0
+        for i, rec in enumerate(records):
+            if rec.gantry_id != gantry_id:
+                raise BadInput(
+                    f"page from {gantry_id} holds sample {rec.sample_id} of gantry {rec.gantry_id}"
+                )
+            label = _label(rec)
+            if label is None:
+                unlabelled += 1
+                continue
+            if rec.sample_id in rows:
+                in_page_dupes += 1
+                continue
+            rows[rec.sample_id] = {
+                "sample_id": rec.sample_id,
+                "gantry_id": gantry_id,
+                "gantry_cursor": rec.cursor,
+                "plan_id": rec.plan_id,
+                "scene_id": rec.scene_id,
+                "candidate_index": rec.candidate_index,
+                "chosen": rec.chosen,
+                "label": label,
+                "outcome": rec.outcome,
+                "source": "outcome",
+                "geometric": float(rec.geometric),
+                "cnn": None if rec.cnn is None else float(rec.cnn),
+                "valid_depth_fraction": float(rec.valid_depth_fraction),
+                "patch": arr[i].tobytes(),
+                "created_at": rec.created_at.astimezone(UTC) if rec.created_at.tzinfo else rec.created_at,
+                "stored_at": now,
+            }
+        with self._lock, self._engine.begin() as conn:
+            existing = self._existing_ids(conn, list(rows))
+            new_rows = [row for sid, row in rows.items() if sid not in existing]
+            if new_rows:
+                conn.execute(samples.insert(), new_rows)
+            duplicates = len(existing) + in_page_dupes
+            cursor = self._advance_cursor(
+                conn, gantry_id, next_cursor, len(new_rows), duplicates, unlabelled, now
+            )
+        if duplicates:
+            log.info("page from %s: %d duplicate sample(s) ignored", gantry_id, duplicates)
+        return StoreResult(
+            inserted=len(new_rows), duplicates=duplicates, unlabelled=unlabelled, cursor=cursor
+        )
+
+    @staticmethod
+    def _existing_ids(conn: Connection, ids: list[str]) -> set[str]:
+        found: set[str] = set()
+        for i in range(0, len(ids), _IN_CHUNK):
+            chunk = ids[i : i + _IN_CHUNK]
+            result = conn.execute(sa.select(samples.c.sample_id).where(samples.c.sample_id.in_(chunk)))
+            found.update(result.scalars())
+        return found
+
+    @staticmethod
+    def _advance_cursor(
+        conn: Connection,
+        gantry_id: str,
+        next_cursor: int,
+        inserted: int,
+        duplicates: int,
+        unlabelled: int,
+        now: datetime,
+    ) -> int:
+        row = conn.execute(sa.select(cursors).where(cursors.c.gantry_id == gantry_id)).mappings().first()
+        if row is None:
+            conn.execute(
+                cursors.insert().values(
+                    gantry_id=gantry_id,
+                    cursor=next_cursor,
+                    samples_pulled=inserted,
+                    duplicates=duplicates,
+                    unlabelled=unlabelled,
+                    last_pull_at=now,
+                )
+            )
+            return next_cursor
+        conn.execute(
+            cursors.update()
+            .where(cursors.c.gantry_id == gantry_id)
+            .values(
+                cursor=next_cursor,
+                samples_pulled=cursors.c.samples_pulled + inserted,
+                duplicates=cursors.c.duplicates + duplicates,
+                unlabelled=cursors.c.unlabelled + unlabelled,
+                last_pull_at=now,
+            )
+        )
+        return next_cursor
+
+    def set_cursor(self, gantry_id: str, cursor: int) -> None:
+        """Move a gantry's cursor without storing anything (its sample log restarted)."""
+        with self._lock, self._engine.begin() as conn:
+            self._advance_cursor(conn, gantry_id, cursor, 0, 0, 0, datetime.now(UTC))
+
+    def set_meta(self, key: str, value: str) -> None:
+        with self._lock, self._engine.begin() as conn:
+            updated = conn.execute(meta.update().where(meta.c.key == key).values(value=value)).rowcount
+            if not updated:
+                conn.execute(meta.insert().values(key=key, value=value))
+
+    # ------------------------------------------------------------------ reading
+
+    def get_meta(self, key: str, default: str | None = None) -> str | None:
+        with self._engine.connect() as conn:
+            value = conn.execute(sa.select(meta.c.value).where(meta.c.key == key)).scalar()
+        return default if value is None else str(value)
+
+    def cursor(self, gantry_id: str) -> int:
+        """The gantry's persisted cursor (0 for a gantry never pulled from)."""
+        with self._engine.connect() as conn:
+            value = conn.execute(sa.select(cursors.c.cursor).where(cursors.c.gantry_id == gantry_id)).scalar()
+        return int(value) if value is not None else 0
+
+    def cursors(self) -> list[GantryCursor]:
+        with self._engine.connect() as conn:
+            rows = conn.execute(sa.select(cursors).order_by(cursors.c.gantry_id)).mappings().all()
+        return [
+            GantryCursor(
+                gantry_id=r["gantry_id"],
+                cursor=int(r["cursor"]),
+                samples_pulled=int(r["samples_pulled"]),
+                duplicates=int(r["duplicates"]),
+                unlabelled=int(r["unlabelled"]),
+                last_pull_at=_utc(r["last_pull_at"]),
+            )
+            for r in rows
+        ]
+
+    def count(self, gantry_id: str | None = None) -> int:
+        """Labelled samples stored (of one gantry, or all)."""
+        query = sa.select(sa.func.count()).select_from(samples)
+        if gantry_id is not None:
+            query = query.where(samples.c.gantry_id == gantry_id)
+        with self._engine.connect() as conn:
+            return int(conn.execute(query).scalar() or 0)
+
+    def sample_ids(self) -> list[str]:
+        with self._engine.connect() as conn:
+            return list(conn.execute(sa.select(samples.c.sample_id).order_by(samples.c.sample_id)).scalars())
+
+    def to_dataset(self, *, exclude_scenes: Iterable[str] = ()) -> PatchDataset:
+        """Every stored sample as a PatchDataset (source "outcome"), in sample_id order."""
+        excluded = set(exclude_scenes)
+        query = sa.select(
+            samples.c.sample_id, samples.c.scene_id, samples.c.label, samples.c.source, samples.c.patch
+        ).order_by(samples.c.sample_id)
+        ids: list[str] = []
+        scenes: list[str] = []
+        labels: list[int] = []
+        sources: list[str] = []
+        blobs: list[bytes] = []
+        with self._engine.connect() as conn:
+            for row in conn.execute(query):
+                if row.scene_id in excluded:
+                    continue
+                if len(row.patch) != _PATCH_BYTES:
+                    log.error("sample %s has a %d-byte patch; skipped", row.sample_id, len(row.patch))
+                    continue
+                ids.append(row.sample_id)
+                scenes.append(row.scene_id)
+                labels.append(int(row.label))
+                sources.append(row.source)
+                blobs.append(row.patch)
+        if not ids:
+            return PatchDataset.empty()
+        patches = (
+            np.frombuffer(b"".join(blobs), dtype="<f4").reshape(len(ids), *_SPEC.shape).astype(np.float32)
+        )
+        return PatchDataset(
+            patches, np.array(labels, np.uint8), np.array(scenes), np.array(sources), np.array(ids)
+        )

@@ -1,0 +1,142 @@
+"""Site dataset: de-duplication by sample id, samples and cursor in one transaction, reopening."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import sqlalchemy as sa
+
+from services.trainer.site_dataset import SiteDataset, sqlite_url
+from shared.errors import BadInput
+from shared.messages import SampleRecord
+
+
+def page(
+    gantry: str, start: int, n: int, *, label: int | None = 1, scene_every: int = 4
+) -> tuple[list[SampleRecord], np.ndarray]:
+    """`n` records with cursors start+1..start+n and patches whose values encode the cursor;
+    `label` 2 alternates labels 0/1 by cursor, None leaves them unlabelled."""
+    now = datetime(2026, 1, 2, 3, 4, 5, tzinfo=UTC)
+    records = [
+        SampleRecord(
+            sample_id=f"{gantry}/plan{c // 3}/{c % 3}",
+            cursor=c,
+            gantry_id=gantry,
+            plan_id=f"plan{c // 3}",
+            scene_id=f"{gantry}-scene{c // scene_every}",
+            candidate_index=c % 3,
+            chosen=c % 3 == 0,
+            geometric=0.5,
+            cnn=None,
+            outcome={1: "held", 0: "empty"}.get(label) if label is not None else None,
+            label=None if label is None else (c % 2 if label == 2 else label),
+            created_at=now,
+        )
+        for c in range(start + 1, start + n + 1)
+    ]
+    patches = np.stack([np.full((9, 32, 32), c, np.float32) for c in range(start + 1, start + n + 1)])
+    return records, patches.reshape(n, 9, 32, 32)
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> Iterator[SiteDataset]:
+    s = SiteDataset(sqlite_url(tmp_path / "site" / "dataset.db"))
+    yield s
+    s.close()
+
+
+def test_dedup_by_sample_id(store: SiteDataset) -> None:
+    records, patches = page("g1", 0, 10)
+    first = store.store_batch("g1", records, patches, 10)
+    assert (first.inserted, first.duplicates, first.cursor) == (10, 0, 10)
+    again = store.store_batch("g1", records, patches, 10)  # a re-sent page (its ack was lost)
+    assert (again.inserted, again.duplicates) == (0, 10)
+    overlap_r, overlap_p = page("g1", 5, 10)  # half old, half new
+    mixed = store.store_batch("g1", overlap_r, overlap_p, 15)
+    assert (mixed.inserted, mixed.duplicates, mixed.cursor) == (5, 5, 15)
+    # A page repeating a sample inside itself stores it once.
+    r, p = page("g1", 15, 2)
+    dup = store.store_batch("g1", [*r, r[0]], np.concatenate([p, p[:1]]), 17)
+    assert (dup.inserted, dup.duplicates) == (2, 1)
+    assert store.count() == store.count("g1") == 17
+    (cur,) = store.cursors()
+    assert (cur.gantry_id, cur.cursor, cur.samples_pulled, cur.duplicates) == ("g1", 17, 17, 16)
+    # The stored patch is the first one seen, bit for bit.
+    ds = store.to_dataset()
+    row = ds.sample_ids.tolist().index(records[3].sample_id)
+    assert np.all(ds.patches[row] == 4.0)
+
+
+def test_unlabelled_samples_are_skipped_and_labels_kept(store: SiteDataset) -> None:
+    r_unl, p_unl = page("g2", 0, 3, label=None)
+    r_mix, p_mix = page("g2", 3, 6, label=2)
+    result = store.store_batch("g2", [*r_unl, *r_mix], np.concatenate([p_unl, p_mix]), 9)
+    assert (result.inserted, result.unlabelled) == (6, 3)
+    ds = store.to_dataset()
+    assert len(ds) == 6 and set(ds.sources.tolist()) == {"outcome"}
+    by_id = dict(zip(ds.sample_ids.tolist(), ds.labels.tolist(), strict=True))
+    assert all(by_id[r.sample_id] == r.label for r in r_mix)
+    held_out = store.to_dataset(exclude_scenes={r_mix[0].scene_id})
+    assert r_mix[0].scene_id not in held_out.scene_ids.tolist() and 0 < len(held_out) < 6
+
+
+def test_cursor_and_samples_commit_together(store: SiteDataset) -> None:
+    records, patches = page("g1", 0, 4)
+    store.store_batch("g1", records, patches, 4)
+
+    def fail_on_cursor_update(conn: Any, cursor: Any, statement: str, *args: Any) -> None:
+        if statement.lstrip().upper().startswith("UPDATE CURSORS"):
+            raise RuntimeError("power cut between samples and cursor")
+
+    sa.event.listen(store.engine, "before_cursor_execute", fail_on_cursor_update)
+    more_r, more_p = page("g1", 4, 4)
+    with pytest.raises(RuntimeError, match="power cut"):
+        store.store_batch("g1", more_r, more_p, 8)
+    sa.event.remove(store.engine, "before_cursor_execute", fail_on_cursor_update)
+    # Neither the samples nor the cursor moved: the page will be pulled again, nothing is lost.
+    assert store.cursor("g1") == 4 and store.count() == 4
+    result = store.store_batch("g1", more_r, more_p, 8)
+    assert (result.inserted, store.cursor("g1"), store.count()) == (4, 8, 8)
+
+
+def test_malformed_pages_write_nothing(store: SiteDataset) -> None:
+    records, patches = page("g1", 0, 3)
+    with pytest.raises(BadInput, match="float32"):
+        store.store_batch("g1", records, patches[:2], 3)
+    with pytest.raises(BadInput, match="float32"):
+        store.store_batch("g1", records, patches.astype(np.float64), 3)
+    with pytest.raises(BadInput, match="gantry"):
+        store.store_batch("g2", records, patches, 3)
+    assert store.count() == 0 and store.cursor("g1") == 0 and store.cursors() == []
+
+
+def test_reopen_keeps_samples_cursors_and_meta(tmp_path: Path) -> None:
+    url = sqlite_url(tmp_path / "dataset.db")
+    store = SiteDataset(url)
+    for g in ("g1", "g2"):
+        records, patches = page(g, 0, 5)
+        store.store_batch(g, records, patches, 5)
+    store.set_meta("labelled_at_last_train", "7")
+    store.set_meta("labelled_at_last_train", "10")
+    ids = store.sample_ids()
+    store.close()
+
+    reopened = SiteDataset(url)
+    try:
+        assert reopened.sample_ids() == ids and reopened.count() == 10
+        assert {c.gantry_id: c.cursor for c in reopened.cursors()} == {"g1": 5, "g2": 5}
+        assert reopened.get_meta("labelled_at_last_train") == "10"
+        assert reopened.get_meta("missing", "d") == "d"
+        last = reopened.cursors()[0].last_pull_at
+        assert last is not None and last.tzinfo is not None
+        ds = reopened.to_dataset()
+        assert ds.patches.shape == (10, 9, 32, 32) and ds.patches.dtype == np.float32
+        reopened.set_cursor("g1", 2)  # a gantry whose log restarted
+        assert reopened.cursor("g1") == 2
+    finally:
+        reopened.close()
