@@ -189,7 +189,7 @@ class Observer:
         ]
 
     def _on_release(self, sample: Any) -> None:
-        from services.trainer.release_signing import verify_manifest
+        from shared.signing import verify_manifest
         from shared.messages import ModelRelease
         from shared.model_manifest import ModelManifest, sha256_bytes
         from shared.wire import decode
@@ -251,7 +251,7 @@ def machine() -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from services.trainer.gate import GateData, SeedRange, recipe_tag
-    from services.trainer.release_signing import PUBLIC_KEY_PEM_FILENAME, generate_keypair
+    from shared.signing import PUBLIC_KEY_PEM_FILENAME, generate_keypair
     from services.trainer.service import encode_release  # noqa: F401  (import check: trainer importable)
 
     work_root = Path(args.work)

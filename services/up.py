@@ -19,7 +19,7 @@ logger = logging.getLogger(__name__)
 
 def ensure_keys(layout: StackLayout) -> None:
     """The site's release-signing key pair (trainer: private; gantries: public), made once."""
-    from services.grasp.signing import generate_keypair
+    from shared.signing import generate_keypair
 
     if not layout.private_key.exists():
         generate_keypair(layout.keys_dir)

@@ -25,7 +25,7 @@ from pydantic import BaseModel, Field
 from services.trainer.jobs import JobManager, JobRecord
 from services.trainer.puller import PullerConfig, SamplePuller
 from services.trainer.registry import ModelRegistry
-from services.trainer.release_signing import ReleaseSigner
+from shared.signing import ReleaseSigner
 from services.trainer.settings import TrainerSettings
 from services.trainer.site_dataset import SiteDataset, StoreResult
 from shared.errors import DependencyUnavailable, ModelError, NotFound

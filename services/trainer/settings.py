@@ -42,7 +42,7 @@ from pydantic_settings import SettingsConfigDict
 
 import services.grasp
 from services.trainer.gate import GateConfig, SeedRange
-from services.trainer.release_signing import PRIVATE_KEY_FILENAME
+from shared.signing import PRIVATE_KEY_FILENAME
 from shared.settings import ServiceSettings
 
 __all__ = ["DEFAULT_MODEL_DIR", "TrainerSettings"]

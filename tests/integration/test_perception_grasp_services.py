@@ -43,7 +43,7 @@ from services.grasp.commands import DEFAULT_MODEL_DIR
 from services.grasp.config import GraspConfig
 from services.grasp.planner import GraspPlanner
 from services.grasp.settings import GraspSettings
-from services.grasp.signing import build_release, generate_keypair
+from shared.signing import build_release, generate_keypair
 from services.perception.app import create_app as create_perception_app
 from services.perception.outputs import scene_overlay
 from services.perception.pipeline import Perception

@@ -32,7 +32,7 @@ from hypothesis import strategies as st
 
 from services.trainer.app import create_app
 from services.trainer.puller import ack_key
-from services.trainer.release_signing import PUBLIC_KEY_PEM_FILENAME
+from shared.signing import PUBLIC_KEY_PEM_FILENAME
 from services.trainer.service import LATEST_KEY, RELEASE_KEY
 from services.trainer.settings import DEFAULT_MODEL_DIR, TrainerSettings
 from shared.http import running_server

@@ -19,7 +19,7 @@ from services.grasp.commands import DEFAULT_MODEL_DIR
 from services.grasp.config import GraspConfig
 from services.grasp.model_slot import ModelSlot, ReleaseRejected
 from services.grasp.planner import GraspPlanner
-from services.grasp.signing import build_release, generate_keypair, key_id
+from shared.signing import build_release, generate_keypair, key_id
 from services.perception.pipeline import Perception
 from services.sim.scenes import GeneratedScene
 from shared.errors import Conflict

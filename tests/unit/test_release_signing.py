@@ -10,7 +10,8 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
-from services.trainer.release_signing import (
+from shared.errors import BadInput, Conflict, ModelError
+from shared.signing import (
     PRIVATE_KEY_FILENAME,
     PUBLIC_KEY_FILENAME,
     ReleaseSigner,
@@ -22,7 +23,6 @@ from services.trainer.release_signing import (
     sign_manifest,
     verify_manifest,
 )
-from shared.errors import BadInput, Conflict, ModelError
 
 MANIFEST = (Path(__file__).resolve().parents[2] / "services/grasp/default_model/manifest.json").read_text()
 
@@ -86,13 +86,3 @@ def test_signer_loads_or_refuses(tmp_path: Path) -> None:
     (tmp_path / "bad.pem").write_text("garbage")
     with pytest.raises(ModelError, match="PEM"):
         load_private_key(tmp_path / "bad.pem")
-
-
-def test_interoperates_with_grasp_signing_module(tmp_path: Path) -> None:
-    """When the grasp side's module exists, both sign the same bytes the same way (Ed25519 is
-    deterministic), so each side verifies the other's signatures."""
-    grasp_signing = pytest.importorskip("services.grasp.signing")
-    private_path, public_pem_path = generate_keypair(tmp_path)
-    theirs = grasp_signing.sign_manifest(private_path, MANIFEST)
-    assert theirs == sign_manifest(private_path, MANIFEST)
-    verify_manifest(public_pem_path, MANIFEST, theirs)

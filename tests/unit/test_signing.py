@@ -12,7 +12,9 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ec import SECP256R1, generate_private_key
 
 from services.grasp.commands import DEFAULT_MODEL_DIR
-from services.grasp.signing import (
+from shared.errors import BadInput, Conflict, ModelError
+from shared.model_manifest import MANIFEST_FILENAME, MODEL_FILENAME
+from shared.signing import (
     SignatureInvalid,
     build_release,
     generate_keypair,
@@ -22,8 +24,6 @@ from services.grasp.signing import (
     sign_manifest,
     verify_manifest,
 )
-from shared.errors import BadInput, Conflict, ModelError
-from shared.model_manifest import MANIFEST_FILENAME, MODEL_FILENAME
 
 MANIFEST = '{"version": "graspcnn-x", "sha256": "' + "0" * 64 + '"}\n'
 
@@ -98,7 +98,7 @@ def test_wrong_key_files_are_refused_with_their_name(keys: tuple[Path, Path], tm
         load_public_key(garbage)
     with pytest.raises(ModelError, match="missing.pem"):
         load_public_key(tmp_path / "missing.pem")
-    with pytest.raises(BadInput, match="garbage.pem"):
+    with pytest.raises(ModelError, match="garbage.pem"):
         load_private_key(garbage)
     ec = generate_private_key(SECP256R1())
     ec_pub = tmp_path / "ec.pub.pem"

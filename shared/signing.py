@@ -2,9 +2,8 @@
 
 The signature is Ed25519 over the UTF-8 bytes of `ModelRelease.manifest_json` exactly as sent,
 carried as lowercase hex (`signature_hex`); the manifest holds the ONNX file's sha256, so a valid
-signature plus a matching hash authenticates the file. This is the same scheme as
-`services/grasp/signing.py` (written for the grasp side); the two interoperate because both use
-`cryptography`'s Ed25519 on the same bytes.
+signature plus a matching hash authenticates the file (DESIGN.md "Storage"). Both sides use this
+one module: the trainer signs (`ReleaseSigner`, `build_release`), grasp verifies.
 
 Key files (`generate_keypair`):
 - private key: PKCS#8 PEM, unencrypted, mode 0600 (``release_signing_key.pem``);
@@ -22,6 +21,7 @@ import hashlib
 import logging
 import os
 import tempfile
+from datetime import datetime
 from pathlib import Path
 
 from cryptography.exceptions import InvalidSignature
@@ -29,8 +29,12 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from shared.errors import BadInput, Conflict, ModelError
+from shared.messages import ModelRelease
+from shared.model_manifest import MANIFEST_FILENAME, MODEL_FILENAME, ModelManifest, sha256_bytes, utc_now
 
 __all__ = [
+    "SignatureInvalid",
+    "build_release",
     "PRIVATE_KEY_FILENAME",
     "PUBLIC_KEY_FILENAME",
     "PUBLIC_KEY_PEM_FILENAME",
@@ -49,8 +53,15 @@ log = logging.getLogger(__name__)
 PRIVATE_KEY_FILENAME = "release_signing_key.pem"
 PUBLIC_KEY_FILENAME = "release_signing_key.pub"  # raw 32 bytes
 PUBLIC_KEY_PEM_FILENAME = "release_signing_key.pub.pem"
+_SIGNATURE_BYTES = 64
 _RAW = serialization.Encoding.Raw
 _RAW_FORMAT = serialization.PublicFormat.Raw
+
+
+class SignatureInvalid(ModelError):
+    """The signature does not verify with the trusted public key (forged, altered or other key)."""
+
+    code = "bad_signature"
 
 
 def _write_private(path: Path, data: bytes, mode: int) -> None:
@@ -66,16 +77,17 @@ def _write_private(path: Path, data: bytes, mode: int) -> None:
         # link + unlink instead of replace: an existing key must never be overwritten.
         os.link(tmp, path)
     except FileExistsError:
-        raise Conflict(f"{path} already exists; refusing to overwrite a key") from None
+        raise Conflict(f"{path} already exists; refusing to replace the site's signing key") from None
     finally:
         Path(tmp).unlink(missing_ok=True)
 
 
-def generate_keypair(directory: Path) -> tuple[Path, Path]:
+def generate_keypair(directory: Path, *, overwrite: bool = False) -> tuple[Path, Path]:
     """Create a new site key pair in `directory`; returns (private PEM path, public PEM path).
 
     Also writes the raw 32-byte public key (``release_signing_key.pub``). Refuses (Conflict) when a
-    private key already exists there.
+    private key already exists there, unless `overwrite`: losing it means every gantry must be
+    given a new public key.
     """
     directory = Path(directory)
     private = Ed25519PrivateKey.generate()
@@ -84,6 +96,8 @@ def generate_keypair(directory: Path) -> tuple[Path, Path]:
     )
     public = private.public_key()
     private_path = directory / PRIVATE_KEY_FILENAME
+    if overwrite:
+        private_path.unlink(missing_ok=True)
     _write_private(private_path, pem, 0o600)
     pub_pem = public.public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
     pub_pem_path = directory / PUBLIC_KEY_PEM_FILENAME
@@ -107,7 +121,7 @@ def load_private_key(path: Path) -> Ed25519PrivateKey:
     except (ValueError, TypeError) as exc:
         raise ModelError(f"{path}: not an unencrypted PEM private key: {exc}") from exc
     if not isinstance(key, Ed25519PrivateKey):
-        raise ModelError(f"{path}: the release signing key must be Ed25519, got {type(key).__name__}")
+        raise ModelError(f"{path}: the release signing key is a {type(key).__name__}, not Ed25519")
     return key
 
 
@@ -118,10 +132,15 @@ def load_public_key(source: Ed25519PublicKey | bytes | str | Path) -> Ed25519Pub
         return source
     data: bytes
     if isinstance(source, Path):
+        # A configured key file that is wrong is the service's set-up fault: ModelError naming it.
         try:
             data = source.read_bytes()
         except OSError as exc:
-            raise BadInput(f"{source}: cannot read public key: {exc}") from exc
+            raise ModelError(f"public key {source} cannot be read: {exc}", code="bad_key") from exc
+        try:
+            return load_public_key(data)
+        except BadInput as exc:
+            raise ModelError(f"public key {source}: {exc.message}", code="bad_key") from exc
     elif isinstance(source, str):
         data = source.encode()
     else:
@@ -141,7 +160,7 @@ def load_public_key(source: Ed25519PublicKey | bytes | str | Path) -> Ed25519Pub
             raise BadInput(f"not a PEM public key: {exc}") from exc
         if isinstance(key, Ed25519PublicKey):
             return key
-        raise BadInput(f"public key must be Ed25519, got {type(key).__name__}")
+        raise BadInput(f"public key is a {type(key).__name__}, not Ed25519")
     raise BadInput("a public key must be raw 32 bytes, 64 hex digits or PEM")
 
 
@@ -169,16 +188,46 @@ def sign_manifest(private_key: Path | Ed25519PrivateKey, manifest_json: str) -> 
 def verify_manifest(
     public_key: Ed25519PublicKey | bytes | str | Path, manifest_json: str, signature_hex: str
 ) -> None:
-    """Raise ModelError unless `signature_hex` is a valid signature of `manifest_json`."""
+    """Return if `signature_hex` is a valid signature of `manifest_json`; SignatureInvalid if not."""
     key = load_public_key(public_key)
     try:
         signature = bytes.fromhex(signature_hex)
-    except ValueError:
-        raise ModelError("release signature is not hex") from None
+    except (ValueError, TypeError):
+        raise SignatureInvalid("release signature is not hex") from None
+    if len(signature) != _SIGNATURE_BYTES:
+        raise SignatureInvalid(f"signature has {len(signature)} bytes, Ed25519 has {_SIGNATURE_BYTES}")
     try:
         key.verify(signature, manifest_json.encode("utf-8"))
     except InvalidSignature:
-        raise ModelError(f"release signature does not verify with key {key_id(key)}") from None
+        raise SignatureInvalid(f"release signature does not verify with key {key_id(key)}") from None
+
+
+def build_release(
+    model_dir: Path, private_key_path: Path | Ed25519PrivateKey, *, released_at: datetime | None = None
+) -> tuple[ModelRelease, bytes]:
+    """A signed ModelRelease of an exported model folder, plus its ONNX bytes (wire array `model`).
+
+    Checks that the folder's manifest is valid and names the file's sha256 before signing:
+    signing a manifest that does not match its file would only make every gantry reject it.
+    """
+    model_dir = Path(model_dir)
+    manifest_json = (model_dir / MANIFEST_FILENAME).read_text(encoding="utf-8")
+    try:
+        manifest = ModelManifest.model_validate_json(manifest_json)
+    except ValueError as exc:
+        raise BadInput(f"{model_dir / MANIFEST_FILENAME} is not a valid manifest: {exc}") from exc
+    model_bytes = (model_dir / MODEL_FILENAME).read_bytes()
+    if sha256_bytes(model_bytes) != manifest.sha256:
+        raise BadInput(f"{model_dir / MODEL_FILENAME} does not match the sha256 in its manifest")
+    key = private_key_path if isinstance(private_key_path, Ed25519PrivateKey) else load_private_key(private_key_path)
+    release = ModelRelease(
+        version=manifest.version,
+        manifest_json=manifest_json,
+        signature_hex=sign_manifest(key, manifest_json),
+        key_id=key_id(key),
+        released_at=released_at or utc_now(),
+    )
+    return release, model_bytes
 
 
 class ReleaseSigner:
@@ -199,7 +248,7 @@ class ReleaseSigner:
             if not create:
                 raise ModelError(
                     f"{path}: release signing key is missing; provision one (see "
-                    "services.trainer.release_signing.generate_keypair) or run in development"
+                    "shared.signing.generate_keypair) or run in development"
                 )
             if path.name != PRIVATE_KEY_FILENAME:
                 raise BadInput(f"a generated key is named {PRIVATE_KEY_FILENAME}; got {path}")

@@ -1,0 +1,184 @@
+"""Motion service configuration (``LEAFGRASP_MOTION_*``), the bed layout and the default calibration.
+
+The bed layout (`Bed`) is the JSON of ``GET /v1/bed``; the sim reads the same file format so that
+both sides agree on where every plant stands. The default calibration and the default bed are
+defined here once and reused by the sim's digital twin.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic_settings import SettingsConfigDict
+
+from services.motion.kinematics import MotionCalibration, Transform
+from services.motion.limits import WorkspaceLimits
+from shared.errors import BadInput
+from shared.settings import ServiceSettings
+
+__all__ = [
+    "BedPlant",
+    "Bed",
+    "grid_bed",
+    "default_motion_calibration",
+    "load_bed",
+    "MotionSettings",
+]
+
+
+class BedPlant(BaseModel):
+    """One plant on the bed: gantry-frame position of its pot's soil-surface centre (metres)."""
+
+    model_config = ConfigDict(frozen=True)
+
+    plant_id: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_\-]+$")
+    x_m: float
+    y_m: float
+    z_m: float = Field(0.0, description="height of the pot's soil surface in the gantry frame")
+
+
+class Bed(BaseModel):
+    """``GET /v1/bed``: every plant the gantry can sample."""
+
+    plants: list[BedPlant]
+
+    @model_validator(mode="after")
+    def _unique(self) -> Bed:
+        ids = [p.plant_id for p in self.plants]
+        if len(set(ids)) != len(ids):
+            raise ValueError("plant ids on a bed must be unique")
+        return self
+
+    def by_id(self) -> dict[str, BedPlant]:
+        return {p.plant_id: p for p in self.plants}
+
+
+def grid_bed(
+    *,
+    rows: int = 2,
+    cols: int = 4,
+    length_m: float = 3.0,
+    width_m: float = 1.5,
+    soil_z_m: float = 0.0,
+) -> Bed:
+    """Plants on a regular grid: row letters A, B, … across the bed (Y), numbers 01… along it (X),
+    each at the centre of its cell."""
+    if not (1 <= rows <= 26 and 1 <= cols <= 99):
+        raise BadInput("a grid bed has 1..26 rows and 1..99 columns")
+    plants = [
+        BedPlant(
+            plant_id=f"{chr(ord('A') + r)}{c + 1:02d}",
+            x_m=round((c + 0.5) * length_m / cols, 6),
+            y_m=round((r + 0.5) * width_m / rows, 6),
+            z_m=soil_z_m,
+        )
+        for r in range(rows)
+        for c in range(cols)
+    ]
+    return Bed(plants=plants)
+
+
+def load_bed(path: Path) -> Bed:
+    try:
+        return Bed.model_validate_json(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise BadInput(f"bed file {path}: {exc}") from exc
+
+
+def default_motion_calibration() -> MotionCalibration:
+    """The simulated gantry's calibration: the camera looks straight down, 60 mm along the
+    closing axis and 100 mm above the fingertips; the fingertips hang 150 mm below the carriage
+    point; machine zero puts the carriage 100 mm above the soil surface of the bed's pots, so the
+    500 mm Z travel spans fingertips at −50 mm … camera at 550 mm above the soil."""
+    return MotionCalibration(
+        camera_to_tool=Transform(translation_m=(0.06, 0.0, -0.10)),
+        tool_to_gantry=Transform(translation_m=(0.0, 0.0, -0.15), rpy_deg=(180.0, 0.0, 0.0)),
+        machine_origin_m=(0.0, 0.0, 0.1),
+    )
+
+
+class MotionSettings(ServiceSettings):
+    """Every field is read from ``LEAFGRASP_MOTION_<FIELD>`` (shared ones also from ``LEAFGRASP_<FIELD>``)."""
+
+    model_config = SettingsConfigDict(env_prefix="LEAFGRASP_MOTION_", extra="ignore", validate_default=True)
+
+    http_port: int = Field(default=8103, ge=0, le=65535)
+
+    # devices
+    gantry_driver: Literal["grbl"] = "grbl"
+    gantry_port: str | None = Field(None, description="default: <data_dir>/sim/gantry (the sim's link)")
+    gantry_baudrate: int = 115200
+    gantry_banner_wait_s: float = Field(1.5, ge=0)
+    gantry_command_timeout_s: float = Field(5.0, gt=0)
+    gripper_driver: Literal["dynamixel"] = "dynamixel"
+    gripper_port: str | None = Field(None, description="default: <data_dir>/sim/gripper (the sim's link)")
+    gripper_baudrate: int = 57600
+    gripper_id: int = Field(1, ge=0, le=252)
+    gripper_open_ticks: int = 2900
+    gripper_closed_ticks: int = 1100
+    gripper_goal_current_ma: float = Field(250.0, gt=0)
+    gripper_reply_timeout_s: float = Field(0.05, gt=0, description="Dynamixel status packet wait")
+    needle_driver: Literal["grbl-axis"] = "grbl-axis"
+    connect_attempts: int = Field(
+        20, ge=1, description="failed connects logged as warnings; it keeps trying (the sim may start later)"
+    )
+    connect_retry_s: float = Field(0.5, gt=0)
+
+    # geometry
+    calibration_file: Path | None = Field(None, description="MotionCalibration JSON; default: the sim's")
+    bed_file: Path | None = Field(None, description="Bed JSON (as GET /v1/bed); default: 2 x 4 grid on 3 x 1.5 m")
+    imaging_height_m: float = Field(0.5, gt=0, description="camera above the pot's soil surface when imaging")
+    approach_height_m: float = Field(0.08, gt=0, description="pre-grasp above the grasp point")
+    grasp_depth_m: float = Field(
+        0.006, ge=0, description="fingertips go this far below the planned point so the leaf sits in the slot"
+    )
+
+    # feeds (mm/min)
+    travel_feed_mm_per_min: float = Field(15000.0, gt=0)
+    approach_feed_mm_per_min: float = Field(6000.0, gt=0)
+    descent_feed_mm_per_min: float = Field(2000.0, gt=0)
+    retract_feed_mm_per_min: float = Field(4000.0, gt=0)
+    jog_max_feed_mm_per_min: float = Field(6000.0, gt=0)
+    max_feed_mm_per_min: float = Field(20000.0, gt=0)
+
+    # sampling
+    needle_depth_mm: float = Field(3.0, gt=0)
+    needle_dwell_s: float = Field(0.3, ge=0)
+    max_held_shortfall_ticks: int = Field(
+        200, gt=0, description="a stall further from closed than this is not a leaf (a stem?)"
+    )
+
+    # safety and jobs
+    lease_period_s: float = Field(20.0, gt=0, description="the planner side must answer within this")
+    home_timeout_s: float = Field(120.0, gt=0)
+    plan_source: str = Field(
+        "services.local_plan_source:sim_http_plan_source",
+        description="'module:factory' called with these settings, returning a PlanSource; empty: none",
+    )
+    sim_url: str = "http://127.0.0.1:8105"
+    capture_timeout_s: float = Field(15.0, gt=0, description="a plan source's capture step (Zenoh: perception/capture)")
+    plan_timeout_s: float = Field(10.0, gt=0, description="a plan source's planning step (Zenoh: grasp/plan_request)")
+    events_ring: int = Field(1000, ge=10, description="server-sent events kept for Last-Event-ID resume")
+    state_event_period_s: float = Field(0.0, ge=0, description="periodic 'state' events (0: only on changes)")
+
+    def resolved_gantry_port(self) -> str:
+        return self.gantry_port or str(self.data_dir / "sim" / "gantry")
+
+    def resolved_gripper_port(self) -> str:
+        return self.gripper_port or str(self.data_dir / "sim" / "gripper")
+
+    def motion_dir(self) -> Path:
+        return self.data_dir / "motion"
+
+    def calibration(self) -> MotionCalibration:
+        if self.calibration_file is None:
+            return default_motion_calibration()
+        return MotionCalibration.load(self.calibration_file)
+
+    def bed(self) -> Bed:
+        return grid_bed() if self.bed_file is None else load_bed(self.bed_file)
+
+    def limits(self) -> WorkspaceLimits:
+        return WorkspaceLimits()

@@ -1,0 +1,108 @@
+"""Sampling jobs in SQLite (WAL) under the motion service's data directory.
+
+A restarted service still answers ``GET /v1/jobs/{id}`` for old jobs; jobs it finds unfinished
+(queued or running when the previous process ended) are failed with a reason at start-up rather
+than resumed — the machine's state after a crash is unknown. Idempotency keys are stored with a
+hash of the request body, so a replayed POST finds its job across restarts too.
+
+Blocking (sqlite3): the service calls it through `asyncio.to_thread`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sqlite3
+import threading
+from datetime import UTC, datetime
+from pathlib import Path
+
+from services.motion.jobs import JobRecord
+from shared.errors import Conflict
+
+__all__ = ["JobStore", "request_hash"]
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    job_id TEXT NOT NULL UNIQUE,
+    idempotency_key TEXT UNIQUE,
+    request_hash TEXT,
+    status TEXT NOT NULL,
+    record TEXT NOT NULL,
+    created_at TEXT NOT NULL,
+    updated_at TEXT NOT NULL
+);
+"""
+
+
+def request_hash(body: object) -> str:
+    """A stable hash of a request body (canonical JSON)."""
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+class JobStore:
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=NORMAL")
+        self._db.execute("PRAGMA busy_timeout=5000")
+        self._db.executescript(_SCHEMA)
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    def insert(self, job: JobRecord, *, idempotency_key: str | None = None, body_hash: str | None = None) -> None:
+        now = datetime.now(UTC).isoformat()
+        with self._lock:
+            try:
+                self._db.execute(
+                    "INSERT INTO jobs (job_id, idempotency_key, request_hash, status, record, created_at, updated_at)"
+                    " VALUES (?, ?, ?, ?, ?, ?, ?)",
+                    (job.job_id, idempotency_key, body_hash, job.status, job.model_dump_json(), now, now),
+                )
+            except sqlite3.IntegrityError as exc:
+                raise Conflict(f"job {job.job_id} or its idempotency key exists already", code="idempotency_conflict") from exc
+
+    def update(self, job: JobRecord) -> None:
+        with self._lock:
+            self._db.execute(
+                "UPDATE jobs SET status = ?, record = ?, updated_at = ? WHERE job_id = ?",
+                (job.status, job.model_dump_json(), datetime.now(UTC).isoformat(), job.job_id),
+            )
+
+    def get(self, job_id: str) -> JobRecord | None:
+        with self._lock:
+            row = self._db.execute("SELECT record FROM jobs WHERE job_id = ?", (job_id,)).fetchone()
+        return None if row is None else JobRecord.model_validate_json(row[0])
+
+    def by_idempotency_key(self, key: str) -> tuple[JobRecord, str | None] | None:
+        with self._lock:
+            row = self._db.execute(
+                "SELECT record, request_hash FROM jobs WHERE idempotency_key = ?", (key,)
+            ).fetchone()
+        return None if row is None else (JobRecord.model_validate_json(row[0]), row[1])
+
+    def recent(self, limit: int = 50) -> list[JobRecord]:
+        with self._lock:
+            rows = self._db.execute("SELECT record FROM jobs ORDER BY seq DESC LIMIT ?", (limit,)).fetchall()
+        return [JobRecord.model_validate_json(r[0]) for r in rows]
+
+    def fail_unfinished(self, reason: str) -> list[str]:
+        """Fail every job a previous process left queued or running; returns their ids."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT record FROM jobs WHERE status IN ('queued', 'running')"
+            ).fetchall()
+        failed = []
+        for (text,) in rows:
+            job = JobRecord.model_validate_json(text)
+            job.status, job.reason, job.finished_at = "failed", reason, datetime.now(UTC)
+            self.update(job)
+            failed.append(job.job_id)
+        return failed

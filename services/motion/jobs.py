@@ -1,0 +1,531 @@
+"""Sampling jobs: the records (CONTRACTS.md "Sampling jobs") and the runner that performs the cycles.
+
+Per plant: home if needed → camera to the plant's imaging pose → ask the `PlanSource` → plan to
+gantry targets (kinematics) with limit checks → pre-grasp → vertical descent → close → needle if
+a leaf is held → open → retract, then one `CycleRecord` and one `GraspOutcome`.
+
+What stops what: a cycle that ends in a known, safe state (no target, planner error, target
+out of reach, gripper neither held nor empty) is a ``fault`` cycle and the job goes on; anything
+that leaves the machine in doubt (gantry alarm, reset or lost link, gripper port lost, a plan
+source that raises, the heartbeat lease, e-stop) ends the job as ``failed`` with the reason.
+
+Lease: the runner renews the heartbeat lease when the plan source answers and while its own
+device steps make progress, never while it waits for a plan, so a plan source that goes quiet
+lets the lease expire (feed hold, reported by the service).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import threading
+import time
+import uuid
+from collections.abc import Awaitable, Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Literal, TypeVar
+
+import numpy as np
+from pydantic import BaseModel, Field
+
+from services.motion import kinematics as kin
+from services.motion.aio import AsyncGantry, AsyncGripper, AsyncNeedle
+from services.motion.config import BedPlant
+from services.motion.errors import GripperFault, MotionHeld
+from services.motion.gripper import GripResult
+from services.motion.lease import HeartbeatLease
+from services.motion.limits import MachinePose, WorkspaceLimits
+from services.motion.plan_source import PlanSource
+from shared.errors import BadInput, LeafGraspError, UnsafeCommand
+from shared.messages import GraspOutcome, OutcomeKind
+from shared.plan import GraspPlan
+from shared.scene import CameraPose
+
+__all__ = [
+    "JobStatus",
+    "CycleOutcome",
+    "CycleRecord",
+    "JobRecord",
+    "RunnerConfig",
+    "DeviceGate",
+    "JobAborted",
+    "CycleTracker",
+    "JobRunner",
+    "imaging_pose",
+    "camera_pose_message",
+    "outcome_message",
+]
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+JobStatus = Literal["queued", "running", "done", "failed", "cancelled"]
+CycleOutcome = Literal["sampled", "empty", "no_target", "fault"]
+FINISHED: frozenset[str] = frozenset({"done", "failed", "cancelled"})
+
+_OUTCOME_KIND: dict[str, OutcomeKind] = {
+    "sampled": "held",
+    "empty": "empty",
+    "no_target": "no_target",
+    "fault": "fault",
+}
+
+
+class CycleRecord(BaseModel):
+    """One plant's cycle; the first six fields are the contract's, the rest extend it."""
+
+    plant_id: str
+    outcome: CycleOutcome
+    reason: str
+    plan_id: str | None = None
+    grasp_point_gantry_m: tuple[float, float, float] | None = None
+    duration_s: float = 0.0
+    cycle_id: str
+    started_at: datetime
+    grasp_cycle_s: float | None = Field(None, description="pre-grasp → retract, seconds")
+    steps_s: dict[str, float] = Field(default_factory=dict)
+    yaw_deg: float | None = None
+    leaf_id: int | None = None
+    gripper_position_ticks: int | None = None
+    gripper_current_ma: float | None = None
+    gripper_shortfall_ticks: int | None = None
+
+
+class JobRecord(BaseModel):
+    job_id: str
+    status: JobStatus
+    plants: list[str]
+    cycles: list[CycleRecord] = Field(default_factory=list)
+    reason: str | None = None
+    created_at: datetime
+    started_at: datetime | None = None
+    finished_at: datetime | None = None
+
+    @property
+    def finished(self) -> bool:
+        return self.status in FINISHED
+
+
+@dataclass(frozen=True)
+class RunnerConfig:
+    calibration: kin.MotionCalibration
+    bed: Mapping[str, BedPlant]
+    limits: WorkspaceLimits = field(default_factory=WorkspaceLimits)
+    gantry_id: str = "g1"
+    imaging_height_m: float = 0.5
+    approach_height_m: float = 0.08
+    grasp_depth_m: float = 0.006
+    travel_feed_mm_per_min: float = 15000.0
+    approach_feed_mm_per_min: float = 6000.0
+    descent_feed_mm_per_min: float = 2000.0
+    retract_feed_mm_per_min: float = 4000.0
+    needle_depth_mm: float = 3.0
+    needle_dwell_s: float = 0.3
+    max_held_shortfall_ticks: int = 200
+    home_timeout_s: float = 120.0
+    move_timeout_s: float = 120.0
+
+
+class JobAborted(LeafGraspError):
+    """The job cannot go on; its reason is the job's."""
+
+    code = "job_aborted"
+
+
+class DeviceGate:
+    """Checked in the worker thread right before every device call the runner makes: once
+    closed (e-stop, lease expiry) nothing queued behind the stop reaches a device."""
+
+    def __init__(self) -> None:
+        self._closed = threading.Event()
+        self.reason = ""
+
+    def close(self, reason: str) -> None:
+        self.reason = reason
+        self._closed.set()
+
+    def open(self) -> None:
+        self._closed.clear()
+        self.reason = ""
+
+    @property
+    def is_closed(self) -> bool:
+        return self._closed.is_set()
+
+    def check(self) -> None:
+        if self._closed.is_set():
+            raise MotionHeld(f"motion stopped: {self.reason}")
+
+
+def imaging_pose(cal: kin.MotionCalibration, plant: BedPlant, height_m: float) -> MachinePose:
+    """The machine pose that puts the camera `height_m` above the plant's soil centre (yaw 0)."""
+    c0 = kin.camera_pose_in_gantry(cal, MachinePose(0.0, 0.0, 0.0))[:3, 3]
+    target = np.array([plant.x_m, plant.y_m, plant.z_m + height_m])
+    mm = (target - c0) * 1000.0
+    return MachinePose(float(mm[0]), float(mm[1]), float(mm[2]))
+
+
+def camera_pose_message(cal: kin.MotionCalibration, machine: MachinePose) -> CameraPose:
+    """The camera's gantry-frame pose at `machine` as the message type (R = Rz·Ry·Rx)."""
+    pose = kin.camera_pose_in_gantry(cal, machine)
+    r = pose[:3, :3]
+    pitch = math.asin(max(-1.0, min(1.0, -float(r[2, 0]))))
+    if abs(r[2, 0]) < 1.0 - 1e-9:
+        roll, yaw = math.atan2(r[2, 1], r[2, 2]), math.atan2(r[1, 0], r[0, 0])
+    else:
+        roll, yaw = 0.0, math.atan2(-r[0, 1], r[1, 1])
+    t = pose[:3, 3]
+    return CameraPose(
+        x_m=float(t[0]),
+        y_m=float(t[1]),
+        z_m=float(t[2]),
+        roll_deg=math.degrees(roll),
+        pitch_deg=math.degrees(pitch),
+        yaw_deg=math.degrees(yaw),
+    )
+
+
+def outcome_message(gantry_id: str, cycle: CycleRecord) -> GraspOutcome:
+    return GraspOutcome(
+        outcome_id=uuid.uuid4().hex,
+        plan_id=cycle.plan_id,
+        cycle_id=cycle.cycle_id,
+        gantry_id=gantry_id,
+        plant_id=cycle.plant_id,
+        outcome=_OUTCOME_KIND[cycle.outcome],
+        reason=cycle.reason,
+        gripper_position_ticks=cycle.gripper_position_ticks,
+        gripper_current_ma=cycle.gripper_current_ma,
+        grasp_point_gantry_m=cycle.grasp_point_gantry_m,
+        duration_s=cycle.duration_s,
+        at=datetime.now(UTC),
+    )
+
+
+@dataclass
+class CycleTracker:
+    """The cycle in progress, readable by the service when it aborts the job mid-cycle."""
+
+    plant_id: str
+    cycle_id: str
+    started_at: datetime
+    started: float
+    plan_id: str | None = None
+    point_gantry_m: tuple[float, float, float] | None = None
+    steps_s: dict[str, float] = field(default_factory=dict)
+
+    def record(self, outcome: CycleOutcome, reason: str, **extra: object) -> CycleRecord:
+        return CycleRecord(
+            plant_id=self.plant_id,
+            outcome=outcome,
+            reason=reason,
+            plan_id=self.plan_id,
+            grasp_point_gantry_m=self.point_gantry_m,
+            duration_s=round(time.monotonic() - self.started, 4),
+            cycle_id=self.cycle_id,
+            started_at=self.started_at,
+            steps_s=dict(self.steps_s),
+            **extra,  # type: ignore[arg-type]
+        )
+
+
+class _CycleFault(Exception):
+    """This plant's cycle ends as a fault; the machine is safe and the job goes on."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+class JobRunner:
+    """Runs one job's cycles on the devices; the service supervises it (lease, e-stop, cancel)."""
+
+    def __init__(
+        self,
+        config: RunnerConfig,
+        gantry: AsyncGantry,
+        gripper: AsyncGripper,
+        needle: AsyncNeedle,
+        plan_source: PlanSource | None,
+        gate: DeviceGate,
+    ) -> None:
+        self.config = config
+        self.gantry = gantry
+        self.gripper = gripper
+        self.needle = needle
+        self.plan_source = plan_source
+        self.gate = gate
+        self.current: CycleTracker | None = None
+
+    # ---- device calls: gated, in worker threads, renewing the lease while they progress ----
+
+    async def _device(self, lease: HeartbeatLease, fn: Callable[[], T]) -> T:
+        def gated() -> T:
+            self.gate.check()
+            return fn()
+
+        renewer = asyncio.create_task(self._renew_while(lease), name="job-lease-renewer")
+        try:
+            return await asyncio.to_thread(gated)
+        finally:
+            renewer.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await renewer
+
+    async def _renew_while(self, lease: HeartbeatLease) -> None:
+        # The runner is alive and a device step is in progress (the gantry reports fresh
+        # status): that is progress, so keep the lease. Waiting for a plan renews nothing.
+        period = max(0.01, lease.period_s / 4)
+        while True:
+            await asyncio.sleep(period)
+            if lease.expired:
+                return
+            status = self.gantry.status()
+            if status.connected and status.age_s < lease.period_s:
+                with contextlib.suppress(LeafGraspError):
+                    lease.renew()
+
+    # ---- the job ---------------------------------------------------------------------------
+
+    async def run(
+        self,
+        job: JobRecord,
+        lease: HeartbeatLease,
+        on_cycle: Callable[[CycleRecord], Awaitable[None]],
+        cancel: asyncio.Event,
+    ) -> Literal["done", "cancelled"]:
+        """Every remaining plant of `job` gets a cycle (appended via `on_cycle`); raises
+        `JobAborted` when the job cannot go on."""
+        cfg = self.config
+        gantry, gripper = self.gantry.sync, self.gripper.sync
+        done_plants = len(job.cycles)
+        try:
+            if not gantry.status().homed:
+                log.info("job %s: homing", job.job_id)
+                await self._device(lease, lambda: gantry.home(timeout_s=cfg.home_timeout_s))
+            await self._device(lease, gripper.open_fingers)
+        except LeafGraspError as exc:
+            raise JobAborted(f"could not prepare the machine: {exc.message}") from exc
+        lease.renew()
+        for index, plant_id in enumerate(job.plants[done_plants:], start=done_plants):
+            if cancel.is_set():
+                return "cancelled"
+            cycle_id = f"{job.job_id}-{index + 1:03d}"
+            self.current = CycleTracker(plant_id, cycle_id, datetime.now(UTC), time.monotonic())
+            record = await self._cycle(job, plant_id, lease, cancel)
+            self.current = None
+            if record is None:
+                return "cancelled"
+            await on_cycle(record)
+        with contextlib.suppress(LeafGraspError):
+            await self._park(lease)
+        return "done"
+
+    async def _park(self, lease: HeartbeatLease) -> None:
+        """Clear of the plants: up to the imaging height where the job ended."""
+        status = self.gantry.status()
+        z = self._travel_z(status.position)
+        if status.position.get("Z", z) < z - 1e-6:
+            await self._device(
+                lease,
+                lambda: self.gantry.sync.move_to(
+                    {"Z": z}, feed_mm_per_min=self.config.retract_feed_mm_per_min, timeout_s=self.config.move_timeout_s
+                ),
+            )
+
+    def _travel_z(self, position: Mapping[str, float]) -> float:
+        heights = [imaging_pose(self.config.calibration, p, self.config.imaging_height_m).z_mm for p in self.config.bed.values()]
+        return max([position.get("Z", 0.0), *heights]) if heights else position.get("Z", 0.0)
+
+    async def _cycle(
+        self, job: JobRecord, plant_id: str, lease: HeartbeatLease, cancel: asyncio.Event
+    ) -> CycleRecord | None:
+        cfg = self.config
+        tracker = self.current
+        assert tracker is not None
+        plant = cfg.bed[plant_id]
+        gantry = self.gantry.sync
+        step_started = time.monotonic()
+
+        def step(name: str) -> None:
+            nonlocal step_started
+            now = time.monotonic()
+            tracker.steps_s[name] = round(now - step_started, 4)
+            step_started = now
+
+        # 1. camera to the imaging pose (up, across, down)
+        imaging = imaging_pose(cfg.calibration, plant, cfg.imaging_height_m)
+        problems = cfg.limits.violations(imaging.axes())
+        if problems:
+            return tracker.record("fault", "imaging pose outside workspace limits: " + "; ".join(problems))
+        log.info("cycle %s plant %s: travel to imaging pose", tracker.cycle_id, plant_id)
+        position = gantry.status().position
+        travel_z = max(self._travel_z(position), imaging.z_mm)
+        path: list[MachinePose | Mapping[str, float]] = [
+            {"Z": travel_z},
+            MachinePose(imaging.x_mm, imaging.y_mm, travel_z),
+            imaging,
+        ]
+        await self._gantry_path(lease, path, cfg.travel_feed_mm_per_min)
+        step("travel")
+
+        # 2. plan at this pose
+        camera_pose = camera_pose_message(cfg.calibration, imaging)
+        log.info("cycle %s plant %s: asking for a plan", tracker.cycle_id, plant_id)
+        plan = await self._ask_plan(tracker.cycle_id, plant_id, camera_pose, cancel)
+        if plan is None:
+            return None
+        lease.renew()  # the planner side answered
+        step("plan")
+        tracker.plan_id = plan.plan_id or None
+        if plan.status == "no_target":
+            return tracker.record("no_target", plan.reason or "planner found no graspable leaf", leaf_id=plan.leaf_id)
+        if plan.status == "error" or plan.grasp is None:
+            return tracker.record("fault", f"planner error: {plan.error or plan.reason or 'no grasp in an ok plan'}")
+
+        # 3. plan → gantry targets, limits
+        grasp = plan.grasp
+        cam = kin.camera_pose_in_gantry(cfg.calibration, imaging)
+        point_g = kin.transform_point(cam, grasp.point_m)
+        tracker.point_gantry_m = (float(point_g[0]), float(point_g[1]), float(point_g[2]))
+        # Aim the fingertips `grasp_depth_m` below the surface point (gantry −Z) so the leaf
+        # sits inside the finger slot; expressed as a camera-frame offset for grasp_targets.
+        lowered = np.asarray(grasp.point_m) + cam[:3, :3].T @ np.array([0.0, 0.0, -cfg.grasp_depth_m])
+        try:
+            targets = kin.grasp_targets(
+                cfg.calibration,
+                lowered,
+                cam,
+                grasp.leaf_axis_rad,
+                approach_height_m=cfg.approach_height_m,
+                limits=cfg.limits,
+            )
+        except (UnsafeCommand, BadInput) as exc:
+            return tracker.record("fault", f"grasp unreachable: {exc.message}", leaf_id=plan.leaf_id)
+        step("targets")
+
+        # 4. pre-grasp → descent → close → needle → open → retract
+        grasp_started = time.monotonic()
+        log.info(
+            "cycle %s plant %s: grasp at %s m, yaw %.1f°",
+            tracker.cycle_id, plant_id, [round(v, 4) for v in tracker.point_gantry_m], targets.yaw_deg,
+        )
+        pre = targets.pre_grasp
+        await self._gantry_path(
+            lease, [MachinePose(pre.x_mm, pre.y_mm, imaging.z_mm, pre.a_deg), pre], cfg.approach_feed_mm_per_min
+        )
+        step("pre_grasp")
+        await self._gantry_path(lease, [targets.grasp], cfg.descent_feed_mm_per_min)
+        step("descent")
+        extra: dict[str, object] = {"yaw_deg": round(targets.yaw_deg, 3), "leaf_id": plan.leaf_id}
+        outcome: CycleOutcome
+        try:
+            grip: GripResult = await self._device(lease, self.gripper.sync.close_fingers)
+        except GripperFault as exc:
+            step("close")
+            await self._recover(lease, pre)
+            return tracker.record("fault", f"gripper: {exc.message}", **extra)
+        except LeafGraspError as exc:
+            raise JobAborted(f"gripper failed while closing: {exc.message}") from exc
+        step("close")
+        extra.update(
+            gripper_position_ticks=grip.position_ticks,
+            gripper_current_ma=round(grip.current_ma, 2),
+            gripper_shortfall_ticks=grip.shortfall_ticks,
+        )
+        if grip.held and grip.shortfall_ticks > cfg.max_held_shortfall_ticks:
+            outcome = "empty"
+            reason = (
+                f"fingers stalled {grip.shortfall_ticks} ticks short of closed (a leaf stops within "
+                f"{cfg.max_held_shortfall_ticks}): thicker than a leaf, a stem in the slot? needle not fired"
+            )
+        elif grip.held:
+            try:
+                await self._device(
+                    lease, lambda: self.needle.sync.sample(cfg.needle_depth_mm, cfg.needle_dwell_s)
+                )
+            except (UnsafeCommand, BadInput) as exc:
+                step("needle")
+                await self._recover(lease, pre)
+                return tracker.record("fault", f"needle refused: {exc.message}", **extra)
+            except LeafGraspError as exc:
+                raise JobAborted(f"needle failed: {exc.message}") from exc
+            step("needle")
+            outcome = "sampled"
+            reason = (
+                f"leaf held ({grip.shortfall_ticks} ticks short of closed at {grip.current_ma:.0f} mA); "
+                f"needle {cfg.needle_depth_mm:g} mm, dwell {cfg.needle_dwell_s:g} s"
+            )
+        else:
+            outcome = "empty"
+            reason = "fingers closed fully: no leaf between them"
+        await self._recover(lease, pre)
+        extra["grasp_cycle_s"] = round(time.monotonic() - grasp_started, 4)
+        return tracker.record(outcome, reason, **extra)
+
+    async def _recover(self, lease: HeartbeatLease, pre: MachinePose) -> None:
+        """Open the fingers and retract vertically to the pre-grasp pose."""
+        tracker = self.current
+        t0 = time.monotonic()
+        try:
+            await self._device(lease, self.gripper.sync.open_fingers)
+        except LeafGraspError as exc:
+            raise JobAborted(f"gripper did not open: {exc.message}") from exc
+        t1 = time.monotonic()
+        await self._gantry_path(lease, [pre], self.config.retract_feed_mm_per_min)
+        if tracker is not None:
+            tracker.steps_s["open"] = round(t1 - t0, 4)
+            tracker.steps_s["retract"] = round(time.monotonic() - t1, 4)
+
+    async def _gantry_path(
+        self, lease: HeartbeatLease, path: Sequence[MachinePose | Mapping[str, float]], feed: float
+    ) -> None:
+        gantry = self.gantry.sync
+        timeout = self.config.move_timeout_s
+
+        def go() -> None:
+            gantry.move_path(path, feed_mm_per_min=feed, timeout_s=timeout)
+            self.gate.check()
+            gantry.wait_idle(timeout_s=timeout)
+
+        try:
+            await self._device(lease, go)
+        except LeafGraspError as exc:
+            raise JobAborted(f"gantry: {exc.message}") from exc
+
+    async def _ask_plan(
+        self, cycle_id: str, plant_id: str, camera_pose: CameraPose, cancel: asyncio.Event
+    ) -> GraspPlan | None:
+        if self.plan_source is None:
+            raise JobAborted("no plan source configured (lost dependency)")
+        planning = asyncio.create_task(
+            self.plan_source.plan(cycle_id=cycle_id, plant_id=plant_id, camera_pose=camera_pose),
+            name=f"plan-{cycle_id}",
+        )
+        cancelled = asyncio.create_task(cancel.wait(), name=f"cancel-watch-{cycle_id}")
+        try:
+            await asyncio.wait({planning, cancelled}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            cancelled.cancel()
+            if not planning.done():
+                planning.cancel()
+        if not planning.done() or planning.cancelled():
+            return None
+        exc = planning.exception()
+        if exc is not None:
+            message = exc.message if isinstance(exc, LeafGraspError) else f"{type(exc).__name__}: {exc}"
+            raise JobAborted(f"plan source failed: {message}") from exc
+        plan = planning.result()
+        if not isinstance(plan, GraspPlan):
+            raise JobAborted(f"plan source returned {type(plan).__name__}, not a GraspPlan")
+        if plan.plant_id not in (None, plant_id) or plan.cycle_id not in (None, cycle_id):
+            raise JobAborted(
+                f"plan source answered for cycle {plan.cycle_id} / plant {plan.plant_id}, "
+                f"asked for {cycle_id} / {plant_id}"
+            )
+        return plan
+

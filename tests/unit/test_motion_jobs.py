@@ -1,0 +1,341 @@
+"""The job runner and motion service over real ptys: the grblHAL and XM430 emulators of a sim twin,
+outcomes decided by the plants' true geometry, and a stub PlanSource with fixed plans."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import time
+import uuid
+from collections.abc import AsyncIterator, Callable, Iterator
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.motion import kinematics as kin
+from services.motion.config import MotionSettings
+from services.motion.job_store import JobStore
+from services.motion.jobs import JobRecord
+from services.motion.plan_source import PlanSource
+from services.motion.service import MotionService
+from services.sim.app import SimTwin
+from services.sim.config import SimSettings
+from services.sim.outcome import find_target, tool_pose_local
+from shared.errors import BadInput, Conflict
+from shared.plan import Grasp, GraspPlan, GraspScores
+from shared.protocols.grbl import FEED_HOLD, MachineState
+from shared.scene import CameraPose
+
+pytestmark = pytest.mark.anyio
+
+PlanFn = Callable[[str, str, CameraPose], GraspPlan]
+
+# Fast machine for tests: 2 m/s moves, quick servo, no needle dwell.
+FAST: dict[str, object] = dict(
+    gantry_banner_wait_s=0.05,
+    gripper_reply_timeout_s=0.25,  # a loaded shared machine can stall the servo emulator's thread
+    max_feed_mm_per_min=120000.0,
+    travel_feed_mm_per_min=120000.0,
+    approach_feed_mm_per_min=120000.0,
+    descent_feed_mm_per_min=60000.0,
+    retract_feed_mm_per_min=120000.0,
+    needle_dwell_s=0.0,
+    lease_period_s=5.0,
+    plan_source="",
+)
+
+
+@pytest.fixture
+def anyio_backend() -> str:
+    return "asyncio"
+
+
+def sim_settings(data_dir: Path) -> SimSettings:
+    return SimSettings(
+        data_dir=data_dir,
+        homing_duration_s=0.05,
+        gantry_max_rate_mm_per_min=120000.0,
+        gripper_speed_ticks_per_s=20000.0,
+        render_scale=0.5,
+    )
+
+
+@pytest.fixture
+def twin(tmp_path: Path) -> Iterator[SimTwin]:
+    with SimTwin(sim_settings(tmp_path)) as sim:
+        sim.world.warm()
+        yield sim
+
+
+@contextlib.asynccontextmanager
+async def motion_service(
+    data_dir: Path, plan_source: PlanSource | None, **overrides: object
+) -> AsyncIterator[MotionService]:
+    settings = MotionSettings(data_dir=data_dir, **{**FAST, **overrides})  # type: ignore[arg-type]
+    svc = MotionService(settings, plan_source=plan_source)
+    await svc.start(wait_connected_s=10.0)
+    try:
+        yield svc
+    finally:
+        await svc.stop()
+
+
+# ---- stub plan sources -------------------------------------------------------------------
+
+
+class FixedPlans(PlanSource):
+    """A fake that answers each plant with a fixed plan (built at the camera pose it is given)."""
+
+    name = "fixed"
+
+    def __init__(self, plans: dict[str, PlanFn]) -> None:
+        self.plans = plans
+        self.calls: list[tuple[str, str, CameraPose]] = []
+        self.asked = asyncio.Event()
+
+    async def plan(self, *, cycle_id: str, plant_id: str, camera_pose: CameraPose) -> GraspPlan:
+        self.calls.append((cycle_id, plant_id, camera_pose))
+        self.asked.set()
+        return self.plans[plant_id](cycle_id, plant_id, camera_pose)
+
+
+class HangingPlans(FixedPlans):
+    """A plan source that goes quiet: it never answers."""
+
+    def __init__(self) -> None:
+        super().__init__({})
+
+    async def plan(self, *, cycle_id: str, plant_id: str, camera_pose: CameraPose) -> GraspPlan:
+        self.calls.append((cycle_id, plant_id, camera_pose))
+        self.asked.set()
+        await asyncio.Event().wait()
+        raise AssertionError("unreachable")
+
+
+def grasp_plan_at(point_g: np.ndarray, closing_dir_g: np.ndarray) -> PlanFn:
+    """A plan whose grasp point is `point_g` (gantry frame) with the midrib ⟂ `closing_dir_g`,
+    expressed in the camera frame of whatever pose the runner images from."""
+
+    def make(cycle_id: str, plant_id: str, camera_pose: CameraPose) -> GraspPlan:
+        cam = kin.as_pose_matrix(camera_pose)
+        rot, t = cam[:3, :3], cam[:3, 3]
+        p_cam = rot.T @ (np.asarray(point_g) - t)
+        midrib_g = np.array([-closing_dir_g[1], closing_dir_g[0], 0.0])
+        d_cam = rot.T @ midrib_g
+        return GraspPlan(
+            scene=cycle_id,
+            plan_id=uuid.uuid4().hex[:16],
+            cycle_id=cycle_id,
+            plant_id=plant_id,
+            status="ok",
+            leaf_id=1,
+            grasp=Grasp(
+                pixel=(0.0, 0.0),
+                point_m=(float(p_cam[0]), float(p_cam[1]), float(p_cam[2])),
+                approach=(0.0, 0.0, 1.0),
+                score=0.9,
+                scores=GraspScores(geometric=0.9),
+                leaf_axis_rad=math.atan2(float(d_cam[1]), float(d_cam[0])),
+            ),
+        )
+
+    return make
+
+
+def world_plan(twin: SimTwin, plant_id: str, kind: str) -> tuple[PlanFn, np.ndarray]:
+    """A plan at a ground-truth target of the twin's world ('held', 'air', 'edge' or 'stem')."""
+    plant = twin.greenhouse.plant(plant_id)
+    if kind == "stem":
+        stem = plant.world.tubes[0]
+        surface = 0.5 * (np.asarray(stem.start_m) + np.asarray(stem.end_m)) + np.array([0.0, 0.0, 0.006])
+        closing = np.array([1.0, 0.0, 0.0])
+    else:
+        target = find_target(plant, twin.world.samples_for(plant), kind)  # type: ignore[arg-type]
+        surface, closing = np.asarray(target.surface_point_local_m), np.asarray(target.closing_dir_local)
+        assert target.tool_pose_local()[:3, 3] == pytest.approx(tool_pose_local(surface, closing, 0.006)[:3, 3])
+    point_g = surface + plant.origin_m
+    return grasp_plan_at(point_g, closing), point_g
+
+
+def no_target(cycle_id: str, plant_id: str, camera_pose: CameraPose) -> GraspPlan:
+    return GraspPlan(scene=cycle_id, plan_id="nt-" + cycle_id, cycle_id=cycle_id, plant_id=plant_id,
+                     status="no_target", reason="no leaf of at least 4 cm² with enough depth")
+
+
+def unreachable(cycle_id: str, plant_id: str, camera_pose: CameraPose) -> GraspPlan:
+    plan = grasp_plan_at(np.array([camera_pose.x_m, camera_pose.y_m, -0.8]), np.array([1.0, 0.0, 0.0]))
+    return plan(cycle_id, plant_id, camera_pose)
+
+
+async def wait_for(predicate: Callable[[], object], timeout_s: float = 10.0, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.002)
+
+
+# ---- tests ---------------------------------------------------------------------------------
+
+
+async def test_job_outcomes_are_decided_by_the_world(twin: SimTwin, tmp_path: Path) -> None:
+    held, held_point = world_plan(twin, "A01", "held")
+    air, _ = world_plan(twin, "A02", "air")
+    stem, _ = world_plan(twin, "B01", "stem")
+    source = FixedPlans({"A01": held, "A02": air, "A03": no_target, "A04": unreachable, "B01": stem})
+    async with motion_service(tmp_path, source) as svc:
+        job, created = await svc.submit(["A01", "A02", "A03", "A04", "B01"])
+        assert created and job.status == "queued"
+        done = await svc.wait_job(job.job_id, 60.0)
+        outcomes = svc.memory_sink.outcomes
+        state = svc.state()
+    assert done.status == "done", done.reason
+    assert [c.outcome for c in done.cycles] == ["sampled", "empty", "no_target", "fault", "empty"]
+    sampled, empty_air, nt, fault, empty_stem = done.cycles
+    assert sampled.grasp_point_gantry_m == pytest.approx(tuple(held_point), abs=1e-6)
+    assert sampled.gripper_shortfall_ticks is not None and 25 < sampled.gripper_shortfall_ticks <= 200
+    assert sampled.grasp_cycle_s is not None and {"pre_grasp", "descent", "close", "needle", "open", "retract"} <= set(
+        sampled.steps_s
+    )
+    assert empty_air.reason == "fingers closed fully: no leaf between them"
+    assert nt.reason.startswith("no leaf") and nt.plan_id == "nt-" + nt.cycle_id
+    assert fault.reason.startswith("grasp unreachable") and "outside workspace limits" in fault.reason
+    assert "thicker than a leaf" in empty_stem.reason
+    # The world saw three closes, one per physical grasp, and judged them from geometry.
+    attempts = twin.world.attempts()
+    assert [(a.plant_id, a.outcome) for a in attempts] == [("A01", "held"), ("A02", "empty"), ("B01", "stem")]
+    # One GraspOutcome per cycle, in memory and in the JSONL log.
+    assert [o.outcome for o in outcomes] == ["held", "empty", "no_target", "fault", "empty"]
+    assert [o.cycle_id for o in outcomes] == [c.cycle_id for c in done.cycles]
+    lines = (tmp_path / "motion" / "outcomes.jsonl").read_text().splitlines()
+    assert [json.loads(line)["outcome"] for line in lines] == ["held", "empty", "no_target", "fault", "empty"]
+    # Each plant was planned from its own imaging pose: camera 0.5 m above the soil, looking down.
+    for (_, plant_id, pose), cycle in zip(source.calls, done.cycles, strict=True):
+        plant = twin.greenhouse.plant(plant_id)
+        assert (pose.x_m, pose.y_m, pose.z_m) == pytest.approx((plant.x_m, plant.y_m, plant.z_m + 0.5), abs=1e-9)
+        assert cycle.plant_id == plant_id
+    # Parked clear of the plants, needle retracted, nothing latched.
+    assert state.position_mm["U"] == pytest.approx(0.0) and state.position_mm["Z"] >= 449.0
+    assert not state.estopped
+
+
+async def test_plan_source_that_goes_quiet_lets_the_lease_expire(twin: SimTwin, tmp_path: Path) -> None:
+    source = HangingPlans()
+    async with motion_service(tmp_path, source, lease_period_s=0.6) as svc:
+        job, _ = await svc.submit(["A02", "A03"])
+        await asyncio.wait_for(source.asked.wait(), 10.0)
+        asked_at = time.monotonic()
+        failed = await svc.wait_job(job.job_id, 10.0)
+        assert time.monotonic() - asked_at < 3.0
+        assert failed.status == "failed"
+        assert failed.reason is not None and "lease expired" in failed.reason
+        # The interrupted cycle is on record, as a fault with the reason.
+        assert [c.outcome for c in failed.cycles] == ["fault"]
+        assert "lease expired" in failed.cycles[0].reason
+        assert [o.outcome for o in svc.memory_sink.outcomes] == ["fault"]
+        # The gantry got a feed hold and stays held; the service is latched.
+        assert FEED_HOLD[0] in twin.gantry.snapshot_stats().realtime_at
+        assert twin.gantry.state == MachineState.HOLD
+        assert svc.latch is not None and svc.latch.kind == "lease_expired"
+        with pytest.raises(Conflict) as refused:
+            await svc.submit(["A01"])
+        assert refused.value.code == "estopped"
+        state = await svc.reset()
+        assert not state.estopped and not state.homed  # a reset drops the held motion and homing
+        await wait_for(lambda: twin.gantry.state != MachineState.HOLD, what="gantry out of hold")
+
+
+async def test_estop_mid_job_holds_the_gantry_and_drops_torque_fast(twin: SimTwin, tmp_path: Path) -> None:
+    held, _ = world_plan(twin, "A04", "held")
+    source = FixedPlans({"A04": held, "A01": held})
+    # A slow travel so that the e-stop lands while the gantry moves.
+    async with motion_service(tmp_path, source, travel_feed_mm_per_min=6000.0) as svc:
+        job, _ = await svc.submit(["A04"])
+        queued, _ = await svc.submit(["A01"])
+        await wait_for(lambda: twin.gantry.state == MachineState.RUN, what="gantry travelling")
+        holds_before = len(twin.gantry.snapshot_stats().realtime_at.get(FEED_HOLD[0], []))
+        offs_before = len(twin.servo.torque_off_at)
+        called = time.monotonic()
+        result = await svc.estop("test e-stop")
+        assert result.errors == [] and result.job_id == job.job_id
+        await wait_for(lambda: len(twin.servo.torque_off_at) > offs_before, 1.0, "torque off at the servo")
+        stats = twin.gantry.snapshot_stats()
+        hold_at = stats.realtime_at[FEED_HOLD[0]][holds_before]
+        assert hold_at - called < 0.100
+        assert twin.servo.torque_off_at[offs_before] - called < 0.100
+        failed = await svc.wait_job(job.job_id, 10.0)
+        assert failed.status == "failed" and failed.reason is not None and "e-stop" in failed.reason
+        assert [c.outcome for c in failed.cycles] == ["fault"]
+        behind = await svc.get_job(queued.job_id)
+        assert behind.status == "failed" and "e-stop" in (behind.reason or "")
+        await wait_for(lambda: twin.gantry.state == MachineState.HOLD, 2.0, "gantry held")
+        position = twin.gantry.position()
+        await asyncio.sleep(0.2)
+        assert twin.gantry.position() == position  # it stays where it stopped
+        assert twin.servo.read_field("torque_enable") == 0
+        assert svc.state().estopped
+        with pytest.raises(Conflict):
+            await svc.jog({"X": 10.0}, relative=True, feed_mm_per_min=1000.0)
+        await svc.reset()
+        assert twin.servo.read_field("torque_enable") == 1
+
+
+async def test_unknown_plant_idempotency_cancel_and_restart(twin: SimTwin, tmp_path: Path) -> None:
+    source = FixedPlans({"A03": no_target})
+    async with motion_service(tmp_path, source) as svc:
+        with pytest.raises(BadInput) as unknown:
+            await svc.submit(["A01", "Z99"])
+        assert unknown.value.code == "unknown_plant" and "Z99" in unknown.value.message
+        job, created = await svc.submit(["A03"], idempotency_key="key-1")
+        again, created_again = await svc.submit(["A03"], idempotency_key="key-1")
+        assert created and not created_again and again.job_id == job.job_id
+        with pytest.raises(Conflict) as clash:
+            await svc.submit(["A03", "A03"], idempotency_key="key-1")
+        assert clash.value.code == "idempotency_conflict"
+        done = await svc.wait_job(job.job_id, 20.0)
+        assert done.status == "done" and [c.outcome for c in done.cycles] == ["no_target"]
+    # A restarted service still knows the job and the key.
+    async with motion_service(tmp_path, source) as svc:
+        assert (await svc.get_job(job.job_id)).status == "done"
+        replay, created = await svc.submit(["A03"], idempotency_key="key-1")
+        assert replay.job_id == job.job_id and not created
+
+
+async def test_cancel_a_queued_job_and_a_running_one(twin: SimTwin, tmp_path: Path) -> None:
+    source = HangingPlans()
+    async with motion_service(tmp_path, source) as svc:
+        running, _ = await svc.submit(["A01", "A02"])
+        await asyncio.wait_for(source.asked.wait(), 10.0)
+        queued, _ = await svc.submit(["A01"])
+        assert (await svc.cancel_job(queued.job_id)).status == "cancelled"  # at once
+        await svc.cancel_job(running.job_id)
+        cancelled = await svc.wait_job(running.job_id, 5.0)
+        assert cancelled.status == "cancelled" and cancelled.cycles == []
+        assert cancelled.reason == "cancelled by request"
+        # A cancel is not an e-stop: nothing latched, the gantry not held.
+        assert svc.latch is None and twin.gantry.state != MachineState.HOLD
+        assert (await svc.cancel_job(queued.job_id)).status == "cancelled"  # idempotent
+        assert len(source.calls) == 1
+
+
+def test_jobs_left_unfinished_by_a_crash_are_failed_at_start(tmp_path: Path) -> None:
+    store = JobStore(tmp_path / "jobs.sqlite")
+
+    running = JobRecord(job_id="j1", status="running", plants=["A01"], created_at=datetime.now(UTC))
+    finished = JobRecord(job_id="j2", status="done", plants=["A01"], created_at=datetime.now(UTC))
+    store.insert(running, idempotency_key="k", body_hash="h")
+    store.insert(finished)
+    assert store.fail_unfinished("restarted") == ["j1"]
+    store.close()
+    again = JobStore(tmp_path / "jobs.sqlite")
+    j1 = again.get("j1")
+    assert j1 is not None and j1.status == "failed" and j1.reason == "restarted"
+    assert again.by_idempotency_key("k") is not None and again.get("j2") is not None
+    assert again.get("nope") is None
+    with pytest.raises(Conflict):
+        again.insert(running, idempotency_key="k")
+    again.close()

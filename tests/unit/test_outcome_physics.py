@@ -1,0 +1,185 @@
+"""Outcome physics: HELD on a leaf's interior, EMPTY off it or at its edge, a stem reported — all
+from the plants' true geometry; and the same decisions through the servo emulator on a pty."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from services.motion import kinematics as kin
+from services.motion.dynamixel_gripper import DynamixelGripper, DynamixelGripperConfig
+from services.motion.gripper import GripOutcome
+from services.motion.limits import MachinePose
+from services.sim.greenhouse import Greenhouse, GreenhouseConfig, SimPlant
+from services.sim.outcome import (
+    FingerGeometry,
+    GraspWorld,
+    OutcomeConfig,
+    PlantSamples,
+    WorldXM430,
+    decide_slot,
+    find_target,
+    sample_plant,
+    tool_pose_local,
+)
+
+
+@pytest.fixture(scope="module")
+def greenhouse() -> Greenhouse:
+    return Greenhouse(GreenhouseConfig(difficulty="mixed"))
+
+
+@pytest.fixture(scope="module")
+def plant_samples(greenhouse: Greenhouse) -> list[tuple[SimPlant, PlantSamples]]:
+    return [(p, sample_plant(p)) for p in greenhouse.plants()[:4]]
+
+
+def test_slot_on_a_leaf_interior_holds_it(plant_samples: list[tuple[SimPlant, PlantSamples]]) -> None:
+    for plant, samples in plant_samples:
+        target = find_target(plant, samples, "held")
+        d = target.decision
+        assert d.outcome == "held", (plant.plant_id, d.reason)
+        assert d.coverage >= 0.85 and d.edge_margin_mm is not None and d.edge_margin_mm >= 2.0
+        assert d.gap_m == pytest.approx(FingerGeometry().leaf_thickness_m + FingerGeometry().pads_m)
+        # The leaf is where the ground truth says: its true outline is far from the pinch.
+        sel = samples.leaf_id == d.leaf_id
+        nearest = np.linalg.norm(samples.leaf_xyz[sel] - np.asarray(target.surface_point_local_m), axis=1).argmin()
+        assert samples.leaf_edge_mm[sel][nearest] >= 10.0
+
+
+def test_slot_beside_the_leaf_or_fingers_too_high_is_empty(plant_samples: list[tuple[SimPlant, PlantSamples]]) -> None:
+    for plant, samples in plant_samples:
+        air = find_target(plant, samples, "air")
+        assert air.decision.outcome == "empty" and air.decision.reason == "no leaf tissue between the fingers"
+        held = find_target(plant, samples, "held")
+        # Same spot, but the fingertips stop 25 mm above the leaf: nothing in the slot.
+        above = tool_pose_local(np.asarray(held.surface_point_local_m), np.asarray(held.closing_dir_local), -0.025)
+        assert held.decision.leaf_id not in decide_slot(samples, above).leaves_in_slot
+
+
+def test_slot_at_a_leaf_edge_is_empty(plant_samples: list[tuple[SimPlant, PlantSamples]]) -> None:
+    for plant, samples in plant_samples:
+        edge = find_target(plant, samples, "edge")
+        d = edge.decision
+        assert d.outcome == "empty" and d.leaf_id is not None
+        assert d.coverage < 0.85, d.reason
+        # With the coverage rule relaxed, the pinch-margin rule still refuses it.
+        lax = OutcomeConfig(min_coverage=0.2)
+        d2 = decide_slot(samples, edge.tool_pose_local(), lax)
+        assert d2.outcome == "empty" and "edge" in d2.reason, d2.reason
+        assert d2.edge_margin_mm is not None and d2.edge_margin_mm < 2.0
+
+
+def test_stem_in_the_slot_is_reported(plant_samples: list[tuple[SimPlant, PlantSamples]]) -> None:
+    plant, samples = plant_samples[0]
+    stem = plant.world.tubes[0]  # the main stem, from the soil up
+    mid = 0.5 * (np.asarray(stem.start_m) + np.asarray(stem.end_m))
+    pose = tool_pose_local(mid + np.array([0, 0, 0.006]), np.array([1.0, 0.0, 0.0]), 0.006)
+    d = decide_slot(samples, pose)
+    assert d.outcome == "stem" and d.reason.startswith("stem in slot")
+    assert d.gap_m is not None and d.gap_m >= 2 * stem.radius_m
+
+
+def test_geometry_decides_not_chance(plant_samples: list[tuple[SimPlant, PlantSamples]]) -> None:
+    plant, samples = plant_samples[1]
+    target = find_target(plant, samples, "held")
+    pose = target.tool_pose_local()
+    assert all(decide_slot(samples, pose) == target.decision for _ in range(3))
+    # Sampling the surface again gives the same points, so the same decision.
+    assert decide_slot(sample_plant(plant), pose) == target.decision
+
+
+@pytest.fixture
+def servo_world(greenhouse: Greenhouse) -> Iterator[tuple[GraspWorld, WorldXM430, DynamixelGripper, dict[str, float]]]:
+    position: dict[str, float] = {}
+    world = GraspWorld(greenhouse, lambda: dict(position))
+    world.warm()  # as the sim twin does at start: sampling on the servo's thread would delay its replies
+    servo = WorldXM430(world, speed_ticks_per_s=20000).start()
+    gripper = DynamixelGripper(DynamixelGripperConfig(port=servo.port))
+    gripper.connect()
+    yield world, servo, gripper, position
+    gripper.close()
+    servo.stop()
+
+
+def _machine_for(greenhouse: Greenhouse, plant: SimPlant, pose_local: np.ndarray) -> MachinePose:
+    cal = greenhouse.motion_calibration
+    tool_point_g = pose_local[:3, 3] + plant.origin_m
+    # The tool's closing axis as mounted is gantry +X at yaw 0; the wrist yaw turns it.
+    closing = pose_local[:3, 0]
+    yaw = float(np.degrees(np.arctan2(closing[1], closing[0])))
+    machine = kin.machine_pose_for_tool(cal, tool_point_g, yaw)
+    np.testing.assert_allclose(kin.tool_pose_in_gantry(cal, machine)[:3, 3], tool_point_g, atol=1e-9)
+    return machine
+
+
+def test_the_servo_stalls_on_a_leaf_and_closes_on_air(
+    greenhouse: Greenhouse, servo_world: tuple[GraspWorld, WorldXM430, DynamixelGripper, dict[str, float]]
+) -> None:
+    world, _servo, gripper, position = servo_world
+    plant = greenhouse.plant("A02")
+    samples = world.samples_for(plant)
+    held = find_target(plant, samples, "held")
+    air = find_target(plant, samples, "air")
+    gripper.open_fingers()
+    position.clear()
+    position.update(_machine_for(greenhouse, plant, held.tool_pose_local()).axes())
+    result = gripper.close_fingers()
+    assert result.outcome == GripOutcome.HELD
+    assert 25 < result.shortfall_ticks < 200  # a leaf's thickness plus the pads
+    gripper.open_fingers()
+    position.clear()
+    position.update(_machine_for(greenhouse, plant, air.tool_pose_local()).axes())
+    assert gripper.close_fingers().outcome == GripOutcome.EMPTY
+    gripper.open_fingers()
+    attempts = world.attempts()
+    assert [a.outcome for a in attempts] == ["held", "empty"]
+    assert attempts[0].plant_id == "A02" and attempts[0].leaf_id == held.decision.leaf_id
+    assert attempts[0].tool_point_plant_m == pytest.approx(tuple(held.tool_pose_local()[:3, 3]), abs=1e-6)
+    assert attempts[1].reason == "no leaf tissue between the fingers"
+
+
+def test_stem_stall_is_wider_than_a_leaf(
+    greenhouse: Greenhouse, servo_world: tuple[GraspWorld, WorldXM430, DynamixelGripper, dict[str, float]]
+) -> None:
+    world, _servo, gripper, position = servo_world
+    plant = greenhouse.plant("A01")
+    stem = plant.world.tubes[0]
+    mid = 0.5 * (np.asarray(stem.start_m) + np.asarray(stem.end_m))
+    pose = tool_pose_local(mid, np.array([1.0, 0.0, 0.0]), 0.0)
+    position.update(_machine_for(greenhouse, plant, pose).axes())
+    gripper.open_fingers()
+    result = gripper.close_fingers()
+    assert result.outcome == GripOutcome.HELD and result.shortfall_ticks > 200
+    assert world.attempts()[-1].outcome == "stem"
+
+
+def test_the_latch_is_cleared_when_the_fingers_open(greenhouse: Greenhouse) -> None:
+    """A decision holds for one close; after opening, moving onto a leaf with the fingers shut
+    and then opening never stalls on a phantom obstacle."""
+    state = {"pos": 2900.0, "goal": 2900.0, "torque": True}
+    world = GraspWorld(greenhouse, lambda: {"X": 0.0, "Y": 0.0, "Z": 0.0})
+    world.bind_servo(lambda: (state["pos"], state["goal"], bool(state["torque"])))
+    assert world.obstacle() is None
+    state["goal"] = 1100.0  # close starts: judged once
+    world.obstacle()
+    world.obstacle()
+    assert len(world.attempts()) == 1
+    state["pos"] = 1100.0
+    assert world.obstacle() is None  # at the goal: not closing any more
+    state["goal"] = 2900.0
+    assert world.obstacle() is None
+    state.update(pos=2900.0, goal=1100.0)
+    world.obstacle()
+    assert len(world.attempts()) == 2
+
+
+def test_ticks_map_to_the_gap() -> None:
+    f = FingerGeometry()
+    assert f.ticks_for_gap(0.0) == f.closed_ticks and f.ticks_for_gap(f.opening_m) == f.open_ticks
+    assert f.ticks_for_gap(1.0) == f.open_ticks
+    g = replace(f, open_ticks=1000, closed_ticks=3000)
+    assert g.closing_sign == 1 and g.ticks_for_gap(g.opening_m / 2) == 2000
