@@ -89,6 +89,7 @@ services:
       LEAFGRASP_MOTION_GANTRY_PORT: /data/g1/sim/gantry
       LEAFGRASP_MOTION_GRIPPER_PORT: /data/g1/sim/gripper
       LEAFGRASP_MOTION_SIM_URL: http://sim:8105
+      LEAFGRASP_MOTION_PLAN_SOURCE: services.motion.zenoh_link:zenoh_plan_source
     volumes: ["gantry-data:/data", "/dev/pts:/dev/pts"]
     depends_on:
       router: {condition: service_started}
@@ -102,7 +103,6 @@ services:
     build: {context: ., dockerfile: docker/Dockerfile.trainer}
     command: ["python", "-m", "services.trainer"]
     environment:
-      LEAFGRASP_GANTRY_ID: site
       LEAFGRASP_ZENOH_CONNECT: tcp/router:7447
       LEAFGRASP_ENVIRONMENT: production
       LEAFGRASP_THREADS: "1"

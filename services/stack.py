@@ -89,13 +89,13 @@ def _gantry_env(layout: StackLayout, index: int) -> dict[str, dict[str, str]]:
                   "LEAFGRASP_GRASP_PUBLIC_KEY": str(layout.public_key)},
         "motion": {**common, "LEAFGRASP_MOTION_HTTP_PORT": str(ports.motion),
                    "LEAFGRASP_MOTION_GANTRY_PORT": gantry_link, "LEAFGRASP_MOTION_GRIPPER_PORT": gripper_link,
-                   "LEAFGRASP_MOTION_SIM_URL": f"http://{layout.host}:{ports.sim}"},
+                   "LEAFGRASP_MOTION_SIM_URL": f"http://{layout.host}:{ports.sim}",
+                   "LEAFGRASP_MOTION_PLAN_SOURCE": "services.motion.zenoh_link:zenoh_plan_source"},
     }
 
 
 def trainer_env(layout: StackLayout) -> dict[str, str]:
     return {
-        "LEAFGRASP_GANTRY_ID": "site",
         "LEAFGRASP_ZENOH_CONNECT": f"tcp/{layout.host}:{ROUTER_PORT}",
         "LEAFGRASP_ENVIRONMENT": "development",
         "LEAFGRASP_THREADS": "1",
