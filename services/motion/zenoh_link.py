@@ -24,7 +24,7 @@ import zenoh
 from services.motion.config import MotionSettings
 from services.motion.outcome_sink import FanoutOutcomeSink, OutcomeSink
 from services.motion.plan_source import PlanSource
-from shared.errors import LeafGraspError
+from shared.errors import DependencyUnavailable, LeafGraspError
 from shared.messages import CaptureRequest, EstopRequest, GraspOutcome, PlanRequest
 from shared.plan import GraspPlan
 from shared.scene import CameraPose
@@ -114,14 +114,28 @@ class ZenohPlanSource(PlanSource):
             return self._session
 
     async def plan(self, *, cycle_id: str, plant_id: str, camera_pose: CameraPose) -> GraspPlan:
-        session = await self.session()
         request = CaptureRequest(cycle_id=cycle_id, plant_id=plant_id, camera_pose=camera_pose)
-        # The scene itself goes to grasp over `…/perception/scene`; motion only needs the plan.
-        await get_one(session, self._key(Topic.PERCEPTION_CAPTURE), encode(request), timeout_s=self.capture_timeout_s)
-        reply = await get_one(session, self._key("grasp/plan_request"),
-                              encode(PlanRequest(cycle_id=cycle_id, plant_id=plant_id)), timeout_s=self.plan_timeout_s)
-        plan, _ = decode(reply.payload, GraspPlan)
-        return plan
+        # A router restart takes ~1–2 s; capture and plan request are both safe to repeat, so ride
+        # it out within most of the lease instead of failing the job (the lease still bounds it).
+        deadline = time.monotonic() + 0.75 * self.settings.lease_period_s
+        attempt = 0
+        while True:
+            attempt += 1
+            try:
+                session = await self.session()
+                # The scene itself goes to grasp over `…/perception/scene`; motion only needs the plan.
+                await get_one(session, self._key(Topic.PERCEPTION_CAPTURE), encode(request),
+                              timeout_s=self.capture_timeout_s)
+                reply = await get_one(session, self._key("grasp/plan_request"),
+                                      encode(PlanRequest(cycle_id=cycle_id, plant_id=plant_id)),
+                                      timeout_s=self.plan_timeout_s)
+                plan, _ = decode(reply.payload, GraspPlan)
+                return plan
+            except DependencyUnavailable as exc:
+                if time.monotonic() + 0.5 >= deadline:
+                    raise
+                logger.warning("cycle %s: planning attempt %d failed (%s); retrying", cycle_id, attempt, exc)
+                await asyncio.sleep(0.5)
 
     async def attach(self, service: MotionService) -> None:
         """Join the running motion service: outcome delivery, state publishing, e-stop, liveliness."""

@@ -1,0 +1,144 @@
+"""The whole site as `leafgrasp up` runs it: router, two gantries (sim, perception, grasp, motion) and one
+trainer as real processes, talking over a real Zenoh router and HTTP.
+
+One scenario, because bringing the stack up is the expensive part: both gantries run sampling
+jobs while the router is killed and restarted; every job ends `done` or `failed` with a reason;
+every held/empty outcome reaches its grasp service's sample log (counted) and the trainer pulls
+those samples from both gantries; the trainer's champion release reaches both grasp services.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from services.stack import TRAINER_PORT, StackLayout, gantry_ports, stack_specs
+from services.supervisor import Supervisor
+from services.up import ensure_keys
+
+pytestmark = pytest.mark.timeout(600)
+
+
+async def _wait(predicate, timeout_s: float, what: str, interval_s: float = 0.5):  # noqa: ANN001, ANN202
+    deadline = time.monotonic() + timeout_s
+    last = None
+    while time.monotonic() < deadline:
+        try:
+            last = await predicate()
+            if last:
+                return last
+        except httpx.HTTPError as exc:
+            last = exc
+        await asyncio.sleep(interval_s)
+    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what} (last: {last!r})")
+
+
+async def _scenario(root: Path) -> None:
+    # Half-resolution rendering keeps two simulated cameras affordable on two shared cores.
+    layout = StackLayout(root=root, gantries=2, extra_env={"LEAFGRASP_SIM_RENDER_SCALE": "0.5"})
+    ensure_keys(layout)
+    with open(root / "stack.log", "w") as log:
+        await _run(layout, Supervisor(stack_specs(layout), stream=log))
+
+
+async def _run(layout: StackLayout, supervisor: Supervisor) -> None:
+    await supervisor.start()
+    try:
+        async with httpx.AsyncClient(timeout=20.0) as client:
+            gantries = {gid: gantry_ports(i) for i, gid in ((1, "g1"), (2, "g2"))}
+            for ports in gantries.values():
+                for port in (ports.perception, ports.grasp, ports.motion):
+                    async def ready(port: int = port) -> bool:
+                        return (await client.get(f"http://127.0.0.1:{port}/readyz")).status_code == 200
+                    await _wait(ready, 120, f"readyz on {port}")
+
+            # The trainer's champion (the shipped model, version 1) is released to every gantry.
+            models = (await client.get(f"http://127.0.0.1:{TRAINER_PORT}/v1/models")).json()
+            champion = next(m["model_version"] for m in models["models"] if m["version"] == models["champion"])
+            for gid, ports in gantries.items():
+                async def serving(ports=ports) -> bool:  # noqa: ANN001
+                    info = (await client.get(f"http://127.0.0.1:{ports.grasp}/v1/model")).json()
+                    return info.get("version") == champion
+                await _wait(serving, 60, f"{gid} serving {champion}")
+
+            jobs = {}
+            for gid, ports in gantries.items():
+                bed = (await client.get(f"http://127.0.0.1:{ports.motion}/v1/bed")).json()["plants"]
+                reply = await client.post(f"http://127.0.0.1:{ports.motion}/v1/jobs",
+                                          json={"plants": [p["plant_id"] for p in bed[:2]]})
+                assert reply.status_code == 202, reply.text
+                jobs[gid] = reply.json()["job_id"]
+
+            # Kill the router while both jobs run; the supervisor restarts it.
+            await asyncio.sleep(3.0)
+            router_pid = supervisor.pid("router")
+            assert router_pid is not None
+            os.kill(router_pid, signal.SIGKILL)
+
+            async def router_back() -> bool:
+                pid = supervisor.pid("router")
+                return pid is not None and pid != router_pid and supervisor.alive()["router"]
+            await _wait(router_back, 30, "the router restarted")
+
+            finished = {}
+            for gid, ports in gantries.items():
+                async def terminal(ports=ports, job_id=jobs[gid]) -> dict | None:  # noqa: ANN001
+                    job = (await client.get(f"http://127.0.0.1:{ports.motion}/v1/jobs/{job_id}")).json()
+                    return job if job["status"] in ("done", "failed", "cancelled") else None
+                finished[gid] = await _wait(terminal, 300, f"{gid} job to end", interval_s=1.0)
+
+            # After the outage a new job on each gantry must run normally.
+            for gid, ports in gantries.items():
+                reply = await client.post(f"http://127.0.0.1:{ports.motion}/v1/jobs", json={"plants": ["B01"]})
+                assert reply.status_code == 202, reply.text
+                job_id = reply.json()["job_id"]
+
+                async def ended(ports=ports, job_id=job_id) -> dict | None:  # noqa: ANN001
+                    job = (await client.get(f"http://127.0.0.1:{ports.motion}/v1/jobs/{job_id}")).json()
+                    return job if job["status"] in ("done", "failed", "cancelled") else None
+                after = await _wait(ended, 300, f"{gid} job after the outage", interval_s=1.0)
+                assert after["status"] == "done", after
+                finished[f"{gid}-after"] = after
+
+            pulled_expected = 0
+            per_gantry: dict[str, int] = {}
+            for key, job in finished.items():
+                gid = key.split("-")[0]
+                # Resumed or failed loudly: never silently stuck, never failed without a reason.
+                assert job["status"] in ("done", "failed"), job
+                if job["status"] == "failed":
+                    assert job.get("reason"), job
+                per_gantry[gid] = per_gantry.get(gid, 0) + sum(
+                    1 for c in job["cycles"] if c["outcome"] in ("sampled", "empty"))
+            for gid, labelled in per_gantry.items():
+                pulled_expected += labelled
+                ports = gantries[gid]
+
+                async def all_joined(ports=ports, labelled=labelled) -> bool:  # noqa: ANN001
+                    stats = (await client.get(f"http://127.0.0.1:{ports.grasp}/v1/samples/stats")).json()
+                    return stats["labelled_samples"] >= labelled
+                await _wait(all_joined, 60, f"{gid}: every outcome joined to its sample")
+                stats = (await client.get(f"http://127.0.0.1:{ports.grasp}/v1/samples/stats")).json()
+                assert stats["labelled_samples"] == labelled, (gid, stats, finished)
+
+            async def trainer_has_all() -> bool:
+                view = (await client.get(f"http://127.0.0.1:{TRAINER_PORT}/v1/gantries")).json()
+                by_id = {g["gantry_id"]: g for g in view["gantries"]}
+                return set(by_id) >= {"g1", "g2"} and view["total_samples"] >= pulled_expected
+            await _wait(trainer_has_all, 90, "the trainer to pull every labelled sample from both gantries")
+            view = (await client.get(f"http://127.0.0.1:{TRAINER_PORT}/v1/gantries")).json()
+            assert view["total_samples"] == pulled_expected, view
+            assert pulled_expected > 0, finished  # something was actually sampled and counted
+    finally:
+        await supervisor.stop()
+    assert not [c for c in supervisor.crashes if c[0] != "router"], supervisor.crashes
+
+
+def test_two_gantries_one_trainer_router_restart(tmp_path: Path) -> None:
+    asyncio.run(_scenario(tmp_path))
