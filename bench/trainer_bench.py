@@ -189,9 +189,9 @@ class Observer:
         ]
 
     def _on_release(self, sample: Any) -> None:
-        from shared.signing import verify_manifest
         from shared.messages import ModelRelease
         from shared.model_manifest import ModelManifest, sha256_bytes
+        from shared.signing import verify_manifest
         from shared.wire import decode
 
         at = time.monotonic()
@@ -251,8 +251,8 @@ def machine() -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from services.trainer.gate import GateData, SeedRange, recipe_tag
-    from shared.signing import PUBLIC_KEY_PEM_FILENAME, generate_keypair
     from services.trainer.service import encode_release  # noqa: F401  (import check: trainer importable)
+    from shared.signing import PUBLIC_KEY_PEM_FILENAME, generate_keypair
 
     work_root = Path(args.work)
     cache = work_root / "cache"

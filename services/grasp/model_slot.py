@@ -24,10 +24,10 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 from pydantic import BaseModel, ValidationError
 
 from services.grasp.cnn import GraspCNN
-from shared.signing import key_id, load_public_key, verify_manifest
 from shared.errors import BadInput, Conflict, LeafGraspError, ModelError
 from shared.messages import ModelRelease
 from shared.model_manifest import MANIFEST_FILENAME, MODEL_FILENAME, ModelManifest, sha256_bytes, utc_now
+from shared.signing import key_id, load_public_key, verify_manifest
 from shared.wire import decode
 
 __all__ = [

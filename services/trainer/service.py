@@ -25,12 +25,12 @@ from pydantic import BaseModel, Field
 from services.trainer.jobs import JobManager, JobRecord
 from services.trainer.puller import PullerConfig, SamplePuller
 from services.trainer.registry import ModelRegistry
-from shared.signing import ReleaseSigner
 from services.trainer.settings import TrainerSettings
 from services.trainer.site_dataset import SiteDataset, StoreResult
 from shared.errors import DependencyUnavailable, ModelError, NotFound
 from shared.messages import ModelRelease
 from shared.model_manifest import DataSnapshot, ModelManifest, TrainReport, sha256_bytes
+from shared.signing import ReleaseSigner
 from shared.wire import encode
 from shared.zenoh_io import (
     AsyncQueryable,

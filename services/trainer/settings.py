@@ -42,8 +42,8 @@ from pydantic_settings import SettingsConfigDict
 
 import services.grasp
 from services.trainer.gate import GateConfig, SeedRange
-from shared.signing import PRIVATE_KEY_FILENAME
 from shared.settings import ServiceSettings
+from shared.signing import PRIVATE_KEY_FILENAME
 
 __all__ = ["DEFAULT_MODEL_DIR", "TrainerSettings"]
 

@@ -43,7 +43,6 @@ from services.grasp.commands import DEFAULT_MODEL_DIR
 from services.grasp.config import GraspConfig
 from services.grasp.planner import GraspPlanner
 from services.grasp.settings import GraspSettings
-from shared.signing import build_release, generate_keypair
 from services.perception.app import create_app as create_perception_app
 from services.perception.outputs import scene_overlay
 from services.perception.pipeline import Perception
@@ -64,6 +63,7 @@ from shared.messages import (
 from shared.model_manifest import MANIFEST_FILENAME, MODEL_FILENAME
 from shared.plan import GraspPlan
 from shared.scene import CameraPose, LeafScene, SceneInfo
+from shared.signing import build_release, generate_keypair
 from shared.threads import THREAD_ENV_VARS
 from shared.wire import decode, encode
 from shared.zenoh_io import AsyncSubscriber, client_config, get_one, key_for, open_session, site_key

@@ -32,13 +32,13 @@ from hypothesis import strategies as st
 
 from services.trainer.app import create_app
 from services.trainer.puller import ack_key
-from shared.signing import PUBLIC_KEY_PEM_FILENAME
 from services.trainer.service import LATEST_KEY, RELEASE_KEY
 from services.trainer.settings import DEFAULT_MODEL_DIR, TrainerSettings
 from shared.http import running_server
 from shared.messages import ModelRelease, SampleAck, SampleBatch, SampleRecord
 from shared.model_manifest import ModelManifest, load_manifest
 from shared.patch_spec import PATCH_CHANNELS
+from shared.signing import PUBLIC_KEY_PEM_FILENAME
 from shared.wire import decode, encode
 from shared.zenoh_io import (
     AsyncSubscriber,

@@ -19,7 +19,6 @@ from services.grasp.commands import DEFAULT_MODEL_DIR
 from services.grasp.config import GraspConfig
 from services.grasp.model_slot import ModelSlot, ReleaseRejected
 from services.grasp.planner import GraspPlanner
-from shared.signing import build_release, generate_keypair, key_id
 from services.perception.pipeline import Perception
 from services.sim.scenes import GeneratedScene
 from shared.errors import Conflict
@@ -27,6 +26,7 @@ from shared.messages import ModelRelease
 from shared.model_manifest import MANIFEST_FILENAME, MODEL_FILENAME, sha256_bytes
 from shared.patch_spec import canary_batch
 from shared.scene import LeafScene
+from shared.signing import build_release, generate_keypair, key_id
 from shared.wire import encode
 
 DEFAULT_VERSION = json.loads((DEFAULT_MODEL_DIR / MANIFEST_FILENAME).read_text())["version"]
