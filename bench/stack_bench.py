@@ -52,9 +52,11 @@ async def _zenoh_overhead(n: int) -> dict[str, Any]:
     from services.perception.pipeline import Perception
     from services.sim.scenes import generate_scene
     from shared.plan import GraspPlan
+    from shared.threads import apply_thread_budget
     from shared.wire import decode, encode
     from shared.zenoh_io import AsyncSubscriber, Topic, client_config, key_for, open_session_async
 
+    apply_thread_budget(1)  # the grasp service's own budget (LEAFGRASP_THREADS=1): compare like with like
     perception = Perception()
     scenes = []
     for seed in range(60000, 60000 + n):
@@ -106,7 +108,6 @@ async def _cycles_per_minute(gantries: int, plants: int, root: Path, zenoh_n: in
             async with httpx.AsyncClient(timeout=30.0) as client:
                 ports = [gantry_ports(i) for i in range(1, gantries + 1)]
                 await _ready(client, [p for gp in ports for p in (gp.perception, gp.grasp, gp.motion)])
-                zenoh = await _zenoh_overhead(zenoh_n) if zenoh_n else None
                 t0 = time.perf_counter()
                 jobs = []
                 for gp in ports:
@@ -123,6 +124,8 @@ async def _cycles_per_minute(gantries: int, plants: int, root: Path, zenoh_n: in
                             break
                         await asyncio.sleep(0.5)
                 wall_s = time.perf_counter() - t0
+                # After the job: flooding grasp with scenes must not disturb the cycles measured.
+                zenoh = await _zenoh_overhead(zenoh_n) if zenoh_n else None
         finally:
             await supervisor.stop()
     cycles = [c for job in results for c in job["cycles"]]
@@ -165,10 +168,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--plants", type=int, default=4)
     parser.add_argument("--zenoh-scenes", type=int, default=20)
     parser.add_argument("--out", type=Path, default=Path("bench/results/stack.json"))
+    parser.add_argument("--root", type=Path, help="runtime folder (kept, with each stack's log)")
     args = parser.parse_args(argv)
-    with tempfile.TemporaryDirectory() as tmp:
-        one = asyncio.run(_cycles_per_minute(1, args.plants, Path(tmp) / "one", args.zenoh_scenes))
-        two = asyncio.run(_cycles_per_minute(2, args.plants, Path(tmp) / "two", 0))
+    root = args.root or Path(tempfile.mkdtemp(prefix="leafgrasp-stack-bench-"))
+    one = asyncio.run(_cycles_per_minute(1, args.plants, root / "one", args.zenoh_scenes))
+    two = asyncio.run(_cycles_per_minute(2, args.plants, root / "two", 0))
+    print(f"stack logs: {root}/one/stack.log {root}/two/stack.log", file=sys.stderr)
     report = {"machine": f"{platform.platform()}, {platform.python_version()}, 2 shared CPU cores, no GPU",
               "one": one, "two": two}
     args.out.parent.mkdir(parents=True, exist_ok=True)

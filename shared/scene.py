@@ -6,6 +6,7 @@ pydantic model (they travel as the wire header); the maps are numpy arrays (raw 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -14,7 +15,21 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from shared.calibration import StereoCalibration
 
-__all__ = ["LeafProperties", "CameraPose", "SceneInfo", "LeafScene"]
+__all__ = ["LeafProperties", "CameraPose", "SceneInfo", "LeafScene", "rotation_rpy_deg"]
+
+
+def rotation_rpy_deg(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.ndarray:
+    """R = Rz(yaw) · Ry(pitch) · Rx(roll): roll, pitch, yaw about the fixed X, Y, Z axes.
+
+    The one convention for poses in the gantry frame (motion's kinematics, grasp's approach).
+    """
+    r, p, y = (math.radians(v) for v in (roll_deg, pitch_deg, yaw_deg))
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    result: np.ndarray = rz @ ry @ rx
+    return result
 
 
 class LeafProperties(BaseModel):
@@ -50,6 +65,15 @@ class CameraPose(BaseModel):
     yaw_deg: float = 0.0
     pitch_deg: float = 0.0
     roll_deg: float = 0.0
+
+    def rotation(self) -> np.ndarray:
+        """Camera frame → gantry frame (a downward camera has roll 180°)."""
+        return rotation_rpy_deg(self.roll_deg, self.pitch_deg, self.yaw_deg)
+
+    def down_in_camera(self) -> np.ndarray:
+        """The gantry's vertical descent direction (−Z) expressed in the camera frame."""
+        down: np.ndarray = self.rotation().T @ np.array([0.0, 0.0, -1.0])
+        return down
 
 
 class SceneInfo(BaseModel):
@@ -89,9 +113,10 @@ class LeafScene:
                 return leaf
         raise KeyError(leaf_id)
 
-    def arrays(self) -> dict[str, np.ndarray]:
-        """The maps as wire arrays (the image only when present)."""
+    def arrays(self, *, include_image: bool = False) -> dict[str, np.ndarray]:
+        """The maps as wire arrays; the image (4.7 MB at 1440×1080) only when asked and present:
+        planning never needs it, and it is a third of a published scene's bytes."""
         out = {"depth_m": self.depth_m, "labels": self.labels, "stem_mask": self.stem_mask}
-        if self.left_bgr is not None:
+        if include_image and self.left_bgr is not None:
             out["left_bgr"] = self.left_bgr
         return out

@@ -40,11 +40,9 @@ class PlanResult:
 def _approach_direction(scene: LeafScene) -> np.ndarray:
     """The vertical descent direction in the camera frame (the optical axis when no pose is known)."""
     pose = scene.info.camera_pose
-    if pose is None or (pose.pitch_deg == 0 and pose.roll_deg == 0):
+    if pose is None:
         return np.array([0.0, 0.0, 1.0])
-    pitch, roll = np.radians(pose.pitch_deg), np.radians(pose.roll_deg)
-    # A downward camera tilted by pitch (about camera x) and roll (about camera y) sees "down" here:
-    down = np.array([np.sin(roll), -np.sin(pitch) * np.cos(roll), np.cos(pitch) * np.cos(roll)])
+    down = pose.down_in_camera()
     return down / np.linalg.norm(down)
 
 

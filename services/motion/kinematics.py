@@ -26,6 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from services.motion.limits import MachinePose, WorkspaceLimits
 from shared.errors import BadInput, UnsafeCommand
+from shared.scene import rotation_rpy_deg
 
 __all__ = [
     "Transform",
@@ -42,17 +43,6 @@ __all__ = [
     "transform_point",
     "grasp_targets",
 ]
-
-
-def rotation_rpy_deg(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.ndarray:
-    """R = Rz(yaw) · Ry(pitch) · Rx(roll): roll, pitch, yaw about the fixed X, Y, Z axes."""
-    r, p, y = (math.radians(v) for v in (roll_deg, pitch_deg, yaw_deg))
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    result: np.ndarray = rz @ ry @ rx
-    return result
 
 
 def pose_matrix(

@@ -342,7 +342,8 @@ async def test_capture_query_publishes_scene_frame_and_gets_planned(stack: Stack
                               encode(CaptureRequest(cycle_id=cycle, plant_id="A01", camera_pose=pose)), timeout_s=20)
         info, arrays = decode(reply.payload, SceneInfo)
         assert info.cycle_id == cycle and info.plant_id == "A01" and info.camera_pose == pose
-        assert info.leaves and set(arrays) >= {"depth_m", "labels", "stem_mask", "left_bgr"}
+        # The image stays in perception (overlay PNG): planning needs only the maps.
+        assert info.leaves and set(arrays) == {"depth_m", "labels", "stem_mask"}
         # The published scene is the reply, byte for byte.
         published = await until_sample(scenes, lambda b: decode(b, SceneInfo)[0].scene_id == info.scene_id)
         assert published == reply.payload
@@ -368,7 +369,7 @@ async def test_capture_query_publishes_scene_frame_and_gets_planned(stack: Stack
         assert camera["driver"] == "files" and camera["connected"] and camera["frames"] >= 1
         assert camera["calibration"]["width"] == info.calibration.width
         # Perception draws grasp's plan on the picture once it has seen the plan.
-        scene = LeafScene(info, arrays["depth_m"], arrays["labels"], arrays["stem_mask"], arrays["left_bgr"])
+        scene = LeafScene(info, arrays["depth_m"], arrays["labels"], arrays["stem_mask"], None)
         bare = scene_overlay(scene)
 
         async def picture() -> np.ndarray:

@@ -158,3 +158,20 @@ def test_validation_refuses_blocked_corridor_and_out_of_workspace():
 def test_unknown_ablation_is_refused():
     with pytest.raises(ValueError, match="unknown ablation"):
         GraspConfig(without=frozenset({"vibes"}))
+
+
+def test_approach_is_the_gantry_vertical_in_the_camera_frame():
+    from services.grasp.planner import _approach_direction
+    from shared.scene import CameraPose, LeafScene, SceneInfo
+
+    def approach(pose):
+        info = SceneInfo(scene_id="a", calibration=CALIB, leaves=[], camera_pose=pose, depth_backend="x",
+                         segmentation_backend="x")
+        return _approach_direction(LeafScene(info, np.zeros((2, 2), np.float32), np.zeros((2, 2), np.uint16),
+                                             np.zeros((2, 2), bool)))
+
+    np.testing.assert_allclose(approach(None), [0, 0, 1])
+    # A camera looking straight down (roll 180° in the gantry frame) descends along its optical axis.
+    np.testing.assert_allclose(approach(CameraPose(x_m=1, y_m=0.5, z_m=0.6, roll_deg=180.0)), [0, 0, 1], atol=1e-9)
+    tilted = approach(CameraPose(x_m=1, y_m=0.5, z_m=0.6, roll_deg=170.0))
+    assert tilted[2] == pytest.approx(np.cos(np.radians(10)), abs=1e-6) and abs(tilted[1]) > 0.1
