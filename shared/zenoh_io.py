@@ -28,6 +28,7 @@ import zenoh
 from shared.errors import DependencyUnavailable, LeafGraspError
 
 __all__ = [
+    "connect_until_available",
     "ROOT",
     "SITE",
     "AsyncQueryable",
@@ -152,6 +153,25 @@ SITE: Final = "site"
 _CHUNK_RE = re.compile(r"^[A-Za-z0-9_\-.]+$")
 _GANTRY_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 
+
+
+async def connect_until_available(endpoint: str | list[str], *, max_delay_s: float = 2.0) -> zenoh.Session:
+    """Open a client session, retrying with backoff until the router answers (or the task is cancelled).
+
+    Services start before (or survive without) the router: they report not-ready meanwhile and
+    connect as soon as it appears, logging the first failure and every 30th after it.
+    """
+    config = client_config(endpoint, connect_timeout_ms=1000)
+    delay, tries = 0.2, 0
+    while True:
+        try:
+            return await asyncio.to_thread(open_session, config, attempts=1)
+        except DependencyUnavailable as exc:
+            tries += 1
+            if tries == 1 or tries % 30 == 0:
+                log.warning("zenoh router %s not reachable yet (%d tries): %s", endpoint, tries, exc.message)
+            await asyncio.sleep(delay)
+            delay = min(delay * 2, max_delay_s)
 
 class Topic(StrEnum):
     """Per-gantry keys, relative to ``leafgrasp/<gantry_id>/``."""

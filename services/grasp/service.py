@@ -42,7 +42,7 @@ from services.grasp.model_slot import ModelInfo, ModelSlot, ReleaseRejected
 from services.grasp.planner import GraspPlanner, PlanResult
 from services.grasp.sample_log import LoggedCandidate, SampleLog
 from services.grasp.settings import GraspSettings
-from shared.errors import BadInput, DependencyUnavailable, LeafGraspError, ModelError, NotFound
+from shared.errors import BadInput, LeafGraspError, ModelError, NotFound
 from shared.messages import GraspOutcome, ModelStatus, PlanRequest, SampleAck, SampleBatch
 from shared.model_manifest import utc_now
 from shared.plan import GraspPlan, Mode
@@ -54,12 +54,11 @@ from shared.zenoh_io import (
     QueryRequest,
     SiteTopic,
     Topic,
-    client_config,
+    connect_until_available,
     declare_alive,
     declare_queryable,
     get,
     key_for,
-    open_session,
     site_key,
 )
 
@@ -325,19 +324,7 @@ class GraspService:
         return key_for(self.gantry_id, topic)
 
     async def _connect_zenoh(self) -> None:
-        config = client_config(self.settings.zenoh_connect, connect_timeout_ms=1000)
-        delay, tries = 0.2, 0
-        while True:
-            try:
-                session = await asyncio.to_thread(open_session, config, attempts=1)
-                break
-            except DependencyUnavailable as exc:
-                tries += 1
-                if tries == 1 or tries % 30 == 0:
-                    log.warning("zenoh router %s not reachable yet (%d tries): %s", self.settings.zenoh_connect,
-                                tries, exc.message)
-                await asyncio.sleep(delay)
-                delay = min(delay * 2, 2.0)
+        session = await connect_until_available(self.settings.zenoh_connect)
         if self._stopping:
             session.close()  # type: ignore[no-untyped-call]
             return

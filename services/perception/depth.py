@@ -16,6 +16,7 @@ from pydantic import BaseModel, Field
 
 from shared.calibration import StereoCalibration
 from shared.errors import BadInput, ModelError
+from shared.onnx_session import open_onnx_session
 
 __all__ = ["DepthConfig", "DepthBackend", "SgbmDepth", "RaftOnnxDepth", "make_depth_backend"]
 
@@ -151,21 +152,9 @@ class RaftOnnxDepth(DepthBackend):
     name = "raft_onnx"
 
     def __init__(self, config: DepthConfig) -> None:
-        import onnxruntime as ort
-
-        path = config.raft_model_path
-        if path is None:
-            raise ModelError("depth backend raft_onnx needs raft_model_path", code="model_missing")
-        path = Path(path)
-        if not path.is_file():
-            raise ModelError(f"RAFT-Stereo model {path} does not exist", code="model_missing")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = config.threads
-        options.inter_op_num_threads = 1
-        try:
-            self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own untyped errors for bad files
-            raise ModelError(f"RAFT-Stereo model {path} cannot be loaded: {exc}", code="model_malformed") from exc
+        self.session = open_onnx_session(config.raft_model_path, config.threads, "RAFT-Stereo",
+                                         "raft_model_path (depth backend raft_onnx)")
+        path = Path(config.raft_model_path or "")
         names = [i.name for i in self.session.get_inputs()]
         if sorted(names) != ["left", "right"]:
             raise ModelError(f"RAFT-Stereo model {path} has inputs {names}, expected 'left' and 'right'",

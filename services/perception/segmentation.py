@@ -17,6 +17,7 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from shared.errors import ModelError
+from shared.onnx_session import open_onnx_session
 
 __all__ = [
     "SegmentationConfig",
@@ -361,22 +362,10 @@ class YoloOnnxSegmenter(Segmenter):
     input_size = 640
 
     def __init__(self, config: SegmentationConfig) -> None:
-        import onnxruntime as ort
-
         self.config = config
-        path = config.yolo_model_path
-        if path is None:
-            raise ModelError("segmentation backend yolo_onnx needs yolo_model_path", code="model_missing")
-        path = Path(path)
-        if not path.is_file():
-            raise ModelError(f"YOLOv8-seg model {path} does not exist", code="model_missing")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = config.threads
-        options.inter_op_num_threads = 1
-        try:
-            self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own untyped errors for bad files
-            raise ModelError(f"YOLOv8-seg model {path} cannot be loaded: {exc}", code="model_malformed") from exc
+        self.session = open_onnx_session(config.yolo_model_path, config.threads, "YOLOv8-seg",
+                                         "yolo_model_path (segmentation backend yolo_onnx)")
+        path = Path(config.yolo_model_path or "")
         inputs = self.session.get_inputs()
         outputs = self.session.get_outputs()
         if len(inputs) != 1 or len(outputs) < 2:

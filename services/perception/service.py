@@ -33,7 +33,7 @@ from services.perception.outputs import scene_overlay
 from services.perception.pipeline import Perception
 from services.perception.settings import PerceptionSettings
 from shared.calibration import Rectifier, StereoCalibration, parse_calibration
-from shared.errors import BadInput, DependencyUnavailable, DeviceNotConnected, LeafGraspError, NotFound
+from shared.errors import BadInput, DeviceNotConnected, LeafGraspError, NotFound
 from shared.images import decode_image
 from shared.messages import CaptureRequest, StereoFrameInfo
 from shared.plan import GraspPlan
@@ -44,11 +44,10 @@ from shared.zenoh_io import (
     AsyncSubscriber,
     QueryRequest,
     Topic,
-    client_config,
+    connect_until_available,
     declare_alive,
     declare_queryable,
     key_for,
-    open_session,
 )
 
 __all__ = ["CameraStatus", "PayloadTooLarge", "PerceptionService", "draw_plan", "image_size"]
@@ -256,19 +255,7 @@ class PerceptionService:
         return key_for(self.gantry_id, topic)
 
     async def _connect_zenoh(self) -> None:
-        config = client_config(self.settings.zenoh_connect, connect_timeout_ms=1000)
-        delay, tries = 0.2, 0
-        while True:
-            try:
-                session = await asyncio.to_thread(open_session, config, attempts=1)
-                break
-            except DependencyUnavailable as exc:
-                tries += 1
-                if tries == 1 or tries % 30 == 0:
-                    log.warning("zenoh router %s not reachable yet (%d tries): %s", self.settings.zenoh_connect,
-                                tries, exc.message)
-                await asyncio.sleep(delay)
-                delay = min(delay * 2, 2.0)
+        session = await connect_until_available(self.settings.zenoh_connect)
         if self._stopping:
             session.close()  # type: ignore[no-untyped-call]
             return
