@@ -25,7 +25,7 @@ import socket
 import threading
 from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
 from http import HTTPStatus
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Protocol
 
 import httpx
 import uvicorn
@@ -61,6 +61,9 @@ __all__ = [
     "require_token",
     "running_server",
     "serve",
+    "json_response",
+    "service_app",
+    "ServiceLifecycle",
 ]
 
 log = logging.getLogger(__name__)
@@ -343,3 +346,40 @@ async def running_server(
     finally:
         server.should_exit = True
         await asyncio.to_thread(thread.join, timeout_s)
+
+
+class ServiceLifecycle(Protocol):
+    """What `service_app` needs of a service object."""
+
+    async def start(self) -> None: ...
+
+    async def stop(self) -> None: ...
+
+    def readiness(self) -> dict[str, bool]: ...
+
+
+def json_response(model: BaseModel) -> Response:
+    """pydantic's own JSON: NaN/inf become null where Starlette's json.dumps would fail with a 500."""
+    return Response(model.model_dump_json(), media_type="application/json")
+
+
+def service_app(*, title: str, summary: str, service: ServiceLifecycle, threads: int,
+                registry: CollectorRegistry) -> FastAPI:
+    """A service's FastAPI app with the house conventions: thread budget and start/stop in the
+    lifespan, typed errors, /healthz /readyz /metrics; the caller adds its /v1 routes."""
+    from shared.threads import apply_thread_budget
+
+    @contextlib.asynccontextmanager
+    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        apply_thread_budget(threads)
+        await service.start()
+        try:
+            yield
+        finally:
+            await service.stop()
+
+    app = FastAPI(title=title, version="1", summary=summary, lifespan=lifespan, responses=ERROR_RESPONSES)
+    app.state.service = service
+    install_error_handlers(app)
+    app.include_router(health_router(service.readiness, registry))
+    return app

@@ -8,38 +8,28 @@ token when one is configured.
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import AsyncIterator
 from typing import Annotated, Any
 
 from fastapi import Depends, FastAPI
 from fastapi import Path as PathParam
 from fastapi.responses import Response
-from pydantic import BaseModel
 
 from services.grasp.model_slot import ModelInfo
 from services.grasp.service import ConfigUpdate, ConfigView, GraspService, SampleLogView
 from services.grasp.settings import GraspSettings
 from shared.http import (
-    ERROR_RESPONSES,
     ErrorBody,
-    health_router,
-    install_error_handlers,
+    json_response,
     new_registry,
     require_token,
+    service_app,
 )
 from shared.plan import GraspPlan
-from shared.threads import apply_thread_budget
 
 __all__ = ["create_app", "json_response"]
 
 _NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": ErrorBody, "description": "Nothing of that name (yet)"}}
 _CONFLICT: dict[int | str, dict[str, Any]] = {409: {"model": ErrorBody, "description": "The current state forbids it"}}
-
-
-def json_response(model: BaseModel) -> Response:
-    # pydantic's own JSON: NaN/inf become null where Starlette's json.dumps would fail with a 500.
-    return Response(model.model_dump_json(), media_type="application/json")
 
 
 def create_app(settings: GraspSettings | None = None) -> FastAPI:
@@ -48,25 +38,9 @@ def create_app(settings: GraspSettings | None = None) -> FastAPI:
     registry = new_registry()
     service = GraspService(settings, registry)
 
-    @contextlib.asynccontextmanager
-    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
-        apply_thread_budget(settings.threads)
-        await service.start()
-        try:
-            yield
-        finally:
-            await service.stop()
-
-    app = FastAPI(
-        title="LeafGrasp grasp service",
-        version="1",
-        summary="Leaf choice, grasp point, GraspPointCNN, sample log and model slot of one gantry",
-        lifespan=lifespan,
-        responses=ERROR_RESPONSES,
-    )
-    app.state.service = service
-    install_error_handlers(app)
-    app.include_router(health_router(service.readiness, registry))
+    app = service_app(title="LeafGrasp grasp service",
+                      summary="Leaf choice, grasp point, GraspPointCNN, sample log and model slot of one gantry",
+                      service=service, threads=settings.threads, registry=registry)
     auth = [Depends(require_token(settings.api_token))]
 
     @app.get("/v1/plans/latest", response_model=GraspPlan, responses=_NOT_FOUND, tags=["plans"])

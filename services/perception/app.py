@@ -9,28 +9,23 @@ one), ``GET /v1/camera``, plus ``/healthz``, ``/readyz`` (Zenoh session + camera
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import AsyncIterator
 from typing import Annotated, Any
 
 from fastapi import Depends, FastAPI, File, Form, Query, UploadFile
 from fastapi.responses import Response
-from pydantic import BaseModel
 
 from services.perception.cameras import StereoCamera
 from services.perception.pipeline import Perception
 from services.perception.service import CameraStatus, PayloadTooLarge, PerceptionService
 from services.perception.settings import PerceptionSettings
 from shared.http import (
-    ERROR_RESPONSES,
     ErrorBody,
-    health_router,
-    install_error_handlers,
+    json_response,
     new_registry,
     require_token,
+    service_app,
 )
 from shared.scene import SceneInfo
-from shared.threads import apply_thread_budget
 
 __all__ = ["create_app", "json_response"]
 
@@ -39,11 +34,6 @@ _UPLOAD_ERRORS: dict[int | str, dict[str, Any]] = {
     413: {"model": ErrorBody, "description": "An image is too large"},
     422: {"model": ErrorBody, "description": "Unreadable images or calibration, or sizes that disagree"},
 }
-
-
-def json_response(model: BaseModel) -> Response:
-    # pydantic's own JSON: NaN/inf become null where Starlette's json.dumps would fail with a 500.
-    return Response(model.model_dump_json(), media_type="application/json")
 
 
 async def _read_limited(upload: UploadFile, name: str, limit: int) -> bytes:
@@ -64,25 +54,9 @@ def create_app(
     registry = new_registry()
     service = PerceptionService(settings, registry, camera=camera, perception=perception)
 
-    @contextlib.asynccontextmanager
-    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
-        apply_thread_budget(settings.threads)
-        await service.start()
-        try:
-            yield
-        finally:
-            await service.stop()
-
-    app = FastAPI(
-        title="LeafGrasp perception service",
-        version="1",
-        summary="Stereo camera, depth, leaf instances and per-leaf 3D models of one gantry",
-        lifespan=lifespan,
-        responses=ERROR_RESPONSES,
-    )
-    app.state.service = service
-    install_error_handlers(app)
-    app.include_router(health_router(service.readiness, registry))
+    app = service_app(title="LeafGrasp perception service",
+                      summary="Stereo camera, depth, leaf instances and per-leaf 3D models of one gantry",
+                      service=service, threads=settings.threads, registry=registry)
     auth = [Depends(require_token(settings.api_token))]
 
     @app.post(
