@@ -262,7 +262,7 @@ def _simple_leaf(
 def _compound_leaf(
     rng: np.random.Generator, first_id: int, base: np.ndarray, azimuth: float, parent_id: int
 ) -> tuple[list[LeafSpec], list[TubeSpec]]:
-    """A tomato-like pinnate leaf: a rachis with a terminal leaflet and 1–3 lateral pairs."""
+    """A tomato-like pinnate leaf: a rachis with a terminal leaflet and 1–2 lateral pairs, each leaflet on a petiolule."""
     rachis_len = float(rng.uniform(0.12, 0.2))
     elev = float(rng.uniform(0.1, 0.35))
     direction = np.array([np.cos(azimuth) * np.cos(elev), np.sin(azimuth) * np.cos(elev), np.sin(elev)])

@@ -192,7 +192,7 @@ def render_pair(world: PlantWorld, calib: StereoCalibration, camera: CameraExtri
     pts = world_points(world, cam, calib.fx)
     cam_xyz = cam.to_camera(pts.xyz)
     light = np.asarray(world.light_dir, np.float32)
-    stem_top = max(t.end_m[2] for t in world.tubes[:1])
+    stem_top = world.tubes[0].end_m[2]  # tube 0 is the main stem
     lambert = 0.45 + 0.65 * np.abs(pts.normal @ light)
     canopy = 0.72 + 0.28 * np.clip(pts.xyz[:, 2] / max(stem_top, 1e-3), 0, 1)
     shaded = pts.colour * (lambert * canopy)[:, None]
