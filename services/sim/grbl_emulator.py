@@ -14,16 +14,15 @@ from __future__ import annotations
 
 import logging
 import math
-import queue
 import re
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, TypeVar, cast
+from typing import TypeVar
 
-from services.sim.pty_link import PtyLink
+from services.sim.pty_link import PtyLink, ThreadCalls
 from shared.protocols import grbl
 from shared.protocols.grbl import MachineState
 
@@ -100,9 +99,7 @@ class GrblEmulator:
         self._axes = cfg.axes
         self._n = len(cfg.axes)
         self._link = PtyLink(cfg.name)
-        self._calls: queue.SimpleQueue[tuple[Callable[[], Any], threading.Event, list[Any]]] = (
-            queue.SimpleQueue()
-        )
+        self._calls = ThreadCalls("grbl")
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         # RX buffer: complete lines waiting for the parser, plus the line being received. Grbl's
@@ -237,33 +234,14 @@ class GrblEmulator:
     # ---- thread ----------------------------------------------------------------------------
 
     def _call(self, fn: Callable[[], T]) -> T:
-        if self._thread is None or not self._thread.is_alive():
-            return fn()
-        done = threading.Event()
-        box: list[Any] = []
-        self._calls.put((fn, done, box))
-        self._link.wake()
-        if not done.wait(5.0):
-            raise TimeoutError("grbl emulator thread did not answer")
-        result = box[0]
-        if isinstance(result, BaseException):
-            raise result
-        return cast(T, result)
+        alive = self._thread is not None and self._thread.is_alive()
+        return self._calls.call(fn, on_thread=alive, wake=self._link.wake)
 
     def _run(self) -> None:
         while not self._stop.is_set():
             now = time.monotonic()
             self._link.wait(self._next_timeout(now))
-            while True:
-                try:
-                    fn, done, box = self._calls.get_nowait()
-                except queue.Empty:
-                    break
-                try:
-                    box.append(fn())
-                except BaseException as exc:  # handed back to the caller, who re-raises it
-                    box.append(exc)
-                done.set()
+            self._calls.drain()
             now = time.monotonic()
             self._advance(now)
             data = self._link.read()

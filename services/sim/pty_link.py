@@ -10,13 +10,18 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import queue
 import select
 import tempfile
 import threading
 import time
 import tty
+from collections.abc import Callable
+from typing import Any, TypeVar, cast
 
-__all__ = ["PtyLink"]
+__all__ = ["PtyLink", "ThreadCalls"]
+
+T = TypeVar("T")
 
 log = logging.getLogger(__name__)
 
@@ -142,3 +147,39 @@ class PtyLink:
         if self._own_dir:
             with contextlib.suppress(OSError):
                 os.rmdir(self._dir)
+
+
+class ThreadCalls:
+    """Functions other threads run on an emulator's own thread, so its state has a single owner."""
+
+    def __init__(self, name: str) -> None:
+        self._name = name
+        self._queue: queue.SimpleQueue[tuple[Callable[[], Any], threading.Event, list[Any]]] = queue.SimpleQueue()
+
+    def call(self, fn: Callable[[], T], *, on_thread: bool, wake: Callable[[], None]) -> T:
+        """Run `fn` on the emulator thread (directly when it is not running) and return its result."""
+        if not on_thread:
+            return fn()
+        done = threading.Event()
+        box: list[Any] = []
+        self._queue.put((fn, done, box))
+        wake()
+        if not done.wait(5.0):
+            raise TimeoutError(f"{self._name} emulator thread did not answer")
+        result = box[0]
+        if isinstance(result, BaseException):
+            raise result
+        return cast(T, result)
+
+    def drain(self) -> None:
+        """Run every queued call (on the emulator thread, once per loop turn)."""
+        while True:
+            try:
+                fn, done, box = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                box.append(fn())
+            except BaseException as exc:  # handed back to the caller, who re-raises it
+                box.append(exc)
+            done.set()

@@ -12,14 +12,13 @@ Current at the Goal Current limit and Moving = 0.
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, TypeVar, cast
+from typing import TypeVar
 
-from services.sim.pty_link import PtyLink
+from services.sim.pty_link import PtyLink, ThreadCalls
 from shared.protocols import dynamixel as dxl
 
 __all__ = ["XM430Emulator", "XM430Field", "XM430_FIELDS", "Obstacle"]
@@ -140,9 +139,7 @@ class XM430Emulator:
         self._stall_since: float | None = None
         self._last_packet_at = time.monotonic()
         self._last_step_at = time.monotonic()
-        self._calls: queue.SimpleQueue[tuple[Callable[[], Any], threading.Event, list[Any]]] = (
-            queue.SimpleQueue()
-        )
+        self._calls = ThreadCalls("xm430")
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.crc_errors = 0
@@ -203,32 +200,13 @@ class XM430Emulator:
     # ---- thread ----------------------------------------------------------------------------
 
     def _call(self, fn: Callable[[], T]) -> T:
-        if self._thread is None or not self._thread.is_alive():
-            return fn()
-        done = threading.Event()
-        box: list[Any] = []
-        self._calls.put((fn, done, box))
-        self._link.wake()
-        if not done.wait(5.0):
-            raise TimeoutError("xm430 emulator thread did not answer")
-        result = box[0]
-        if isinstance(result, BaseException):
-            raise result
-        return cast(T, result)
+        alive = self._thread is not None and self._thread.is_alive()
+        return self._calls.call(fn, on_thread=alive, wake=self._link.wake)
 
     def _run(self) -> None:
         while not self._stop.is_set():
             self._link.wait(0.002 if self._get_name("moving") else 0.02)
-            while True:
-                try:
-                    fn, done, box = self._calls.get_nowait()
-                except queue.Empty:
-                    break
-                try:
-                    box.append(fn())
-                except BaseException as exc:  # handed back to the caller, who re-raises it
-                    box.append(exc)
-                done.set()
+            self._calls.drain()
             now = time.monotonic()
             self._step(now)
             self._check_overload(now)
