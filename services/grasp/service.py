@@ -26,7 +26,6 @@ import logging
 import time
 import uuid
 from collections import OrderedDict
-from collections.abc import Coroutine
 from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime
 from typing import Any, Literal
@@ -47,6 +46,7 @@ from shared.messages import GraspOutcome, ModelStatus, PlanRequest, SampleAck, S
 from shared.model_manifest import utc_now
 from shared.plan import GraspPlan, Mode
 from shared.scene import LeafScene, SceneInfo
+from shared.tasks import BackgroundTasks
 from shared.wire import decode, encode
 from shared.zenoh_io import (
     AsyncQueryable,
@@ -231,7 +231,7 @@ class GraspService:
         self._subscribers: list[AsyncSubscriber] = []
         self._queryables: list[AsyncQueryable] = []
         self._token: zenoh.LivelinessToken | None = None
-        self._tasks: set[asyncio.Task[Any]] = set()
+        self._tasks = BackgroundTasks(log)
         self._log_tasks: set[asyncio.Task[Any]] = set()
         self._plan_pool = ThreadPoolExecutor(1, thread_name_prefix="grasp-plan")
         self._log_pool = ThreadPoolExecutor(1, thread_name_prefix="grasp-samples")
@@ -267,8 +267,8 @@ class GraspService:
             # Not fatal: geometric planning works, and a release may still arrive; readyz says so.
             log.error("model folder %s not served: %s", s.model_dir, exc.message)
         self._model_changed()
-        self._spawn(self._connect_zenoh(), "grasp zenoh connect")
-        self._spawn(self._prune_forever(), "grasp sample-log prune")
+        self._tasks.spawn(self._connect_zenoh(), "grasp zenoh connect")
+        self._tasks.spawn(self._prune_forever(), "grasp sample-log prune")
 
     async def stop(self) -> None:
         self._stopping = True
@@ -279,11 +279,7 @@ class GraspService:
         # Plans already made are written to the sample log before it closes.
         if self._log_tasks:
             await asyncio.wait(list(self._log_tasks), timeout=10.0)
-        for task in list(self._tasks):
-            task.cancel()
-        for task in list(self._tasks):
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await task
+        await self._tasks.cancel_all()
         if self._log_tasks:  # a plan that finished while the others were cancelled
             await asyncio.wait(list(self._log_tasks), timeout=10.0)
         if self._token is not None:
@@ -296,17 +292,6 @@ class GraspService:
             pool.shutdown(wait=True)
         if self.sample_log is not None:
             self.sample_log.close()
-
-    def _spawn(self, coro: Coroutine[Any, Any, Any], name: str) -> asyncio.Task[Any]:
-        task = asyncio.create_task(coro, name=name)
-        self._tasks.add(task)
-        task.add_done_callback(self._task_done)
-        return task
-
-    def _task_done(self, task: asyncio.Task[Any]) -> None:
-        self._tasks.discard(task)
-        if not task.cancelled() and task.exception() is not None:
-            log.error("task %s failed", task.get_name(), exc_info=task.exception())
 
     def _log_done(self, task: asyncio.Task[Any]) -> None:
         self._log_tasks.discard(task)
@@ -341,10 +326,10 @@ class GraspService:
         releases = AsyncSubscriber(session, site_key(SiteTopic.MODELS_GRASPCNN), maxsize=4)
         acks = AsyncSubscriber(session, self.key(SAMPLES_ACK_TOPIC), maxsize=64)
         self._subscribers += [scenes, outcomes, releases, acks]
-        self._spawn(self._follow(scenes, self._on_scene), "grasp scenes")
-        self._spawn(self._follow(outcomes, self._on_outcome), "grasp outcomes")
-        self._spawn(self._follow(releases, self._on_release), "grasp releases")
-        self._spawn(self._follow(acks, self._on_ack), "grasp sample acks")
+        self._tasks.spawn(self._follow(scenes, self._on_scene), "grasp scenes")
+        self._tasks.spawn(self._follow(outcomes, self._on_outcome), "grasp outcomes")
+        self._tasks.spawn(self._follow(releases, self._on_release), "grasp releases")
+        self._tasks.spawn(self._follow(acks, self._on_ack), "grasp sample acks")
         self._queryables.append(declare_queryable(session, self.key(PLAN_REQUEST_TOPIC), self._on_plan_request))
         self._queryables.append(declare_queryable(session, self.key(Topic.GRASP_SAMPLES), self._on_samples_query))
         # Motion delivers every outcome here and retries until this answers: puts alone are lost
@@ -445,7 +430,7 @@ class GraspService:
         key = (scene.info.scene_id, rev, loaded.version if loaded is not None else None)
         task = self._plan_tasks.get(key)
         if task is None:
-            task = self._spawn(
+            task = self._tasks.spawn(
                 self._plan(scene, config, loaded.cnn if loaded is not None else None), f"plan {scene.info.scene_id}"
             )
             self._plan_tasks[key] = task

@@ -8,11 +8,11 @@ safe from any thread, an e-stop path included.
 from __future__ import annotations
 
 import logging
-from abc import ABC, abstractmethod
+from abc import abstractmethod
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
-from types import TracebackType
 
+from services.motion.device import Device
 from services.motion.limits import MachinePose
 from shared.protocols.grbl import MachineState
 
@@ -60,31 +60,11 @@ class CommandAck:
 GantryListener = Callable[[GantryEvent], None]
 
 
-class GantryController(ABC):
+class GantryController(Device):
     """One gantry controller: connect, home, move within limits, hold, report state."""
 
     def __init__(self) -> None:
         self._listeners: list[GantryListener] = []
-
-    # lifecycle
-    @abstractmethod
-    def connect(self) -> None: ...
-
-    @abstractmethod
-    def close(self) -> None: ...
-
-    @property
-    @abstractmethod
-    def is_connected(self) -> bool: ...
-
-    def __enter__(self) -> GantryController:
-        self.connect()
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
 
     # motion
     @abstractmethod

@@ -9,9 +9,10 @@ device base shares. `torque_off` is the e-stop fast path.
 from __future__ import annotations
 
 import enum
-from abc import ABC, abstractmethod
+from abc import abstractmethod
 from dataclasses import dataclass
-from types import TracebackType
+
+from services.motion.device import Device
 
 __all__ = ["GripOutcome", "GripperReading", "GripResult", "Gripper"]
 
@@ -47,27 +48,7 @@ class GripResult:
         return self.outcome == GripOutcome.HELD
 
 
-class Gripper(ABC):
-    @abstractmethod
-    def connect(self) -> None: ...
-
-    @abstractmethod
-    def close(self) -> None:
-        """Release the device (port); does not move the fingers."""
-
-    @property
-    @abstractmethod
-    def is_connected(self) -> bool: ...
-
-    def __enter__(self) -> Gripper:
-        self.connect()
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
-
+class Gripper(Device):
     @abstractmethod
     def open_fingers(self, *, timeout_s: float | None = None) -> GripperReading: ...
 

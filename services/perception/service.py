@@ -18,9 +18,8 @@ import logging
 import struct
 import time
 from collections import OrderedDict
-from collections.abc import Coroutine
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, Literal
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -38,6 +37,7 @@ from shared.images import decode_image
 from shared.messages import CaptureRequest, StereoFrameInfo
 from shared.plan import GraspPlan
 from shared.scene import CameraPose, LeafScene, SceneInfo
+from shared.tasks import BackgroundTasks
 from shared.wire import EncodedImage, decode, encode
 from shared.zenoh_io import (
     AsyncQueryable,
@@ -193,7 +193,7 @@ class PerceptionService:
         self._subscribers: list[AsyncSubscriber] = []
         self._queryables: list[AsyncQueryable] = []
         self._token: zenoh.LivelinessToken | None = None
-        self._tasks: set[asyncio.Task[Any]] = set()
+        self._tasks = BackgroundTasks(log)
         self._perceive_pool = ThreadPoolExecutor(1, thread_name_prefix="perceive")
         self._camera_pool = ThreadPoolExecutor(1, thread_name_prefix="perception-camera")
         self._capture_lock = asyncio.Lock()
@@ -213,8 +213,8 @@ class PerceptionService:
             self.perception = await loop.run_in_executor(
                 self._perceive_pool, Perception, self.settings.perception_config()
             )
-        self._spawn(self._connect_zenoh(), "perception zenoh connect")
-        self._spawn(self._keep_camera_connected(), "perception camera watchdog")
+        self._tasks.spawn(self._connect_zenoh(), "perception zenoh connect")
+        self._tasks.spawn(self._keep_camera_connected(), "perception camera watchdog")
 
     async def stop(self) -> None:
         self._stopping = True
@@ -222,11 +222,7 @@ class PerceptionService:
             q.close()
         for sub in self._subscribers:
             sub.close()
-        for task in list(self._tasks):
-            task.cancel()
-        for task in list(self._tasks):
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await task
+        await self._tasks.cancel_all()
         if self._token is not None:
             with contextlib.suppress(zenoh.ZError):
                 self._token.undeclare()  # type: ignore[no-untyped-call]
@@ -236,17 +232,6 @@ class PerceptionService:
         await asyncio.get_running_loop().run_in_executor(self._camera_pool, self.camera.close)
         for pool in (self._perceive_pool, self._camera_pool):
             pool.shutdown(wait=True)
-
-    def _spawn(self, coro: Coroutine[Any, Any, Any], name: str) -> asyncio.Task[Any]:
-        task = asyncio.create_task(coro, name=name)
-        self._tasks.add(task)
-        task.add_done_callback(self._task_done)
-        return task
-
-    def _task_done(self, task: asyncio.Task[Any]) -> None:
-        self._tasks.discard(task)
-        if not task.cancelled() and task.exception() is not None:
-            log.error("task %s failed", task.get_name(), exc_info=task.exception())
 
     def readiness(self) -> dict[str, bool]:
         return {"zenoh": self._session is not None and not self._stopping, "camera": self.camera.is_connected}
@@ -261,7 +246,7 @@ class PerceptionService:
             return
         plans = AsyncSubscriber(session, self.key(Topic.GRASP_PLAN), maxsize=16)
         self._subscribers.append(plans)
-        self._spawn(self._follow_plans(plans), "perception plans")
+        self._tasks.spawn(self._follow_plans(plans), "perception plans")
         self._queryables.append(declare_queryable(session, self.key(Topic.PERCEPTION_CAPTURE), self._on_capture))
         self._token = declare_alive(session, self.gantry_id, SERVICE_NAME)
         self._session = session
@@ -355,7 +340,7 @@ class PerceptionService:
             scene.info.timing_ms.get("total", 0.0),
         )
         if self.settings.publish_frames:
-            self._spawn(self._publish_frame(frame, request, pose), f"frame {frame.frame_id}")
+            self._tasks.spawn(self._publish_frame(frame, request, pose), f"frame {frame.frame_id}")
         return scene, payload
 
     async def _on_capture(self, query: QueryRequest) -> bytes:

@@ -15,7 +15,7 @@ from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -26,6 +26,7 @@ from shared.model_manifest import DataSnapshot
 from shared.patch_spec import PATCH_CHANNELS, PatchSpec
 
 __all__ = [
+    "save_npz_atomic",
     "SampleSource",
     "SOURCES",
     "AUGMENTED_MARK",
@@ -54,6 +55,19 @@ _MASK = PATCH_CHANNELS.index("mask")
 # Channels live in [-1, 1] / [0, 1]; a std below this means the channel was ~constant in
 # training, and dividing by it would turn any later variation into huge activations.
 STD_FLOOR = 0.05
+
+
+def save_npz_atomic(path: Path, **arrays: npt.NDArray[Any]) -> None:
+    """An uncompressed .npz written to a temp file and renamed: a crash never leaves half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)  # type: ignore[arg-type]  # numpy stubs type **kwds as allow_pickle
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def _str_array(values: Iterable[str] | npt.NDArray[np.str_], name: str, n: int) -> npt.NDArray[np.str_]:
@@ -143,25 +157,17 @@ class PatchDataset:
         )
 
     def save(self, path: Path) -> None:
-        """Write an uncompressed .npz atomically (temp file + rename: a crash never leaves half a file)."""
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(
-                    f,
-                    format_version=np.array(_FORMAT_VERSION),
-                    channels=np.array(PATCH_CHANNELS),
-                    patches=self.patches,
-                    labels=self.labels,
-                    scene_ids=self.scene_ids,
-                    sources=self.sources,
-                    sample_ids=self.sample_ids,
-                )
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        """Write an uncompressed .npz atomically."""
+        save_npz_atomic(
+            path,
+            format_version=np.array(_FORMAT_VERSION),
+            channels=np.array(PATCH_CHANNELS),
+            patches=self.patches,
+            labels=self.labels,
+            scene_ids=self.scene_ids,
+            sources=self.sources,
+            sample_ids=self.sample_ids,
+        )
 
     @classmethod
     def load(cls, path: Path) -> PatchDataset:

@@ -24,8 +24,6 @@ import hashlib
 import json
 import logging
 import math
-import os
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -36,7 +34,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from services.trainer.dataset import PatchDataset, filter_samples
+from services.trainer.dataset import PatchDataset, filter_samples, save_npz_atomic
 from shared.errors import BadInput
 from shared.patch_spec import PatchSpec
 
@@ -199,24 +197,16 @@ class BenchmarkSlice:
         return int(self.scene_ids.size)
 
     def save(self, path: Path) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(
-                    f,
-                    format_version=np.array(_FORMAT_VERSION),
-                    scene_ids=self.scene_ids,
-                    scene_index=self.scene_index,
-                    patches=self.patches,
-                    geometric=self.geometric,
-                    valid=self.valid,
-                    good=self.good,
-                )
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        save_npz_atomic(
+            path,
+            format_version=np.array(_FORMAT_VERSION),
+            scene_ids=self.scene_ids,
+            scene_index=self.scene_index,
+            patches=self.patches,
+            geometric=self.geometric,
+            valid=self.valid,
+            good=self.good,
+        )
 
     @classmethod
     def load(cls, path: Path) -> BenchmarkSlice:
