@@ -12,7 +12,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Literal
 
-from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, ValidationError
+from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from shared.errors import ModelError
 from shared.patch_spec import PatchSpec
@@ -92,7 +92,7 @@ class OutputSpec(BaseModel):
 class ModelManifest(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    schema_version: Literal[1] = 1
+    schema_version: Literal[1, 2] = 2
     version: str = Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9._-]+$")
     sha256: str = Field(pattern=_SHA256_PATTERN)  # of model.onnx
     created_at: AwareDatetime
@@ -104,6 +104,14 @@ class ModelManifest(BaseModel):
     param_count: int = Field(ge=0)
     # Scores on shared.patch_spec.canary_batch() at export time; a runner compares against them.
     canary_scores: list[float] | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _legacy_maps_version(cls, data: object) -> object:
+        # Schema 1 manifests predate `input.maps_version`: their models saw score maps version 1.
+        if isinstance(data, dict) and data.get("schema_version") == 1 and isinstance(data.get("input"), dict):
+            data = {**data, "input": {"maps_version": 1, **data["input"]}}
+        return data
 
     def to_json(self) -> str:
         return self.model_dump_json(indent=2) + "\n"

@@ -19,6 +19,7 @@ __all__ = [
     "PATCH_CHANNELS",
     "PATCH_SIZE_PX",
     "DEPTH_SCALE_M",
+    "SCORE_MAPS_VERSION",
     "BINARY_CHANNELS",
     "SCORE_CHANNELS",
     "INPUT_NAME",
@@ -44,6 +45,11 @@ PATCH_SIZE_PX = 32
 # +-2 cm of relief around the grasp point spans the whole [-1, 1] range: a leaf patch of 32 px at
 # working distance covers a few cm, and deeper structure (stems, soil) saturates, which is fine.
 DEPTH_SCALE_M = 0.02
+# What the score channels mean (services/grasp/score_maps.py). Bump it whenever a map's definition
+# changes: a model trained on the old maps reads the new ones wrongly without any error, so grasp
+# refuses it. 1: the first maps (E flat beyond d_safe, F on the metric slope, stem α 0.1/mm);
+# 2: E saturating at the leaf's inscribed radius over its filled outline, F per pixel in mm, α 0.3/mm.
+SCORE_MAPS_VERSION = 2
 BINARY_CHANNELS: tuple[str, ...] = ("mask",)
 SCORE_CHANNELS: tuple[str, ...] = PATCH_CHANNELS[2:]  # all in [0, 1]
 INPUT_NAME = "patches"
@@ -66,6 +72,7 @@ class PatchSpec(BaseModel):
     dtype: Literal["float32"] = "float32"
     layout: Literal["NCHW"] = "NCHW"
     depth_scale_m: float = Field(default=DEPTH_SCALE_M, gt=0)
+    maps_version: int = Field(default=SCORE_MAPS_VERSION, ge=1)
     mean: tuple[float, ...] = (0.0,) * len(PATCH_CHANNELS)
     std: tuple[float, ...] = (1.0,) * len(PATCH_CHANNELS)
 

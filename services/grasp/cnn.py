@@ -27,6 +27,7 @@ from shared.patch_spec import (
     DEPTH_SCALE_M,
     PATCH_CHANNELS,
     PATCH_SIZE_PX,
+    SCORE_MAPS_VERSION,
     PatchSpec,
     canary_batch,
     check_patches,
@@ -105,12 +106,13 @@ class GraspCNN:
         # Patches come from this code base's extractor: a model trained on another channel order,
         # size or depth scale would read them wrongly without any error.
         spec = self._manifest.input
-        declared = (spec.channels, spec.height_px, spec.width_px, spec.depth_scale_m)
-        extracted = (PATCH_CHANNELS, PATCH_SIZE_PX, PATCH_SIZE_PX, DEPTH_SCALE_M)
+        declared = (spec.channels, spec.height_px, spec.width_px, spec.depth_scale_m, spec.maps_version)
+        extracted = (PATCH_CHANNELS, PATCH_SIZE_PX, PATCH_SIZE_PX, DEPTH_SCALE_M, SCORE_MAPS_VERSION)
         if declared != extracted:
             raise ModelError(
-                f"{manifest_path}: model input (channels, height, width, depth scale m) {declared} "
-                f"is not what grasp extracts: {extracted}"
+                f"{manifest_path}: model input (channels, height, width, depth scale m, score maps version) "
+                f"{declared} is not what grasp extracts: {extracted}"
+                + ("; retrain it on the current maps (`leafgrasp train`)" if declared[:4] == extracted[:4] else "")
             )
 
     def _check_graph(self, model_path: Path) -> None:

@@ -35,16 +35,29 @@ class GraspConfig(BaseModel):
     leaf_weights: LeafWeights = Field(default_factory=LeafWeights)
     grasp_weights: GraspWeights = Field(default_factory=GraspWeights)
     distance_scale_m: float = Field(0.3, gt=0, description="S_distance = exp(-d_mean / scale)")
-    flatness_alpha: float = Field(5.0, gt=0, description="F = exp(-alpha·|grad depth|), depth per metre")
+    flatness_alpha: float = Field(5.0, gt=0, description=(
+        "F = exp(-alpha·|grad D|), D in millimetres, gradient per image pixel (the paper's units)"))
     approach_ray_share: float = Field(0.3, ge=0, le=1, description="share of the camera-ray term in A(p); "
                                       "the rest is the leaf normal against the approach direction")
     # The paper's d_safe is 5 mm. Ours is the radius of the open fingers' footprint (half the 30 mm
     # jaw opening the grasp judge assumes): only then does the whole footprint land on lamina. On
     # validation scenes (seeds 40000–40039, never the benchmark) 5 mm left OSR at 0.875, 15 mm 0.95.
     edge_safe_mm: float = Field(15.0, gt=0, description="E = min(1, d_edge / d_safe)")
-    stem_alpha_per_mm: float = Field(0.1, ge=0, description="stem penalty exp(-alpha·d_stem_mm)")
+    # With E flat beyond d_safe the other terms place the point anywhere on a wide plateau (GPA
+    # 15.6 mm on validation seeds 40000–40059); saturating at the leaf's own inscribed radius makes
+    # the deepest point — on the midrib where the lamina is widest — E's peak (GPA 6.3 mm there).
+    edge_saturation: Literal["d_safe", "inscribed_radius"] = Field("inscribed_radius", description=(
+        "where E reaches 1: at d_safe (the paper), or at the leaf's inscribed radius when that is larger"))
+    # The paper gives alpha = 0.1 without a unit; per pixel of its 1440x1080 camera at 0.35 m that is
+    # ≈ 0.37 per mm. 0.3 per mm (95 % of full score 10 mm from a stem, the judge's one finger width)
+    # beat 0.1 on validation seeds 40000–40059: OSR 98.3 % vs 95.0 %, GPA 6.3 vs 7.7 mm.
+    stem_alpha_per_mm: float = Field(0.3, ge=0, description="stem penalty exp(-alpha·d_stem_mm)")
     accessibility_centre_share: float = Field(0.7, ge=0, le=1)
     min_leaf_area_cm2: float = Field(4.0, ge=0, description="smaller leaves cannot be gripped")
+    min_inscribed_radius_mm: float = Field(6.0, ge=0, description=(
+        "a leaf whose deepest point is nearer its margin than this has no point where the 6×6 mm needle "
+        "array (half-diagonal 4.2 mm) plus ≈ 2 mm positioning error lands on lamina: a petiole or stem "
+        "segmented as a leaf, a grass blade"))
     max_leaf_occlusion: float = Field(0.6, ge=0, le=1, description="leaves with less known depth are skipped")
     leaves_to_try: int = Field(3, ge=1, description="leaves whose candidates validation may fall back to")
     candidates: int = Field(20, ge=1)

@@ -49,6 +49,31 @@ def fill_nearest(values: np.ndarray, known: np.ndarray) -> np.ndarray:
     return values[ys, xs].astype(np.float32)[nearest - 1]
 
 
+def _lamina_extent(mask: np.ndarray) -> np.ndarray:
+    """uint8 mask of the lamina the edge distance measures to: the leaf with its holes filled.
+
+    A hole inside a segmented leaf (a stereo hole, a specular spot, a small leaf lying on it) is
+    not the leaf's margin, where tissue tears: measured to it, the deepest point of the leaf moves
+    off the midrib. What lies on top is the approach-corridor check's business.
+    """
+    flood = np.pad(mask.astype(np.uint8), 1)
+    cv2.floodFill(flood, None, (0, 0), 1)  # reaches the background from outside; holes stay 0
+    return (mask | (flood[1:-1, 1:-1] == 0)).astype(np.uint8)
+
+
+def _edge_reference_mm(edge_mm: np.ndarray, mask: np.ndarray, config: GraspConfig) -> float:
+    """The d_edge at which E saturates: d_safe, or (inward) the leaf's own inscribed radius when larger.
+
+    With a fixed d_safe every point deeper than d_safe scores E = 1, so the other terms (chiefly
+    accessibility, which pulls toward the image centre) place the point anywhere on that plateau.
+    Saturating at the inscribed radius keeps the paper's E = min(1, d_edge/d_safe) near the edge
+    and makes the deepest point of the leaf — on the midrib where the lamina is widest — E's peak.
+    """
+    if config.edge_saturation == "d_safe" or not mask.any():
+        return config.edge_safe_mm
+    return max(config.edge_safe_mm, float(edge_mm[mask].max()))
+
+
 def compute_score_maps(
     depth_m: np.ndarray,
     labels: np.ndarray,
@@ -69,11 +94,13 @@ def compute_score_maps(
     z_leaf = float(np.median(depth[known])) if known.any() else float(config.workspace_depth_m[0])
     z = fill_nearest(np.where(known, depth, np.nan), known) if known.any() else np.full(mask.shape, z_leaf, np.float32)
     z = cv2.GaussianBlur(z, (0, 0), 1.5)  # stereo noise would otherwise dominate a pixel-wise gradient
-    px_per_m = calib.fx / np.maximum(z, 1e-3)
-    gx = cv2.Sobel(z, cv2.CV_32F, 1, 0, ksize=3) / 8.0 * px_per_m  # dZ/dX, metres per metre
-    gy = cv2.Sobel(z, cv2.CV_32F, 0, 1, ksize=3) / 8.0 * (calib.fy / np.maximum(z, 1e-3))
-    slope = np.sqrt(gx * gx + gy * gy)
-    flatness = np.exp(-config.flatness_alpha * slope)
+    dz_du = cv2.Sobel(z, cv2.CV_32F, 1, 0, ksize=3) / 8.0  # metres of depth per pixel
+    dz_dv = cv2.Sobel(z, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    # F as the paper writes it: depth in millimetres, gradient per image pixel, alpha = 5. At the
+    # working distance (0.35 m, f = 1300 px: 0.27 mm per pixel) that is exp(-1.35·slope).
+    flatness = np.exp(-config.flatness_alpha * 1000.0 * np.sqrt(dz_du * dz_du + dz_dv * dz_dv))
+    gx = dz_du * (calib.fx / np.maximum(z, 1e-3))  # dZ/dX, metres per metre: the surface normal's slope
+    gy = dz_dv * (calib.fy / np.maximum(z, 1e-3))
     normal = np.dstack([gx, gy, -np.ones_like(gx)])
     normal /= np.linalg.norm(normal, axis=2, keepdims=True)
     v = np.asarray(approach_cam, np.float32)
@@ -84,9 +111,9 @@ def compute_score_maps(
     ray_norm = np.sqrt(rx * rx + ry * ry + 1.0)
     approach_ray = np.abs(rx * v[0] + ry * v[1] + v[2]) / ray_norm
     approach_normal = np.abs(normal @ v)
-    edge_px = cv2.distanceTransform(np.pad(mask.astype(np.uint8), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+    edge_px = cv2.distanceTransform(np.pad(_lamina_extent(mask), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
     edge_mm = edge_px * (z / calib.fx) * 1000.0
-    edge = np.minimum(1.0, edge_mm / config.edge_safe_mm)
+    edge = np.minimum(1.0, edge_mm / _edge_reference_mm(edge_mm, mask, config))
     centre = np.array([(calib.width - 1) / 2, (calib.height - 1) / 2], np.float32)
     d_max = float(np.hypot(*centre))
     px, py = np.meshgrid(np.arange(x0, x1, dtype=np.float32), np.arange(y0, y1, dtype=np.float32))
@@ -111,12 +138,13 @@ def compute_score_maps(
     w = config.grasp_weights
     a_share = config.approach_ray_share
     approach = a_share * approach_ray + (1.0 - a_share) * approach_normal
-    terms = (
-        (w.flatness if config.uses("flatness") else 0.0) * flatness
-        + (w.approach if config.uses("approach") else 0.0) * approach
-        + (w.edge if config.uses("edge") else 0.0) * edge
-        + (w.accessibility if config.uses("accessibility") else 0.0) * accessibility
-    )
+    weighted = [(w.flatness, "flatness", flatness), (w.approach, "approach", approach), (w.edge, "edge", edge),
+                (w.accessibility, "accessibility", accessibility)]
+    active = [(weight, term_map) for weight, name, term_map in weighted if config.uses(name) and weight > 0]
+    # Divided by the active weights' sum so S_CV stays in [0, 1] whatever the weights (the paper's sum
+    # to 1); clipping instead would flatten every pixel above 1 into one plateau.
+    weight_sum = sum(weight for weight, _ in active)
+    terms = sum((weight * term_map for weight, term_map in active), np.zeros_like(edge)) / max(weight_sum, 1e-9)
     geometric = terms * (stem if config.uses("stem") else 1.0)
     maps = {
         "flatness": flatness,

@@ -128,6 +128,16 @@ def test_malformed_manifest(good: tuple[GraspPointCNN, Path], tmp_path: Path) ->
         GraspCNN(d)
 
 
+def test_model_trained_on_other_score_maps_is_refused(good: tuple[GraspPointCNN, Path], tmp_path: Path) -> None:
+    d = copy_model(good[1], tmp_path / "m")
+    manifest = json.loads((d / MANIFEST_FILENAME).read_text())
+    manifest["schema_version"] = 1  # written before the maps were versioned: they were version 1
+    del manifest["input"]["maps_version"]
+    (d / MANIFEST_FILENAME).write_text(json.dumps(manifest))
+    with pytest.raises(ModelError, match="score maps version.*retrain"):
+        GraspCNN(d)
+
+
 def test_sha256_mismatch(good: tuple[GraspPointCNN, Path], tmp_path: Path) -> None:
     d = copy_model(good[1], tmp_path / "m")
     data = bytearray((d / MODEL_FILENAME).read_bytes())

@@ -65,14 +65,35 @@ def test_flatness_and_approach_on_tilted_planes():
         z, labels = _plane_scene(tilt)
         maps = compute_score_maps(z, labels, stem, 1, (240, 160, 400, 320), CALIB, np.array([0, 0, 1.0]), cfg)
         centre = (240 - maps.y0, 320 - maps.x0)
-        assert maps.maps["flatness"][centre] == pytest.approx(np.exp(-5 * np.tan(np.radians(tilt))), abs=0.03)
+        # The paper's units: depth in mm, gradient per pixel (0.4 m / 600 px = 0.667 mm per pixel here).
+        mm_per_px = 0.4 / CALIB.fx * 1000
+        assert maps.maps["flatness"][centre] == pytest.approx(np.exp(-5 * np.tan(np.radians(tilt)) * mm_per_px),
+                                                              abs=0.03)
         assert maps.maps["approach_normal"][centre] == pytest.approx(np.cos(np.radians(tilt)), abs=0.02)
         assert maps.maps["approach_ray"][centre] == pytest.approx(1.0, abs=1e-3)
-        # Edge distance grows inwards and saturates at d_safe (5 mm = 7.5 px at 0.4 m and fx 600).
+        # Edge distance grows inwards and peaks at the deepest point (radius 80 px = 53 mm > d_safe).
         assert maps.maps["edge"][centre] == pytest.approx(1.0)
+        half = (240 - maps.y0, 320 + 40 - maps.x0)
+        assert maps.maps["edge"][half] == pytest.approx(0.5, abs=0.02)
         rim = (240 - maps.y0, 320 + 79 - maps.x0)
         assert maps.maps["edge"][rim] < 0.3
         assert (maps.geometric[~maps.mask] == 0).all()
+
+
+def test_edge_saturates_at_d_safe_in_the_papers_form_and_ignores_holes():
+    z, labels = _plane_scene(0.0)
+    stem = np.zeros((CALIB.height, CALIB.width), bool)
+    bbox = (240, 160, 400, 320)
+    paper = compute_score_maps(z, labels, stem, 1, bbox, CALIB, np.array([0, 0, 1.0]),
+                               GraspConfig(edge_saturation="d_safe"))
+    half = (240 - paper.y0, 320 + 40 - paper.x0)  # 40 px = 26.7 mm from the rim, beyond d_safe = 15 mm
+    assert paper.maps["edge"][half] == pytest.approx(1.0)
+    # A stereo hole inside the leaf is not its margin: the deepest point stays the disc's centre.
+    holed = labels.copy()
+    holed[236:244, 296:304] = 0
+    maps = compute_score_maps(z, holed, stem, 1, bbox, CALIB, np.array([0, 0, 1.0]), GraspConfig())
+    assert maps.edge_mm[240 - maps.y0, 290 - maps.x0] == pytest.approx(50 * 0.4 / CALIB.fx * 1000, rel=0.03)
+    assert maps.maps["edge"][240 - maps.y0, 300 - maps.x0] == 0.0  # off the mask: no score in the hole
 
 
 def test_stem_penalty_and_ablation():
@@ -82,9 +103,10 @@ def test_stem_penalty_and_ablation():
     stem[235:245, 250:330] = True  # a petiole lying across the leaf's left half
     labels[stem] = 0
     maps = compute_score_maps(z, labels, stem, 1, (240, 160, 400, 320), CALIB, np.array([0, 0, 1.0]), cfg)
-    near = maps.maps["stem"][250 - maps.y0, 300 - maps.x0]
+    near = maps.maps["stem"][250 - maps.y0, 300 - maps.x0]  # 5 px = 3.3 mm below the petiole
     far = maps.maps["stem"][240 - maps.y0, 390 - maps.x0]
-    assert near < 0.5 < far
+    assert near == pytest.approx(1 - np.exp(-cfg.stem_alpha_per_mm * 5 * 0.4 / CALIB.fx * 1000), abs=0.08)
+    assert near < 0.75 and far > 0.99
     no_stem = compute_score_maps(z, labels, stem, 1, (240, 160, 400, 320), CALIB, np.array([0, 0, 1.0]),
                                  GraspConfig(without=frozenset({"stem"})))
     assert no_stem.geometric[250 - maps.y0, 300 - maps.x0] > maps.geometric[250 - maps.y0, 300 - maps.x0]

@@ -68,6 +68,17 @@ def test_empty_scene_tiny_leaf_and_nan_depth_give_no_target(hybrid_planner):
     assert nan.status == "no_target"
 
 
+def test_a_leaf_too_narrow_for_the_needle_array_is_skipped_with_the_reason():
+    shape = (CALIB.height, CALIB.width)
+    labels = np.zeros(shape, np.uint16)
+    labels[234:246, 220:420] = 1  # a 12 px strip: its deepest point is 6 px from the margin
+    plan = GraspPlanner(GraspConfig(mode="geometric"), None).plan(
+        _scene([leaf()], np.full(shape, 0.4, np.float32), labels)).plan
+    mm = 6 * 0.4 / CALIB.fx * 1000
+    assert mm < GraspConfig().min_inscribed_radius_mm
+    assert plan.status == "no_target" and "too narrow" in plan.reason
+
+
 def test_neural_mode_without_model_is_an_error_not_a_crash():
     shape = (CALIB.height, CALIB.width)
     labels = np.zeros(shape, np.uint16)
