@@ -47,8 +47,9 @@ PATCH_SIZE_PX = 32
 DEPTH_SCALE_M = 0.02
 # What the score channels mean (services/grasp/score_maps.py). Bump it whenever a map's definition
 # changes: a model trained on the old maps reads the new ones wrongly without any error, so grasp
-# refuses it. 1: the first maps (E flat beyond d_safe, F on the metric slope, stem α 0.1/mm);
-# 2: E saturating at the leaf's inscribed radius over its filled outline, F per pixel in mm, α 0.3/mm.
+# refuses it. 1: the first maps (pixel-wise slopes, E flat beyond d_safe, stem α 0.1/mm);
+# 2: slopes from a local plane fit, E saturating at the leaf's inscribed radius over its filled
+# outline, F on depth in metres per pixel, stem α 0.3/mm.
 SCORE_MAPS_VERSION = 2
 BINARY_CHANNELS: tuple[str, ...] = ("mask",)
 SCORE_CHANNELS: tuple[str, ...] = PATCH_CHANNELS[2:]  # all in [0, 1]

@@ -36,21 +36,25 @@ class GraspConfig(BaseModel):
     grasp_weights: GraspWeights = Field(default_factory=GraspWeights)
     distance_scale_m: float = Field(0.3, gt=0, description="S_distance = exp(-d_mean / scale)")
     flatness_alpha: float = Field(5.0, gt=0, description=(
-        "F = exp(-alpha·|grad D|), D in millimetres, gradient per image pixel (the paper's units)"))
+        "F = exp(-alpha·|grad D|), D the metric depth map in metres, gradient per image pixel"))
+    surface_fit_sigma_mm: float = Field(3.0, gt=0, description=(
+        "slopes and normals come from a plane fitted to the leaf's depth around each pixel, "
+        "Gaussian-weighted with this sigma (mm on the leaf)"))
     approach_ray_share: float = Field(0.3, ge=0, le=1, description="share of the camera-ray term in A(p); "
                                       "the rest is the leaf normal against the approach direction")
     # The paper's d_safe is 5 mm. Ours is the radius of the open fingers' footprint (half the 30 mm
     # jaw opening the grasp judge assumes): only then does the whole footprint land on lamina. On
     # validation scenes (seeds 40000–40039, never the benchmark) 5 mm left OSR at 0.875, 15 mm 0.95.
     edge_safe_mm: float = Field(15.0, gt=0, description="E = min(1, d_edge / d_safe)")
-    # With E flat beyond d_safe the other terms place the point anywhere on a wide plateau (GPA
-    # 15.6 mm on validation seeds 40000–40059); saturating at the leaf's own inscribed radius makes
-    # the deepest point — on the midrib where the lamina is widest — E's peak (GPA 6.3 mm there).
+    # With E flat beyond d_safe the other terms place the point anywhere on a wide plateau;
+    # saturating at the leaf's own inscribed radius makes the deepest point — on the midrib where
+    # the lamina is widest — E's peak. Validation seeds 40000–40059 / 40060–40119 (geometric mode):
+    # GPA 5.1 / 3.5 mm against 13.4 / 12.2 with d_safe, OSR unchanged (98.3 / 100 %).
     edge_saturation: Literal["d_safe", "inscribed_radius"] = Field("inscribed_radius", description=(
         "where E reaches 1: at d_safe (the paper), or at the leaf's inscribed radius when that is larger"))
     # The paper gives alpha = 0.1 without a unit; per pixel of its 1440x1080 camera at 0.35 m that is
     # ≈ 0.37 per mm. 0.3 per mm (95 % of full score 10 mm from a stem, the judge's one finger width)
-    # beat 0.1 on validation seeds 40000–40059: OSR 98.3 % vs 95.0 %, GPA 6.3 vs 7.7 mm.
+    # beat 0.1 on the same validation seeds: OSR 98.3 / 100 % vs 96.7 / 98.3 %, GPA 5.1 / 3.5 vs 7.1 / 7.2 mm.
     stem_alpha_per_mm: float = Field(0.3, ge=0, description="stem penalty exp(-alpha·d_stem_mm)")
     accessibility_centre_share: float = Field(0.7, ge=0, le=1)
     min_leaf_area_cm2: float = Field(4.0, ge=0, description="smaller leaves cannot be gripped")

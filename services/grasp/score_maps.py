@@ -49,6 +49,39 @@ def fill_nearest(values: np.ndarray, known: np.ndarray) -> np.ndarray:
     return values[ys, xs].astype(np.float32)[nearest - 1]
 
 
+def _plane_slopes(depth_m: np.ndarray, known: np.ndarray, z_ref_m: float,
+                  sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel, the slopes (dZ/du, dZ/dv in metres per pixel) of the plane fitted to the leaf's
+    known depth around it, Gaussian-weighted with `sigma_px`.
+
+    SGBM depth comes in terraces (sub-pixel disparity steps, upsampled from the working scale):
+    pixel-wise gradients are 0 on a terrace and large at its step, so the flattest-looking pixel
+    would be noise. A weighted least-squares plane over the leaf's own pixels (never the fill
+    outside it, which would make every margin look flat) measures the surface the fingers meet.
+    """
+    h, w = known.shape
+    m = known.astype(np.float64)
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    z = np.where(known, depth_m.astype(np.float64) - z_ref_m, 0.0) * 1000.0  # mm, small numbers
+
+    def blur(a: np.ndarray) -> np.ndarray:
+        return cv2.GaussianBlur(a, (0, 0), sigma_px)
+
+    s1 = np.maximum(blur(m), 1e-9)
+    mu, mv, mz = blur(m * u) / s1, blur(m * v) / s1, blur(z) / s1
+    cuu = blur(m * u * u) / s1 - mu * mu
+    cvv = blur(m * v * v) / s1 - mv * mv
+    cuv = blur(m * u * v) / s1 - mu * mv
+    cuz = blur(u * z) / s1 - mu * mz
+    cvz = blur(v * z) / s1 - mv * mz
+    det = cuu * cvv - cuv * cuv
+    ok = (det > 1e-6) & (s1 > 1e-3)
+    det = np.where(ok, det, 1.0)
+    dz_du = np.where(ok, (cvv * cuz - cuv * cvz) / det, 0.0) / 1000.0
+    dz_dv = np.where(ok, (cuu * cvz - cuv * cuz) / det, 0.0) / 1000.0
+    return dz_du.astype(np.float32), dz_dv.astype(np.float32)
+
+
 def _lamina_extent(mask: np.ndarray) -> np.ndarray:
     """uint8 mask of the lamina the edge distance measures to: the leaf with its holes filled.
 
@@ -93,12 +126,12 @@ def compute_score_maps(
     known = mask & np.isfinite(depth)
     z_leaf = float(np.median(depth[known])) if known.any() else float(config.workspace_depth_m[0])
     z = fill_nearest(np.where(known, depth, np.nan), known) if known.any() else np.full(mask.shape, z_leaf, np.float32)
-    z = cv2.GaussianBlur(z, (0, 0), 1.5)  # stereo noise would otherwise dominate a pixel-wise gradient
-    dz_du = cv2.Sobel(z, cv2.CV_32F, 1, 0, ksize=3) / 8.0  # metres of depth per pixel
-    dz_dv = cv2.Sobel(z, cv2.CV_32F, 0, 1, ksize=3) / 8.0
-    # F as the paper writes it: depth in millimetres, gradient per image pixel, alpha = 5. At the
-    # working distance (0.35 m, f = 1300 px: 0.27 mm per pixel) that is exp(-1.35·slope).
-    flatness = np.exp(-config.flatness_alpha * 1000.0 * np.sqrt(dz_du * dz_du + dz_dv * dz_dv))
+    sigma_px = max(1.0, config.surface_fit_sigma_mm * 1e-3 * calib.fx / z_leaf)
+    dz_du, dz_dv = _plane_slopes(depth, known, z_leaf, sigma_px)  # metres of depth per pixel
+    # F as the paper writes it: exp(-5·|grad D|) with D the metric depth map (metres, per pixel).
+    # On smooth lamina that is ≈ 1 (a 20° slope at 0.27 mm per pixel: 0.9995); it falls where the
+    # surface steps. Tilt itself is scored by the approach term's leaf normal (erratum).
+    flatness = np.exp(-config.flatness_alpha * np.sqrt(dz_du * dz_du + dz_dv * dz_dv))
     gx = dz_du * (calib.fx / np.maximum(z, 1e-3))  # dZ/dX, metres per metre: the surface normal's slope
     gy = dz_dv * (calib.fy / np.maximum(z, 1e-3))
     normal = np.dstack([gx, gy, -np.ones_like(gx)])

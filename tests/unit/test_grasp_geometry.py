@@ -65,10 +65,10 @@ def test_flatness_and_approach_on_tilted_planes():
         z, labels = _plane_scene(tilt)
         maps = compute_score_maps(z, labels, stem, 1, (240, 160, 400, 320), CALIB, np.array([0, 0, 1.0]), cfg)
         centre = (240 - maps.y0, 320 - maps.x0)
-        # The paper's units: depth in mm, gradient per pixel (0.4 m / 600 px = 0.667 mm per pixel here).
-        mm_per_px = 0.4 / CALIB.fx * 1000
-        assert maps.maps["flatness"][centre] == pytest.approx(np.exp(-5 * np.tan(np.radians(tilt)) * mm_per_px),
-                                                              abs=0.03)
+        # The paper's units: metric depth (m) per pixel, 0.4 m / 600 px = 0.667 mm per pixel here.
+        m_per_px = 0.4 / CALIB.fx
+        assert maps.maps["flatness"][centre] == pytest.approx(np.exp(-5 * np.tan(np.radians(tilt)) * m_per_px),
+                                                              abs=1e-4)
         assert maps.maps["approach_normal"][centre] == pytest.approx(np.cos(np.radians(tilt)), abs=0.02)
         assert maps.maps["approach_ray"][centre] == pytest.approx(1.0, abs=1e-3)
         # Edge distance grows inwards and peaks at the deepest point (radius 80 px = 53 mm > d_safe).
@@ -78,6 +78,17 @@ def test_flatness_and_approach_on_tilted_planes():
         rim = (240 - maps.y0, 320 + 79 - maps.x0)
         assert maps.maps["edge"][rim] < 0.3
         assert (maps.geometric[~maps.mask] == 0).all()
+
+
+def test_normals_come_from_a_plane_fit_not_from_stereo_terraces():
+    z, labels = _plane_scene(20.0)
+    terraced = (np.round(z / 0.001) * 0.001).astype(np.float32)  # 1 mm steps (pixel-wise: 11–29° spread)
+    stem = np.zeros(labels.shape, bool)
+    maps = compute_score_maps(terraced, labels, stem, 1, (240, 160, 400, 320), CALIB, np.array([0, 0, 1.0]),
+                              GraspConfig())
+    inner = maps.mask & (maps.edge_mm > 10)
+    tilt = np.degrees(np.arccos(np.clip(maps.maps["approach_normal"][inner], 0, 1)))
+    assert np.percentile(tilt, 5) > 17 and np.percentile(tilt, 95) < 23  # no flat-looking terrace tops
 
 
 def test_edge_saturates_at_d_safe_in_the_papers_form_and_ignores_holes():
