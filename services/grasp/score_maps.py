@@ -17,7 +17,7 @@ import numpy as np
 from services.grasp.config import GraspConfig
 from shared.calibration import StereoCalibration
 
-__all__ = ["ScoreMaps", "compute_score_maps", "fill_nearest"]
+__all__ = ["ScoreMaps", "compute_score_maps"]
 
 MAP_NAMES = ("flatness", "approach_ray", "approach_normal", "edge", "accessibility", "stem", "geometric")
 
@@ -31,22 +31,11 @@ class ScoreMaps:
     mask: np.ndarray  # bool (h, w)
     depth_m: np.ndarray  # float32 (h, w), NaN unknown
     maps: dict[str, np.ndarray]  # float32 (h, w) each, MAP_NAMES
-    normal: np.ndarray  # float32 (h, w, 3) local unit normal, camera frame, facing the camera
     edge_mm: np.ndarray  # float32 (h, w) distance to the leaf's edge in millimetres
 
     @property
     def geometric(self) -> np.ndarray:
         return self.maps["geometric"]
-
-
-def fill_nearest(values: np.ndarray, known: np.ndarray) -> np.ndarray:
-    """Copy every unknown pixel's value from its nearest known pixel (so gradients don't see holes)."""
-    if known.all() or not known.any():
-        return np.where(known, values, 0).astype(np.float32)
-    _, nearest = cv2.distanceTransformWithLabels((~known).astype(np.uint8), cv2.DIST_L2, 3,
-                                                 labelType=cv2.DIST_LABEL_PIXEL)
-    ys, xs = np.nonzero(known)
-    return values[ys, xs].astype(np.float32)[nearest - 1]
 
 
 def _plane_slopes(depth_m: np.ndarray, known: np.ndarray, z_ref_m: float,
@@ -58,28 +47,42 @@ def _plane_slopes(depth_m: np.ndarray, known: np.ndarray, z_ref_m: float,
     pixel-wise gradients are 0 on a terrace and large at its step, so the flattest-looking pixel
     would be noise. A weighted least-squares plane over the leaf's own pixels (never the fill
     outside it, which would make every margin look flat) measures the surface the fingers meet.
+    The fit is smooth at the scale of sigma, so it runs on a grid `step` times coarser (area
+    averages of the weights and weighted depths) and is interpolated back.
     """
     h, w = known.shape
-    m = known.astype(np.float64)
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    z = np.where(known, depth_m.astype(np.float64) - z_ref_m, 0.0) * 1000.0  # mm, small numbers
+    step = max(1, int(sigma_px // 2.5))
+    hs, ws = -(-h // step), -(-w // step)
+    m_full = known.astype(np.float32)
+    z_full = np.where(known, depth_m - np.float32(z_ref_m), 0.0).astype(np.float32) * 1000.0  # mm
+    if step > 1:
+        m = cv2.resize(m_full, (ws, hs), interpolation=cv2.INTER_AREA).astype(np.float64)
+        mz = cv2.resize(z_full, (ws, hs), interpolation=cv2.INTER_AREA).astype(np.float64)
+    else:
+        m, mz = m_full.astype(np.float64), z_full.astype(np.float64)
+    u, v = np.meshgrid(np.arange(ws, dtype=np.float64) - ws / 2, np.arange(hs, dtype=np.float64) - hs / 2)
+    sigma = sigma_px / step
 
     def blur(a: np.ndarray) -> np.ndarray:
-        return cv2.GaussianBlur(a, (0, 0), sigma_px)
+        return cv2.GaussianBlur(a, (0, 0), sigma)
 
     s1 = np.maximum(blur(m), 1e-9)
-    mu, mv, mz = blur(m * u) / s1, blur(m * v) / s1, blur(z) / s1
+    mu, mv, mean_z = blur(m * u) / s1, blur(m * v) / s1, blur(mz) / s1
     cuu = blur(m * u * u) / s1 - mu * mu
     cvv = blur(m * v * v) / s1 - mv * mv
     cuv = blur(m * u * v) / s1 - mu * mv
-    cuz = blur(u * z) / s1 - mu * mz
-    cvz = blur(v * z) / s1 - mv * mz
+    cuz = blur(mz * u) / s1 - mu * mean_z
+    cvz = blur(mz * v) / s1 - mv * mean_z
     det = cuu * cvv - cuv * cuv
     ok = (det > 1e-6) & (s1 > 1e-3)
     det = np.where(ok, det, 1.0)
-    dz_du = np.where(ok, (cvv * cuz - cuv * cvz) / det, 0.0) / 1000.0
-    dz_dv = np.where(ok, (cuu * cvz - cuv * cuz) / det, 0.0) / 1000.0
-    return dz_du.astype(np.float32), dz_dv.astype(np.float32)
+    # mm per coarse pixel → metres per full-resolution pixel
+    dz_du = (np.where(ok, (cvv * cuz - cuv * cvz) / det, 0.0) / (1000.0 * step)).astype(np.float32)
+    dz_dv = (np.where(ok, (cuu * cvz - cuv * cuz) / det, 0.0) / (1000.0 * step)).astype(np.float32)
+    if step > 1:
+        dz_du = cv2.resize(dz_du, (ws * step, hs * step), interpolation=cv2.INTER_LINEAR)[:h, :w]
+        dz_dv = cv2.resize(dz_dv, (ws * step, hs * step), interpolation=cv2.INTER_LINEAR)[:h, :w]
+    return dz_du, dz_dv
 
 
 def _lamina_extent(mask: np.ndarray) -> np.ndarray:
@@ -125,7 +128,7 @@ def compute_score_maps(
     depth = depth_m[y0:y1, x0:x1]
     known = mask & np.isfinite(depth)
     z_leaf = float(np.median(depth[known])) if known.any() else float(config.workspace_depth_m[0])
-    z = fill_nearest(np.where(known, depth, np.nan), known) if known.any() else np.full(mask.shape, z_leaf, np.float32)
+    z = np.where(known, depth, np.float32(z_leaf)).astype(np.float32)  # for pixel ↔ metre scales only
     sigma_px = max(1.0, config.surface_fit_sigma_mm * 1e-3 * calib.fx / z_leaf)
     dz_du, dz_dv = _plane_slopes(depth, known, z_leaf, sigma_px)  # metres of depth per pixel
     # F as the paper writes it: exp(-5·|grad D|) with D the metric depth map (metres, per pixel).
@@ -134,8 +137,6 @@ def compute_score_maps(
     flatness = np.exp(-config.flatness_alpha * np.sqrt(dz_du * dz_du + dz_dv * dz_dv))
     gx = dz_du * (calib.fx / np.maximum(z, 1e-3))  # dZ/dX, metres per metre: the surface normal's slope
     gy = dz_dv * (calib.fy / np.maximum(z, 1e-3))
-    normal = np.dstack([gx, gy, -np.ones_like(gx)])
-    normal /= np.linalg.norm(normal, axis=2, keepdims=True)
     v = np.asarray(approach_cam, np.float32)
     v = v / np.linalg.norm(v)
     us = (np.arange(x0, x1, dtype=np.float32) - calib.cx) / calib.fx
@@ -143,7 +144,8 @@ def compute_score_maps(
     rx, ry = np.meshgrid(us, vs)
     ray_norm = np.sqrt(rx * rx + ry * ry + 1.0)
     approach_ray = np.abs(rx * v[0] + ry * v[1] + v[2]) / ray_norm
-    approach_normal = np.abs(normal @ v)
+    # |n·v| with n ∝ (dZ/dX, dZ/dY, −1), the local normal facing the camera
+    approach_normal = np.abs(gx * v[0] + gy * v[1] - v[2]) / np.sqrt(gx * gx + gy * gy + 1.0)
     edge_px = cv2.distanceTransform(np.pad(_lamina_extent(mask), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
     edge_mm = edge_px * (z / calib.fx) * 1000.0
     edge = np.minimum(1.0, edge_mm / _edge_reference_mm(edge_mm, mask, config))
@@ -190,4 +192,4 @@ def compute_score_maps(
     }
     for name in maps:
         maps[name] = np.where(mask, np.clip(maps[name], 0.0, 1.0), 0.0).astype(np.float32)
-    return ScoreMaps(x0, y0, mask, depth, maps, normal.astype(np.float32), edge_mm.astype(np.float32))
+    return ScoreMaps(x0, y0, mask, depth, maps, edge_mm.astype(np.float32))
