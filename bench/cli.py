@@ -15,6 +15,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The benchmark's options, shared by `leafgrasp bench` and `python -m bench.grasp_bench`."""
     parser.add_argument("--n", type=int, default=100, help="generated scenes (mixed difficulty)")
     parser.add_argument("--seed", type=int, default=50000, help="first scene seed (never training 1000–1999)")
+    parser.add_argument("--dense", type=int, default=30, help="extra crowded-canopy scenes, reported apart")
+    parser.add_argument("--dense-seed", type=int, default=55000, help="first seed of the crowded-canopy set")
     parser.add_argument("--model", type=Path, default=Path("services/grasp/default_model"),
                         help="GraspPointCNN folder (model.onnx + manifest.json)")
     parser.add_argument("--out", type=Path, default=Path("bench/results/grasp.json"), help="JSON report")

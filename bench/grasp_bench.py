@@ -47,6 +47,7 @@ __all__ = ["Method", "METHODS", "TABLE2", "TABLE3", "PAPER_TABLE2", "PAPER_TABLE
 logger = logging.getLogger(__name__)
 
 TRAINING_SEEDS = range(1000, 2000)
+DENSE_SEED = 55000  # the crowded-canopy set (difficulty "dense"), reported apart from the mixed one
 TEST_SEEDS = range(9001, 9011)
 BASELINE = "baseline"
 
@@ -147,9 +148,14 @@ def _rounded(value: Any) -> Any:
     return value
 
 
-def run_bench(n: int, first_seed: int, model_dir: Path, *, thresholds: JudgeThresholds | None = None,
-              rules: MetricRules | None = None, progress: bool = True) -> dict[str, Any]:
-    """Render, perceive, plan with every method, judge; the whole report as a JSON-able dict."""
+def run_bench(n: int, first_seed: int, model_dir: Path, *, dense: int = 0, dense_seed: int = DENSE_SEED,
+              thresholds: JudgeThresholds | None = None, rules: MetricRules | None = None,
+              progress: bool = True) -> dict[str, Any]:
+    """Render, perceive, plan with every method, judge; the whole report as a JSON-able dict.
+
+    `n` mixed scenes (easy/medium/hard in turn) from `first_seed`, then `dense` crowded-canopy
+    scenes from `dense_seed`, reported apart.
+    """
     import cv2
 
     from bench.baseline import plan_baseline
@@ -157,9 +163,14 @@ def run_bench(n: int, first_seed: int, model_dir: Path, *, thresholds: JudgeThre
     from services.perception.pipeline import Perception
     from services.sim.scenes import generate_scene
 
-    if n < 1:
-        raise BadInput("--n must be at least 1")
+    if n < 1 or dense < 0:
+        raise BadInput("--n must be at least 1 and --dense at least 0")
     _check_seeds(first_seed, n)
+    _check_seeds(dense_seed, dense)
+    if dense and first_seed < dense_seed + dense and dense_seed < first_seed + n:
+        raise BadInput(f"the dense seeds {dense_seed}–{dense_seed + dense - 1} overlap the mixed ones")
+    plan_scenes = [(seed, None) for seed in range(first_seed, first_seed + n)]
+    plan_scenes += [(seed, "dense") for seed in range(dense_seed, dense_seed + dense)]
     th, rl = thresholds or JudgeThresholds(), rules or MetricRules()
     cv2.setNumThreads(2)
     cnn = _load_cnn(model_dir)
@@ -169,15 +180,16 @@ def run_bench(n: int, first_seed: int, model_dir: Path, *, thresholds: JudgeThre
     scenes: list[dict[str, Any]] = []
     started = time.perf_counter()
     backends: tuple[str, str] = ("", "")
-    for i, seed in enumerate(range(first_seed, first_seed + n), start=1):
+    for i, (seed, level) in enumerate(plan_scenes, start=1):
         t0 = time.perf_counter()
-        scene = generate_scene(seed)
+        scene = generate_scene(seed, level)
         truth = truth_from_scene(scene)
         oracle = scene_oracle(truth, th, rl)
         difficulty = scene.world.difficulty
         try:
+            # The gantry reports the camera pose with every pair: the planner descends along the true vertical.
             leaf_scene = perception.perceive(scene.pair.left_bgr, scene.pair.right_bgr, scene.calibration,
-                                             scene_id=scene.name)
+                                             scene_id=scene.name, camera_pose=scene.camera_pose)
             backends = (leaf_scene.info.depth_backend, leaf_scene.info.segmentation_backend)
         except Exception:  # one broken scene must not void the run: it is every planner's "error"
             logger.exception("%s: perception failed", scene.name)
@@ -209,10 +221,10 @@ def run_bench(n: int, first_seed: int, model_dir: Path, *, thresholds: JudgeThre
                                    for k, r in row.items()}})
         if progress:
             shown = " ".join(f"{k}={_short(row[k])}" for k in TABLE2)
-            print(f"[{i}/{n}] {scene.name} {difficulty:6s} {shown} ({time.perf_counter() - t0:.1f} s)",
+            print(f"[{i}/{len(plan_scenes)}] {scene.name} {difficulty:6s} {shown} ({time.perf_counter() - t0:.1f} s)",
                   file=sys.stderr, flush=True)
-    return _report(records, scenes, n=n, first_seed=first_seed, cnn=cnn, th=th, rl=rl, backends=backends,
-                   wall_s=time.perf_counter() - started)
+    return _report(records, scenes, n=n, first_seed=first_seed, dense=dense, dense_seed=dense_seed, cnn=cnn,
+                   th=th, rl=rl, backends=backends, wall_s=time.perf_counter() - started)
 
 
 def _subset(recs: list[GraspRecord], scenes: set[str]) -> list[GraspRecord]:
@@ -220,9 +232,13 @@ def _subset(recs: list[GraspRecord], scenes: set[str]) -> list[GraspRecord]:
 
 
 def _report(records: dict[str, list[GraspRecord]], scenes: list[dict[str, Any]], *, n: int, first_seed: int,
-            cnn: Any, th: JudgeThresholds, rl: MetricRules, backends: tuple[str, str], wall_s: float) -> dict[str, Any]:
-    by_difficulty = {d: {s["scene"] for s in scenes if s["difficulty"] == d} for d in ("easy", "medium", "hard")}
-    compound = {r.scene for key in (BASELINE, "hybrid") for r in records[key] if r.status == "ok" and r.compound_leaf}
+            dense: int, dense_seed: int, cnn: Any, th: JudgeThresholds, rl: MetricRules, backends: tuple[str, str],
+            wall_s: float) -> dict[str, Any]:
+    by_difficulty = {d: {s["scene"] for s in scenes if s["difficulty"] == d} for d in ("easy", "medium", "hard", "dense")}
+    mixed = by_difficulty["easy"] | by_difficulty["medium"] | by_difficulty["hard"]
+    dense_set = by_difficulty["dense"]
+    compound = {r.scene for key in (BASELINE, "hybrid") for r in records[key]
+                if r.status == "ok" and r.compound_leaf and r.scene in mixed}
     methods: dict[str, Any] = {}
     for m in METHODS:
         recs = records[m.key]
@@ -231,13 +247,18 @@ def _report(records: dict[str, list[GraspRecord]], scenes: list[dict[str, Any]],
         methods[m.key] = {
             "label": m.label,
             "config": None if m.config is None else m.config.model_dump(mode="json", include={"mode", "without", "cnn_cap"}),
-            "metrics": aggregate(recs).model_dump(mode="json"),
+            "metrics": aggregate(_subset(recs, mixed)).model_dump(mode="json"),
+            "metrics_dense": aggregate(_subset(recs, dense_set)).model_dump(mode="json") if dense_set else None,
             "osr_by_subset": breakdown,
             "decided_by": dict(Counter(r.decided_by or "none" for r in recs)),
         }
+    paired = {f"{a}_vs_{b}{suffix}": paired_comparison(_subset(records[a], subset), _subset(records[b], subset))
+              for suffix, subset in (("", mixed), ("_dense", dense_set)) if subset
+              for a, b in (("hybrid", "geometric"), ("hybrid", BASELINE))}
     return {
         "meta": {
             "n": n, "first_seed": first_seed, "seeds": [first_seed, first_seed + n - 1],
+            "dense": dense, "dense_seeds": [dense_seed, dense_seed + dense - 1] if dense else None,
             "difficulty_counts": {d: len(s) for d, s in by_difficulty.items()},
             "compound_scenes": len(compound),
             "ungraspable_scenes": sum(not s["graspable"] for s in scenes),
@@ -248,10 +269,7 @@ def _report(records: dict[str, list[GraspRecord]], scenes: list[dict[str, Any]],
             "thresholds": th.model_dump(), "rules": rl.model_dump(mode="json"),
         },
         "methods": methods,
-        "paired": {
-            "hybrid_vs_geometric": paired_comparison(records["hybrid"], records["geometric"]),
-            "hybrid_vs_baseline": paired_comparison(records["hybrid"], records[BASELINE]),
-        },
+        "paired": paired,
         "paper": {"table2": PAPER_TABLE2, "table3": PAPER_TABLE3},
         "scenes": scenes,
     }
@@ -289,12 +307,23 @@ def render_markdown(report: dict[str, Any]) -> str:
         out.append(f"| {methods[key]['label']} | {_cell(m['gpa_mm'], p and p[0])} | {_cell(m['fas'], p and p[1])} | "
                    f"{_cell(m['ech'], p and p[2])} | {m['ech_n']} | {_cell(m['pt_ms'], p and p[3])} | "
                    f"{_f(m['grasp_ms'])} | {_osr_cell(m, p and p[4])} |")
+    if meta.get("dense"):
+        out += ["", f"### Table 2 on the crowded-canopy set: {meta['dense']} scenes (difficulty dense, seeds "
+                f"{meta['dense_seeds'][0]}–{meta['dense_seeds'][1]})", "",
+                "| Method | GPA (mm) ↓ | FAS (%) ↑ | ECH (%) ↑ | ECH n | PT (ms) ↓ | grasp (ms) | OSR (%) ↑ |",
+                "|---|---|---|---|---|---|---|---|"]
+        for key in TABLE2:
+            m = methods[key]["metrics_dense"]
+            out.append(f"| {methods[key]['label']} | {_f(m['gpa_mm'])} | {_f(m['fas'])} | {_f(m['ech'])} | "
+                       f"{m['ech_n']} | {_f(m['pt_ms'])} | {_f(m['grasp_ms'])} | {_osr_cell(m, None)} |")
+    subsets = ("easy", "medium", "hard", "compound", *(("dense",) if meta.get("dense") else ()))
     out += ["", "### OSR by subset (%, n)", "",
-            f"| Method | easy | medium | hard (dense canopy) | compound leaves ({meta['compound_scenes']} scenes) |",
-            "|---|---|---|---|---|"]
+            f"| Method | easy | medium | hard | compound leaves ({meta['compound_scenes']} scenes) |"
+            + (" crowded canopy (extra set) |" if meta.get("dense") else ""),
+            "|---|---|---|---|---|" + ("---|" if meta.get("dense") else "")]
     for key in TABLE2:
         sub = methods[key]["osr_by_subset"]
-        cells = " | ".join(f"{_f(sub[d]['osr'])} ({sub[d]['osr_n']})" for d in ("easy", "medium", "hard", "compound"))
+        cells = " | ".join(f"{_f(sub[d]['osr'])} ({sub[d]['osr_n']})" for d in subsets)
         out.append(f"| {methods[key]['label']} | {cells} |")
     out += ["", "### Table 3: ablations (hybrid, one change each)", "",
             "| Configuration | GPA (mm) ↓ | FAS (%) ↑ | ECH (%) ↑ | ECH n | PT (ms) | grasp (ms) | OSR (%) ↑ |",
@@ -308,7 +337,8 @@ def render_markdown(report: dict[str, Any]) -> str:
     out += ["", "### Paired comparisons (scenes)", "",
             "| A vs B | A wins | B wins | both succeed | both fail | exact McNemar p |", "|---|---|---|---|---|---|"]
     for name, pc in report["paired"].items():
-        a, b = name.split("_vs_")
+        a, b = name.removesuffix("_dense").split("_vs_")
+        b += " (crowded canopy)" if name.endswith("_dense") else ""
         out.append(f"| {a} vs {b} | {pc['wins']} | {pc['losses']} | {pc['both_succeed']} | {pc['both_fail']} | "
                    f"{pc['mcnemar_p']:.3g} |")
     reasons = (*FAILURE_REASONS, "no_target", "error")
@@ -353,7 +383,8 @@ def report_json(report: dict[str, Any]) -> str:
 
 
 def run_from_args(args: argparse.Namespace) -> int:
-    report = run_bench(args.n, args.seed, args.model, progress=not args.quiet)
+    report = run_bench(args.n, args.seed, args.model, dense=args.dense, dense_seed=args.dense_seed,
+                       progress=not args.quiet)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(report_json(report))
     sys.stdout.write(render_markdown(report))

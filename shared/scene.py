@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from shared.calibration import StereoCalibration
 
-__all__ = ["LeafProperties", "CameraPose", "SceneInfo", "LeafScene", "rotation_rpy_deg"]
+__all__ = ["LeafProperties", "CameraPose", "SceneInfo", "LeafScene", "rotation_rpy_deg", "rpy_deg_from_rotation"]
 
 
 def rotation_rpy_deg(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.ndarray:
@@ -30,6 +30,19 @@ def rotation_rpy_deg(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.nd
     rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
     result: np.ndarray = rz @ ry @ rx
     return result
+
+
+def rpy_deg_from_rotation(rot: np.ndarray) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) in degrees with R = Rz(yaw)·Ry(pitch)·Rx(roll): the inverse of rotation_rpy_deg."""
+    r = np.asarray(rot, dtype=float)
+    pitch = math.asin(max(-1.0, min(1.0, -r[2, 0])))
+    if abs(r[2, 0]) < 1.0 - 1e-9:
+        roll = math.atan2(r[2, 1], r[2, 2])
+        yaw = math.atan2(r[1, 0], r[0, 0])
+    else:  # gimbal lock: only yaw ± roll is defined; put it all in yaw
+        roll = 0.0
+        yaw = math.atan2(-r[0, 1], r[1, 1])
+    return math.degrees(roll), math.degrees(pitch), math.degrees(yaw)
 
 
 class LeafProperties(BaseModel):
@@ -66,6 +79,13 @@ class CameraPose(BaseModel):
     pitch_deg: float = 0.0
     roll_deg: float = 0.0
 
+    @classmethod
+    def from_rotation(cls, rotation: np.ndarray, position_m: np.ndarray) -> CameraPose:
+        """The pose whose rotation (camera → gantry) and position are these."""
+        roll, pitch, yaw = rpy_deg_from_rotation(rotation)
+        t = np.asarray(position_m, dtype=float)
+        return cls(x_m=float(t[0]), y_m=float(t[1]), z_m=float(t[2]), roll_deg=roll, pitch_deg=pitch, yaw_deg=yaw)
+
     def rotation(self) -> np.ndarray:
         """Camera frame → gantry frame (a downward camera has roll 180°)."""
         return rotation_rpy_deg(self.roll_deg, self.pitch_deg, self.yaw_deg)
@@ -90,6 +110,14 @@ class SceneInfo(BaseModel):
     depth_backend: str
     segmentation_backend: str
     timing_ms: dict[str, float] = Field(default_factory=dict)
+
+    def approach_in_camera(self) -> np.ndarray:
+        """Unit vertical descent direction in the camera frame (the optical axis when no pose is known)."""
+        if self.camera_pose is None:
+            return np.array([0.0, 0.0, 1.0])
+        down = self.camera_pose.down_in_camera()
+        unit: np.ndarray = down / np.linalg.norm(down)
+        return unit
 
 
 @dataclass

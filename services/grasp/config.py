@@ -62,6 +62,11 @@ class GraspConfig(BaseModel):
         "a leaf whose deepest point is nearer its margin than this has no point where the 6×6 mm needle "
         "array (half-diagonal 4.2 mm) plus ≈ 2 mm positioning error lands on lamina: a petiole or stem "
         "segmented as a leaf, a grass blade"))
+    # The judge takes a point up to 22° steep; a leaf whose best-fit plane is steeper than 30° rarely
+    # has such a patch (small, curled leaflets in a crowded canopy). Validation seeds 45000–45039
+    # (dense canopies): OSR 90 → 100 %, GPA 8.8 → 5.9 mm; 25° lost a usable leaf on seeds 40060+.
+    max_leaf_tilt_deg: float = Field(30.0, gt=0, le=90, description=(
+        "leaves whose fitted plane is steeper than this against the approach direction are skipped"))
     max_leaf_occlusion: float = Field(0.6, ge=0, le=1, description="leaves with less known depth are skipped")
     leaves_to_try: int = Field(3, ge=1, description="leaves whose candidates validation may fall back to")
     candidates: int = Field(20, ge=1)

@@ -22,9 +22,11 @@ class LeafScore:
     total: float
 
 
-def eligible(leaf: LeafProperties, config: GraspConfig) -> bool:
-    """Big enough to grip and with enough known depth to plan on."""
-    return leaf.area_cm2 >= config.min_leaf_area_cm2 and leaf.occlusion_ratio <= config.max_leaf_occlusion
+def eligible(leaf: LeafProperties, config: GraspConfig, approach_cam: np.ndarray) -> bool:
+    """Big enough to grip, with enough known depth to plan on, and not too steep to descend onto."""
+    cos_tilt = abs(float(np.dot(leaf.normal, approach_cam)))
+    return bool(leaf.area_cm2 >= config.min_leaf_area_cm2 and leaf.occlusion_ratio <= config.max_leaf_occlusion
+            and cos_tilt >= np.cos(np.radians(config.max_leaf_tilt_deg)))
 
 
 def score_leaves(leaves: list[LeafProperties], calib: StereoCalibration, config: GraspConfig) -> list[LeafScore]:

@@ -37,15 +37,6 @@ class PlanResult:
     maps: ScoreMaps | None = None
 
 
-def _approach_direction(scene: LeafScene) -> np.ndarray:
-    """The vertical descent direction in the camera frame (the optical axis when no pose is known)."""
-    pose = scene.info.camera_pose
-    if pose is None:
-        return np.array([0.0, 0.0, 1.0])
-    down = pose.down_in_camera()
-    return down / np.linalg.norm(down)
-
-
 class GraspPlanner:
     def __init__(self, config: GraspConfig | None = None, cnn: GraspCNN | None = None) -> None:
         self.config = config or GraspConfig()
@@ -75,7 +66,8 @@ class GraspPlanner:
     def _plan_into(self, scene: LeafScene, result: PlanResult, smooth_key: str | None) -> None:
         cfg, plan = self.config, result.plan
         calib = scene.info.calibration
-        candidates_leaves = [leaf for leaf in scene.leaves if eligible(leaf, cfg)]
+        approach = scene.info.approach_in_camera()
+        candidates_leaves = [leaf for leaf in scene.leaves if eligible(leaf, cfg, approach)]
         if not scene.leaves:
             plan.reason = "no leaves in view"
             return
@@ -87,7 +79,6 @@ class GraspPlanner:
                                    pixels=s.leaf.pixels, touches_border=s.leaf.touches_border, clutter=s.clutter,
                                    distance=s.distance, visibility=s.visibility) for s in ranked]
         plan.pareto_front = pareto_front(ranked)
-        approach = _approach_direction(scene)
         reasons: list[str] = []
         for leaf_score in ranked[: cfg.leaves_to_try]:
             leaf = leaf_score.leaf

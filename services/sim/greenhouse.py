@@ -14,7 +14,6 @@ plant's pot from afar on a bare ground plane; nothing else is modelled.
 
 from __future__ import annotations
 
-import math
 import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -24,12 +23,12 @@ import numpy as np
 from services.motion.config import Bed, BedPlant, default_motion_calibration, grid_bed
 from services.motion.kinematics import MotionCalibration, camera_pose_in_gantry, tool_pose_in_gantry
 from services.motion.limits import MachinePose
-from services.sim.plant import DIFFICULTIES, PlantWorld, generate_world
+from services.sim.plant import ALL_DIFFICULTIES, DIFFICULTIES, PlantWorld, generate_world
 from services.sim.render import CameraExtrinsics, RenderedPair, render_pair
 from services.sim.scenes import DEFAULT_CALIBRATION
 from shared.calibration import StereoCalibration
 from shared.errors import BadInput, NotFound
-from shared.scene import CameraPose
+from shared.scene import CameraPose, rpy_deg_from_rotation
 
 __all__ = [
     "GreenhouseConfig",
@@ -86,25 +85,8 @@ class CameraView:
     machine: MachinePose
 
 
-def rpy_deg_from_rotation(rot: np.ndarray) -> tuple[float, float, float]:
-    """(roll, pitch, yaw) in degrees with R = Rz(yaw)·Ry(pitch)·Rx(roll) (kinematics' convention)."""
-    r = np.asarray(rot, dtype=float)
-    pitch = math.asin(max(-1.0, min(1.0, -r[2, 0])))
-    if abs(r[2, 0]) < 1.0 - 1e-9:
-        roll = math.atan2(r[2, 1], r[2, 2])
-        yaw = math.atan2(r[1, 0], r[0, 0])
-    else:  # gimbal lock: only yaw ± roll is defined; put it all in yaw
-        roll = 0.0
-        yaw = math.atan2(-r[0, 1], r[1, 1])
-    return math.degrees(roll), math.degrees(pitch), math.degrees(yaw)
-
-
 def camera_pose_from_matrix(pose_g: np.ndarray) -> CameraPose:
-    roll, pitch, yaw = rpy_deg_from_rotation(pose_g[:3, :3])
-    t = pose_g[:3, 3]
-    return CameraPose(
-        x_m=float(t[0]), y_m=float(t[1]), z_m=float(t[2]), roll_deg=roll, pitch_deg=pitch, yaw_deg=yaw
-    )
+    return CameraPose.from_rotation(pose_g[:3, :3], pose_g[:3, 3])
 
 
 def machine_pose_from_axes(axes: Mapping[str, float]) -> MachinePose:
@@ -120,8 +102,8 @@ class Greenhouse:
 
     def __init__(self, config: GreenhouseConfig | None = None) -> None:
         self.config = config or GreenhouseConfig()
-        if self.config.difficulty not in (*DIFFICULTIES, "mixed"):
-            raise BadInput(f"difficulty must be one of {DIFFICULTIES} or 'mixed', not {self.config.difficulty!r}")
+        if self.config.difficulty not in (*ALL_DIFFICULTIES, "mixed"):
+            raise BadInput(f"difficulty must be one of {ALL_DIFFICULTIES} or 'mixed', not {self.config.difficulty!r}")
         self._lock = threading.Lock()
         self._bed_seed = self.config.bed_seed
         self._plants = self._make_plants(self._bed_seed)

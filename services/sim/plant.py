@@ -21,12 +21,17 @@ __all__ = [
     "PlantWorld",
     "SurfacePoints",
     "DIFFICULTIES",
+    "ALL_DIFFICULTIES",
     "generate_world",
     "sample_leaf",
     "sample_tube",
 ]
 
-DIFFICULTIES = ("easy", "medium", "hard")
+DIFFICULTIES = ("easy", "medium", "hard")  # the mixed scene sets cycle through these
+# "dense": a crowded canopy beyond "hard" (more, closer leaves, more compound leaves and neighbours,
+# harsher light and camera tilt), generated only when asked for by name, so the seeds of the mixed
+# sets keep their scenes.
+ALL_DIFFICULTIES = (*DIFFICULTIES, "dense")
 
 # Point kinds in SurfacePoints.kind
 KIND_LEAF = 1
@@ -311,13 +316,13 @@ def _soil_colour(rng: np.random.Generator) -> tuple[float, float, float]:
 
 def generate_world(seed: int, difficulty: str = "medium") -> PlantWorld:
     """A deterministic plant for `seed`; difficulty sets leaf count, overlap and nuisance levels."""
-    if difficulty not in DIFFICULTIES:
-        raise ValueError(f"difficulty must be one of {DIFFICULTIES}, not {difficulty!r}")
+    if difficulty not in ALL_DIFFICULTIES:
+        raise ValueError(f"difficulty must be one of {ALL_DIFFICULTIES}, not {difficulty!r}")
     rng = np.random.default_rng(seed)
-    level = DIFFICULTIES.index(difficulty)
-    n_simple = int(rng.integers(*((3, 6), (5, 9), (7, 12))[level]))
-    n_compound = int(rng.integers(*((0, 1), (0, 2), (1, 3))[level]))
-    n_neighbour = int(rng.integers(*((0, 1), (0, 2), (1, 4))[level]))
+    level = ALL_DIFFICULTIES.index(difficulty)
+    n_simple = int(rng.integers(*((3, 6), (5, 9), (7, 12), (10, 16))[level]))
+    n_compound = int(rng.integers(*((0, 1), (0, 2), (1, 3), (2, 4))[level]))
+    n_neighbour = int(rng.integers(*((0, 1), (0, 2), (1, 4), (2, 5))[level]))
     pot_radius = float(rng.uniform(0.06, 0.09))
     pot_height = float(rng.uniform(0.1, 0.14))
     stem_top = float(rng.uniform(0.1, 0.22))
@@ -328,7 +333,7 @@ def generate_world(seed: int, difficulty: str = "medium") -> PlantWorld:
     next_id = 1
     # Leaves attach along the stem at spread-out azimuths (phyllotaxis-like golden angle).
     az0 = float(rng.uniform(0, 2 * np.pi))
-    spread = (1.0, 0.75, 0.55)[level]  # denser canopies attach leaves closer to the stem
+    spread = (1.0, 0.75, 0.55, 0.45)[level]  # denser canopies attach leaves closer to the stem
     n_attach = n_simple + n_compound
     compound_slots = set(rng.choice(n_attach, size=n_compound, replace=False).tolist()) if n_compound else set()
     for k in range(n_attach):
@@ -370,7 +375,7 @@ def generate_world(seed: int, difficulty: str = "medium") -> PlantWorld:
         soil_colour_bgr=_soil_colour(rng),
         background=str(rng.choice(["tray", "soil"])),
         light_dir=(float(light[0]), float(light[1]), float(light[2])),
-        gain=float(rng.uniform(*((0.9, 1.1), (0.8, 1.2), (0.65, 1.3))[level])),
+        gain=float(rng.uniform(*((0.9, 1.1), (0.8, 1.2), (0.65, 1.3), (0.6, 1.35))[level])),
         colour_temperature_bgr=(1.0 - warm, 1.0, 1.0 + warm),
         shadow_strength=float(rng.uniform(0.2, 0.35 + 0.15 * level)),
         noise_sigma=float(rng.uniform(1.0, 2.0 + 1.0 * level)),

@@ -16,6 +16,7 @@ from services.sim.plant import DIFFICULTIES, PlantWorld, generate_world
 from services.sim.render import RenderedPair, camera_for_world, render_pair
 from shared.calibration import StereoCalibration
 from shared.images import write_png
+from shared.scene import CameraPose
 
 __all__ = [
     "DEFAULT_CALIBRATION",
@@ -38,6 +39,12 @@ class GeneratedScene:
     world: PlantWorld
     pair: RenderedPair
     calibration: StereoCalibration
+
+    @property
+    def camera_pose(self) -> CameraPose:
+        """Where the left camera was (world frame, Z up), as a gantry reports it with each pair."""
+        cam = camera_for_world(self.world)
+        return CameraPose.from_rotation(cam.rotation.astype(np.float64), cam.centre_m.astype(np.float64))
 
 
 @dataclass

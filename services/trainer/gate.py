@@ -233,7 +233,7 @@ def build_benchmark(seeds: Sequence[int] | range, *, good_share: float | None = 
     from services.grasp.candidates import extract_patches, top_candidates
     from services.grasp.config import GraspConfig
     from services.grasp.leaf_selection import eligible, score_leaves
-    from services.grasp.planner import GraspPlanner, _approach_direction
+    from services.grasp.planner import GraspPlanner
     from services.grasp.score_maps import compute_score_maps
     from services.grasp.validation import validate_point
     from services.perception.pipeline import Perception
@@ -249,12 +249,13 @@ def build_benchmark(seeds: Sequence[int] | range, *, good_share: float | None = 
     for seed in seeds:
         generated = generate_scene(seed, None, calib)
         scene = perception.perceive(
-            generated.pair.left_bgr, generated.pair.right_bgr, calib, scene_id=generated.name
+            generated.pair.left_bgr, generated.pair.right_bgr, calib, scene_id=generated.name,
+            camera_pose=generated.camera_pose,
         )
         s = len(scene_ids)
         scene_ids.append(generated.name)
-        ranked = score_leaves([leaf for leaf in scene.leaves if eligible(leaf, cfg)], calib, cfg)
-        approach = _approach_direction(scene)
+        approach = scene.info.approach_in_camera()
+        ranked = score_leaves([leaf for leaf in scene.leaves if eligible(leaf, cfg, approach)], calib, cfg)
         # The planner's loop (services.grasp.planner), without a model: which leaf it would plan
         # on does not depend on the CNN, only which of that leaf's candidates it picks.
         for leaf_score in ranked[: cfg.leaves_to_try]:

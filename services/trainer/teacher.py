@@ -116,7 +116,8 @@ def teacher_samples(scene: LeafScene, planner: GraspPlanner, rng: np.random.Gene
 def _top_leaves(scene: LeafScene, planner: GraspPlanner, n: int) -> list[int]:
     from services.grasp.leaf_selection import eligible, score_leaves
 
-    leaves = [leaf for leaf in scene.leaves if eligible(leaf, planner.config)]
+    approach = scene.info.approach_in_camera()
+    leaves = [leaf for leaf in scene.leaves if eligible(leaf, planner.config, approach)]
     return [s.leaf.id for s in score_leaves(leaves, scene.info.calibration, planner.config)[:n]]
 
 
@@ -138,7 +139,7 @@ def build_teacher_dataset(seeds: Iterable[int], *, calibration: StereoCalibratio
     for n, seed in enumerate(seeds, start=1):
         generated = generate_scene(seed, None, calib)
         scene = perception.perceive(generated.pair.left_bgr, generated.pair.right_bgr, calib,
-                                    scene_id=generated.name)
+                                    scene_id=generated.name, camera_pose=generated.camera_pose)
         patches, labels, kinds = teacher_samples(scene, planner, np.random.default_rng(seed))
         if len(labels):
             ids = [f"{generated.name}/{k}{i}" for i, k in enumerate(kinds)]

@@ -17,9 +17,10 @@ from shared.scene import LeafProperties
 CALIB = StereoCalibration(width=640, height=480, fx=600, fy=600, cx=319.5, cy=239.5, baseline_m=0.08)
 
 
-def leaf(leaf_id=1, *, centroid=(320.0, 240.0), clearance=50.0, extent=50.0, dist=0.4, border=False, area=20.0):
+def leaf(leaf_id=1, *, centroid=(320.0, 240.0), clearance=50.0, extent=50.0, dist=0.4, border=False, area=20.0,
+         normal=(0, 0, -1)):
     return LeafProperties(id=leaf_id, pixels=5000, valid_depth_pixels=5000, centroid_px=centroid,
-                          centroid_m=(0.0, 0.0, dist), mean_distance_m=dist, area_cm2=area, normal=(0, 0, -1),
+                          centroid_m=(0.0, 0.0, dist), mean_distance_m=dist, area_cm2=area, normal=normal,
                           plane_residual_mm=0.1, occlusion_ratio=0.0, touches_border=border, clearance_px=clearance,
                           extent_px=extent, axis_angle_rad=0.0, bbox_px=(270, 190, 370, 290))
 
@@ -34,6 +35,22 @@ def test_leaf_scores_follow_the_paper_formulas():
     assert s.total == pytest.approx(0.35 * s.clutter + 0.35 * s.distance + 0.30 * s.visibility)
     (b,) = score_leaves([leaf(border=True)], CALIB, cfg)
     assert b.visibility == 0.0
+
+
+def test_too_small_or_too_steep_leaves_are_not_eligible():
+    from services.grasp.leaf_selection import eligible
+
+    down = np.array([0.0, 0.0, 1.0])
+    cfg = GraspConfig()
+    assert eligible(leaf(), cfg, down)
+    assert not eligible(leaf(area=cfg.min_leaf_area_cm2 / 2), cfg, down)
+    for tilt, ok in ((20.0, True), (40.0, False)):
+        n = (0.0, np.sin(np.radians(tilt)), -np.cos(np.radians(tilt)))
+        assert eligible(leaf(normal=n), cfg, down) is ok
+    # Steepness is against the gantry vertical, not the optical axis: a 40° camera tilt sees it flat.
+    tilted_down = np.array([0.0, np.sin(np.radians(40)), np.cos(np.radians(40))])
+    horizontal = tuple(-tilted_down)  # a horizontal leaf's normal faces up, against the descent
+    assert eligible(leaf(normal=horizontal), cfg, tilted_down) and not eligible(leaf(normal=horizontal), cfg, down)
 
 
 def test_isolated_leaf_beats_cluttered_one_and_ablation_changes_the_pick():
@@ -194,14 +211,11 @@ def test_unknown_ablation_is_refused():
 
 
 def test_approach_is_the_gantry_vertical_in_the_camera_frame():
-    from services.grasp.planner import _approach_direction
-    from shared.scene import CameraPose, LeafScene, SceneInfo
+    from shared.scene import CameraPose, SceneInfo
 
     def approach(pose):
-        info = SceneInfo(scene_id="a", calibration=CALIB, leaves=[], camera_pose=pose, depth_backend="x",
-                         segmentation_backend="x")
-        return _approach_direction(LeafScene(info, np.zeros((2, 2), np.float32), np.zeros((2, 2), np.uint16),
-                                             np.zeros((2, 2), bool)))
+        return SceneInfo(scene_id="a", calibration=CALIB, leaves=[], camera_pose=pose, depth_backend="x",
+                         segmentation_backend="x").approach_in_camera()
 
     np.testing.assert_allclose(approach(None), [0, 0, 1])
     # A camera looking straight down (roll 180° in the gantry frame) descends along its optical axis.
