@@ -169,7 +169,7 @@ def run_bench(n: int, first_seed: int, model_dir: Path, *, dense: int = 0, dense
     _check_seeds(dense_seed, dense)
     if dense and first_seed < dense_seed + dense and dense_seed < first_seed + n:
         raise BadInput(f"the dense seeds {dense_seed}–{dense_seed + dense - 1} overlap the mixed ones")
-    plan_scenes = [(seed, None) for seed in range(first_seed, first_seed + n)]
+    plan_scenes: list[tuple[int, str | None]] = [(seed, None) for seed in range(first_seed, first_seed + n)]
     plan_scenes += [(seed, "dense") for seed in range(dense_seed, dense_seed + dense)]
     th, rl = thresholds or JudgeThresholds(), rules or MetricRules()
     cv2.setNumThreads(2)

@@ -77,12 +77,13 @@ def _plane_slopes(depth_m: np.ndarray, known: np.ndarray, z_ref_m: float,
     ok = (det > 1e-6) & (s1 > 1e-3)
     det = np.where(ok, det, 1.0)
     # mm per coarse pixel → metres per full-resolution pixel
-    dz_du = (np.where(ok, (cvv * cuz - cuv * cvz) / det, 0.0) / (1000.0 * step)).astype(np.float32)
-    dz_dv = (np.where(ok, (cuu * cvz - cuv * cuz) / det, 0.0) / (1000.0 * step)).astype(np.float32)
-    if step > 1:
-        dz_du = cv2.resize(dz_du, (ws * step, hs * step), interpolation=cv2.INTER_LINEAR)[:h, :w]
-        dz_dv = cv2.resize(dz_dv, (ws * step, hs * step), interpolation=cv2.INTER_LINEAR)[:h, :w]
-    return dz_du, dz_dv
+    slopes = []
+    for numerator in (cvv * cuz - cuv * cvz, cuu * cvz - cuv * cuz):
+        coarse = (np.where(ok, numerator / det, 0.0) / (1000.0 * step)).astype(np.float32)
+        if step > 1:
+            coarse = cv2.resize(coarse, (ws * step, hs * step), interpolation=cv2.INTER_LINEAR)[:h, :w]
+        slopes.append(np.ascontiguousarray(coarse, dtype=np.float32))
+    return slopes[0], slopes[1]
 
 
 def _lamina_extent(mask: np.ndarray) -> np.ndarray:
