@@ -80,9 +80,9 @@ def _plane_slopes(depth_m: np.ndarray, known: np.ndarray, z_ref_m: float,
     slopes = []
     for numerator in (cvv * cuz - cuv * cvz, cuu * cvz - cuv * cuz):
         coarse = (np.where(ok, numerator / det, 0.0) / (1000.0 * step)).astype(np.float32)
-        if step > 1:
-            coarse = cv2.resize(coarse, (ws * step, hs * step), interpolation=cv2.INTER_LINEAR)[:h, :w]
-        slopes.append(np.ascontiguousarray(coarse, dtype=np.float32))
+        full = cv2.resize(coarse, (ws * step, hs * step), interpolation=cv2.INTER_LINEAR)[:h, :w] if step > 1 \
+            else coarse
+        slopes.append(np.ascontiguousarray(full, dtype=np.float32))
     return slopes[0], slopes[1]
 
 
