@@ -250,7 +250,7 @@ def _report(records: dict[str, list[GraspRecord]], scenes: list[dict[str, Any]],
             "metrics": aggregate(_subset(recs, mixed)).model_dump(mode="json"),
             "metrics_dense": aggregate(_subset(recs, dense_set)).model_dump(mode="json") if dense_set else None,
             "osr_by_subset": breakdown,
-            "decided_by": dict(Counter(r.decided_by or "none" for r in recs)),
+            "decided_by": dict(Counter(r.decided_by or "none" for r in _subset(recs, mixed))),
         }
     paired = {f"{a}_vs_{b}{suffix}": paired_comparison(_subset(records[a], subset), _subset(records[b], subset))
               for suffix, subset in (("", mixed), ("_dense", dense_set)) if subset
@@ -261,7 +261,7 @@ def _report(records: dict[str, list[GraspRecord]], scenes: list[dict[str, Any]],
             "dense": dense, "dense_seeds": [dense_seed, dense_seed + dense - 1] if dense else None,
             "difficulty_counts": {d: len(s) for d, s in by_difficulty.items()},
             "compound_scenes": len(compound),
-            "ungraspable_scenes": sum(not s["graspable"] for s in scenes),
+            "ungraspable_scenes": sum(not s["graspable"] for s in scenes if s["scene"] in mixed),
             "model_version": cnn.version, "model_dir": str(cnn.model_dir),
             "perception": {"depth": backends[0], "segmentation": backends[1]},
             "git_commit": _git_commit(), "python": platform.python_version(), "cpus": os.cpu_count(),
@@ -342,7 +342,7 @@ def render_markdown(report: dict[str, Any]) -> str:
         out.append(f"| {a} vs {b} | {pc['wins']} | {pc['losses']} | {pc['both_succeed']} | {pc['both_fail']} | "
                    f"{pc['mcnemar_p']:.3g} |")
     reasons = (*FAILURE_REASONS, "no_target", "error")
-    out += ["", f"### Failures by judge reason ({meta['ungraspable_scenes']} scenes have no graspable point; a "
+    out += ["", f"### Failures by judge reason, mixed set ({meta['ungraspable_scenes']} scenes have no graspable point; a "
             "refusal there is correct and left out of OSR)", "",
             "| Method | " + " | ".join(reasons) + " | correct refusals | decided by |",
             "|" + "---|" * (len(reasons) + 3)]

@@ -78,6 +78,8 @@ class GraspConfig(BaseModel):
     static_cnn_weight: float = Field(0.3, ge=0, le=1, description="static mode: S = (1-w)·S_CV + w·S_ML")
     gripper_clearance_radius_m: float = Field(0.015, gt=0, description="corridor radius above the point")
     corridor_margin_m: float = Field(0.005, ge=0, description="something this much above the point blocks it")
+    corridor_max_blocked_mm2: float = Field(14.0, ge=0, description=(
+        "more surface than this (mm², at its own depth) above the point inside the corridor blocks it"))
     workspace_depth_m: tuple[float, float] = Field((0.2, 0.8), description="reachable camera depth range")
     workspace_half_width_m: float = Field(0.25, gt=0, description="reachable |X|, |Y| in the camera frame")
     kalman_process_noise_m: float = Field(0.003, gt=0)

@@ -38,8 +38,12 @@ def validate_point(
     disk = (xx - u) ** 2 + (yy - v) ** 2 <= r_px * r_px
     lab = labels[y0:y1, x0:x1]
     z = depth_m[y0:y1, x0:x1]
-    other = disk & (((lab != leaf_id) & (lab != 0)) | stem_mask[y0:y1, x0:x1])
+    # Any surface but the target leaf counts, segmented or not: an unsegmented leaf fragment or
+    # petiole is as solid to a finger as a labelled one.
+    other = disk & ((lab != leaf_id) | stem_mask[y0:y1, x0:x1])
     above = other & np.isfinite(z) & (z < point_m[2] - config.corridor_margin_m)
-    if above.sum() > 0.02 * disk.sum():
-        return "approach corridor blocked by another leaf or a stem"
+    # Each pixel's area at its own depth: a petiole across the corridor is a few mm², not a share.
+    blocked_mm2 = float(np.sum((z[above] * 1000.0 / calib.fx) ** 2))
+    if blocked_mm2 > config.corridor_max_blocked_mm2:
+        return f"approach corridor blocked by another leaf or a stem ({blocked_mm2:.0f} mm² above the point)"
     return None

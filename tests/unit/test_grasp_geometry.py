@@ -201,6 +201,14 @@ def test_validation_refuses_blocked_corridor_and_out_of_workspace():
     labels2[230:250, 325:345] = 2  # another leaf 3 cm higher, beside the point
     z2[230:250, 325:345] = 0.37
     assert "corridor" in validate_point((320, 240), point, 1, z2, labels2, stem, CALIB, cfg)
+    # An unsegmented surface (label 0) above the lamina blocks the fingers just the same; a sliver does not.
+    z3, labels3 = z.copy(), labels.copy()
+    labels3[236:244, 325:333] = 0  # 8 × 8 px = 28 mm² at 0.37 m
+    z3[236:244, 325:333] = 0.37
+    assert "corridor" in validate_point((320, 240), point, 1, z3, labels3, stem, CALIB, cfg)
+    labels3[236:244, 325:333], z3[236:244, 325:333] = 1, z[236:244, 325:333]
+    labels3[239:241, 325:331], z3[239:241, 325:331] = 0, 0.37  # 2 × 6 px ≈ 5 mm²
+    assert validate_point((320, 240), point, 1, z3, labels3, stem, CALIB, cfg) is None
     assert "workspace" in validate_point((320, 240), np.array([0, 0, 0.95]), 1, z, labels, stem, CALIB, cfg)
     assert "depth" in validate_point((320, 240), np.array([0, 0, np.nan]), 1, z, labels, stem, CALIB, cfg)
 
