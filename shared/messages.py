@@ -124,6 +124,8 @@ class SampleRecord(BaseModel):
     label: int | None = Field(None, description="1 held, 0 empty; None while unlabelled or for faults")
     valid_depth_fraction: float = 1.0
     created_at: datetime
+    # Older grasp services send no version: their patches were score maps version 1.
+    maps_version: int = Field(1, ge=1, description="score maps version of the patch (shared.patch_spec)")
 
 
 class SampleBatch(BaseModel):

@@ -38,7 +38,7 @@ import numpy as np
 
 from shared.errors import BadInput
 from shared.messages import GraspOutcome, OutcomeKind, SampleRecord
-from shared.patch_spec import PATCH_CHANNELS, PATCH_SIZE_PX
+from shared.patch_spec import PATCH_CHANNELS, PATCH_SIZE_PX, SCORE_MAPS_VERSION
 from shared.plan import GraspPlan
 
 __all__ = ["LABELS", "LoggedCandidate", "PruneResult", "SampleLog", "SampleLogStats", "sample_id"]
@@ -49,7 +49,8 @@ PATCH_SHAPE = (len(PATCH_CHANNELS), PATCH_SIZE_PX, PATCH_SIZE_PX)
 _PATCH_BYTES = int(np.prod(PATCH_SHAPE)) * 4
 # Outcome → label of the chosen candidate; outcomes not listed give no label.
 LABELS: dict[str, int] = {"held": 1, "empty": 0}
-_SCHEMA_VERSION = 1
+# 2: candidates and samples record the score maps version of their patch (1 before the column).
+_SCHEMA_VERSION = 2
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -73,7 +74,8 @@ CREATE TABLE IF NOT EXISTS candidates (
     cnn REAL,
     valid_depth_fraction REAL NOT NULL,
     created_at REAL NOT NULL,
-    patch BLOB NOT NULL
+    patch BLOB NOT NULL,
+    maps_version INTEGER NOT NULL DEFAULT 1
 );
 CREATE INDEX IF NOT EXISTS candidates_plan ON candidates(plan_id);
 CREATE INDEX IF NOT EXISTS candidates_created ON candidates(created_at);
@@ -91,7 +93,8 @@ CREATE TABLE IF NOT EXISTS samples (
     outcome TEXT NOT NULL,
     label INTEGER,
     labelled_at REAL NOT NULL,
-    patch BLOB NOT NULL
+    patch BLOB NOT NULL,
+    maps_version INTEGER NOT NULL DEFAULT 1
 );
 CREATE TABLE IF NOT EXISTS outcomes (
     plan_id TEXT PRIMARY KEY,
@@ -106,7 +109,7 @@ CREATE INDEX IF NOT EXISTS outcomes_received ON outcomes(received_at);
 
 _SAMPLE_COLUMNS = (
     "cursor, sample_id, plan_id, scene_id, candidate_index, chosen, geometric, cnn, "
-    "valid_depth_fraction, created_at, outcome, label, patch"
+    "valid_depth_fraction, created_at, outcome, label, patch, maps_version"
 )
 
 
@@ -188,6 +191,12 @@ class SampleLog:
                 self._db.execute("INSERT INTO meta(key, value) VALUES ('schema_version', ?)", (str(_SCHEMA_VERSION),))
                 self._db.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('acked_cursor', '0')")
                 self._db.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('gantry_id', ?)", (self.gantry_id,))
+            elif int(row[0]) == 1:
+                # Schema 1 logs hold version-1 patches: the column's default says so.
+                for table in ("candidates", "samples"):
+                    self._db.execute(f"ALTER TABLE {table} ADD COLUMN maps_version INTEGER NOT NULL DEFAULT 1")
+                self._db.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(_SCHEMA_VERSION),))
+                log.warning("%s: sample log migrated to schema %d", self.path, _SCHEMA_VERSION)
             elif int(row[0]) != _SCHEMA_VERSION:
                 raise BadInput(f"{self.path}: sample log schema {row[0]}, this code knows {_SCHEMA_VERSION}")
             owner = self._db.execute("SELECT value FROM meta WHERE key='gantry_id'").fetchone()
@@ -256,6 +265,7 @@ class SampleLog:
                 float(c.valid_depth_fraction),
                 now,
                 patches[k].tobytes(),
+                SCORE_MAPS_VERSION,
             )
             for k, c in enumerate(cands)
         ]
@@ -269,7 +279,7 @@ class SampleLog:
                 return 0  # logged before
             db.executemany(
                 "INSERT OR IGNORE INTO candidates(sample_id, plan_id, scene_id, candidate_index, chosen, geometric,"
-                " cnn, valid_depth_fraction, created_at, patch) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                " cnn, valid_depth_fraction, created_at, patch, maps_version) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 rows,
             )
             early = db.execute("SELECT outcome FROM outcomes WHERE plan_id = ?", (plan.plan_id,)).fetchone()
@@ -311,9 +321,9 @@ class SampleLog:
         # Candidate order inside a plan keeps cursors deterministic.
         moved = db.execute(
             "INSERT OR IGNORE INTO samples(sample_id, plan_id, scene_id, candidate_index, chosen, geometric, cnn,"
-            " valid_depth_fraction, created_at, outcome, label, labelled_at, patch)"
+            " valid_depth_fraction, created_at, outcome, label, labelled_at, patch, maps_version)"
             " SELECT sample_id, plan_id, scene_id, candidate_index, chosen, geometric, cnn, valid_depth_fraction,"
-            " created_at, ?, CASE WHEN chosen = 1 THEN ? ELSE NULL END, ?, patch"
+            " created_at, ?, CASE WHEN chosen = 1 THEN ? ELSE NULL END, ?, patch, maps_version"
             " FROM candidates WHERE plan_id = ? ORDER BY candidate_index",
             (outcome, label, now, plan_id),
         ).rowcount
@@ -397,7 +407,7 @@ class SampleLog:
         patches = np.empty((len(rows), *PATCH_SHAPE), np.float32)
         for k, row in enumerate(rows):
             (cursor, sid, plan_id, scene_id, index, chosen, geometric, cnn, valid, created, outcome, label,
-             blob) = row
+             blob, maps_version) = row
             if len(blob) != _PATCH_BYTES:
                 raise BadInput(f"sample {sid} has a patch of {len(blob)} bytes, not {_PATCH_BYTES}")
             patches[k] = np.frombuffer(blob, np.float32).reshape(PATCH_SHAPE)
@@ -416,6 +426,7 @@ class SampleLog:
                     label=label,
                     valid_depth_fraction=valid,
                     created_at=datetime.fromtimestamp(created, UTC),
+                    maps_version=maps_version,
                 )
             )
         if more:

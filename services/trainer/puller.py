@@ -301,12 +301,14 @@ class SamplePuller:
         state.consecutive_failures = 0
         if batch.samples:
             log.info(
-                "pulled %d sample(s) from %s (%d new, %d duplicate, %d unlabelled) in %.0f ms; cursor %d",
+                "pulled %d sample(s) from %s (%d new, %d duplicate, %d unlabelled, %d of other score maps)"
+                " in %.0f ms; cursor %d",
                 len(batch.samples),
                 gantry_id,
                 result.inserted,
                 result.duplicates,
                 result.unlabelled,
+                result.stale_maps,
                 elapsed * 1000,
                 result.cursor,
             )

@@ -26,7 +26,7 @@ from sqlalchemy.engine import Connection, Engine
 from services.trainer.dataset import PatchDataset
 from shared.errors import BadInput, DependencyUnavailable
 from shared.messages import SampleRecord
-from shared.patch_spec import PatchSpec
+from shared.patch_spec import SCORE_MAPS_VERSION, PatchSpec
 
 __all__ = ["GantryCursor", "SiteDataset", "StoreResult", "sqlite_url"]
 
@@ -89,6 +89,7 @@ class StoreResult:
     duplicates: int
     unlabelled: int
     cursor: int
+    stale_maps: int = 0  # patches of another score maps version: the model could not read them
 
 
 @dataclass(frozen=True)
@@ -189,6 +190,7 @@ class SiteDataset:
         now = now or datetime.now(UTC)
         rows: dict[str, dict[str, Any]] = {}
         unlabelled = 0
+        stale_maps = 0
         in_page_dupes = 0
         for i, rec in enumerate(records):
             if rec.gantry_id != gantry_id:
@@ -198,6 +200,9 @@ class SiteDataset:
             label = _label(rec)
             if label is None:
                 unlabelled += 1
+                continue
+            if rec.maps_version != SCORE_MAPS_VERSION:
+                stale_maps += 1
                 continue
             if rec.sample_id in rows:
                 in_page_dupes += 1
@@ -231,8 +236,12 @@ class SiteDataset:
             )
         if duplicates:
             log.info("page from %s: %d duplicate sample(s) ignored", gantry_id, duplicates)
+        if stale_maps:
+            log.warning("page from %s: %d sample(s) of score maps other than version %d skipped",
+                        gantry_id, stale_maps, SCORE_MAPS_VERSION)
         return StoreResult(
-            inserted=len(new_rows), duplicates=duplicates, unlabelled=unlabelled, cursor=cursor
+            inserted=len(new_rows), duplicates=duplicates, unlabelled=unlabelled, cursor=cursor,
+            stale_maps=stale_maps,
         )
 
     @staticmethod

@@ -37,7 +37,7 @@ from services.trainer.settings import DEFAULT_MODEL_DIR, TrainerSettings
 from shared.http import running_server
 from shared.messages import ModelRelease, SampleAck, SampleBatch, SampleRecord
 from shared.model_manifest import ModelManifest, load_manifest
-from shared.patch_spec import PATCH_CHANNELS
+from shared.patch_spec import PATCH_CHANNELS, SCORE_MAPS_VERSION
 from shared.signing import PUBLIC_KEY_PEM_FILENAME
 from shared.wire import decode, encode
 from shared.zenoh_io import (
@@ -99,6 +99,7 @@ def make_samples(
                 outcome="held" if labels[i] else "empty",
                 label=int(labels[i]),
                 created_at=datetime.now(UTC),
+                maps_version=SCORE_MAPS_VERSION,
             )
         )
     return records, p

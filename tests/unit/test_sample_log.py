@@ -216,6 +216,31 @@ def test_survives_reopen(tmp_path: Path, clock: Clock) -> None:
         SampleLog(path, "g2")
 
 
+def test_samples_carry_the_score_maps_version_and_schema_1_logs_migrate(tmp_path: Path, clock: Clock) -> None:
+    from shared.patch_spec import SCORE_MAPS_VERSION
+
+    path = tmp_path / "old.sqlite3"
+    log = SampleLog(path, GANTRY, clock=clock)
+    record(log, "p1")
+    log.record_outcome(outcome("p1", "held"))
+    assert {r.maps_version for r in log.batch(0, 10, labelled_only=False)[0]} == {SCORE_MAPS_VERSION}
+    log.close()
+    # Turn it into a schema-1 log (no maps_version column) holding one sample and one pending plan.
+    con = sqlite3.connect(path)
+    for table in ("samples", "candidates"):
+        con.execute(f"ALTER TABLE {table} DROP COLUMN maps_version")
+    con.execute("UPDATE meta SET value = '1' WHERE key = 'schema_version'")
+    con.commit()
+    con.close()
+    log = SampleLog(path, GANTRY, clock=clock)
+    assert {r.maps_version for r in log.batch(0, 10, labelled_only=False)[0]} == {1}  # written before versions
+    record(log, "p2")
+    log.record_outcome(outcome("p2", "held"))
+    by_plan = {r.plan_id: r.maps_version for r in log.batch(0, 10, labelled_only=False)[0]}
+    assert by_plan == {"p1": 1, "p2": SCORE_MAPS_VERSION}
+    log.close()
+
+
 def test_bad_patch_shapes_are_refused(db: SampleLog) -> None:
     plan, patches, cands = make_plan("x")
     with pytest.raises(BadInput, match="patches"):

@@ -14,10 +14,12 @@ import sqlalchemy as sa
 from services.trainer.site_dataset import SiteDataset, sqlite_url
 from shared.errors import BadInput
 from shared.messages import SampleRecord
+from shared.patch_spec import SCORE_MAPS_VERSION
 
 
 def page(
-    gantry: str, start: int, n: int, *, label: int | None = 1, scene_every: int = 4
+    gantry: str, start: int, n: int, *, label: int | None = 1, scene_every: int = 4,
+    maps_version: int = SCORE_MAPS_VERSION,
 ) -> tuple[list[SampleRecord], np.ndarray]:
     """`n` records with cursors start+1..start+n and patches whose values encode the cursor;
     `label` 2 alternates labels 0/1 by cursor, None leaves them unlabelled."""
@@ -36,6 +38,7 @@ def page(
             outcome={1: "held", 0: "empty"}.get(label) if label is not None else None,
             label=None if label is None else (c % 2 if label == 2 else label),
             created_at=now,
+            maps_version=maps_version,
         )
         for c in range(start + 1, start + n + 1)
     ]
@@ -83,6 +86,14 @@ def test_unlabelled_samples_are_skipped_and_labels_kept(store: SiteDataset) -> N
     assert all(by_id[r.sample_id] == r.label for r in r_mix)
     held_out = store.to_dataset(exclude_scenes={r_mix[0].scene_id})
     assert r_mix[0].scene_id not in held_out.scene_ids.tolist() and 0 < len(held_out) < 6
+
+
+def test_patches_of_other_score_maps_are_skipped(store: SiteDataset) -> None:
+    old_r, old_p = page("g3", 0, 4, maps_version=SCORE_MAPS_VERSION - 1)  # logged before the maps changed
+    new_r, new_p = page("g3", 4, 2)
+    result = store.store_batch("g3", [*old_r, *new_r], np.concatenate([old_p, new_p]), 6)
+    assert (result.inserted, result.stale_maps, result.cursor) == (2, 4, 6)
+    assert sorted(store.to_dataset().sample_ids.tolist()) == sorted(r.sample_id for r in new_r)
 
 
 def test_cursor_and_samples_commit_together(store: SiteDataset) -> None:
