@@ -46,7 +46,7 @@ async def _ready(client: httpx.AsyncClient, ports: list[int]) -> None:
             await asyncio.sleep(0.5)
 
 
-async def _zenoh_overhead(n: int) -> dict[str, Any]:
+async def _zenoh_overhead(n: int, gap_s: float) -> dict[str, Any]:
     """Publish perceived scenes to the running g1 grasp service; time until its plan arrives."""
     from services.grasp.commands import load_planner
     from services.perception.pipeline import Perception
@@ -75,6 +75,9 @@ async def _zenoh_overhead(n: int) -> dict[str, Any]:
     try:
         for scene in scenes:
             payload = encode(scene.info, arrays=scene.arrays())
+            # Scenes come one per sampling cycle (seconds apart): back to back, each one would also
+            # wait for the previous plan's sample logging, which no real cycle does.
+            await asyncio.sleep(gap_s)
             t0 = time.perf_counter()
             session.put(key_for("g1", Topic.PERCEPTION_SCENE), payload)
             while True:
@@ -88,7 +91,7 @@ async def _zenoh_overhead(n: int) -> dict[str, Any]:
         session.close()
     added = [z - loc for z, loc in zip(over_zenoh, local, strict=True)]
     return {
-        "scenes": n, "scene_mb": round(len(encode(scenes[0].info, arrays=scenes[0].arrays())) / 1e6, 2),
+        "scenes": n, "gap_s": gap_s, "scene_mb": round(len(encode(scenes[0].info, arrays=scenes[0].arrays())) / 1e6, 2),
         "in_process_plan_ms": {"p50": _pct(local, 50), "p99": _pct(local, 99)},
         "zenoh_scene_to_plan_ms": {"p50": _pct(over_zenoh, 50), "p99": _pct(over_zenoh, 99)},
         "added_ms": {"p50": _pct(added, 50), "p99": _pct(added, 99)},
@@ -97,7 +100,8 @@ async def _zenoh_overhead(n: int) -> dict[str, Any]:
     }
 
 
-async def _cycles_per_minute(gantries: int, plants: int, root: Path, zenoh_n: int) -> dict[str, Any]:
+async def _cycles_per_minute(gantries: int, plants: int, root: Path, zenoh_n: int,
+                            zenoh_gap_s: float = 0.3) -> dict[str, Any]:
     root.mkdir(parents=True, exist_ok=True)
     layout = StackLayout(root=root, gantries=gantries)
     ensure_keys(layout)
@@ -125,7 +129,7 @@ async def _cycles_per_minute(gantries: int, plants: int, root: Path, zenoh_n: in
                         await asyncio.sleep(0.5)
                 wall_s = time.perf_counter() - t0
                 # After the job: flooding grasp with scenes must not disturb the cycles measured.
-                zenoh = await _zenoh_overhead(zenoh_n) if zenoh_n else None
+                zenoh = await _zenoh_overhead(zenoh_n, zenoh_gap_s) if zenoh_n else None
         finally:
             await supervisor.stop()
     cycles = [c for job in results for c in job["cycles"]]
@@ -143,7 +147,8 @@ def render(report: dict[str, Any]) -> str:
     lines = [
         "## System benchmark (the stack as `leafgrasp up` runs it)", "",
         f"{report['machine']}", "",
-        f"### Zenoh path overhead ({z['scenes']} full-resolution scenes of {z['scene_mb']} MB, hybrid planner)", "",
+        f"### Zenoh path overhead ({z['scenes']} full-resolution scenes of {z['scene_mb']} MB, {z['gap_s']:g} s "
+        "apart, hybrid planner)", "",
         "| path | p50 ms | p99 ms |", "|---|---:|---:|",
         f"| planning in one process | {z['in_process_plan_ms']['p50']:.1f} | {z['in_process_plan_ms']['p99']:.1f} |",
         f"| scene published → plan received over Zenoh | {z['zenoh_scene_to_plan_ms']['p50']:.1f} | "
@@ -167,11 +172,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.stack_bench", description=__doc__.splitlines()[0])
     parser.add_argument("--plants", type=int, default=4)
     parser.add_argument("--zenoh-scenes", type=int, default=20)
+    parser.add_argument("--zenoh-gap-s", type=float, default=0.3, help="pause between published scenes")
     parser.add_argument("--out", type=Path, default=Path("bench/results/stack.json"))
     parser.add_argument("--root", type=Path, help="runtime folder (kept, with each stack's log)")
     args = parser.parse_args(argv)
     root = args.root or Path(tempfile.mkdtemp(prefix="leafgrasp-stack-bench-"))
-    one = asyncio.run(_cycles_per_minute(1, args.plants, root / "one", args.zenoh_scenes))
+    one = asyncio.run(_cycles_per_minute(1, args.plants, root / "one", args.zenoh_scenes, args.zenoh_gap_s))
     two = asyncio.run(_cycles_per_minute(2, args.plants, root / "two", 0))
     print(f"stack logs: {root}/one/stack.log {root}/two/stack.log", file=sys.stderr)
     report = {"machine": f"{platform.platform()}, {platform.python_version()}, 2 shared CPU cores, no GPU",
