@@ -72,7 +72,8 @@ class GraspPlanner:
             plan.reason = "no leaves in view"
             return
         if not candidates_leaves:
-            plan.reason = f"no leaf of at least {cfg.min_leaf_area_cm2} cm² with enough depth"
+            plan.reason = (f"no leaf of at least {cfg.min_leaf_area_cm2} cm² with enough depth and at most "
+                           f"{cfg.max_leaf_tilt_deg:g}° from the vertical")
             return
         ranked = score_leaves(candidates_leaves, calib, cfg)
         plan.leaves = [LeafSummary(id=s.leaf.id, score=s.total, centroid_m=s.leaf.centroid_m, area_cm2=s.leaf.area_cm2,

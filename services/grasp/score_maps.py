@@ -1,10 +1,12 @@
 """Per-pixel grasp score maps over one leaf (paper §3.3.2–3.3.3), vectorised over the leaf's crop.
 
-Maps (all in [0, 1], 0 off the leaf): flatness F = exp(−α·|∇Z|) on metric depth; approach
-alignment A = share·|ray·v| + (1−share)·|n·v| (erratum: the camera ray alone is nearly constant
-for a downward camera, so the local leaf normal against the approach direction v joins it);
-edge E = min(1, d_edge_mm / d_safe_mm); accessibility Acc = 0.7·(1 − d(p,c)/d_max) + 0.3·cosθ;
-stem = 1 − exp(−α·d_stem_mm); geometric = (w·[F, A, E, Acc]) · stem.
+Maps (all in [0, 1], 0 off the leaf): flatness F = exp(−α·|∇Z|) on metric depth (metres per
+pixel); approach alignment A = share·|ray·v| + (1−share)·|n·v| (erratum: the camera ray alone is
+nearly constant for a downward camera, so the local leaf normal against the approach direction v
+joins it); edge E = min(1, d_edge_mm / d_ref_mm) with d_ref = d_safe or the leaf's inscribed
+radius (`edge_saturation`); accessibility Acc = 0.7·(1 − d(p,c)/d_max) + 0.3·cosθ;
+stem = 1 − exp(−α·d_stem_mm); geometric = (w·[F, A, E, Acc] / Σw) · stem. Slopes and normals come
+from a local plane fit (`_plane_slopes`), d_edge from the leaf's hole-filled outline.
 """
 
 from __future__ import annotations
