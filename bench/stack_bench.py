@@ -71,7 +71,8 @@ async def _zenoh_overhead(n: int, gap_s: float) -> dict[str, Any]:
     totals = [s.info.timing_ms["total"] for s in scenes]
     session = await open_session_async(client_config("tcp/127.0.0.1:7447"))
     plans = AsyncSubscriber(session, key_for("g1", Topic.GRASP_PLAN), maxsize=64)
-    over_zenoh = []
+    over_zenoh: list[float] = []
+    in_service: list[float] = []  # the service's own planning time (timing_ms.grasp of its plan)
     try:
         for scene in scenes:
             payload = encode(scene.info, arrays=scene.arrays())
@@ -86,6 +87,7 @@ async def _zenoh_overhead(n: int, gap_s: float) -> dict[str, Any]:
                 if plan.scene == scene.info.scene_id:
                     break
             over_zenoh.append((time.perf_counter() - t0) * 1000)
+            in_service.append(plan.timing_ms.get("grasp", float("nan")))
     finally:
         plans.close()
         session.close()
@@ -95,6 +97,7 @@ async def _zenoh_overhead(n: int, gap_s: float) -> dict[str, Any]:
         "in_process_plan_ms": {"p50": _pct(local, 50), "p99": _pct(local, 99)},
         "zenoh_scene_to_plan_ms": {"p50": _pct(over_zenoh, 50), "p99": _pct(over_zenoh, 99)},
         "added_ms": {"p50": _pct(added, 50), "p99": _pct(added, 99)},
+        "service_plan_ms": {"p50": _pct(in_service, 50), "p99": _pct(in_service, 99)},
         "perception_total_ms_p50": _pct(totals, 50),
         "added_share_of_pair_to_plan_p50": _pct(added, 50) / (_pct(totals, 50) + _pct(local, 50)),
     }
@@ -153,7 +156,9 @@ def render(report: dict[str, Any]) -> str:
         f"| planning in one process | {z['in_process_plan_ms']['p50']:.1f} | {z['in_process_plan_ms']['p99']:.1f} |",
         f"| scene published → plan received over Zenoh | {z['zenoh_scene_to_plan_ms']['p50']:.1f} | "
         f"{z['zenoh_scene_to_plan_ms']['p99']:.1f} |",
-        f"| added by the Zenoh path | {z['added_ms']['p50']:.1f} | {z['added_ms']['p99']:.1f} |", "",
+        f"| added by the Zenoh path | {z['added_ms']['p50']:.1f} | {z['added_ms']['p99']:.1f} |",
+        f"| planning inside the grasp service (its own `timing_ms.grasp`) | "
+        f"{z['service_plan_ms']['p50']:.1f} | {z['service_plan_ms']['p99']:.1f} |", "",
         f"Added p50 is {100 * z['added_share_of_pair_to_plan_p50']:.1f} % of the decoded-pair → plan time "
         f"(perception p50 {z['perception_total_ms_p50']:.1f} ms + planning); goal ≤ 5 %.", "",
         "### Sampling cycles per minute", "",
