@@ -70,6 +70,9 @@ def _endpoints(endpoint: str | list[str]) -> list[str]:
     return eps
 
 
+SHM_POOL_BYTES = 48 * 1024 * 1024
+
+
 def client_config(endpoint: str | list[str], *, connect_timeout_ms: int = -1) -> zenoh.Config:
     """A client session config connected to the router at `endpoint`.
 
@@ -84,6 +87,10 @@ def client_config(endpoint: str | list[str], *, connect_timeout_ms: int = -1) ->
     cfg.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_ms)))
     cfg.insert_json5("connect/retry", "{period_init_ms: 100, period_max_ms: 500, period_increase_factor: 2}")
     cfg.insert_json5("scouting/multicast/enabled", "false")
+    # Large puts travel through this process's shared-memory pool when a buffer is free. At the
+    # default 16 MiB only one 10.9 MB scene fits: while a receiver still holds the last one the next
+    # falls back to the socket (3 → 17 ms). Four scenes' worth; pages are only touched when used.
+    cfg.insert_json5("transport/shared_memory/transport_optimization/pool_size", str(SHM_POOL_BYTES))
     return cfg
 
 

@@ -339,8 +339,13 @@ class GraspService:
 
     async def _follow(self, sub: AsyncSubscriber, handle: Any) -> None:
         async for sample in sub:
+            payload = sample.payload.to_bytes()
+            # A received sample may pin the sender's shared-memory buffer: held here until the
+            # next one arrives, the sender's next large put finds its pool full and falls back
+            # to copying over the socket (a 10.9 MB scene: 3 → 17 ms).
+            del sample
             try:
-                await handle(sample.payload.to_bytes())
+                await handle(payload)
             except LeafGraspError as exc:
                 log.warning("message on %s refused: %s", sub.key_expr, exc.message)
             except Exception:
