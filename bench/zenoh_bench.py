@@ -3,7 +3,7 @@
 Separates what the wire costs from what a service does with a message: the stack benchmark's
 "added by the Zenoh path" is this plus queueing, decoding and publishing inside the services.
 
-    python -m bench.zenoh_bench [--sizes-mb 10.9 4.9 1.0 0.1] [--n 25]
+    python -m bench.zenoh_bench [--sizes-mb 10.9 4.9 1.0 0.1] [--n 25] [--no-shared-memory]
 """
 
 from __future__ import annotations
@@ -27,9 +27,15 @@ __all__ = ["main"]
 _DATA, _ACK = "leafgrasp/bench/zenoh/data", "leafgrasp/bench/zenoh/ack"
 
 
-def _echo(endpoint: str, seconds: float) -> None:
+def _config(endpoint: str, shared_memory: bool) -> zenoh.Config:
+    cfg = client_config(endpoint)
+    cfg.insert_json5("transport/shared_memory/enabled", "true" if shared_memory else "false")
+    return cfg
+
+
+def _echo(endpoint: str, seconds: float, shared_memory: bool) -> None:
     """The other process: copy each payload out (as a service does) and answer with its length."""
-    session = zenoh.open(client_config(endpoint))
+    session = zenoh.open(_config(endpoint, shared_memory))
 
     def on_sample(sample: zenoh.Sample) -> None:
         session.put(_ACK, str(len(sample.payload.to_bytes())))
@@ -39,8 +45,9 @@ def _echo(endpoint: str, seconds: float) -> None:
     session.close()
 
 
-def _round_trips_ms(endpoint: str, sizes_mb: Sequence[float], n: int) -> dict[float, list[float]]:
-    session = zenoh.open(client_config(endpoint))
+def _round_trips_ms(endpoint: str, sizes_mb: Sequence[float], n: int,
+                    shared_memory: bool) -> dict[float, list[float]]:
+    session = zenoh.open(_config(endpoint, shared_memory))
     acked = threading.Event()
     session.declare_subscriber(_ACK, lambda _sample: acked.set())
     publisher = session.declare_publisher(_DATA)
@@ -67,10 +74,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--sizes-mb", type=float, nargs="+", default=[10.9, 4.9, 1.0, 0.1])
     parser.add_argument("--n", type=int, default=25)
     parser.add_argument("--endpoint", default="tcp/127.0.0.1:7469")
+    parser.add_argument("--no-shared-memory", action="store_true", help="both clients copy over the socket")
     parser.add_argument("--echo-s", type=float, help=argparse.SUPPRESS)  # internal: run as the echo process
     args = parser.parse_args(argv)
     if args.echo_s is not None:
-        _echo(args.endpoint, args.echo_s)
+        _echo(args.endpoint, args.echo_s, not args.no_shared_memory)
         return 0
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [os.getcwd(), os.environ.get("PYTHONPATH")]))}
     router = subprocess.Popen([sys.executable, "-m", "shared.router", "--listen", args.endpoint], env=env,
@@ -78,10 +86,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     echo = None
     try:
         time.sleep(1.5)
+        if router.poll() is not None:
+            print(f"zenoh_bench: error: the router could not listen on {args.endpoint} (port in use? "
+                  "pass --endpoint)", file=sys.stderr)
+            return 2
         echo = subprocess.Popen([sys.executable, "-m", "bench.zenoh_bench", "--endpoint", args.endpoint,
-                                 "--echo-s", str(30 + 2 * args.n)], env=env)
+                                 "--echo-s", str(30 + 2 * args.n),
+                                 *(["--no-shared-memory"] if args.no_shared_memory else [])], env=env)
         time.sleep(1.5)
-        results = _round_trips_ms(args.endpoint, args.sizes_mb, args.n)
+        results = _round_trips_ms(args.endpoint, args.sizes_mb, args.n, not args.no_shared_memory)
     finally:
         for proc in (echo, router):
             if proc is not None:
