@@ -256,7 +256,9 @@ async def test_estop_mid_job_holds_the_gantry_and_drops_torque_fast(twin: SimTwi
     async with motion_service(tmp_path, source, travel_feed_mm_per_min=6000.0) as svc:
         job, _ = await svc.submit(["A04"])
         queued, _ = await svc.submit(["A01"])
-        await wait_for(lambda: twin.gantry.state == MachineState.RUN, what="gantry travelling")
+        # The job's own travel: the emulator may still be in RUN from before the job took over.
+        await wait_for(lambda: svc.job_running and twin.gantry.state == MachineState.RUN,
+                       what="the job's gantry travelling")
         holds_before = len(twin.gantry.snapshot_stats().realtime_at.get(FEED_HOLD[0], []))
         offs_before = len(twin.servo.torque_off_at)
         called = time.monotonic()
