@@ -44,6 +44,7 @@ __all__ = [
     "alive_keys",
     "alive_pattern",
     "client_config",
+    "close_session",
     "declare_alive",
     "declare_queryable",
     "error_from_payload",
@@ -160,6 +161,19 @@ SITE: Final = "site"
 _CHUNK_RE = re.compile(r"^[A-Za-z0-9_\-.]+$")
 _GANTRY_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 
+
+
+async def close_session(session: zenoh.Session | None, token: zenoh.LivelinessToken | None = None) -> None:
+    """Withdraw a service's liveliness token, then close its session off the event loop.
+
+    Undeclaring first tells the site at once that the service left; a router that is already
+    gone must not stop the shutdown.
+    """
+    if token is not None:
+        with contextlib.suppress(zenoh.ZError):
+            token.undeclare()  # type: ignore[no-untyped-call]
+    if session is not None:
+        await asyncio.to_thread(session.close)  # type: ignore[arg-type]
 
 
 async def connect_until_available(endpoint: str | list[str], *, max_delay_s: float = 2.0) -> zenoh.Session:

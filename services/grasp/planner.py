@@ -85,10 +85,9 @@ class GraspPlanner:
             leaf = leaf_score.leaf
             maps = compute_score_maps(scene.depth_m, scene.labels, scene.stem_mask, leaf.id, leaf.bbox_px, calib,
                                       approach, cfg)
-            widest_mm = float(maps.edge_mm[maps.mask].max()) if maps.mask.any() else 0.0
-            if widest_mm < cfg.min_inscribed_radius_mm:
-                reasons.append(f"leaf {leaf.id}: too narrow (deepest point {widest_mm:.1f} mm from its margin, "
-                               f"needs {cfg.min_inscribed_radius_mm:g} mm)")
+            if maps.inscribed_radius_mm < cfg.min_inscribed_radius_mm:
+                reasons.append(f"leaf {leaf.id}: too narrow (deepest point {maps.inscribed_radius_mm:.1f} mm "
+                               f"from its margin, needs {cfg.min_inscribed_radius_mm:g} mm)")
                 continue
             pixels = top_candidates(maps, cfg.candidates, cfg.candidate_separation_px)
             if len(pixels) == 0:

@@ -34,6 +34,7 @@ class ScoreMaps:
     depth_m: np.ndarray  # float32 (h, w), NaN unknown
     maps: dict[str, np.ndarray]  # float32 (h, w) each, MAP_NAMES
     edge_mm: np.ndarray  # float32 (h, w) distance to the leaf's edge in millimetres
+    inscribed_radius_mm: float  # edge_mm at the leaf's deepest point (0 for an empty mask)
 
     @property
     def geometric(self) -> np.ndarray:
@@ -100,7 +101,7 @@ def _lamina_extent(mask: np.ndarray) -> np.ndarray:
     return (mask | (flood[1:-1, 1:-1] == 0)).astype(np.uint8)
 
 
-def _edge_reference_mm(edge_mm: np.ndarray, mask: np.ndarray, config: GraspConfig) -> float:
+def _edge_reference_mm(inscribed_radius_mm: float, config: GraspConfig) -> float:
     """The d_edge at which E saturates: d_safe, or (inward) the leaf's own inscribed radius when larger.
 
     With a fixed d_safe every point deeper than d_safe scores E = 1, so the other terms (chiefly
@@ -108,9 +109,9 @@ def _edge_reference_mm(edge_mm: np.ndarray, mask: np.ndarray, config: GraspConfi
     Saturating at the inscribed radius keeps the paper's E = min(1, d_edge/d_safe) near the edge
     and makes the deepest point of the leaf — on the midrib where the lamina is widest — E's peak.
     """
-    if config.edge_saturation == "d_safe" or not mask.any():
+    if config.edge_saturation == "d_safe":
         return config.edge_safe_mm
-    return max(config.edge_safe_mm, float(edge_mm[mask].max()))
+    return max(config.edge_safe_mm, inscribed_radius_mm)
 
 
 def compute_score_maps(
@@ -151,7 +152,8 @@ def compute_score_maps(
     approach_normal = np.abs(gx * v[0] + gy * v[1] - v[2]) / np.sqrt(gx * gx + gy * gy + 1.0)
     edge_px = cv2.distanceTransform(np.pad(_lamina_extent(mask), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
     edge_mm = edge_px * (z / calib.fx) * 1000.0
-    edge = np.minimum(1.0, edge_mm / _edge_reference_mm(edge_mm, mask, config))
+    inscribed_radius_mm = float(edge_mm[mask].max()) if mask.any() else 0.0
+    edge = np.minimum(1.0, edge_mm / _edge_reference_mm(inscribed_radius_mm, config))
     centre = np.array([(calib.width - 1) / 2, (calib.height - 1) / 2], np.float32)
     d_max = float(np.hypot(*centre))
     px, py = np.meshgrid(np.arange(x0, x1, dtype=np.float32), np.arange(y0, y1, dtype=np.float32))
@@ -195,4 +197,4 @@ def compute_score_maps(
     }
     for name in maps:
         maps[name] = np.where(mask, np.clip(maps[name], 0.0, 1.0), 0.0).astype(np.float32)
-    return ScoreMaps(x0, y0, mask, depth, maps, edge_mm.astype(np.float32))
+    return ScoreMaps(x0, y0, mask, depth, maps, edge_mm.astype(np.float32), inscribed_radius_mm)

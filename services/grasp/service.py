@@ -54,6 +54,7 @@ from shared.zenoh_io import (
     QueryRequest,
     SiteTopic,
     Topic,
+    close_session,
     connect_until_available,
     declare_alive,
     declare_queryable,
@@ -282,12 +283,8 @@ class GraspService:
         await self._tasks.cancel_all()
         if self._log_tasks:  # a plan that finished while the others were cancelled
             await asyncio.wait(list(self._log_tasks), timeout=10.0)
-        if self._token is not None:
-            with contextlib.suppress(zenoh.ZError):
-                self._token.undeclare()  # type: ignore[no-untyped-call]
         session, self._session = self._session, None
-        if session is not None:
-            await asyncio.to_thread(session.close)  # type: ignore[arg-type]
+        await close_session(session, self._token)
         for pool in (self._plan_pool, self._model_pool, self._log_pool):
             pool.shutdown(wait=True)
         if self.sample_log is not None:

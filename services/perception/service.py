@@ -12,7 +12,6 @@ Perception runs on one worker thread, the camera on another; the event loop only
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
 import logging
 import struct
@@ -44,6 +43,7 @@ from shared.zenoh_io import (
     AsyncSubscriber,
     QueryRequest,
     Topic,
+    close_session,
     connect_until_available,
     declare_alive,
     declare_queryable,
@@ -223,12 +223,8 @@ class PerceptionService:
         for sub in self._subscribers:
             sub.close()
         await self._tasks.cancel_all()
-        if self._token is not None:
-            with contextlib.suppress(zenoh.ZError):
-                self._token.undeclare()  # type: ignore[no-untyped-call]
         session, self._session = self._session, None
-        if session is not None:
-            await asyncio.to_thread(session.close)  # type: ignore[arg-type]
+        await close_session(session, self._token)
         await asyncio.get_running_loop().run_in_executor(self._camera_pool, self.camera.close)
         for pool in (self._perceive_pool, self._camera_pool):
             pool.shutdown(wait=True)

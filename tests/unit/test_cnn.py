@@ -20,33 +20,13 @@ from shared.model_manifest import (
     MANIFEST_FILENAME,
     MODEL_FILENAME,
     DataSnapshot,
-    TrainReport,
     load_manifest,
     sha256_file,
 )
 from shared.patch_spec import PatchSpec, canary_batch, check_patches, encode_relative_depth
+from tests.unit.train_reports import tiny_train_report
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _report() -> TrainReport:
-    return TrainReport(
-        epochs_run=1,
-        best_epoch=1,
-        train_loss=0.5,
-        val_loss=0.6,
-        val_accuracy=0.5,
-        train_samples=16,
-        train_positives=8,
-        val_samples=4,
-        val_positives=2,
-        wall_time_s=0.1,
-        train_samples_per_s=160.0,
-        param_count=120_132,
-        seed=0,
-        num_threads=1,
-        stopped_early=False,
-    )
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +35,7 @@ def good(tmp_path_factory: pytest.TempPathFactory) -> tuple[GraspPointCNN, Path]
     net = GraspPointCNN(mean=[0.2] * 9, std=[0.4] * 9).eval()
     out = tmp_path_factory.mktemp("models") / "good"
     snap = DataSnapshot(sample_count=20, sample_ids_sha256="a" * 64, scene_count=4, positive_count=10)
-    export_model(net, out, report=_report(), snapshot=snap, version="graspcnn-test")
+    export_model(net, out, report=tiny_train_report(), snapshot=snap, version="graspcnn-test")
     return net, out
 
 

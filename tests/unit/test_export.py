@@ -16,31 +16,11 @@ from shared.model_manifest import (
     MANIFEST_FILENAME,
     MODEL_FILENAME,
     DataSnapshot,
-    TrainReport,
     load_manifest,
     sha256_file,
 )
 from shared.patch_spec import canary_batch
-
-
-def report() -> TrainReport:
-    return TrainReport(
-        epochs_run=1,
-        best_epoch=1,
-        train_loss=0.5,
-        val_loss=0.6,
-        val_accuracy=0.5,
-        train_samples=16,
-        train_positives=8,
-        val_samples=4,
-        val_positives=2,
-        wall_time_s=0.1,
-        train_samples_per_s=160.0,
-        param_count=120_132,
-        seed=0,
-        num_threads=1,
-        stopped_early=False,
-    )
+from tests.unit.train_reports import tiny_train_report
 
 
 def snapshot() -> DataSnapshot:
@@ -62,7 +42,7 @@ def trained_like_net() -> GraspPointCNN:
 def exported(tmp_path_factory: pytest.TempPathFactory) -> tuple[GraspPointCNN, Path]:
     net = trained_like_net()
     out = tmp_path_factory.mktemp("registry") / "graspcnn" / "7"
-    export_model(net, out, report=report(), snapshot=snapshot(), parent="graspcnn-6")
+    export_model(net, out, report=tiny_train_report(), snapshot=snapshot(), parent="graspcnn-6")
     return net, out
 
 
@@ -103,7 +83,7 @@ def test_manifest_describes_the_file(exported: tuple[GraspPointCNN, Path]) -> No
     assert manifest.input.mean == net.normalisation()[0]
     assert manifest.output.name == "score"
     assert manifest.param_count == 120_132
-    assert manifest.metrics == report()
+    assert manifest.metrics == tiny_train_report()
     assert manifest.data_snapshot == snapshot()
     assert manifest.canary_scores is not None
     canary = onnx_scores((out / MODEL_FILENAME).read_bytes(), canary_batch()).ravel()
@@ -115,9 +95,9 @@ def test_versions_are_immutable_and_names_can_be_given(
 ) -> None:
     net, out = exported
     with pytest.raises(Conflict):
-        export_model(net, out, report=report(), snapshot=snapshot())
+        export_model(net, out, report=tiny_train_report(), snapshot=snapshot())
     manifest = export_model(
-        net, tmp_path / "x", report=report(), snapshot=snapshot(), version="graspcnn-custom"
+        net, tmp_path / "x", report=tiny_train_report(), snapshot=snapshot(), version="graspcnn-custom"
     )
     assert manifest.version == "graspcnn-custom" and manifest.parent is None
     assert sorted(p.name for p in (tmp_path / "x").iterdir()) == [MANIFEST_FILENAME, MODEL_FILENAME]
