@@ -54,7 +54,9 @@ async def _zenoh_overhead(n: int, gap_s: float) -> dict[str, Any]:
     from shared.plan import GraspPlan
     from shared.threads import apply_thread_budget
     from shared.wire import decode, encode
-    from shared.zenoh_io import AsyncSubscriber, Topic, client_config, key_for, open_session_async
+    from shared.zenoh_io.keys import Topic, key_for
+    from shared.zenoh_io.pubsub import AsyncSubscriber
+    from shared.zenoh_io.session import client_config, open_session_async
 
     apply_thread_budget(1)  # the grasp service's own budget (LEAFGRASP_THREADS=1): compare like with like
     perception = Perception()

@@ -173,7 +173,7 @@ class Observer:
     """A Zenoh session here: release arrivals (verified) and each gantry's served version."""
 
     def __init__(self, endpoint: str, public_key: Path) -> None:
-        from shared.zenoh_io import client_config, open_session
+        from shared.zenoh_io.session import client_config, open_session
 
         self.session = open_session(client_config(endpoint, connect_timeout_ms=10_000))
         self.public_key = public_key

@@ -20,7 +20,7 @@ from collections.abc import Sequence
 import numpy as np
 import zenoh
 
-from shared.zenoh_io import client_config
+from shared.zenoh_io.session import client_config
 
 __all__ = ["main"]
 

@@ -18,7 +18,7 @@ from typing import Any
 
 from shared.errors import DependencyUnavailable
 from shared.logging_setup import configure_logging
-from shared.zenoh_io import open_session, router_config
+from shared.zenoh_io.session import open_session, router_config
 
 __all__ = ["DEFAULT_LISTEN", "main", "run_router"]
 

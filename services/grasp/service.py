@@ -48,24 +48,13 @@ from shared.plan import GraspPlan, Mode
 from shared.scene import LeafScene, SceneInfo
 from shared.tasks import BackgroundTasks
 from shared.wire import decode, encode
-from shared.zenoh_io import (
-    AsyncQueryable,
-    AsyncSubscriber,
-    QueryRequest,
-    SiteTopic,
-    Topic,
-    close_session,
-    connect_until_available,
-    declare_alive,
-    declare_queryable,
-    get,
-    key_for,
-    site_key,
-)
+from shared.zenoh_io.keys import SiteTopic, Topic, key_for, site_key
+from shared.zenoh_io.liveliness import declare_alive
+from shared.zenoh_io.pubsub import AsyncSubscriber
+from shared.zenoh_io.query import AsyncQueryable, QueryRequest, declare_queryable, get
+from shared.zenoh_io.session import close_session, connect_until_available
 
 __all__ = [
-    "PLAN_REQUEST_TOPIC",
-    "SAMPLES_ACK_TOPIC",
     "ConfigUpdate",
     "ConfigView",
     "GraspService",
@@ -76,9 +65,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-PLAN_REQUEST_TOPIC = "grasp/plan_request"
-OUTCOME_DELIVERY_TOPIC = "grasp/outcome"  # confirmed outcome delivery (motion retries until answered)
-SAMPLES_ACK_TOPIC = "grasp/samples/ack"
 SERVICE_NAME = "grasp"
 _RECENT_SCENES = 4  # full-resolution scenes are ~15 MB each
 _RECENT_PLANS = 512
@@ -321,17 +307,17 @@ class GraspService:
         scenes = AsyncSubscriber(session, self.key(Topic.PERCEPTION_SCENE), maxsize=2)
         outcomes = AsyncSubscriber(session, self.key(Topic.MOTION_OUTCOME), maxsize=1024)
         releases = AsyncSubscriber(session, site_key(SiteTopic.MODELS_GRASPCNN), maxsize=4)
-        acks = AsyncSubscriber(session, self.key(SAMPLES_ACK_TOPIC), maxsize=64)
+        acks = AsyncSubscriber(session, self.key(Topic.GRASP_SAMPLES_ACK), maxsize=64)
         self._subscribers += [scenes, outcomes, releases, acks]
         self._tasks.spawn(self._follow(scenes, self._on_scene), "grasp scenes")
         self._tasks.spawn(self._follow(outcomes, self._on_outcome), "grasp outcomes")
         self._tasks.spawn(self._follow(releases, self._on_release), "grasp releases")
         self._tasks.spawn(self._follow(acks, self._on_ack), "grasp sample acks")
-        self._queryables.append(declare_queryable(session, self.key(PLAN_REQUEST_TOPIC), self._on_plan_request))
+        self._queryables.append(declare_queryable(session, self.key(Topic.GRASP_PLAN_REQUEST), self._on_plan_request))
         self._queryables.append(declare_queryable(session, self.key(Topic.GRASP_SAMPLES), self._on_samples_query))
         # Motion delivers every outcome here and retries until this answers: puts alone are lost
         # while the router is down, and a lost outcome is a lost label.
-        self._queryables.append(declare_queryable(session, self.key(OUTCOME_DELIVERY_TOPIC), self._on_outcome_delivery))
+        self._queryables.append(declare_queryable(session, self.key(Topic.GRASP_OUTCOME), self._on_outcome_delivery))
         self._token = declare_alive(session, self.gantry_id, SERVICE_NAME)
 
     async def _follow(self, sub: AsyncSubscriber, handle: Any) -> None:

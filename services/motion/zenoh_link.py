@@ -29,25 +29,19 @@ from shared.messages import CaptureRequest, EstopRequest, GraspOutcome, PlanRequ
 from shared.plan import GraspPlan
 from shared.scene import CameraPose
 from shared.wire import decode, encode
-from shared.zenoh_io import (
-    AsyncSubscriber,
-    Topic,
-    client_config,
-    declare_alive,
-    get_one,
-    key_for,
-    open_session_async,
-)
+from shared.zenoh_io.keys import Topic, key_for
+from shared.zenoh_io.liveliness import declare_alive
+from shared.zenoh_io.pubsub import AsyncSubscriber
+from shared.zenoh_io.query import get_one
+from shared.zenoh_io.session import client_config, open_session_async
 
 if TYPE_CHECKING:
     from services.motion.service import MotionService
 
-__all__ = ["ZenohPlanSource", "OutcomeOutbox", "zenoh_plan_source", "OUTCOME_DELIVERY_TOPIC"]
+__all__ = ["ZenohPlanSource", "OutcomeOutbox", "zenoh_plan_source"]
 
 logger = logging.getLogger(__name__)
 
-# Grasp's confirmed-delivery queryable for outcomes (answers after the sample log stored it).
-OUTCOME_DELIVERY_TOPIC = "grasp/outcome"
 _STATE_PERIOD_S = 0.2
 
 
@@ -126,7 +120,7 @@ class ZenohPlanSource(PlanSource):
                 # The scene itself goes to grasp over `…/perception/scene`; motion only needs the plan.
                 await get_one(session, self._key(Topic.PERCEPTION_CAPTURE), encode(request),
                               timeout_s=self.capture_timeout_s)
-                reply = await get_one(session, self._key("grasp/plan_request"),
+                reply = await get_one(session, self._key(Topic.GRASP_PLAN_REQUEST),
                                       encode(PlanRequest(cycle_id=cycle_id, plant_id=plant_id)),
                                       timeout_s=self.plan_timeout_s)
                 plan, _ = decode(reply.payload, GraspPlan)
@@ -155,7 +149,7 @@ class ZenohPlanSource(PlanSource):
             try:
                 session = await self.session()
                 for outcome_id, body in await asyncio.to_thread(self.outbox.pending):
-                    await get_one(session, self._key(OUTCOME_DELIVERY_TOPIC), body, timeout_s=5.0)
+                    await get_one(session, self._key(Topic.GRASP_OUTCOME), body, timeout_s=5.0)
                     await asyncio.to_thread(self.outbox.mark_delivered, outcome_id)
                     session.put(self._key(Topic.MOTION_OUTCOME), body)
                     self.delivered += 1

@@ -38,17 +38,11 @@ from shared.plan import GraspPlan
 from shared.scene import CameraPose, LeafScene, SceneInfo
 from shared.tasks import BackgroundTasks
 from shared.wire import EncodedImage, decode, encode
-from shared.zenoh_io import (
-    AsyncQueryable,
-    AsyncSubscriber,
-    QueryRequest,
-    Topic,
-    close_session,
-    connect_until_available,
-    declare_alive,
-    declare_queryable,
-    key_for,
-)
+from shared.zenoh_io.keys import Topic, key_for
+from shared.zenoh_io.liveliness import declare_alive
+from shared.zenoh_io.pubsub import AsyncSubscriber
+from shared.zenoh_io.query import AsyncQueryable, QueryRequest, declare_queryable
+from shared.zenoh_io.session import close_session, connect_until_available
 
 __all__ = ["CameraStatus", "PayloadTooLarge", "PerceptionService", "draw_plan", "image_size"]
 

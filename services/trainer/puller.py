@@ -28,10 +28,11 @@ from services.trainer.site_dataset import SiteDataset, StoreResult
 from shared.errors import BadInput, LeafGraspError
 from shared.messages import ModelStatus, SampleAck, SampleBatch
 from shared.wire import decode, encode
-from shared.zenoh_io import ROOT, AsyncSubscriber, Topic, get_one, key_for, parse_alive_key
+from shared.zenoh_io.keys import Topic, alive_pattern, every_gantry, key_for, parse_alive_key
+from shared.zenoh_io.pubsub import AsyncSubscriber
+from shared.zenoh_io.query import get_one
 
 __all__ = [
-    "ACK_TOPIC",
     "GRASP_ALIVE_PATTERN",
     "MODEL_STATUS_PATTERN",
     "GantryState",
@@ -42,14 +43,13 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-GRASP_ALIVE_PATTERN = f"{ROOT}/*/alive/grasp"
-MODEL_STATUS_PATTERN = f"{ROOT}/*/{Topic.GRASP_MODEL}"
-ACK_TOPIC = f"{Topic.GRASP_SAMPLES}/ack"
+GRASP_ALIVE_PATTERN = alive_pattern(service="grasp")
+MODEL_STATUS_PATTERN = every_gantry(Topic.GRASP_MODEL)
 
 
 def ack_key(gantry_id: str) -> str:
     """``leafgrasp/<g>/grasp/samples/ack``: where the trainer acknowledges stored samples."""
-    return key_for(gantry_id, ACK_TOPIC)
+    return key_for(gantry_id, Topic.GRASP_SAMPLES_ACK)
 
 
 @dataclass(frozen=True)

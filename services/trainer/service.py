@@ -32,15 +32,9 @@ from shared.messages import ModelRelease
 from shared.model_manifest import DataSnapshot, ModelManifest, TrainReport, sha256_bytes
 from shared.signing import ReleaseSigner
 from shared.wire import encode
-from shared.zenoh_io import (
-    AsyncQueryable,
-    QueryRequest,
-    SiteTopic,
-    client_config,
-    declare_queryable,
-    open_session_async,
-    site_key,
-)
+from shared.zenoh_io.keys import SiteTopic, site_key
+from shared.zenoh_io.query import AsyncQueryable, QueryRequest, declare_queryable
+from shared.zenoh_io.session import client_config, open_session_async
 
 __all__ = [
     "LATEST_KEY",

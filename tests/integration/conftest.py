@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from shared.zenoh_io import client_config, open_session
+from shared.zenoh_io.session import client_config, open_session
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 

@@ -66,7 +66,10 @@ from shared.scene import CameraPose, LeafScene, SceneInfo
 from shared.signing import build_release, generate_keypair
 from shared.threads import THREAD_ENV_VARS
 from shared.wire import decode, encode
-from shared.zenoh_io import AsyncSubscriber, client_config, get_one, key_for, open_session, site_key
+from shared.zenoh_io.keys import key_for, site_key
+from shared.zenoh_io.pubsub import AsyncSubscriber
+from shared.zenoh_io.query import get_one
+from shared.zenoh_io.session import client_config, open_session
 from tests.integration.conftest import REPO_ROOT, RouterProcess, free_port
 
 pytestmark = pytest.mark.anyio

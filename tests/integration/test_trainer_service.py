@@ -40,15 +40,10 @@ from shared.model_manifest import ModelManifest, load_manifest
 from shared.patch_spec import PATCH_CHANNELS, SCORE_MAPS_VERSION
 from shared.signing import PUBLIC_KEY_PEM_FILENAME
 from shared.wire import decode, encode
-from shared.zenoh_io import (
-    AsyncSubscriber,
-    QueryRequest,
-    Topic,
-    declare_alive,
-    declare_queryable,
-    get_one,
-    key_for,
-)
+from shared.zenoh_io.keys import Topic, key_for
+from shared.zenoh_io.liveliness import declare_alive
+from shared.zenoh_io.pubsub import AsyncSubscriber
+from shared.zenoh_io.query import QueryRequest, declare_queryable, get_one
 from tests.integration.conftest import RouterProcess
 
 pytestmark = pytest.mark.anyio

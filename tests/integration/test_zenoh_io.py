@@ -18,25 +18,11 @@ from pydantic import BaseModel
 from shared.errors import DependencyUnavailable, LeafGraspError, UnsafeCommand
 from shared.router import run_router
 from shared.wire import decode, encode
-from shared.zenoh_io import (
-    AsyncSubscriber,
-    Discovery,
-    QueryReply,
-    QueryRequest,
-    Topic,
-    alive_key,
-    alive_keys,
-    alive_pattern,
-    client_config,
-    declare_alive,
-    declare_queryable,
-    get,
-    get_one,
-    key_for,
-    open_session,
-    parse_alive_key,
-    site_key,
-)
+from shared.zenoh_io.keys import Topic, alive_key, alive_pattern, key_for, parse_alive_key, site_key
+from shared.zenoh_io.liveliness import Discovery, alive_keys, declare_alive
+from shared.zenoh_io.pubsub import AsyncSubscriber
+from shared.zenoh_io.query import QueryReply, QueryRequest, declare_queryable, get, get_one
+from shared.zenoh_io.session import client_config, open_session
 from tests.integration.conftest import RouterProcess, free_port
 
 pytestmark = pytest.mark.anyio
@@ -300,7 +286,7 @@ async def test_router_restart_subscriber_resumes(
 
 def test_open_session_gives_up_after_bounded_retries(caplog: pytest.LogCaptureFixture) -> None:
     dead = client_config(f"tcp/127.0.0.1:{free_port()}", connect_timeout_ms=200)
-    with caplog.at_level(logging.WARNING, logger="shared.zenoh_io"), pytest.raises(DependencyUnavailable):
+    with caplog.at_level(logging.WARNING, logger="shared.zenoh_io.session"), pytest.raises(DependencyUnavailable):
         open_session(dead, attempts=2, retry_delay_s=0.05)
     assert "attempt 1/2" in caplog.text
 
