@@ -52,8 +52,9 @@ async def _zenoh_overhead(n: int, gap_s: float) -> dict[str, Any]:
     from services.perception.pipeline import Perception
     from services.sim.scenes import generate_scene
     from shared.plan import GraspPlan
+    from shared.scene_wire import encode_scene
     from shared.threads import apply_thread_budget
-    from shared.wire import decode, encode
+    from shared.wire import decode
     from shared.zenoh_io.keys import Topic, key_for
     from shared.zenoh_io.pubsub import AsyncSubscriber
     from shared.zenoh_io.session import client_config, open_session_async
@@ -77,7 +78,7 @@ async def _zenoh_overhead(n: int, gap_s: float) -> dict[str, Any]:
     in_service: list[float] = []  # the service's own planning time (timing_ms.grasp of its plan)
     try:
         for scene in scenes:
-            payload = encode(scene.info, arrays=scene.arrays())
+            payload = encode_scene(scene)
             # Scenes come one per sampling cycle (seconds apart): back to back, each one would also
             # wait for the previous plan's sample logging, which no real cycle does.
             await asyncio.sleep(gap_s)
@@ -95,7 +96,7 @@ async def _zenoh_overhead(n: int, gap_s: float) -> dict[str, Any]:
         session.close()
     added = [z - loc for z, loc in zip(over_zenoh, local, strict=True)]
     return {
-        "scenes": n, "gap_s": gap_s, "scene_mb": round(len(encode(scenes[0].info, arrays=scenes[0].arrays())) / 1e6, 2),
+        "scenes": n, "gap_s": gap_s, "scene_mb": round(len(encode_scene(scenes[0])) / 1e6, 2),
         "in_process_plan_ms": {"p50": _pct(local, 50), "p99": _pct(local, 99)},
         "zenoh_scene_to_plan_ms": {"p50": _pct(over_zenoh, 50), "p99": _pct(over_zenoh, 99)},
         "added_ms": {"p50": _pct(added, 50), "p99": _pct(added, 99)},

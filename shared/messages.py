@@ -45,7 +45,8 @@ class StereoFrameInfo(BaseModel):
 
 
 class CaptureRequest(BaseModel):
-    """Payload of the `…/perception/capture` query: capture now, perceive, answer with a LeafScene."""
+    """Payload of the `…/perception/capture` query: capture now, perceive, publish the scene on
+    `…/perception/scene`; the reply is the scene's header only (`shared.scene.SceneInfo`, no maps)."""
 
     SCHEMA: ClassVar[str] = "leafgrasp.capture/1"
 
@@ -55,10 +56,12 @@ class CaptureRequest(BaseModel):
 
 
 class PlanRequest(BaseModel):
-    """Ask grasp to plan on the scene of this cycle (grasp also plans every published scene)."""
+    """Ask grasp for the plan of one published scene, named by the capture reply's header (grasp
+    plans every published scene; this waits for that plan)."""
 
-    SCHEMA: ClassVar[str] = "leafgrasp.plan_request/1"
+    SCHEMA: ClassVar[str] = "leafgrasp.plan_request/2"
 
+    scene_id: str
     cycle_id: str
     plant_id: str | None = None
 

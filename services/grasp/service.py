@@ -46,6 +46,7 @@ from shared.messages import GraspOutcome, ModelStatus, PlanRequest, SampleAck, S
 from shared.model_manifest import utc_now
 from shared.plan import GraspPlan, Mode
 from shared.scene import LeafScene, SceneInfo
+from shared.scene_wire import decode_scene
 from shared.tasks import BackgroundTasks
 from shared.wire import decode, encode
 from shared.zenoh_io.keys import SiteTopic, Topic, key_for, site_key
@@ -59,7 +60,6 @@ __all__ = [
     "ConfigView",
     "GraspService",
     "SampleLogView",
-    "decode_scene",
     "valid_depth_fractions",
 ]
 
@@ -114,25 +114,6 @@ class SampleLogView(BaseModel):
 
 # --------------------------------------------------------------------------------------------
 # Pure helpers
-
-
-def decode_scene(payload: bytes | bytearray | memoryview) -> LeafScene:
-    """A LeafScene from its wire bytes; BadInput unless its maps match the calibration."""
-    info, arrays = decode(payload, SceneInfo)
-    h, w = info.calibration.height, info.calibration.width
-    want = {"depth_m": np.float32, "labels": np.uint16, "stem_mask": np.bool_}
-    for name, dtype in want.items():
-        arr = arrays.get(name)
-        if arr is None:
-            raise BadInput(f"scene {info.scene_id} has no array {name!r}")
-        if arr.shape != (h, w) or arr.dtype != dtype:
-            raise BadInput(
-                f"scene {info.scene_id}: {name} is {arr.dtype} {arr.shape}, expected {np.dtype(dtype)} {(h, w)}"
-            )
-    left = arrays.get("left_bgr")
-    if left is not None and left.shape != (h, w, 3):
-        left = None  # only used for pictures
-    return LeafScene(info, arrays["depth_m"], arrays["labels"], arrays["stem_mask"], left)
 
 
 def valid_depth_fractions(scene: LeafScene, pixels: np.ndarray, footprint_m: float) -> np.ndarray:
@@ -226,7 +207,6 @@ class GraspService:
         self._plans: OrderedDict[str, GraspPlan] = OrderedDict()
         self._latest_plan: GraspPlan | None = None
         self._scenes: OrderedDict[str, LeafScene] = OrderedDict()
-        self._cycle_scene: OrderedDict[str, str] = OrderedDict()
         self._scene_arrived: asyncio.Condition | None = None
         self._plan_tasks: OrderedDict[tuple[str, int, str | None], asyncio.Task[GraspPlan]] = OrderedDict()
         self._served_version: str | None = None
@@ -354,29 +334,20 @@ class GraspService:
         self._scenes.move_to_end(sid)
         while len(self._scenes) > _RECENT_SCENES:
             self._scenes.popitem(last=False)
-        if scene.info.cycle_id is not None:
-            self._cycle_scene[scene.info.cycle_id] = sid
-            self._cycle_scene.move_to_end(scene.info.cycle_id)
-            while len(self._cycle_scene) > 64:
-                self._cycle_scene.popitem(last=False)
         assert self._scene_arrived is not None
         async with self._scene_arrived:
             self._scene_arrived.notify_all()
 
-    async def scene_for_cycle(self, cycle_id: str, timeout_s: float) -> LeafScene:
-        """The latest scene of `cycle_id`, waiting up to `timeout_s` for it; NotFound after."""
+    async def scene(self, scene_id: str, timeout_s: float) -> LeafScene:
+        """Scene `scene_id`, waiting up to `timeout_s` for it to arrive (a plan request can overtake
+        the scene it names: the capture reply and the published scene travel separately); NotFound after."""
         assert self._scene_arrived is not None
-
-        def found() -> bool:
-            sid = self._cycle_scene.get(cycle_id)
-            return sid is not None and sid in self._scenes
-
         try:
             async with asyncio.timeout(timeout_s), self._scene_arrived:
-                await self._scene_arrived.wait_for(found)
+                await self._scene_arrived.wait_for(lambda: scene_id in self._scenes)
         except TimeoutError:
-            raise NotFound(f"no scene of cycle {cycle_id!r} arrived within {timeout_s:g} s") from None
-        return self._scenes[self._cycle_scene[cycle_id]]
+            raise NotFound(f"scene {scene_id!r} did not arrive within {timeout_s:g} s") from None
+        return self._scenes[scene_id]
 
     @property
     def config(self) -> GraspConfig:
@@ -523,7 +494,7 @@ class GraspService:
         if query.payload is None:
             raise BadInput("a plan request needs a PlanRequest payload")
         request, _ = decode(query.payload, PlanRequest)
-        scene = await self.scene_for_cycle(request.cycle_id, self.settings.plan_request_wait_s)
+        scene = await self.scene(request.scene_id, self.settings.plan_request_wait_s)
         plan = await self.plan_scene(scene)
         return encode(plan)
 

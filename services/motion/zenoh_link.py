@@ -27,7 +27,7 @@ from services.motion.plan_source import PlanSource
 from shared.errors import DependencyUnavailable, LeafGraspError
 from shared.messages import CaptureRequest, EstopRequest, GraspOutcome, PlanRequest
 from shared.plan import GraspPlan
-from shared.scene import CameraPose
+from shared.scene import CameraPose, SceneInfo
 from shared.wire import decode, encode
 from shared.zenoh_io.keys import Topic, key_for
 from shared.zenoh_io.liveliness import declare_alive
@@ -117,11 +117,13 @@ class ZenohPlanSource(PlanSource):
             attempt += 1
             try:
                 session = await self.session()
-                # The scene itself goes to grasp over `…/perception/scene`; motion only needs the plan.
-                await get_one(session, self._key(Topic.PERCEPTION_CAPTURE), encode(request),
-                              timeout_s=self.capture_timeout_s)
-                reply = await get_one(session, self._key(Topic.GRASP_PLAN_REQUEST),
-                                      encode(PlanRequest(cycle_id=cycle_id, plant_id=plant_id)),
+                # The scene itself goes to grasp over `…/perception/scene`; the capture reply is its
+                # header, which names the scene whose plan motion then asks for.
+                captured = await get_one(session, self._key(Topic.PERCEPTION_CAPTURE), encode(request),
+                                         timeout_s=self.capture_timeout_s)
+                header, _ = decode(captured.payload, SceneInfo)
+                ask = PlanRequest(scene_id=header.scene_id, cycle_id=cycle_id, plant_id=plant_id)
+                reply = await get_one(session, self._key(Topic.GRASP_PLAN_REQUEST), encode(ask),
                                       timeout_s=self.plan_timeout_s)
                 plan, _ = decode(reply.payload, GraspPlan)
                 return plan

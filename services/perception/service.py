@@ -36,6 +36,7 @@ from shared.images import decode_image
 from shared.messages import CaptureRequest, StereoFrameInfo
 from shared.plan import GraspPlan
 from shared.scene import CameraPose, LeafScene, SceneInfo
+from shared.scene_wire import encode_scene, encode_scene_header
 from shared.tasks import BackgroundTasks
 from shared.wire import EncodedImage, decode, encode
 from shared.zenoh_io.keys import Topic, key_for
@@ -284,21 +285,20 @@ class PerceptionService:
         plant_id: str | None,
         camera_pose: CameraPose | None,
         publish: bool,
-    ) -> tuple[LeafScene, bytes]:
+    ) -> LeafScene:
         assert self.perception is not None
         t0 = time.perf_counter()
         scene = self.perception.perceive(
             left, right, calibration, cycle_id=cycle_id, plant_id=plant_id, camera_pose=camera_pose
         )
         self.metrics.perceive_duration.observe(time.perf_counter() - t0)
-        payload = encode(scene.info, arrays=scene.arrays())
         session = self._session
         if publish and session is not None:
-            session.put(self.key(Topic.PERCEPTION_SCENE), payload)
-        return scene, payload
+            session.put(self.key(Topic.PERCEPTION_SCENE), encode_scene(scene))
+        return scene
 
-    async def capture(self, request: CaptureRequest) -> tuple[LeafScene, bytes]:
-        """Grab, perceive, publish; returns the scene and its wire bytes (what was published)."""
+    async def capture(self, request: CaptureRequest) -> LeafScene:
+        """Grab, perceive, publish the scene; returns it."""
         loop = asyncio.get_running_loop()
         async with self._capture_lock:
             if not self.camera.is_connected:
@@ -308,7 +308,7 @@ class PerceptionService:
                 self._camera_pool, self.camera.grab, self.settings.grab_timeout_s
             )
             pose = request.camera_pose or frame.camera_pose
-            scene, payload = await loop.run_in_executor(
+            scene = await loop.run_in_executor(
                 self._perceive_pool,
                 lambda: self._perceive_sync(
                     frame.left_bgr,
@@ -331,19 +331,20 @@ class PerceptionService:
         )
         if self.settings.publish_frames:
             self._tasks.spawn(self._publish_frame(frame, request, pose), f"frame {frame.frame_id}")
-        return scene, payload
+        return scene
 
     async def _on_capture(self, query: QueryRequest) -> bytes:
         try:
             if query.payload is None:
                 raise BadInput("a capture query needs a CaptureRequest payload")
             request, _ = decode(query.payload, CaptureRequest)
-            _, payload = await self.capture(request)
+            scene = await self.capture(request)
         except LeafGraspError as exc:
             self.metrics.captures.labels(exc.code).inc()
             raise
         self.metrics.captures.labels("ok").inc()
-        return payload
+        # The header only: the scene itself went to grasp on `…/perception/scene`.
+        return encode_scene_header(scene)
 
     async def _publish_frame(self, frame: StereoFrame, request: CaptureRequest, pose: CameraPose | None) -> None:
         info = StereoFrameInfo(
@@ -435,7 +436,7 @@ class PerceptionService:
         calibration = self._parse_upload_calibration(calibration_json, lw, lh)
         loop = asyncio.get_running_loop()
 
-        def work() -> tuple[LeafScene, bytes]:
+        def work() -> LeafScene:
             left = decode_image(left_data, "left")
             right = decode_image(right_data, "right")
             if left.shape != right.shape or left.shape[:2] != (lh, lw):
@@ -450,7 +451,7 @@ class PerceptionService:
                 log.warning("upload could not be perceived: %s", exc)
                 raise BadInput(f"the image pair could not be processed: {exc.err}", code="unprocessable") from exc
 
-        scene, _ = await loop.run_in_executor(self._perceive_pool, work)
+        scene = await loop.run_in_executor(self._perceive_pool, work)
         self.metrics.scenes.labels("upload").inc()
         if publish:
             self._latest_scene = scene

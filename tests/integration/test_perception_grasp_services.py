@@ -24,7 +24,7 @@ import time
 import urllib.parse
 import uuid
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -63,10 +63,11 @@ from shared.messages import (
 from shared.model_manifest import MANIFEST_FILENAME, MODEL_FILENAME
 from shared.plan import GraspPlan
 from shared.scene import CameraPose, LeafScene, SceneInfo
+from shared.scene_wire import decode_scene, encode_scene
 from shared.signing import build_release, generate_keypair
 from shared.threads import THREAD_ENV_VARS
 from shared.wire import decode, encode
-from shared.zenoh_io.keys import key_for, site_key
+from shared.zenoh_io.keys import SiteTopic, Topic, key_for, site_key
 from shared.zenoh_io.pubsub import AsyncSubscriber
 from shared.zenoh_io.query import get_one
 from shared.zenoh_io.session import client_config, open_session
@@ -180,10 +181,10 @@ def stack(tmp_path_factory: pytest.TempPathFactory, small_scenes: list[Generated
     session = open_session(client_config(router.endpoint, connect_timeout_ms=10_000), attempts=2)
 
     def serve_latest(query: zenoh.Query) -> None:
-        query.reply(site_key("models/graspcnn/latest"), latest)
+        query.reply(site_key(SiteTopic.MODELS_GRASPCNN_LATEST), latest)
 
     # A late joiner's start-up query finds the current release here.
-    latest_queryable = session.declare_queryable(site_key("models/graspcnn/latest"), serve_latest)
+    latest_queryable = session.declare_queryable(site_key(SiteTopic.MODELS_GRASPCNN_LATEST), serve_latest)
     common = {
         "LEAFGRASP_GANTRY_ID": GANTRY,
         "LEAFGRASP_ZENOH_CONNECT": router.endpoint,
@@ -245,7 +246,7 @@ async def until(check: Callable[[], Any], timeout_s: float, what: str) -> Any:
 
 def scene_payload(scene: LeafScene, scene_id: str, cycle_id: str | None = None) -> bytes:
     info = scene.info.model_copy(update={"scene_id": scene_id, "cycle_id": cycle_id})
-    return encode(info, arrays=scene.arrays())
+    return encode_scene(replace(scene, info=info))
 
 
 async def plan_for(sub: AsyncSubscriber, scene_id: str, timeout_s: float = 10.0) -> GraspPlan:
@@ -263,7 +264,7 @@ async def publish_until_planned(stack: Stack, sub: AsyncSubscriber, scene: LeafS
     deadline = time.monotonic() + timeout_s
     while True:
         sid = f"probe-{uuid.uuid4().hex[:8]}"
-        stack.session.put(key("perception/scene"), scene_payload(scene, sid))
+        stack.session.put(key(Topic.PERCEPTION_SCENE), scene_payload(scene, sid))
         try:
             await plan_for(sub, sid, timeout_s=1.0)
             return
@@ -300,14 +301,14 @@ async def test_published_scene_becomes_a_plan_and_latency(stack: Stack) -> None:
     in_service: list[float] = []
     in_process: list[float] = []
     statuses = collections.Counter[str]()
-    async with AsyncSubscriber(stack.session, key("grasp/plan"), maxsize=64) as sub:
+    async with AsyncSubscriber(stack.session, key(Topic.GRASP_PLAN), maxsize=64) as sub:
         await publish_until_planned(stack, sub, stack.scenes[0])
         for i in range(40):
             scene = stack.scenes[i % len(stack.scenes)]
             sid = f"lat-{i}"
             payload = scene_payload(scene, sid, cycle_id=f"lat-cycle-{i}")
             t0 = time.perf_counter()
-            stack.session.put(key("perception/scene"), payload)
+            stack.session.put(key(Topic.PERCEPTION_SCENE), payload)
             plan = await plan_for(sub, sid)
             over_zenoh.append(time.perf_counter() - t0)
             in_service.append(plan.timing_ms["grasp"] / 1000)
@@ -337,19 +338,21 @@ async def test_capture_query_publishes_scene_frame_and_gets_planned(stack: Stack
     cycle = f"cap-{uuid.uuid4().hex[:6]}"
     pose = CameraPose(x_m=0.45, y_m=0.3, z_m=0.55)
     async with (
-        AsyncSubscriber(s, key("perception/scene"), maxsize=8) as scenes,
-        AsyncSubscriber(s, key("perception/frame"), maxsize=8) as frames,
-        AsyncSubscriber(s, key("grasp/plan"), maxsize=64) as plans,
+        AsyncSubscriber(s, key(Topic.PERCEPTION_SCENE), maxsize=8) as scenes,
+        AsyncSubscriber(s, key(Topic.PERCEPTION_FRAME), maxsize=8) as frames,
+        AsyncSubscriber(s, key(Topic.GRASP_PLAN), maxsize=64) as plans,
     ):
-        reply = await get_one(s, key("perception/capture"),
+        reply = await get_one(s, key(Topic.PERCEPTION_CAPTURE),
                               encode(CaptureRequest(cycle_id=cycle, plant_id="A01", camera_pose=pose)), timeout_s=20)
         info, arrays = decode(reply.payload, SceneInfo)
         assert info.cycle_id == cycle and info.plant_id == "A01" and info.camera_pose == pose
-        # The image stays in perception (overlay PNG): planning needs only the maps.
-        assert info.leaves and set(arrays) == {"depth_m", "labels", "stem_mask"}
-        # The published scene is the reply, byte for byte.
+        # The reply is the header only: the maps go to grasp on the scene key.
+        assert info.leaves and arrays == {}
         published = await until_sample(scenes, lambda b: decode(b, SceneInfo)[0].scene_id == info.scene_id)
-        assert published == reply.payload
+        published_info, published_maps = decode(published, SceneInfo)
+        assert published_info == info
+        # The image stays in perception (overlay PNG): planning needs only the maps.
+        assert set(published_maps) == {"depth_m", "labels", "stem_mask"}
         frame_bytes = await until_sample(frames, lambda b: decode(b, StereoFrameInfo)[0].cycle_id == cycle)
         frame, images = decode(frame_bytes, StereoFrameInfo)
         cal = frame.calibration
@@ -357,13 +360,15 @@ async def test_capture_query_publishes_scene_frame_and_gets_planned(stack: Stack
         assert frame.camera_pose == pose
         plan = await plan_for(plans, info.scene_id)
         assert plan.cycle_id == cycle and plan.plant_id == "A01"
-        # A plan request for the cycle answers with that same plan (one plan id per cycle).
-        answer = await get_one(s, key("grasp/plan_request"), encode(PlanRequest(cycle_id=cycle)), timeout_s=10)
+        # A plan request naming the scene answers with that same plan (one plan per scene).
+        ask = PlanRequest(scene_id=info.scene_id, cycle_id=cycle)
+        answer = await get_one(s, key(Topic.GRASP_PLAN_REQUEST), encode(ask), timeout_s=10)
         assert decode(answer.payload, GraspPlan)[0].plan_id == plan.plan_id
-    with pytest.raises(NotFound, match="no scene of cycle"):
-        await get_one(s, key("grasp/plan_request"), encode(PlanRequest(cycle_id="never")), timeout_s=10)
+    with pytest.raises(NotFound, match="did not arrive"):
+        never = PlanRequest(scene_id="never", cycle_id="never")
+        await get_one(s, key(Topic.GRASP_PLAN_REQUEST), encode(never), timeout_s=10)
     with pytest.raises(BadInput):
-        await get_one(s, key("perception/capture"), b"junk", timeout_s=10)
+        await get_one(s, key(Topic.PERCEPTION_CAPTURE), b"junk", timeout_s=10)
 
     async with httpx.AsyncClient(base_url=stack.perception.url, timeout=10) as http:
         latest = (await http.get("/v1/scenes/latest")).json()
@@ -372,7 +377,7 @@ async def test_capture_query_publishes_scene_frame_and_gets_planned(stack: Stack
         assert camera["driver"] == "files" and camera["connected"] and camera["frames"] >= 1
         assert camera["calibration"]["width"] == info.calibration.width
         # Perception draws grasp's plan on the picture once it has seen the plan.
-        scene = LeafScene(info, arrays["depth_m"], arrays["labels"], arrays["stem_mask"], None)
+        scene = decode_scene(published)
         bare = scene_overlay(scene)
 
         async def picture() -> np.ndarray:
@@ -415,7 +420,7 @@ async def test_post_perceive_multipart(stack: Stack) -> None:
     files = pair_files(folder)
     async with (
         httpx.AsyncClient(base_url=stack.perception.url, timeout=30) as http,
-        AsyncSubscriber(stack.session, key("grasp/plan"), maxsize=64) as plans,
+        AsyncSubscriber(stack.session, key(Topic.GRASP_PLAN), maxsize=64) as plans,
     ):
         r = await http.post("/v1/perceive", files=files, data={"calibration": calib}, headers=AUTH)
         assert r.status_code == 200, r.text
@@ -448,7 +453,7 @@ async def test_post_perceive_multipart(stack: Stack) -> None:
 async def test_put_config_validation_and_next_plan_uses_it(stack: Stack) -> None:
     async with (
         httpx.AsyncClient(base_url=stack.grasp.url, timeout=10) as http,
-        AsyncSubscriber(stack.session, key("grasp/plan"), maxsize=64) as plans,
+        AsyncSubscriber(stack.session, key(Topic.GRASP_PLAN), maxsize=64) as plans,
     ):
         before = (await http.get("/v1/config")).json()
         for body, code in [
@@ -471,7 +476,7 @@ async def test_put_config_validation_and_next_plan_uses_it(stack: Stack) -> None
         assert cfg["leaf_weights"] == {**before["leaf_weights"], "clutter": 0.5} and cfg["without"] == ["stem"]
         await publish_until_planned(stack, plans, stack.scenes[1])
         sid = f"cfg-{uuid.uuid4().hex[:6]}"
-        stack.session.put(key("perception/scene"), scene_payload(stack.scenes[1], sid))
+        stack.session.put(key(Topic.PERCEPTION_SCENE), scene_payload(stack.scenes[1], sid))
         plan = await plan_for(plans, sid)
         assert plan.mode == "geometric" and plan.decided_by in ("geometric", None)
         r = await http.put("/v1/config", json={"mode": "hybrid", "leaf_weights": before["leaf_weights"],
@@ -486,11 +491,11 @@ async def test_put_config_validation_and_next_plan_uses_it(stack: Stack) -> None
 async def test_outcomes_label_samples_and_the_samples_queryable_pages(stack: Stack) -> None:
     s = stack.session
     made: list[GraspPlan] = []
-    async with AsyncSubscriber(s, key("grasp/plan"), maxsize=64) as plans:
+    async with AsyncSubscriber(s, key(Topic.GRASP_PLAN), maxsize=64) as plans:
         await publish_until_planned(stack, plans, stack.scenes[0])
         for i in range(4):
             sid = f"smp-{uuid.uuid4().hex[:6]}"
-            s.put(key("perception/scene"), scene_payload(stack.scenes[i % 3], sid, cycle_id=f"smp-cycle-{i}"))
+            s.put(key(Topic.PERCEPTION_SCENE), scene_payload(stack.scenes[i % 3], sid, cycle_id=f"smp-cycle-{i}"))
             plan = await plan_for(plans, sid)
             assert plan.status == "ok"
             made.append(plan)
@@ -500,7 +505,7 @@ async def test_outcomes_label_samples_and_the_samples_queryable_pages(stack: Sta
         for plan, kind in zip(made, kinds, strict=True):
             outcome = GraspOutcome(outcome_id=uuid.uuid4().hex, plan_id=plan.plan_id, cycle_id=plan.cycle_id or "",
                                    gantry_id=GANTRY, outcome=kind, at=datetime.now(UTC))  # type: ignore[arg-type]
-            s.put(key("motion/outcome"), encode(outcome))
+            s.put(key(Topic.MOTION_OUTCOME), encode(outcome))
 
         async def stats() -> dict[str, Any]:
             return (await http.get("/v1/samples/stats")).json()
@@ -512,7 +517,7 @@ async def test_outcomes_label_samples_and_the_samples_queryable_pages(stack: Sta
 
         after, got, pages = start["max_cursor"], [], 0
         while True:
-            reply = await get_one(s, key("grasp/samples"), timeout_s=10,
+            reply = await get_one(s, key(Topic.GRASP_SAMPLES), timeout_s=10,
                                   parameters={"after": str(after), "limit": "2"})
             batch, arrays = decode(reply.payload, SampleBatch)
             patches = arrays["patches"]
@@ -532,15 +537,15 @@ async def test_outcomes_label_samples_and_the_samples_queryable_pages(stack: Sta
         assert all(r.sample_id == f"{GANTRY}/{r.plan_id}/{r.candidate_index}" for r in got)
         cursors = [r.cursor for r in got]
         assert cursors == sorted(cursors)
-        everything = await get_one(s, key("grasp/samples"), timeout_s=10,
+        everything = await get_one(s, key(Topic.GRASP_SAMPLES), timeout_s=10,
                                    parameters={"after": str(start["max_cursor"]), "limit": "1000", "include": "all"})
         all_batch, _ = decode(everything.payload, SampleBatch)
         assert len(all_batch.samples) > 3 and {r.label for r in all_batch.samples} >= {None, 0, 1}
         with pytest.raises(BadInput, match="after"):
-            await get_one(s, key("grasp/samples"), timeout_s=10, parameters={"after": "abc"})
+            await get_one(s, key(Topic.GRASP_SAMPLES), timeout_s=10, parameters={"after": "abc"})
         with pytest.raises(BadInput, match="limit"):
-            await get_one(s, key("grasp/samples"), timeout_s=10, parameters={"limit": "0"})
-        s.put(key("grasp/samples/ack"), encode(SampleAck(gantry_id=GANTRY, up_to_cursor=after)))
+            await get_one(s, key(Topic.GRASP_SAMPLES), timeout_s=10, parameters={"limit": "0"})
+        s.put(key(Topic.GRASP_SAMPLES_ACK), encode(SampleAck(gantry_id=GANTRY, up_to_cursor=after)))
         deadline = time.monotonic() + 10
         while (await stats())["acked_cursor"] != after:
             assert time.monotonic() < deadline
@@ -554,13 +559,13 @@ async def test_model_releases_over_zenoh_rejection_and_rollback(stack: Stack) ->
         # The late-joiner query at start-up found the release served on …/latest.
         assert model["version"] == LATEST_VERSION and model["previous_version"] == DEFAULT_VERSION
         release, onnx_bytes = make_release(stack.work / "next", "graspcnn-next-itest", stack.private_key)
-        async with AsyncSubscriber(s, key("grasp/model"), maxsize=16) as statuses:
-            s.put(site_key("models/graspcnn"), release_payload(release, onnx_bytes))
+        async with AsyncSubscriber(s, key(Topic.GRASP_MODEL), maxsize=16) as statuses:
+            s.put(site_key(SiteTopic.MODELS_GRASPCNN), release_payload(release, onnx_bytes))
             status = await until_status(statuses, lambda st_: st_.version == "graspcnn-next-itest")
             assert status.previous_version == LATEST_VERSION
             forged = release.model_copy(update={"version": "graspcnn-forged", "manifest_json":
                                                 release.manifest_json.replace("graspcnn-next-itest", "graspcnn-forged")})
-            s.put(site_key("models/graspcnn"), release_payload(forged, onnx_bytes))
+            s.put(site_key(SiteTopic.MODELS_GRASPCNN), release_payload(forged, onnx_bytes))
             status = await until_status(statuses, lambda st_: st_.last_rejected == "graspcnn-forged")
             assert status.version == "graspcnn-next-itest"
             assert status.last_rejection_reason is not None and status.last_rejection_reason.startswith("bad_signature")

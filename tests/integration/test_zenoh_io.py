@@ -18,7 +18,15 @@ from pydantic import BaseModel
 from shared.errors import DependencyUnavailable, LeafGraspError, UnsafeCommand
 from shared.router import run_router
 from shared.wire import decode, encode
-from shared.zenoh_io.keys import Topic, alive_key, alive_pattern, key_for, parse_alive_key, site_key
+from shared.zenoh_io.keys import (
+    SiteTopic,
+    Topic,
+    alive_key,
+    alive_pattern,
+    key_for,
+    parse_alive_key,
+    site_key,
+)
 from shared.zenoh_io.liveliness import Discovery, alive_keys, declare_alive
 from shared.zenoh_io.pubsub import AsyncSubscriber
 from shared.zenoh_io.query import QueryReply, QueryRequest, declare_queryable, get, get_one
@@ -72,8 +80,8 @@ async def first_ok(call: Callable[[], Awaitable[T]], timeout_s: float = 10.0) ->
 
 def test_keys() -> None:
     assert key_for("g1", Topic.PERCEPTION_SCENE) == "leafgrasp/g1/perception/scene"
-    assert key_for("g1", "motion/estop") == "leafgrasp/g1/motion/estop"
-    assert site_key("models/graspcnn/latest") == "leafgrasp/site/models/graspcnn/latest"
+    assert key_for("g1", Topic.MOTION_ESTOP) == "leafgrasp/g1/motion/estop"
+    assert site_key(SiteTopic.MODELS_GRASPCNN_LATEST) == "leafgrasp/site/models/graspcnn/latest"
     assert alive_key("g2", "grasp") == "leafgrasp/g2/alive/grasp"
     assert alive_pattern() == "leafgrasp/*/alive/*"
     assert alive_pattern("g2") == "leafgrasp/g2/alive/*"
