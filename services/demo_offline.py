@@ -14,11 +14,11 @@ __all__ = ["run_offline_demo"]
 
 def run_offline_demo(out_dir: Path, seed: int, difficulty: str | None) -> int:
     from services.grasp.commands import load_planner
-    from services.grasp.picture import plan_picture
     from services.perception.outputs import leaf_table, write_perceive_outputs
     from services.perception.pipeline import Perception
     from services.sim.scenes import generate_scene, write_scene_folder
     from shared.images import write_png
+    from shared.plan_picture import plan_picture
 
     out_dir.mkdir(parents=True, exist_ok=True)
     generated = generate_scene(seed, difficulty)

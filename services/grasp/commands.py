@@ -36,8 +36,8 @@ def load_planner(mode: str, without: list[str], model_dir: Path | None, threads:
 
 def _plan_one(perception: Any, planner: Any, left: Path, right: Path, calib: Path, name: str,
               picture_dir: Path | None) -> dict[str, Any]:
-    from services.grasp.picture import plan_picture
     from shared.images import write_png
+    from shared.plan_picture import plan_picture
     from shared.scene_folders import load_stereo_input
 
     stereo = load_stereo_input(left, right, calib)

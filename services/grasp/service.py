@@ -49,11 +49,9 @@ from shared.scene import LeafScene, SceneInfo
 from shared.scene_wire import decode_scene
 from shared.tasks import BackgroundTasks
 from shared.wire import decode, encode
-from shared.zenoh_io.keys import SiteTopic, Topic, key_for, site_key
-from shared.zenoh_io.liveliness import declare_alive
-from shared.zenoh_io.pubsub import AsyncSubscriber
-from shared.zenoh_io.query import AsyncQueryable, QueryRequest, declare_queryable, get
-from shared.zenoh_io.session import close_session, connect_until_available
+from shared.zenoh_io.keys import SiteTopic, Topic, site_key
+from shared.zenoh_io.node import ZenohNode
+from shared.zenoh_io.query import QueryRequest, get
 
 __all__ = [
     "ConfigUpdate",
@@ -195,11 +193,10 @@ class GraspService:
         self.sample_log: SampleLog | None = None
         config = GraspConfig(mode=settings.mode)
         self._config_state: tuple[GraspConfig, int, datetime] = (config, 1, utc_now())
-        self._session: zenoh.Session | None = None
-        self._subscribers: list[AsyncSubscriber] = []
-        self._queryables: list[AsyncQueryable] = []
-        self._token: zenoh.LivelinessToken | None = None
-        self._tasks = BackgroundTasks(log)
+        self.node = ZenohNode(
+            service=SERVICE_NAME, gantry_id=self.gantry_id, endpoint=settings.zenoh_connect, declare=self._declare, log=log
+        )
+        self._tasks = BackgroundTasks(log)  # plans and pruning; the node owns the subscriptions' tasks
         self._log_tasks: set[asyncio.Task[Any]] = set()
         self._plan_pool = ThreadPoolExecutor(1, thread_name_prefix="grasp-plan")
         self._log_pool = ThreadPoolExecutor(1, thread_name_prefix="grasp-samples")
@@ -234,23 +231,19 @@ class GraspService:
             # Not fatal: geometric planning works, and a release may still arrive; readyz says so.
             log.error("model folder %s not served: %s", s.model_dir, exc.message)
         self._model_changed()
-        self._tasks.spawn(self._connect_zenoh(), "grasp zenoh connect")
+        self.node.start()
         self._tasks.spawn(self._prune_forever(), "grasp sample-log prune")
 
     async def stop(self) -> None:
         self._stopping = True
-        for q in self._queryables:
-            q.close()
-        for sub in self._subscribers:
-            sub.close()
-        # Plans already made are written to the sample log before it closes.
+        # No new scenes, queries or releases from here on; then plans already made are written to
+        # the sample log before it closes.
+        await self.node.stop()
         if self._log_tasks:
             await asyncio.wait(list(self._log_tasks), timeout=10.0)
         await self._tasks.cancel_all()
         if self._log_tasks:  # a plan that finished while the others were cancelled
             await asyncio.wait(list(self._log_tasks), timeout=10.0)
-        session, self._session = self._session, None
-        await close_session(session, self._token)
         for pool in (self._plan_pool, self._model_pool, self._log_pool):
             pool.shutdown(wait=True)
         if self.sample_log is not None:
@@ -262,58 +255,27 @@ class GraspService:
             log.error("writing a plan to the sample log failed", exc_info=task.exception())
 
     def readiness(self) -> dict[str, bool]:
-        return {"zenoh": self._session is not None and not self._stopping, "model": self.slot.current is not None}
+        return {"zenoh": self.node.ready and not self._stopping, "model": self.slot.current is not None}
 
     @property
     def zenoh_ready(self) -> bool:
-        return self._session is not None
+        return self.node.ready
 
-    def key(self, topic: str) -> str:
-        return key_for(self.gantry_id, topic)
-
-    async def _connect_zenoh(self) -> None:
-        session = await connect_until_available(self.settings.zenoh_connect)
-        if self._stopping:
-            session.close()  # type: ignore[no-untyped-call]
-            return
-        self._declare(session)
-        self._session = session
-        log.info("grasp service on zenoh: gantry %s", self.gantry_id)
-        self._publish_model_status()
-        if self.settings.fetch_latest_release:
-            await self._fetch_latest_release(session)
-
-    def _declare(self, session: zenoh.Session) -> None:
-        scenes = AsyncSubscriber(session, self.key(Topic.PERCEPTION_SCENE), maxsize=2)
-        outcomes = AsyncSubscriber(session, self.key(Topic.MOTION_OUTCOME), maxsize=1024)
-        releases = AsyncSubscriber(session, site_key(SiteTopic.MODELS_GRASPCNN), maxsize=4)
-        acks = AsyncSubscriber(session, self.key(Topic.GRASP_SAMPLES_ACK), maxsize=64)
-        self._subscribers += [scenes, outcomes, releases, acks]
-        self._tasks.spawn(self._follow(scenes, self._on_scene), "grasp scenes")
-        self._tasks.spawn(self._follow(outcomes, self._on_outcome), "grasp outcomes")
-        self._tasks.spawn(self._follow(releases, self._on_release), "grasp releases")
-        self._tasks.spawn(self._follow(acks, self._on_ack), "grasp sample acks")
-        self._queryables.append(declare_queryable(session, self.key(Topic.GRASP_PLAN_REQUEST), self._on_plan_request))
-        self._queryables.append(declare_queryable(session, self.key(Topic.GRASP_SAMPLES), self._on_samples_query))
+    async def _declare(self, node: ZenohNode) -> None:
+        node.subscribe(node.key(Topic.PERCEPTION_SCENE), self._on_scene, maxsize=2, name="grasp scenes")
+        node.subscribe(node.key(Topic.MOTION_OUTCOME), self._on_outcome, maxsize=1024, name="grasp outcomes")
+        node.subscribe(site_key(SiteTopic.MODELS_GRASPCNN), self._on_release, maxsize=4, name="grasp releases")
+        node.subscribe(node.key(Topic.GRASP_SAMPLES_ACK), self._on_ack, maxsize=64, name="grasp sample acks")
+        node.serve(node.key(Topic.GRASP_PLAN_REQUEST), self._on_plan_request)
+        node.serve(node.key(Topic.GRASP_SAMPLES), self._on_samples_query)
         # Motion delivers every outcome here and retries until this answers: puts alone are lost
         # while the router is down, and a lost outcome is a lost label.
-        self._queryables.append(declare_queryable(session, self.key(Topic.GRASP_OUTCOME), self._on_outcome_delivery))
-        self._token = declare_alive(session, self.gantry_id, SERVICE_NAME)
-
-    async def _follow(self, sub: AsyncSubscriber, handle: Any) -> None:
-        async for sample in sub:
-            payload = sample.payload.to_bytes()
-            # A received sample may pin the sender's shared-memory buffer: held here until the
-            # next one arrives, the sender's next large put finds its pool full and falls back
-            # to copying over the socket (a 10.9 MB scene: 3 → 17 ms).
-            del sample
-            try:
-                await handle(payload)
-            except LeafGraspError as exc:
-                log.warning("message on %s refused: %s", sub.key_expr, exc.message)
-            except Exception:
-                # One bad message must not stop the stream.
-                log.exception("message on %s could not be handled", sub.key_expr)
+        node.serve(node.key(Topic.GRASP_OUTCOME), self._on_outcome_delivery)
+        self._publish_model_status()
+        if self.settings.fetch_latest_release:
+            # In its own task: the liveliness token (declared when this returns) must not wait
+            # for a trainer that may not answer.
+            node.spawn(self._fetch_latest_release(), "grasp latest release")
 
     # ---------------------------------------------------------------------------------------
     # Scenes and plans
@@ -602,10 +564,10 @@ class GraspService:
         self._model_changed()
         return self.slot.info()
 
-    async def _fetch_latest_release(self, session: zenoh.Session) -> None:
+    async def _fetch_latest_release(self) -> None:
         try:
             replies = await get(
-                session, site_key(SiteTopic.MODELS_GRASPCNN_LATEST), timeout_s=self.settings.latest_release_timeout_s
+                await self.node.connected(), site_key(SiteTopic.MODELS_GRASPCNN_LATEST), timeout_s=self.settings.latest_release_timeout_s
             )
         except zenoh.ZError as exc:
             log.warning("asking for the latest model release failed: %s", exc)
@@ -649,10 +611,7 @@ class GraspService:
         self._publish(Topic.GRASP_MODEL, encode(status))
 
     def _publish(self, topic: str, payload: bytes) -> None:
-        session = self._session
-        if session is None:
-            return
         try:
-            session.put(self.key(topic), payload)
+            self.node.put(self.node.key(topic), payload)
         except zenoh.ZError as exc:
             log.warning("publishing on %s failed: %s", topic, exc)

@@ -22,7 +22,6 @@ from typing import Literal
 
 import cv2
 import numpy as np
-import zenoh
 from prometheus_client import CollectorRegistry, Counter, Histogram
 from pydantic import BaseModel
 
@@ -35,17 +34,16 @@ from shared.errors import BadInput, DeviceNotConnected, LeafGraspError, NotFound
 from shared.images import decode_image
 from shared.messages import CaptureRequest, StereoFrameInfo
 from shared.plan import GraspPlan
+from shared.plan_picture import draw_plan
 from shared.scene import CameraPose, LeafScene, SceneInfo
 from shared.scene_wire import encode_scene, encode_scene_header
 from shared.tasks import BackgroundTasks
 from shared.wire import EncodedImage, decode, encode
-from shared.zenoh_io.keys import Topic, key_for
-from shared.zenoh_io.liveliness import declare_alive
-from shared.zenoh_io.pubsub import AsyncSubscriber
-from shared.zenoh_io.query import AsyncQueryable, QueryRequest, declare_queryable
-from shared.zenoh_io.session import close_session, connect_until_available
+from shared.zenoh_io.keys import Topic
+from shared.zenoh_io.node import ZenohNode
+from shared.zenoh_io.query import QueryRequest
 
-__all__ = ["CameraStatus", "PayloadTooLarge", "PerceptionService", "draw_plan", "image_size"]
+__all__ = ["CameraStatus", "PayloadTooLarge", "PerceptionService", "image_size"]
 
 log = logging.getLogger(__name__)
 
@@ -110,30 +108,6 @@ def image_size(data: bytes) -> tuple[Literal["png", "jpeg"], int, int] | None:
     return None
 
 
-def draw_plan(overlay: np.ndarray, plan: GraspPlan) -> np.ndarray:
-    """Draw a plan's grasp (or its status) on the left half of a `scene_overlay` picture."""
-    img = overlay.copy()
-    scale = max(0.4, img.shape[0] / 1080.0)
-    thick = max(1, int(round(3 * scale)))
-    for cand in plan.candidates:
-        colour = (0, 0, 255) if cand.rejected else (0, int(255 * min(1.0, max(0.0, cand.score))), 255)
-        cv2.circle(img, (int(cand.pixel[0]), int(cand.pixel[1])), max(2, int(6 * scale)), colour, max(1, thick - 1))
-    if plan.grasp is not None:
-        u, v = (int(round(c)) for c in plan.grasp.pixel)
-        cv2.drawMarker(img, (u, v), (255, 255, 255), cv2.MARKER_CROSS, int(40 * scale), thick + 1)
-        # Fingers close across the midrib: the closing line is perpendicular to the leaf axis.
-        ang = plan.grasp.leaf_axis_rad + np.pi / 2
-        d = np.array([np.cos(ang), np.sin(ang)]) * 45 * scale
-        cv2.line(img, (int(u - d[0]), int(v - d[1])), (int(u + d[0]), int(v + d[1])), (0, 255, 255), thick)
-        text = f"leaf {plan.leaf_id}  score {plan.grasp.score:.2f}  ({plan.decided_by})"
-    else:
-        text = f"{plan.status}: {plan.reason or plan.error or ''}"[:90]
-    org = (int(20 * scale), int(50 * scale))
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 1.2 * scale, (0, 0, 0), thick * 2)
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 1.2 * scale, (255, 255, 255), thick)
-    return img
-
-
 def _png(image: np.ndarray) -> bytes:
     ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
     if not ok:
@@ -184,10 +158,9 @@ class PerceptionService:
         self.metrics = _Metrics(registry)
         self.camera: StereoCamera = camera if camera is not None else make_camera(settings.camera_config())
         self.perception = perception
-        self._session: zenoh.Session | None = None
-        self._subscribers: list[AsyncSubscriber] = []
-        self._queryables: list[AsyncQueryable] = []
-        self._token: zenoh.LivelinessToken | None = None
+        self.node = ZenohNode(
+            service=SERVICE_NAME, gantry_id=self.gantry_id, endpoint=settings.zenoh_connect, declare=self._declare, log=log
+        )
         self._tasks = BackgroundTasks(log)
         self._perceive_pool = ThreadPoolExecutor(1, thread_name_prefix="perceive")
         self._camera_pool = ThreadPoolExecutor(1, thread_name_prefix="perception-camera")
@@ -208,40 +181,23 @@ class PerceptionService:
             self.perception = await loop.run_in_executor(
                 self._perceive_pool, Perception, self.settings.perception_config()
             )
-        self._tasks.spawn(self._connect_zenoh(), "perception zenoh connect")
+        self.node.start()
         self._tasks.spawn(self._keep_camera_connected(), "perception camera watchdog")
 
     async def stop(self) -> None:
         self._stopping = True
-        for q in self._queryables:
-            q.close()
-        for sub in self._subscribers:
-            sub.close()
+        await self.node.stop()
         await self._tasks.cancel_all()
-        session, self._session = self._session, None
-        await close_session(session, self._token)
         await asyncio.get_running_loop().run_in_executor(self._camera_pool, self.camera.close)
         for pool in (self._perceive_pool, self._camera_pool):
             pool.shutdown(wait=True)
 
     def readiness(self) -> dict[str, bool]:
-        return {"zenoh": self._session is not None and not self._stopping, "camera": self.camera.is_connected}
+        return {"zenoh": self.node.ready and not self._stopping, "camera": self.camera.is_connected}
 
-    def key(self, topic: str) -> str:
-        return key_for(self.gantry_id, topic)
-
-    async def _connect_zenoh(self) -> None:
-        session = await connect_until_available(self.settings.zenoh_connect)
-        if self._stopping:
-            session.close()  # type: ignore[no-untyped-call]
-            return
-        plans = AsyncSubscriber(session, self.key(Topic.GRASP_PLAN), maxsize=16)
-        self._subscribers.append(plans)
-        self._tasks.spawn(self._follow_plans(plans), "perception plans")
-        self._queryables.append(declare_queryable(session, self.key(Topic.PERCEPTION_CAPTURE), self._on_capture))
-        self._token = declare_alive(session, self.gantry_id, SERVICE_NAME)
-        self._session = session
-        log.info("perception service on zenoh: gantry %s", self.gantry_id)
+    async def _declare(self, node: ZenohNode) -> None:
+        node.subscribe(node.key(Topic.GRASP_PLAN), self._on_plan, maxsize=16, name="perception plans")
+        node.serve(node.key(Topic.PERCEPTION_CAPTURE), self._on_capture)
 
     async def _keep_camera_connected(self) -> None:
         loop = asyncio.get_running_loop()
@@ -292,9 +248,8 @@ class PerceptionService:
             left, right, calibration, cycle_id=cycle_id, plant_id=plant_id, camera_pose=camera_pose
         )
         self.metrics.perceive_duration.observe(time.perf_counter() - t0)
-        session = self._session
-        if publish and session is not None:
-            session.put(self.key(Topic.PERCEPTION_SCENE), encode_scene(scene))
+        if publish:
+            self.node.put(self.node.key(Topic.PERCEPTION_SCENE), encode_scene(scene))
         return scene
 
     async def capture(self, request: CaptureRequest) -> LeafScene:
@@ -361,9 +316,7 @@ class PerceptionService:
                 info,
                 images={"left_bgr": EncodedImage(frame.left_bgr), "right_bgr": EncodedImage(frame.right_bgr)},
             )
-            session = self._session
-            if session is not None:
-                session.put(self.key(Topic.PERCEPTION_FRAME), payload)
+            self.node.put(self.node.key(Topic.PERCEPTION_FRAME), payload)
 
         await asyncio.to_thread(work)
         self.metrics.frames.inc()
@@ -465,17 +418,12 @@ class PerceptionService:
             raise NotFound("no scene has been captured yet")
         return self._latest_scene.info
 
-    async def _follow_plans(self, sub: AsyncSubscriber) -> None:
-        async for sample in sub:
-            try:
-                plan, _ = decode(sample.payload.to_bytes(), GraspPlan)
-            except BadInput as exc:
-                log.warning("unreadable plan on %s: %s", sub.key_expr, exc.message)
-                continue
-            self._plans_by_scene[plan.scene] = plan
-            self._plans_by_scene.move_to_end(plan.scene)
-            while len(self._plans_by_scene) > 32:
-                self._plans_by_scene.popitem(last=False)
+    async def _on_plan(self, payload: bytes) -> None:
+        plan, _ = decode(payload, GraspPlan)  # BadInput: logged by the node as a refused message
+        self._plans_by_scene[plan.scene] = plan
+        self._plans_by_scene.move_to_end(plan.scene)
+        while len(self._plans_by_scene) > 32:
+            self._plans_by_scene.popitem(last=False)
 
     def plan_for(self, scene_id: str) -> GraspPlan | None:
         return self._plans_by_scene.get(scene_id)

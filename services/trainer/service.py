@@ -33,8 +33,8 @@ from shared.model_manifest import DataSnapshot, ModelManifest, TrainReport, sha2
 from shared.signing import ReleaseSigner
 from shared.wire import encode
 from shared.zenoh_io.keys import SiteTopic, site_key
-from shared.zenoh_io.query import AsyncQueryable, QueryRequest, declare_queryable
-from shared.zenoh_io.session import client_config, open_session_async
+from shared.zenoh_io.node import ZenohNode
+from shared.zenoh_io.query import QueryRequest
 
 __all__ = [
     "LATEST_KEY",
@@ -177,13 +177,13 @@ class TrainerService:
     def __init__(self, settings: TrainerSettings, metrics: TrainerMetrics) -> None:
         self.settings = settings
         self.metrics = metrics
-        self.session: zenoh.Session | None = None
+        self.node = ZenohNode(service="trainer", gantry_id=None, endpoint=settings.zenoh_connect,
+                              declare=self._declare, log=log)
         self.store: SiteDataset | None = None
         self.registry: ModelRegistry | None = None
         self.signer: ReleaseSigner | None = None
         self.puller: SamplePuller | None = None
         self.jobs: JobManager | None = None
-        self._latest: AsyncQueryable | None = None
         self._current: _Release | None = None
         self._release_lock = threading.Lock()
         self._republish: asyncio.Task[None] | None = None
@@ -201,16 +201,25 @@ class TrainerService:
             ReleaseSigner.from_file, s.private_key_file, create=s.may_generate_key
         )
         log.info("release signing key %s (%s)", self.signer.key_id, s.private_key_file)
-        self.session = await open_session_async(client_config(s.zenoh_connect))
         champion = self.registry.resolve("champion")
         self._current = await asyncio.to_thread(self._build_release, champion)
         self._set_model_info(self._current)
-        self._latest = declare_queryable(self.session, LATEST_KEY, self._answer_latest)
         self.jobs = JobManager(
             s, self.store, self.registry, self._release_new, on_finished=self._job_finished
         )
+        self.node.start()
+        self.started = True
+        log.info("trainer started: champion version %d (%s)", champion, self._current.manifest.version)
+        # Samples that arrived before a restart may already be enough.
+        self.jobs.maybe_trigger()
+
+    async def _declare(self, node: ZenohNode) -> None:
+        """Once the router answers: serve the latest release, pull from every gantry, publish."""
+        s = self.settings
+        assert self.store is not None and node.session is not None and self._current is not None
+        node.serve(LATEST_KEY, self._answer_latest)
         self.puller = SamplePuller(
-            self.session,
+            node.session,
             self.store,
             PullerConfig(
                 page_size=s.pull_page_size,
@@ -224,10 +233,6 @@ class TrainerService:
         await self.puller.start()
         if s.publish_on_start:
             await asyncio.to_thread(self._put, self._current)
-        self.started = True
-        log.info("trainer started: champion version %d (%s)", champion, self._current.manifest.version)
-        # Samples that arrived before a restart may already be enough.
-        self.jobs.maybe_trigger()
 
     async def close(self) -> None:
         self.started = False
@@ -237,19 +242,16 @@ class TrainerService:
             await self.puller.close()
         if self.jobs is not None:
             await self.jobs.close()
-        if self._latest is not None:
-            self._latest.close()
-        if self.session is not None:
-            await asyncio.to_thread(self.session.close)  # type: ignore[arg-type]
-            self.session = None
+        await self.node.stop()
         if self.store is not None:
             self.store.close()
 
     def readiness(self) -> dict[str, bool]:
         zenoh_ok = False
-        if self.session is not None:
+        session = self.node.session
+        if session is not None:
             try:
-                zenoh_ok = bool(self.session.info.routers_zid())
+                zenoh_ok = bool(session.info.routers_zid())
             except zenoh.ZError:
                 zenoh_ok = False
         return {
@@ -314,10 +316,9 @@ class TrainerService:
         return _Release(version, release.manifest(), payload, now, signer.key_id)
 
     def _put(self, release: _Release) -> None:
-        if self.session is None:
-            raise DependencyUnavailable("no Zenoh session")
         try:
-            self.session.put(RELEASE_KEY, release.payload)
+            if not self.node.put(RELEASE_KEY, release.payload):
+                raise DependencyUnavailable("not connected to zenoh yet")
         except zenoh.ZError as exc:
             raise DependencyUnavailable(
                 f"publishing release {release.manifest.version} failed: {exc}"
