@@ -15,7 +15,8 @@ from fastapi import Path as PathParam
 from fastapi.responses import Response
 
 from services.grasp.model_slot import ModelInfo
-from services.grasp.service import ConfigUpdate, ConfigView, GraspService, SampleLogView
+from services.grasp.schemas import ConfigUpdate, ConfigView, SampleLogView
+from services.grasp.service import GraspService
 from services.grasp.settings import GraspSettings
 from shared.http import (
     ErrorBody,

@@ -12,8 +12,9 @@ import numpy as np
 from services.grasp.score_maps import MAP_NAMES, ScoreMaps
 from shared.calibration import StereoCalibration
 from shared.patch_spec import PATCH_CHANNELS, PATCH_SIZE_PX, encode_relative_depth
+from shared.scene import LeafScene
 
-__all__ = ["top_candidates", "extract_patches"]
+__all__ = ["top_candidates", "extract_patches", "valid_depth_fractions"]
 
 _POOL = 4000  # best pixels considered before spacing them out
 
@@ -83,3 +84,21 @@ def extract_patches(maps: ScoreMaps, pixels: np.ndarray, calib: StereoCalibratio
 
 # The patch layout is the model's contract: fail at import, not with silently shuffled channels.
 assert ("depth", "mask", *MAP_NAMES) == PATCH_CHANNELS, "patch channels and score maps disagree"
+
+
+def valid_depth_fractions(scene: LeafScene, pixels: np.ndarray, footprint_m: float) -> np.ndarray:
+    """Share of pixels with known depth in each candidate's patch footprint (its square window)."""
+    out = np.zeros(len(pixels), np.float32)
+    calib = scene.info.calibration
+    depth = scene.depth_m
+    h, w = depth.shape
+    for k, (u, v) in enumerate(np.asarray(pixels, dtype=np.int64).reshape(-1, 2)):
+        z = float(depth[min(max(v, 0), h - 1), min(max(u, 0), w - 1)])
+        if not np.isfinite(z) or z <= 0:
+            win = depth[max(0, v - 3) : v + 4, max(0, u - 3) : u + 4]
+            finite = win[np.isfinite(win)]
+            z = float(np.median(finite)) if finite.size else 0.5
+        half = max(1, int(round(0.5 * footprint_m * calib.fx / max(z, 1e-3))))
+        win = depth[max(0, v - half) : v + half + 1, max(0, u - half) : u + half + 1]
+        out[k] = float(np.isfinite(win).mean()) if win.size else 0.0
+    return out

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-__all__ = ["LeafWeights", "GraspWeights", "GraspConfig", "ABLATIONS"]
+from shared.errors import BadInput
+
+__all__ = ["LeafWeights", "GraspWeights", "GraspConfig", "ABLATIONS", "updated_config"]
 
 # Names accepted by `--without` / GraspConfig.without.
 ABLATIONS = ("clutter", "distance", "visibility", "flatness", "approach", "edge", "accessibility", "stem",
@@ -98,3 +100,33 @@ class GraspConfig(BaseModel):
 
     def uses(self, term: str) -> bool:
         return term not in self.without
+
+
+def updated_config(config: GraspConfig, changes: dict[str, Any]) -> GraspConfig:
+    """`config` with a partial update applied (nested weights merge field by field), validated as
+    a whole; BadInput (code ``invalid_config``) naming the first field at fault."""
+    try:
+        new = GraspConfig.model_validate(_merge(config.model_dump(), changes))
+    except ValidationError as exc:
+        raise BadInput(f"invalid config: {_first_error(exc)}", code="invalid_config") from exc
+    if sum(new.leaf_weights.model_dump().values()) <= 0:
+        raise BadInput("invalid config: leaf_weights must not all be zero", code="invalid_config")
+    if sum(new.grasp_weights.model_dump().values()) <= 0:
+        raise BadInput("invalid config: grasp_weights must not all be zero", code="invalid_config")
+    return new
+
+
+def _merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
+    merged = dict(base)
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def _first_error(exc: ValidationError) -> str:
+    first = exc.errors()[0]
+    where = ".".join(str(p) for p in first["loc"]) or "config"
+    return f"{where}: {first['msg']}"

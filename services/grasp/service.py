@@ -32,19 +32,21 @@ from typing import Any, Literal
 
 import numpy as np
 import zenoh
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from prometheus_client import CollectorRegistry
 
+from services.grasp.candidates import valid_depth_fractions
 from services.grasp.cnn import GraspCNN
-from services.grasp.config import GraspConfig, GraspWeights, LeafWeights
+from services.grasp.config import GraspConfig, updated_config
+from services.grasp.metrics import GraspMetrics
 from services.grasp.model_slot import ModelInfo, ModelSlot, ReleaseRejected
 from services.grasp.planner import GraspPlanner, PlanResult
 from services.grasp.sample_log import LoggedCandidate, SampleLog
+from services.grasp.schemas import ConfigUpdate, ConfigView, SampleLogView
 from services.grasp.settings import GraspSettings
 from shared.errors import BadInput, LeafGraspError, ModelError, NotFound
 from shared.messages import GraspOutcome, ModelStatus, PlanRequest, SampleAck, SampleBatch
 from shared.model_manifest import utc_now
-from shared.plan import GraspPlan, Mode
+from shared.plan import GraspPlan
 from shared.scene import LeafScene, SceneInfo
 from shared.scene_wire import decode_scene
 from shared.tasks import BackgroundTasks
@@ -54,11 +56,7 @@ from shared.zenoh_io.node import ZenohNode
 from shared.zenoh_io.query import QueryRequest, get
 
 __all__ = [
-    "ConfigUpdate",
-    "ConfigView",
     "GraspService",
-    "SampleLogView",
-    "valid_depth_fractions",
 ]
 
 log = logging.getLogger(__name__)
@@ -70,123 +68,13 @@ _PLAN_CACHE = 32
 _DEFAULT_SAMPLE_LIMIT = 100
 
 
-# --------------------------------------------------------------------------------------------
-# HTTP-facing models (app.py uses them as request/response bodies)
-
-
-class ConfigUpdate(BaseModel):
-    """``PUT /v1/config``: the fields given replace the current ones (nested weights merge field
-    by field); fields left out keep their values. Validated as a whole GraspConfig."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    mode: Mode | None = None
-    cnn_cap: float | None = Field(None, ge=0, le=1, description="w_ML = min(cap, 0.6·C)")
-    leaf_weights: LeafWeights | None = None
-    grasp_weights: GraspWeights | None = None
-    without: list[str] | None = Field(None, description="ablation switches (services.grasp.config.ABLATIONS)")
-
-
-class ConfigView(BaseModel):
-    """``GET /v1/config``: the planner settings the next plan uses."""
-
-    mode: Mode
-    cnn_cap: float
-    leaf_weights: LeafWeights
-    grasp_weights: GraspWeights
-    without: list[str]
-    revision: int = Field(description="increases with every accepted PUT")
-    updated_at: datetime
-
-
-class SampleLogView(BaseModel):
-    """``GET /v1/samples/stats``."""
-
-    plans: int
-    pending_candidates: int
-    samples: int
-    labelled_samples: int
-    max_cursor: int
-    acked_cursor: int
-
-
-# --------------------------------------------------------------------------------------------
-# Pure helpers
-
-
-def valid_depth_fractions(scene: LeafScene, pixels: np.ndarray, footprint_m: float) -> np.ndarray:
-    """Share of pixels with known depth in each candidate's patch footprint (its square window)."""
-    out = np.zeros(len(pixels), np.float32)
-    calib = scene.info.calibration
-    depth = scene.depth_m
-    h, w = depth.shape
-    for k, (u, v) in enumerate(np.asarray(pixels, dtype=np.int64).reshape(-1, 2)):
-        z = float(depth[min(max(v, 0), h - 1), min(max(u, 0), w - 1)])
-        if not np.isfinite(z) or z <= 0:
-            win = depth[max(0, v - 3) : v + 4, max(0, u - 3) : u + 4]
-            finite = win[np.isfinite(win)]
-            z = float(np.median(finite)) if finite.size else 0.5
-        half = max(1, int(round(0.5 * footprint_m * calib.fx / max(z, 1e-3))))
-        win = depth[max(0, v - half) : v + half + 1, max(0, u - half) : u + half + 1]
-        out[k] = float(np.isfinite(win).mean()) if win.size else 0.0
-    return out
-
-
-def _merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
-    merged = dict(base)
-    for key, value in update.items():
-        if isinstance(value, dict) and isinstance(merged.get(key), dict):
-            merged[key] = _merge(merged[key], value)
-        else:
-            merged[key] = value
-    return merged
-
-
-def _first_error(exc: ValidationError) -> str:
-    first = exc.errors()[0]
-    where = ".".join(str(p) for p in first["loc"]) or "config"
-    return f"{where}: {first['msg']}"
-
-
-# --------------------------------------------------------------------------------------------
-
-
-class _Metrics:
-    def __init__(self, registry: CollectorRegistry) -> None:
-        self.plan_duration = Histogram(
-            "leafgrasp_plan_duration_seconds",
-            "Wall time of one plan (scene decoded to plan chosen), seconds",
-            buckets=(0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0),
-            registry=registry,
-        )
-        self.plans = Counter("leafgrasp_plans_total", "Plans made, by status", ["status"], registry=registry)
-        self.model_info = Gauge(
-            "leafgrasp_model_info", "The GraspPointCNN version served (value 1)", ["version"], registry=registry
-        )
-        self.releases = Counter(
-            "leafgrasp_model_releases_total", "Model releases offered, by result", ["result"], registry=registry
-        )
-        self.scenes = Counter("leafgrasp_scenes_received_total", "LeafScenes received", registry=registry)
-        self.scenes_rejected = Counter(
-            "leafgrasp_scenes_rejected_total", "LeafScenes that could not be decoded", registry=registry
-        )
-        self.samples_logged = Counter(
-            "leafgrasp_samples_logged_total", "Candidates written to the sample log", registry=registry
-        )
-        self.outcomes = Counter(
-            "leafgrasp_outcomes_total", "Grasp outcomes received, by outcome", ["outcome"], registry=registry
-        )
-        for status in ("ok", "no_target", "error"):
-            self.plans.labels(status)
-
-
 class GraspService:
     """One gantry's grasp service; `start` and `stop` run on the event loop that serves it."""
 
     def __init__(self, settings: GraspSettings, registry: CollectorRegistry) -> None:
         self.settings = settings
         self.gantry_id = settings.gantry_id
-        self.metrics = _Metrics(registry)
+        self.metrics = GraspMetrics(registry)
         self.slot = ModelSlot(
             public_key_path=settings.public_key, num_threads=settings.threads, workdir=settings.model_workdir
         )
@@ -331,14 +219,7 @@ class GraspService:
         """Apply a PUT /v1/config; BadInput (422) naming the field when the result is invalid."""
         config, rev, _ = self._config_state
         changes = update.model_dump(exclude_unset=True, exclude_none=True)
-        try:
-            new = GraspConfig.model_validate(_merge(config.model_dump(), changes))
-        except ValidationError as exc:
-            raise BadInput(f"invalid config: {_first_error(exc)}", code="invalid_config") from exc
-        if sum(new.leaf_weights.model_dump().values()) <= 0:
-            raise BadInput("invalid config: leaf_weights must not all be zero", code="invalid_config")
-        if sum(new.grasp_weights.model_dump().values()) <= 0:
-            raise BadInput("invalid config: grasp_weights must not all be zero", code="invalid_config")
+        new = updated_config(config, changes)
         # One tuple assignment: a plan reads either the old or the new settings, never a mix.
         self._config_state = (new, rev + 1, utc_now())
         log.info("planner config revision %d: %s", rev + 1, changes)
