@@ -44,7 +44,6 @@ import httpx
 import numpy as np
 
 from services.local_plan_source import LocalPlanSource, TwinCamera
-from services.motion import kinematics as kin
 from services.motion.app import create_app
 from services.motion.config import MotionSettings
 from services.motion.gantry import GantryController
@@ -56,6 +55,7 @@ from services.sim.config import SimSettings
 from services.sim.outcome import find_target
 from shared.errors import DeviceError
 from shared.http import running_server
+from shared.machine import kinematics as kin
 from shared.plan import Grasp, GraspPlan, GraspScores
 from shared.protocols.grbl import FEED_HOLD, MachineState
 from shared.scene import CameraPose

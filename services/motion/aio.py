@@ -13,8 +13,8 @@ from collections.abc import Iterable, Mapping
 from services.motion.estop import EstopReport, emergency_stop
 from services.motion.gantry import CommandAck, GantryController, GantryStatus
 from services.motion.gripper import Gripper, GripperReading, GripResult
-from services.motion.limits import MachinePose
 from services.motion.needle import Needle, NeedleResult
+from shared.machine.limits import MachinePose
 
 __all__ = ["AsyncGantry", "AsyncGripper", "AsyncNeedle", "emergency_stop_async"]
 

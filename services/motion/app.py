@@ -17,7 +17,7 @@ from fastapi import APIRouter, Depends, FastAPI, Header, Request
 from fastapi.responses import JSONResponse, StreamingResponse
 from pydantic import BaseModel, Field, field_validator
 
-from services.motion.config import Bed, MotionSettings
+from services.motion.config import MotionSettings
 from services.motion.events import Event, format_sse
 from services.motion.jobs import JobRecord, JobStatus
 from services.motion.plan_source import PlanSource
@@ -31,6 +31,7 @@ from shared.http import (
     new_registry,
     require_token,
 )
+from shared.machine.bed import Bed
 
 __all__ = [
     "JobCreate",

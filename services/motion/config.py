@@ -1,8 +1,7 @@
-"""Motion service configuration (``LEAFGRASP_MOTION_*``), the bed layout and the default calibration.
+"""Motion service configuration (``LEAFGRASP_MOTION_*``).
 
-The bed layout (`Bed`) is the JSON of ``GET /v1/bed``; the sim reads the same file format so that
-both sides agree on where every plant stands. The default calibration and the default bed are
-defined here once and reused by the sim's digital twin.
+The settings name the geometry files; the geometry itself (calibration, bed layout, limits) is
+`shared.machine`, which the sim's digital twin reads too.
 """
 
 from __future__ import annotations
@@ -10,93 +9,15 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.motion.kinematics import MotionCalibration, Transform
-from services.motion.limits import WorkspaceLimits
-from shared.errors import BadInput
+from shared.machine.bed import Bed, grid_bed, load_bed
+from shared.machine.kinematics import MotionCalibration, default_motion_calibration
+from shared.machine.limits import WorkspaceLimits
 from shared.settings import ServiceSettings
 
-__all__ = [
-    "BedPlant",
-    "Bed",
-    "grid_bed",
-    "default_motion_calibration",
-    "load_bed",
-    "MotionSettings",
-]
-
-
-class BedPlant(BaseModel):
-    """One plant on the bed: gantry-frame position of its pot's soil-surface centre (metres)."""
-
-    model_config = ConfigDict(frozen=True)
-
-    plant_id: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_\-]+$")
-    x_m: float
-    y_m: float
-    z_m: float = Field(0.0, description="height of the pot's soil surface in the gantry frame")
-
-
-class Bed(BaseModel):
-    """``GET /v1/bed``: every plant the gantry can sample."""
-
-    plants: list[BedPlant]
-
-    @model_validator(mode="after")
-    def _unique(self) -> Bed:
-        ids = [p.plant_id for p in self.plants]
-        if len(set(ids)) != len(ids):
-            raise ValueError("plant ids on a bed must be unique")
-        return self
-
-    def by_id(self) -> dict[str, BedPlant]:
-        return {p.plant_id: p for p in self.plants}
-
-
-def grid_bed(
-    *,
-    rows: int = 2,
-    cols: int = 4,
-    length_m: float = 3.0,
-    width_m: float = 1.5,
-    soil_z_m: float = 0.0,
-) -> Bed:
-    """Plants on a regular grid: row letters A, B, … across the bed (Y), numbers 01… along it (X),
-    each at the centre of its cell."""
-    if not (1 <= rows <= 26 and 1 <= cols <= 99):
-        raise BadInput("a grid bed has 1..26 rows and 1..99 columns")
-    plants = [
-        BedPlant(
-            plant_id=f"{chr(ord('A') + r)}{c + 1:02d}",
-            x_m=round((c + 0.5) * length_m / cols, 6),
-            y_m=round((r + 0.5) * width_m / rows, 6),
-            z_m=soil_z_m,
-        )
-        for r in range(rows)
-        for c in range(cols)
-    ]
-    return Bed(plants=plants)
-
-
-def load_bed(path: Path) -> Bed:
-    try:
-        return Bed.model_validate_json(Path(path).read_text())
-    except (OSError, ValueError) as exc:
-        raise BadInput(f"bed file {path}: {exc}") from exc
-
-
-def default_motion_calibration() -> MotionCalibration:
-    """The simulated gantry's calibration: the camera looks straight down, 60 mm along the
-    closing axis and 100 mm above the fingertips; the fingertips hang 150 mm below the carriage
-    point; machine zero puts the carriage 100 mm above the soil surface of the bed's pots, so the
-    500 mm Z travel spans fingertips at −50 mm … camera at 550 mm above the soil."""
-    return MotionCalibration(
-        camera_to_tool=Transform(translation_m=(0.06, 0.0, -0.10)),
-        tool_to_gantry=Transform(translation_m=(0.0, 0.0, -0.15), rpy_deg=(180.0, 0.0, 0.0)),
-        machine_origin_m=(0.0, 0.0, 0.1),
-    )
+__all__ = ["MotionSettings"]
 
 
 class MotionSettings(ServiceSettings):

@@ -13,7 +13,7 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 
 from services.motion.device import Device
-from services.motion.limits import MachinePose
+from shared.machine.limits import MachinePose
 from shared.protocols.grbl import MachineState
 
 __all__ = ["GantryStatus", "GantryEvent", "CommandAck", "GantryListener", "GantryController"]

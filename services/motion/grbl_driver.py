@@ -28,8 +28,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from services.motion.errors import ControllerReset, GrblAlarm, GrblCommandError, MotionHeld
 from services.motion.gantry import CommandAck, GantryController, GantryEvent, GantryStatus
-from services.motion.limits import MachinePose, WorkspaceLimits
 from shared.errors import BadInput, DeviceError, DeviceNotConnected, DeviceTimeout, UnsafeCommand
+from shared.machine.limits import MachinePose, WorkspaceLimits
 from shared.protocols import grbl
 from shared.protocols.grbl import MachineState
 

@@ -31,15 +31,15 @@ from typing import Literal, TypeVar
 import numpy as np
 from pydantic import BaseModel, Field
 
-from services.motion import kinematics as kin
 from services.motion.aio import AsyncGantry, AsyncGripper, AsyncNeedle
-from services.motion.config import BedPlant
 from services.motion.errors import GripperFault, MotionHeld
 from services.motion.gripper import GripResult
 from services.motion.lease import HeartbeatLease
-from services.motion.limits import MachinePose, WorkspaceLimits
 from services.motion.plan_source import PlanSource
 from shared.errors import BadInput, LeafGraspError, UnsafeCommand
+from shared.machine import kinematics as kin
+from shared.machine.bed import BedPlant
+from shared.machine.limits import MachinePose, WorkspaceLimits
 from shared.messages import GraspOutcome, OutcomeKind
 from shared.plan import GraspPlan
 from shared.scene import CameraPose

@@ -22,7 +22,7 @@ from pydantic import BaseModel, Field
 
 from services.motion import devices
 from services.motion.aio import AsyncGantry, AsyncGripper, AsyncNeedle
-from services.motion.config import Bed, MotionSettings
+from services.motion.config import MotionSettings
 from services.motion.errors import DynamixelStatusError, GripperFault
 from services.motion.estop import EstopReport, emergency_stop
 from services.motion.events import EventHub
@@ -51,6 +51,7 @@ from shared.errors import (
     UnsafeCommand,
 )
 from shared.http import new_registry
+from shared.machine.bed import Bed
 from shared.messages import MotionState
 
 __all__ = ["Latch", "EstopResult", "JogResult", "MotionStatus", "MotionMetrics", "MotionService"]

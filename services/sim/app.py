@@ -28,13 +28,13 @@ from fastapi.responses import Response
 from prometheus_client import CollectorRegistry, Counter, Histogram
 from pydantic import BaseModel, Field
 
-from services.motion.config import BedPlant
 from services.sim.config import SimSettings
 from services.sim.grbl_emulator import GrblEmulator, GrblEmulatorConfig
 from services.sim.greenhouse import CameraView, Greenhouse, GreenhouseConfig, machine_pose_from_axes
 from services.sim.outcome import FingerGeometry, GraspAttempt, GraspWorld, OutcomeConfig, WorldXM430
 from shared.errors import DependencyUnavailable
 from shared.http import ERROR_RESPONSES, health_router, install_error_handlers, new_registry, require_token
+from shared.machine.bed import BedPlant
 from shared.messages import StereoFrameInfo
 from shared.wire import EncodedImage, encode
 

@@ -8,11 +8,11 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.motion.config import Bed, default_motion_calibration, grid_bed, load_bed
-from services.motion.kinematics import MotionCalibration
 from services.sim.scenes import DEFAULT_CALIBRATION
 from shared.calibration import StereoCalibration, load_calibration
 from shared.errors import BadInput
+from shared.machine.bed import Bed, grid_bed, load_bed
+from shared.machine.kinematics import MotionCalibration, default_motion_calibration
 from shared.settings import ServiceSettings
 
 __all__ = ["SimSettings"]

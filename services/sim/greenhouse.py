@@ -5,7 +5,9 @@ plant's own frame (`services.sim.plant`: Z up, origin at its pot's soil-surface 
 axes are parallel to G, so a plant's frame is G shifted by the plant's bed position.
 
 The camera's pose comes from the gantry's machine position through the motion calibration
-(`services.motion.kinematics`, the same transforms motion plans with). Only the plant nearest
+(`shared.machine.kinematics`, the one implementation motion plans with too; hand-computed poses in
+``tests/unit/test_machine_frames.py`` keep a convention error there from cancelling out between
+the two). Only the plant nearest
 the camera's optical axis is rendered: plants stand 0.75 m apart and the camera sees about
 ±0.28 m at its imaging height, so a neighbour never enters the view there (leaves that reach in
 from outside are part of each `PlantWorld` already). Views from far off any plant show that
@@ -20,14 +22,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.motion.config import Bed, BedPlant, default_motion_calibration, grid_bed
-from services.motion.kinematics import MotionCalibration, camera_pose_in_gantry, tool_pose_in_gantry
-from services.motion.limits import MachinePose
 from services.sim.plant import ALL_DIFFICULTIES, DIFFICULTIES, PlantWorld, generate_world
 from services.sim.render import CameraExtrinsics, RenderedPair, render_pair
 from services.sim.scenes import DEFAULT_CALIBRATION
 from shared.calibration import StereoCalibration
 from shared.errors import BadInput, NotFound
+from shared.machine.bed import Bed, BedPlant, grid_bed
+from shared.machine.kinematics import (
+    MotionCalibration,
+    camera_pose_in_gantry,
+    default_motion_calibration,
+    tool_pose_in_gantry,
+)
+from shared.machine.limits import MachinePose
 from shared.scene import CameraPose, rpy_deg_from_rotation
 
 __all__ = [

@@ -39,10 +39,10 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel
 
-from services.motion.limits import MachinePose
 from services.sim.greenhouse import Greenhouse, SimPlant, machine_pose_from_axes
 from services.sim.plant import sample_leaf, sample_tube
 from services.sim.xm430_emulator import XM430Emulator
+from shared.machine.limits import MachinePose
 
 __all__ = [
     "FingerGeometry",

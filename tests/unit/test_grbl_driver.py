@@ -14,9 +14,9 @@ from services.motion.aio import AsyncGantry
 from services.motion.errors import ControllerReset, GrblAlarm, MotionHeld
 from services.motion.gantry import GantryEvent
 from services.motion.grbl_driver import GrblConfig, GrblDriver
-from services.motion.limits import MachinePose
 from services.sim.grbl_emulator import GrblEmulator, GrblEmulatorConfig
 from shared.errors import BadInput, DeviceNotConnected, DeviceTimeout, UnsafeCommand
+from shared.machine.limits import MachinePose
 from shared.protocols.grbl import MachineState
 
 

@@ -9,10 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.motion import kinematics as kin
-from services.motion.config import default_motion_calibration, grid_bed
 from services.motion.jobs import camera_pose_message, imaging_pose
-from services.motion.limits import MachinePose
 from services.sim.greenhouse import (
     Greenhouse,
     GreenhouseConfig,
@@ -22,6 +19,10 @@ from services.sim.greenhouse import (
 )
 from services.sim.scenes import DEFAULT_CALIBRATION
 from shared.errors import BadInput, NotFound
+from shared.machine import kinematics as kin
+from shared.machine.bed import grid_bed
+from shared.machine.kinematics import default_motion_calibration
+from shared.machine.limits import MachinePose
 
 HALF = DEFAULT_CALIBRATION.scaled(0.5)
 

@@ -12,9 +12,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from services.motion import kinematics as kin
-from services.motion.limits import MachinePose
 from shared.errors import BadInput, UnsafeCommand
+from shared.machine import kinematics as kin
+from shared.machine.limits import MachinePose
 
 # Camera and tool both look straight down (same orientation); the camera sits 60 mm along the
 # closing axis and 100 mm above the fingertips.

@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.motion import kinematics as kin
 from services.motion.config import MotionSettings
 from services.motion.job_store import JobStore
 from services.motion.jobs import JobRecord
@@ -26,6 +25,7 @@ from services.sim.app import SimTwin
 from services.sim.config import SimSettings
 from services.sim.outcome import find_target, tool_pose_local
 from shared.errors import BadInput, Conflict
+from shared.machine import kinematics as kin
 from shared.plan import Grasp, GraspPlan, GraspScores
 from shared.protocols.grbl import FEED_HOLD, MachineState
 from shared.scene import CameraPose

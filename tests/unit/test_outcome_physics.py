@@ -9,10 +9,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from services.motion import kinematics as kin
 from services.motion.dynamixel_gripper import DynamixelGripper, DynamixelGripperConfig
 from services.motion.gripper import GripOutcome
-from services.motion.limits import MachinePose
 from services.sim.greenhouse import Greenhouse, GreenhouseConfig, SimPlant
 from services.sim.outcome import (
     FingerGeometry,
@@ -25,6 +23,8 @@ from services.sim.outcome import (
     sample_plant,
     tool_pose_local,
 )
+from shared.machine import kinematics as kin
+from shared.machine.limits import MachinePose
 
 
 @pytest.fixture(scope="module")

@@ -24,13 +24,14 @@ from typing import Protocol
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from services.motion.limits import MachinePose, WorkspaceLimits
 from shared.errors import BadInput, UnsafeCommand
+from shared.machine.limits import MachinePose, WorkspaceLimits
 from shared.scene import rotation_rpy_deg
 
 __all__ = [
     "Transform",
     "MotionCalibration",
+    "default_motion_calibration",
     "PoseLike",
     "GraspTargets",
     "rotation_rpy_deg",
@@ -103,6 +104,19 @@ class MotionCalibration(BaseModel):
             return cls.model_validate_json(Path(path).read_text())
         except (OSError, ValueError) as exc:
             raise BadInput(f"motion calibration {path}: {exc}") from exc
+
+
+def default_motion_calibration() -> MotionCalibration:
+    """The simulated gantry's calibration (motion's default and the twin's): the camera looks
+    straight down, 60 mm along the closing axis and 100 mm above the fingertips; the fingertips
+    hang 150 mm below the carriage point; machine zero puts the carriage 100 mm above the soil
+    surface of the bed's pots, so the 500 mm Z travel spans fingertips at −50 mm … camera at
+    550 mm above the soil."""
+    return MotionCalibration(
+        camera_to_tool=Transform(translation_m=(0.06, 0.0, -0.10)),
+        tool_to_gantry=Transform(translation_m=(0.0, 0.0, -0.15), rpy_deg=(180.0, 0.0, 0.0)),
+        machine_origin_m=(0.0, 0.0, 0.1),
+    )
 
 
 class PoseLike(Protocol):
