@@ -12,7 +12,7 @@ from abc import abstractmethod
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 
-from services.motion.device import Device
+from shared.device import Device
 from shared.machine.limits import MachinePose
 from shared.protocols.grbl import MachineState
 

@@ -12,7 +12,7 @@ import enum
 from abc import abstractmethod
 from dataclasses import dataclass
 
-from services.motion.device import Device
+from shared.device import Device
 
 __all__ = ["GripOutcome", "GripperReading", "GripResult", "Gripper"]
 

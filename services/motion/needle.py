@@ -5,7 +5,7 @@ from __future__ import annotations
 from abc import abstractmethod
 from dataclasses import dataclass
 
-from services.motion.device import Device
+from shared.device import Device
 
 __all__ = ["NeedleResult", "Needle"]
 

@@ -6,7 +6,7 @@
 
 from __future__ import annotations
 
-from services.perception.cameras.camera import StereoCamera, StereoFrame, rectify_pair, requires_connection
+from services.perception.cameras.camera import StereoCamera, StereoFrame, rectify_pair
 from services.perception.cameras.configs import (
     CameraConfig,
     FilesCameraConfig,
@@ -25,7 +25,6 @@ __all__ = [
     "StereoFrame",
     "make_camera",
     "rectify_pair",
-    "requires_connection",
 ]
 
 CAMERA_DRIVERS = ("sim", "files", "opencv")

@@ -1,26 +1,26 @@
-"""The one abstract base of a stereo camera, and the rectified frame every driver delivers."""
+"""The one abstract base of a stereo camera, and the rectified frame every driver delivers.
+
+The lifecycle (connect / close / is_connected, context manager, the connection guard) is the
+`shared.device.Device` every hardware device shares; this adds grabbing frames.
+"""
 
 from __future__ import annotations
 
-import functools
 import time
 import uuid
-from abc import ABC, abstractmethod
-from collections.abc import Callable
+from abc import abstractmethod
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
-from types import TracebackType
-from typing import Any, ClassVar, Self, TypeVar, cast
+from typing import ClassVar
 
 import numpy as np
 
 from shared.calibration import Rectifier, StereoCalibration
-from shared.errors import DeviceError, DeviceNotConnected
+from shared.device import Device, requires_connection
+from shared.errors import DeviceError
 from shared.scene import CameraPose
 
-__all__ = ["StereoCamera", "StereoFrame", "rectify_pair", "requires_connection"]
-
-F = TypeVar("F", bound=Callable[..., Any])
+__all__ = ["StereoCamera", "StereoFrame", "rectify_pair"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -64,20 +64,8 @@ def rectify_pair(
     return left, right, calib
 
 
-def requires_connection(method: F) -> F:
-    """Guard: DeviceNotConnected unless the camera is connected."""
-
-    @functools.wraps(method)
-    def guarded(self: StereoCamera, *args: Any, **kwargs: Any) -> Any:
-        if not self.is_connected:
-            raise DeviceNotConnected(f"{self.driver} camera is not connected")
-        return method(self, *args, **kwargs)
-
-    return cast(F, guarded)
-
-
-class StereoCamera(ABC):
-    """A stereo camera: ``connect / close / is_connected``, a context manager, and `grab`.
+class StereoCamera(Device):
+    """A stereo camera: the device lifecycle and `grab`.
 
     Every call blocks (device or network I/O): the service runs them in a worker thread.
     """
@@ -89,16 +77,8 @@ class StereoCamera(ABC):
         self.frames = 0
 
     @property
-    @abstractmethod
-    def is_connected(self) -> bool: ...
-
-    @abstractmethod
-    def connect(self) -> None:
-        """Open the device; DeviceNotConnected (or DeviceError) saying why when it cannot."""
-
-    @abstractmethod
-    def close(self) -> None:
-        """Release the device (idempotent)."""
+    def device_label(self) -> str:
+        return f"{self.driver} camera"
 
     @property
     @abstractmethod
@@ -125,16 +105,3 @@ class StereoCamera(ABC):
     @staticmethod
     def _stamp() -> tuple[datetime, float]:
         return datetime.now(UTC), time.monotonic()
-
-    def __enter__(self) -> Self:
-        self.connect()
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
-
-    def __repr__(self) -> str:
-        state = "connected" if self.is_connected else "disconnected"
-        return f"<{type(self).__name__} {state}>"

@@ -18,9 +18,10 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from services.perception.cameras.camera import StereoCamera, StereoFrame, rectify_pair, requires_connection
+from services.perception.cameras.camera import StereoCamera, StereoFrame, rectify_pair
 from services.perception.cameras.configs import OpenCVCameraConfig
 from shared.calibration import Rectifier, StereoCalibration, load_calibration
+from shared.device import requires_connection
 from shared.errors import BadInput, DeviceError, DeviceNotConnected, DeviceTimeout
 
 __all__ = ["CaptureFactory", "OpenCVStereoCamera", "VideoCaptureLike"]
