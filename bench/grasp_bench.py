@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from bench.cli import add_arguments
+from bench.grasp_bench_options import add_arguments
 from bench.judge import (
     FAILURE_REASONS,
     GraspRecord,
