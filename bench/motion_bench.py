@@ -43,7 +43,6 @@ from typing import Any
 import httpx
 import numpy as np
 
-from services.local_plan_source import LocalPlanSource, TwinCamera
 from services.motion import kinematics as kin
 from services.motion.app import create_app
 from services.motion.config import MotionSettings
@@ -54,6 +53,7 @@ from services.motion.service import MotionService
 from services.sim.app import SimTwin
 from services.sim.config import SimSettings
 from services.sim.outcome import find_target
+from services.site.local_plan_source import LocalPlanSource, TwinCamera
 from shared.errors import DeviceError
 from shared.http import running_server
 from shared.plan import Grasp, GraspPlan, GraspScores

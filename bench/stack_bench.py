@@ -24,9 +24,9 @@ from typing import Any
 import httpx
 import numpy as np
 
-from services.stack import StackLayout, gantry_ports, stack_specs
-from services.supervisor import Supervisor
-from services.up import ensure_keys
+from services.site.stack import StackLayout, gantry_ports, stack_specs
+from services.site.supervisor import Supervisor
+from services.site.up import ensure_keys
 
 __all__ = ["main"]
 

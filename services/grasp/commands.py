@@ -7,16 +7,20 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+from services.grasp.settings import DEFAULT_MODEL_DIR
+from services.perception.commands import add_backend_args, make_perception
 from shared.errors import BadInput, LeafGraspError
 
-__all__ = ["register", "DEFAULT_MODEL_DIR", "load_planner"]
+if TYPE_CHECKING:
+    from services.grasp.planner import GraspPlanner
+    from services.perception.pipeline import Perception
 
-DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "default_model"
+__all__ = ["register", "load_planner"]
 
 
-def load_planner(mode: str, without: list[str], model_dir: Path | None, threads: int = 1) -> Any:
+def load_planner(mode: str, without: list[str], model_dir: Path | None, threads: int = 1) -> GraspPlanner:
     """The planner with its model (none needed in geometric mode); model errors name the file."""
     from pydantic import ValidationError
 
@@ -34,7 +38,7 @@ def load_planner(mode: str, without: list[str], model_dir: Path | None, threads:
     return GraspPlanner(config, cnn)
 
 
-def _plan_one(perception: Any, planner: Any, left: Path, right: Path, calib: Path, name: str,
+def _plan_one(perception: Perception, planner: GraspPlanner, left: Path, right: Path, calib: Path, name: str,
               picture_dir: Path | None) -> dict[str, Any]:
     from services.grasp.picture import plan_picture
     from shared.images import write_png
@@ -51,8 +55,6 @@ def _plan_one(perception: Any, planner: Any, left: Path, right: Path, calib: Pat
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
-    from services.cli import make_perception
-
     perception = make_perception(args)
     planner = load_planner(args.mode, args.without or [], args.model)
     if args.scenes:
@@ -90,8 +92,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    from services.cli import add_backend_args
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add `plan` to the `leafgrasp` sub-commands."""
     from services.grasp.config import ABLATIONS
 
     p = sub.add_parser("plan", help="stereo pair(s) → grasp plan (JSON)")

@@ -8,10 +8,11 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.grasp.commands import DEFAULT_MODEL_DIR
 from shared.settings import ServiceSettings
 
-__all__ = ["GraspSettings"]
+__all__ = ["GraspSettings", "DEFAULT_MODEL_DIR"]
+
+DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "default_model"  # the model shipped in the package
 
 
 class GraspSettings(ServiceSettings):

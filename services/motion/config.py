@@ -154,7 +154,7 @@ class MotionSettings(ServiceSettings):
     lease_period_s: float = Field(20.0, gt=0, description="the planner side must answer within this")
     home_timeout_s: float = Field(120.0, gt=0)
     plan_source: str = Field(
-        "services.local_plan_source:sim_http_plan_source",
+        "services.site.local_plan_source:sim_http_plan_source",
         description="'module:factory' called with these settings, returning a PlanSource; empty: none",
     )
     sim_url: str = "http://127.0.0.1:8105"

@@ -1,7 +1,7 @@
 """Where the job runner gets its grasp plans: a small async interface, implemented elsewhere.
 
 Motion knows plans only as `shared.plan.GraspPlan` messages; it never imports perception or
-grasp. Implementations: `services.local_plan_source` (in-process perception + planner on the
+grasp. Implementations: `services.site.local_plan_source` (in-process perception + planner on the
 simulated camera), and over Zenoh the perception/grasp services (another module).
 """
 

@@ -65,7 +65,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add `train` to the `leafgrasp` sub-commands."""
     p = sub.add_parser("train", help="self-supervised GraspPointCNN training on generated scenes")
     p.add_argument("--out", type=Path, required=True, help="model folder to write (model.onnx + manifest.json)")
     p.add_argument("--n", type=int, default=150, help="generated scenes for the teacher")

@@ -18,9 +18,9 @@ from pathlib import Path
 import httpx
 import pytest
 
-from services.stack import TRAINER_PORT, StackLayout, gantry_ports, stack_specs
-from services.supervisor import Supervisor
-from services.up import ensure_keys
+from services.site.stack import TRAINER_PORT, StackLayout, gantry_ports, stack_specs
+from services.site.supervisor import Supervisor
+from services.site.up import ensure_keys
 
 pytestmark = pytest.mark.timeout(600)
 

@@ -15,12 +15,12 @@ import httpx
 import numpy as np
 import pytest
 
-from services.local_plan_source import HttpSimCamera, LocalPlanSource
 from services.motion.app import create_app as create_motion_app
 from services.motion.config import MotionSettings
 from services.motion.plan_source import PlanSource
 from services.sim.app import SimTwin
 from services.sim.app import create_app as create_sim_app
+from services.site.local_plan_source import HttpSimCamera, LocalPlanSource
 from shared.http import running_server
 from shared.messages import StereoFrameInfo
 from shared.protocols.grbl import MachineState

@@ -39,10 +39,9 @@ from hypothesis import strategies as st
 
 from services.grasp.app import create_app as create_grasp_app
 from services.grasp.cnn import GraspCNN
-from services.grasp.commands import DEFAULT_MODEL_DIR
 from services.grasp.config import GraspConfig
 from services.grasp.planner import GraspPlanner
-from services.grasp.settings import GraspSettings
+from services.grasp.settings import DEFAULT_MODEL_DIR, GraspSettings
 from services.perception.app import create_app as create_perception_app
 from services.perception.outputs import scene_overlay
 from services.perception.pipeline import Perception

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import yaml
 
-from services.stack import StackLayout, stack_specs
+from services.site.stack import StackLayout, stack_specs
 
 ROOT = Path(__file__).resolve().parents[2]
 # Keys only a container deployment needs: binding inside the compose network and its token.

@@ -15,10 +15,10 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper
 
-from services.grasp.commands import DEFAULT_MODEL_DIR
 from services.grasp.config import GraspConfig
 from services.grasp.model_slot import ModelSlot, ReleaseRejected
 from services.grasp.planner import GraspPlanner
+from services.grasp.settings import DEFAULT_MODEL_DIR
 from services.perception.pipeline import Perception
 from services.sim.scenes import GeneratedScene
 from shared.errors import Conflict

@@ -7,9 +7,10 @@ import pytest
 
 from services.cli import main
 from services.grasp.cnn import GraspCNN
-from services.grasp.commands import DEFAULT_MODEL_DIR, load_planner
+from services.grasp.commands import load_planner
 from services.grasp.config import GraspConfig
 from services.grasp.planner import GraspPlanner
+from services.grasp.settings import DEFAULT_MODEL_DIR
 from services.perception.pipeline import Perception
 from shared.errors import BadInput, ModelError
 from shared.images import write_png

@@ -11,7 +11,7 @@ import pytest
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ec import SECP256R1, generate_private_key
 
-from services.grasp.commands import DEFAULT_MODEL_DIR
+from services.grasp.settings import DEFAULT_MODEL_DIR
 from shared.errors import BadInput, Conflict, ModelError
 from shared.model_manifest import MANIFEST_FILENAME, MODEL_FILENAME
 from shared.signing import (

@@ -9,17 +9,18 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from services.grasp.commands import load_planner
+from services.grasp.picture import plan_picture
+from services.perception.outputs import leaf_table, write_perceive_outputs
+from services.perception.pipeline import Perception
+from services.sim.scenes import generate_scene, write_scene_folder
+from shared.images import write_png
+
 __all__ = ["run_offline_demo"]
 
 
 def run_offline_demo(out_dir: Path, seed: int, difficulty: str | None) -> int:
-    from services.grasp.commands import load_planner
-    from services.grasp.picture import plan_picture
-    from services.perception.outputs import leaf_table, write_perceive_outputs
-    from services.perception.pipeline import Perception
-    from services.sim.scenes import generate_scene, write_scene_folder
-    from shared.images import write_png
-
+    """Write the scene, the perception outputs, plan.png and plan.json under `out_dir`; exit status 0."""
     out_dir.mkdir(parents=True, exist_ok=True)
     generated = generate_scene(seed, difficulty)
     folder = write_scene_folder(generated, out_dir / "scenes")
@@ -32,7 +33,7 @@ def run_offline_demo(out_dir: Path, seed: int, difficulty: str | None) -> int:
     print(f"scene {generated.name} ({generated.world.difficulty}, {len(generated.world.leaves)} leaves generated) "
           f"in {folder}")
     print(leaf_table(scene))
-    summary = {"status": plan.status, "leaf_id": plan.leaf_id, "decided_by": plan.decided_by,
+    summary: dict[str, object] = {"status": plan.status, "leaf_id": plan.leaf_id, "decided_by": plan.decided_by,
                "model_version": plan.model_version, "timing_ms": {k: round(v, 1) for k, v in plan.timing_ms.items()}}
     if plan.grasp is not None:
         summary["pixel"] = plan.grasp.pixel

@@ -11,7 +11,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services.supervisor import ChildSpec
+from services.site.supervisor import ChildSpec
 
 __all__ = ["GantryPorts", "StackLayout", "gantry_ports", "stack_specs", "service_command", "TRAINER_PORT",
            "ROUTER_PORT", "SERVICES"]

@@ -15,12 +15,15 @@ import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import httpx
 import numpy as np
 
+from services.grasp.commands import load_planner
+from services.grasp.planner import GraspPlanner
 from services.motion.plan_source import PlanSource
+from services.perception.pipeline import Perception
 from shared.calibration import StereoCalibration
 from shared.errors import DependencyUnavailable, LeafGraspError
 from shared.messages import StereoFrameInfo
@@ -98,12 +101,9 @@ class LocalPlanSource(PlanSource):
         mode: str = "hybrid",
         model_dir: Path | None = None,
         threads: int = 1,
-        perception: Any | None = None,
-        planner: Any | None = None,
+        perception: Perception | None = None,
+        planner: GraspPlanner | None = None,
     ) -> None:
-        from services.grasp.commands import load_planner
-        from services.perception.pipeline import Perception
-
         self.camera = camera
         self.perception = perception if perception is not None else Perception()
         self.planner = planner if planner is not None else load_planner(mode, [], model_dir, threads)
@@ -136,7 +136,7 @@ class LocalPlanSource(PlanSource):
             frame.left_bgr, frame.right_bgr, frame.calibration,
             scene_id=cycle_id, cycle_id=cycle_id, plant_id=plant_id, camera_pose=pose,
         )
-        plan: GraspPlan = self.planner.plan(scene).plan
+        plan = self.planner.plan(scene).plan
         plan.cycle_id, plan.plant_id = cycle_id, plant_id
         return plan
 

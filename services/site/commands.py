@@ -1,0 +1,66 @@
+"""`leafgrasp demo`, `leafgrasp up` and `leafgrasp router`: the site's own commands.
+
+Light at import (building the `leafgrasp` parser must not load OpenCV or the services): each
+command imports what it runs when it runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+from pathlib import Path
+
+from shared.errors import BadInput
+
+__all__ = ["register_demo", "register_stack"]
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    if args.offline:
+        from services.site.demo_offline import run_offline_demo
+
+        return run_offline_demo(args.out, args.seed, args.difficulty)
+    from services.site.demo import run_demo
+
+    if args.plants < 1:
+        raise BadInput("--plants must be at least 1")
+    return asyncio.run(run_demo(args.root, args.out, plants=args.plants, timeout_s=args.timeout_s))
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from services.site.stack import StackLayout
+    from services.site.up import run_stack
+
+    layout = StackLayout(root=args.root.resolve(), gantries=args.gantries)
+    return asyncio.run(run_stack(layout))
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from shared.router import run_router
+
+    run_router(args.listen)
+    return 0
+
+
+def register_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add `demo` (online through the stack, or `--offline` in this process)."""
+    p = sub.add_parser("demo", help="the main job on the embedded default (simulated greenhouse)")
+    p.add_argument("--offline", action="store_true", help="one scene → perception → plan in this process")
+    p.add_argument("--out", type=Path, default=Path("runs/demo"))
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--difficulty", choices=["easy", "medium", "hard", "dense"])
+    p.add_argument("--plants", type=int, default=4, help="plants of the simulated bed to sample")
+    p.add_argument("--root", type=Path, default=Path("runs/stack"), help="runtime folder of the stack")
+    p.add_argument("--timeout-s", type=float, default=900.0)
+    p.set_defaults(func=cmd_demo)
+
+
+def register_stack(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add `up` (the whole site as child processes on 127.0.0.1) and `router`."""
+    p = sub.add_parser("up", help="router, sim, perception/grasp/motion per gantry and the trainer, as processes")
+    p.add_argument("--gantries", type=int, default=1)
+    p.add_argument("--root", type=Path, default=Path("runs/stack"), help="runtime folder (data, keys)")
+    p.set_defaults(func=cmd_up)
+    p = sub.add_parser("router", help="a Zenoh router (zenoh-python in router mode)")
+    p.add_argument("--listen", default="tcp/127.0.0.1:7447")
+    p.set_defaults(func=cmd_router)
