@@ -1,4 +1,9 @@
-"""`leafgrasp plan`: stereo pair(s) → grasp plan(s), in one process, per CONTRACTS.md."""
+"""`leafgrasp plan`: stereo pair(s) → grasp plan(s), in one process, per CONTRACTS.md.
+
+Planning a stereo pair needs perception first, and grasp never imports perception (DESIGN.md:
+the two meet in `shared/` types): the command line hands its perception front end in
+(`PerceptionFrontEnd`: the backend options and the pipeline they build) when it registers `plan`.
+"""
 
 from __future__ import annotations
 
@@ -6,17 +11,42 @@ import argparse
 import json
 import logging
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
+import numpy as np
+
+from services.grasp.settings import DEFAULT_MODEL_DIR
+from shared.calibration import Rectifier, StereoCalibration
 from shared.errors import BadInput, LeafGraspError
+from shared.scene import LeafScene
 
-__all__ = ["register", "DEFAULT_MODEL_DIR", "load_planner"]
+if TYPE_CHECKING:
+    from services.grasp.planner import GraspPlanner
 
-DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "default_model"
+__all__ = ["Perceiver", "PerceptionFrontEnd", "register", "load_planner"]
 
 
-def load_planner(mode: str, without: list[str], model_dir: Path | None, threads: int = 1) -> Any:
+class Perceiver(Protocol):
+    """What `plan` needs of perception: a rectified pair in, a LeafScene out."""
+
+    def perceive(
+        self, left_bgr: np.ndarray, right_bgr: np.ndarray, calibration: StereoCalibration | Rectifier, *, scene_id: str
+    ) -> LeafScene: ...
+
+
+@dataclass(frozen=True)
+class PerceptionFrontEnd:
+    """The perception options `plan` accepts and the pipeline they make (perception's commands)."""
+
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    make: Callable[[argparse.Namespace], Perceiver]
+
+
+def load_planner(mode: str, without: list[str], model_dir: Path | None, threads: int = 1) -> GraspPlanner:
     """The planner with its model (none needed in geometric mode); model errors name the file."""
     from pydantic import ValidationError
 
@@ -34,7 +64,7 @@ def load_planner(mode: str, without: list[str], model_dir: Path | None, threads:
     return GraspPlanner(config, cnn)
 
 
-def _plan_one(perception: Any, planner: Any, left: Path, right: Path, calib: Path, name: str,
+def _plan_one(perception: Perceiver, planner: GraspPlanner, left: Path, right: Path, calib: Path, name: str,
               picture_dir: Path | None) -> dict[str, Any]:
     from shared.images import write_png
     from shared.plan_picture import plan_picture
@@ -50,10 +80,8 @@ def _plan_one(perception: Any, planner: Any, left: Path, right: Path, calib: Pat
     return out
 
 
-def cmd_plan(args: argparse.Namespace) -> int:
-    from services.cli import make_perception
-
-    perception = make_perception(args)
+def cmd_plan(front_end: PerceptionFrontEnd, args: argparse.Namespace) -> int:
+    perception = front_end.make(args)
     planner = load_planner(args.mode, args.without or [], args.model)
     if args.scenes:
         from shared.scene_folders import scene_dirs
@@ -90,8 +118,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    from services.cli import add_backend_args
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser], perception: PerceptionFrontEnd) -> None:
+    """Add `plan` to the `leafgrasp` sub-commands, perceiving with `perception`."""
     from services.grasp.config import ABLATIONS
 
     p = sub.add_parser("plan", help="stereo pair(s) → grasp plan (JSON)")
@@ -105,5 +133,5 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--model", type=Path, help=f"GraspPointCNN model folder (default {DEFAULT_MODEL_DIR})")
     p.add_argument("--json", action="store_true", help="print the plan result as JSON")
     p.add_argument("--picture", type=Path, help="write a picture of each decision into this folder")
-    add_backend_args(p)
-    p.set_defaults(func=cmd_plan)
+    perception.add_arguments(p)
+    p.set_defaults(func=partial(cmd_plan, perception))
