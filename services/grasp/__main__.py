@@ -4,25 +4,15 @@ from __future__ import annotations
 
 import sys
 
-from pydantic import ValidationError
-
 from services.grasp.app import create_app
 from services.grasp.settings import GraspSettings
-from shared.http import serve
-from shared.logging_setup import configure_logging
+from shared.entrypoint import run_service
 
 __all__ = ["main"]
 
 
 def main() -> int:
-    try:
-        settings = GraspSettings()
-    except ValidationError as exc:
-        print(f"grasp: invalid settings: {exc}", file=sys.stderr)
-        return 2
-    configure_logging("grasp", json=settings.log_json, level=settings.log_level)
-    serve(create_app(settings), settings.http_host, settings.http_port, log_level=settings.log_level)
-    return 0
+    return run_service("grasp", GraspSettings, create_app)
 
 
 if __name__ == "__main__":

@@ -7,21 +7,18 @@ Settings come from ``LEAFGRASP_SIM_*`` / ``LEAFGRASP_*`` environment variables
 
 from __future__ import annotations
 
+import sys
+
 from services.sim.app import create_app
 from services.sim.config import SimSettings
-from shared.http import serve
-from shared.logging_setup import configure_logging
-from shared.threads import apply_thread_budget
+from shared.entrypoint import run_service
 
 __all__ = ["main"]
 
 
-def main() -> None:
-    settings = SimSettings()
-    configure_logging("sim", json=settings.log_json, level=settings.log_level)
-    apply_thread_budget(settings.threads)
-    serve(create_app(settings), settings.http_host, settings.http_port, log_level=settings.log_level)
+def main() -> int:
+    return run_service("sim", SimSettings, create_app, thread_budget_before_app=True)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
