@@ -17,7 +17,7 @@ import secrets
 import threading
 import time
 import uuid
-from collections.abc import AsyncIterator
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated
@@ -34,7 +34,7 @@ from services.sim.grbl_emulator import GrblEmulator, GrblEmulatorConfig
 from services.sim.greenhouse import CameraView, Greenhouse, GreenhouseConfig, machine_pose_from_axes
 from services.sim.outcome import FingerGeometry, GraspAttempt, GraspWorld, OutcomeConfig, WorldXM430
 from shared.errors import DependencyUnavailable
-from shared.http import ERROR_RESPONSES, health_router, install_error_handlers, new_registry, require_token
+from shared.http import new_registry, require_token, service_app
 from shared.messages import StereoFrameInfo
 from shared.wire import EncodedImage, encode
 
@@ -304,7 +304,7 @@ def encode_view(view: CameraView, *, include_truth: bool = False) -> bytes:
 
 
 def _get_twin(request: Request) -> SimTwin:
-    sim: SimTwin | None = getattr(request.app.state, "sim_twin", None)
+    sim: SimTwin | None = request.app.state.service.twin
     if sim is None or not sim.running:
         raise DependencyUnavailable("the sim twin is not running")
     return sim
@@ -313,37 +313,37 @@ def _get_twin(request: Request) -> SimTwin:
 Twin = Annotated[SimTwin, Depends(_get_twin)]
 
 
+class _TwinLifecycle:
+    """The twin as `service_app` runs a service: built (unless given) in the lifespan, not at
+    app construction, since it opens its ptys then; started and stopped off the event loop."""
+
+    def __init__(self, build: Callable[[], SimTwin]) -> None:
+        self._build = build
+        self.twin: SimTwin | None = None
+
+    async def start(self) -> None:
+        self.twin = self._build()
+        await asyncio.to_thread(self.twin.start)
+
+    async def stop(self) -> None:
+        if self.twin is not None:
+            await asyncio.to_thread(self.twin.stop)
+
+    def readiness(self) -> dict[str, bool]:
+        return {"emulators": self.twin is not None and self.twin.running}
+
+
 def create_app(settings: SimSettings | None = None, *, twin: SimTwin | None = None) -> FastAPI:
     cfg = settings or (twin.settings if twin is not None else SimSettings())
     registry = twin.registry if twin is not None else new_registry()
-    holder: dict[str, SimTwin] = {}
     render_lock = asyncio.Semaphore(1)
-
-    @contextlib.asynccontextmanager
-    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        sim = twin or SimTwin(cfg, registry=registry)
-        holder["twin"] = sim
-        app.state.sim_twin = sim
-        await asyncio.to_thread(sim.start)
-        try:
-            yield
-        finally:
-            await asyncio.to_thread(sim.stop)
-
-    app = FastAPI(
+    app = service_app(
         title="leafgrasp sim",
-        version="1",
-        lifespan=lifespan,
-        responses=ERROR_RESPONSES,
-        description="The digital twin of one gantry: a bed of plants, its camera and its serial devices.",
+        summary="The digital twin of one gantry: a bed of plants, its camera and its serial devices.",
+        service=_TwinLifecycle(lambda: twin or SimTwin(cfg, registry=registry)),
+        threads=cfg.threads,
+        registry=registry,
     )
-    install_error_handlers(app)
-
-    def readiness() -> dict[str, bool]:
-        sim = holder.get("twin")
-        return {"emulators": sim is not None and sim.running}
-
-    app.include_router(health_router(readiness, registry))
     auth = [Depends(require_token(cfg.api_token))]
     router = APIRouter(prefix="/v1")
 

@@ -8,9 +8,7 @@ is set.
 
 from __future__ import annotations
 
-import contextlib
 import logging
-from collections.abc import AsyncIterator
 from typing import Annotated
 
 from fastapi import Body, Depends, FastAPI, Path, Request
@@ -26,14 +24,7 @@ from services.trainer.service import (
 )
 from services.trainer.settings import TrainerSettings
 from shared.errors import DependencyUnavailable
-from shared.http import (
-    ERROR_RESPONSES,
-    ErrorBody,
-    health_router,
-    install_error_handlers,
-    new_registry,
-    require_token,
-)
+from shared.http import ErrorBody, new_registry, require_token, service_app
 
 __all__ = ["JobList", "TrainRequest", "create_app"]
 
@@ -48,6 +39,27 @@ class TrainRequest(BaseModel):
 
 class JobList(BaseModel):
     jobs: list[JobRecord]
+
+
+class _Lifecycle:
+    """`TrainerService` as `service_app` runs a service: `close` is its stop, and it also undoes
+    a start that failed half-way (the stores and session opened by then)."""
+
+    def __init__(self, service: TrainerService) -> None:
+        self._service = service
+
+    async def start(self) -> None:
+        try:
+            await self._service.start()
+        except BaseException:
+            await self._service.close()
+            raise
+
+    async def stop(self) -> None:
+        await self._service.close()
+
+    def readiness(self) -> dict[str, bool]:
+        return self._service.readiness()
 
 
 def _service(request: Request) -> TrainerService:
@@ -77,29 +89,15 @@ def create_app(settings: TrainerSettings | None = None) -> FastAPI:
     metrics_registry = new_registry()
     service = TrainerService(settings, TrainerMetrics(metrics_registry))
 
-    @contextlib.asynccontextmanager
-    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        try:
-            await service.start()
-        except BaseException:
-            await service.close()
-            raise
-        try:
-            yield
-        finally:
-            await service.close()
-
-    app = FastAPI(
+    app = service_app(
         title="LeafGrasp trainer",
-        version="1",
-        lifespan=lifespan,
-        responses=ERROR_RESPONSES,
-        description="Site dataset, GraspPointCNN training, evaluation gate, model registry and releases.",
+        summary="Site dataset, GraspPointCNN training, evaluation gate, model registry and releases.",
+        service=_Lifecycle(service),
+        threads=settings.threads,
+        registry=metrics_registry,
     )
-    app.state.service = service
+    app.state.service = service  # the routes' dependency (`_service`) wants the TrainerService itself
     app.state.settings = settings
-    install_error_handlers(app)
-    app.include_router(health_router(service.readiness, metrics_registry))
     auth = [Depends(require_token(settings.api_token))]
 
     @app.get("/v1/models", response_model=ModelsPublic, tags=["models"], responses=_responses(503))
