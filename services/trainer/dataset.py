@@ -9,24 +9,22 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import os
-import tempfile
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
 
 from services.trainer.augment import AugmentConfig, augment_batch
 from shared.errors import BadInput
+from shared.files import save_npz_atomic
 from shared.model_manifest import DataSnapshot
 from shared.patch_spec import PATCH_CHANNELS, PatchSpec
 
 __all__ = [
-    "save_npz_atomic",
     "SampleSource",
     "SOURCES",
     "AUGMENTED_MARK",
@@ -55,19 +53,6 @@ _MASK = PATCH_CHANNELS.index("mask")
 # Channels live in [-1, 1] / [0, 1]; a std below this means the channel was ~constant in
 # training, and dividing by it would turn any later variation into huge activations.
 STD_FLOOR = 0.05
-
-
-def save_npz_atomic(path: Path, **arrays: npt.NDArray[Any]) -> None:
-    """An uncompressed .npz written to a temp file and renamed: a crash never leaves half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)  # type: ignore[arg-type]  # numpy stubs type **kwds as allow_pickle
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _str_array(values: Iterable[str] | npt.NDArray[np.str_], name: str, n: int) -> npt.NDArray[np.str_]:

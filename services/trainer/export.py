@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import copy
 import logging
-import os
 import tempfile
 import warnings
 from pathlib import Path
@@ -22,6 +21,7 @@ import torch
 from services.trainer.model import GraspPointCNN, ScoreModel, count_parameters, with_memory_format
 from services.trainer.train import TrainResult
 from shared.errors import Conflict, ModelError
+from shared.files import write_bytes_atomic
 from shared.model_manifest import (
     MANIFEST_FILENAME,
     MODEL_FILENAME,
@@ -101,19 +101,6 @@ def verify_onnx(
     return diff
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def export_model(
     net: GraspPointCNN,
     out_dir: Path,
@@ -160,8 +147,8 @@ def export_model(
         param_count=count_parameters(net),
         canary_scores=[float(v) for v in onnx_scores(model_bytes, canary_batch()).ravel()],
     )
-    _write_atomic(model_path, model_bytes)
-    _write_atomic(manifest_path, manifest.to_json().encode())
+    write_bytes_atomic(model_path, model_bytes)
+    write_bytes_atomic(manifest_path, manifest.to_json().encode())
     log.info(
         "exported %s to %s (%d bytes, sha256 %s, max |ort - torch| %.1e)",
         version,

@@ -34,8 +34,9 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from services.trainer.dataset import PatchDataset, filter_samples, save_npz_atomic
+from services.trainer.dataset import PatchDataset, filter_samples
 from shared.errors import BadInput
+from shared.files import save_npz_atomic
 from shared.patch_spec import PatchSpec
 
 __all__ = [

@@ -26,10 +26,11 @@ from pydantic import BaseModel, Field
 
 from services.trainer.dataset import PatchDataset, data_snapshot, filter_samples, merge, split_by_scene
 from services.trainer.gate import GateData, GateDecision, decide_gate, evaluate_model, onnx_scorer, recipe_tag
-from services.trainer.registry import EVALUATION_FILENAME, ModelRegistry, write_json_atomic
+from services.trainer.registry import EVALUATION_FILENAME, ModelRegistry
 from services.trainer.settings import TrainerSettings
 from services.trainer.site_dataset import SiteDataset
 from shared.errors import Conflict, LeafGraspError, ModelError, NotFound
+from shared.files import write_json_atomic
 from shared.model_manifest import TrainReport
 
 __all__ = [
@@ -164,7 +165,7 @@ class JobManager:
 
     def _persist(self, job: JobRecord) -> None:
         try:
-            write_json_atomic(self._dir / f"{job.job_id}.json", job.model_dump(mode="json"))
+            write_json_atomic(self._dir / f"{job.job_id}.json", job.model_dump(mode="json"), sync_dir=True)
         except OSError as exc:
             log.error("could not write job record %s: %s", job.job_id, exc)
 
@@ -393,6 +394,7 @@ class JobManager:
                     "data": data,
                     "evaluated_at": datetime.now(UTC).isoformat(),
                 },
+                sync_dir=True,
             )
             self._update(job_id, gate=decision)
             if not decision.passed:

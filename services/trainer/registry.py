@@ -25,6 +25,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field, ValidationError
 
 from shared.errors import BadInput, Conflict, ModelError, NotFound
+from shared.files import fsync_dir, write_json_atomic
 from shared.model_manifest import (
     MANIFEST_FILENAME,
     MODEL_FILENAME,
@@ -43,7 +44,6 @@ __all__ = [
     "Aliases",
     "ModelRegistry",
     "ModelVersion",
-    "write_json_atomic",
 ]
 
 log = logging.getLogger(__name__)
@@ -75,30 +75,6 @@ class ModelVersion(BaseModel):
     manifest: ModelManifest
     evaluation: dict[str, Any] | None = None
     aliases: list[str] = Field(default_factory=list)
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    """Write JSON to `path` via a temp file + rename (a reader sees the old or the new file)."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(obj, f, indent=2, sort_keys=True)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
 
 
 class ModelRegistry:
@@ -219,7 +195,7 @@ class ModelRegistry:
             staging.chmod(_READ_ONLY_DIR)
             # rename(2) of a directory is atomic; it fails rather than replace a non-empty one.
             os.rename(staging, target)
-            _fsync_dir(self.model_root)
+            fsync_dir(self.model_root)
         log.info("registered %s as version %d (sha256 %s)", manifest.version, number, manifest.sha256[:12])
         return number
 
@@ -262,7 +238,7 @@ class ModelRegistry:
 
     def _write_aliases(self, aliases: Aliases) -> None:
         aliases = aliases.model_copy(update={"updated_at": utc_now()})
-        write_json_atomic(self.aliases_path, aliases.model_dump(mode="json"))
+        write_json_atomic(self.aliases_path, aliases.model_dump(mode="json"), sync_dir=True)
 
     def resolve(self, name: str | int) -> int:
         """An alias or a version number (as int or digits) → a registered version; NotFound else."""
