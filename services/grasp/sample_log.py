@@ -40,6 +40,7 @@ from shared.errors import BadInput
 from shared.messages import GraspOutcome, OutcomeKind, SampleRecord
 from shared.patch_spec import PATCH_CHANNELS, PATCH_SIZE_PX, SCORE_MAPS_VERSION
 from shared.plan import GraspPlan
+from shared.sqlite import open_wal
 
 __all__ = ["LABELS", "LoggedCandidate", "PruneResult", "SampleLog", "SampleLogStats", "sample_id"]
 
@@ -170,14 +171,9 @@ class SampleLog:
         self.retention_s = float(retention_s)
         self.pending_retention_s = float(pending_retention_s)
         self._clock = clock
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
-        # isolation_level=None: no implicit transactions; multi-statement writes say BEGIN.
-        self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False, timeout=10.0)
-        self._db.execute("PRAGMA journal_mode=WAL")
         # FULL: an acknowledged-or-not sample must survive a power cut, not only a crash.
-        self._db.execute("PRAGMA synchronous=FULL")
-        self._db.execute("PRAGMA foreign_keys=ON")
+        self._db = open_wal(self.path, synchronous="FULL", busy_timeout_s=10.0, foreign_keys=True)
         self._init_schema()
 
     # ---------------------------------------------------------------------------------------
