@@ -15,22 +15,19 @@ from __future__ import annotations
 import logging
 import math
 import re
-import threading
 import time
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import TypeVar
+from typing import Self
 
-from services.sim.pty_link import PtyLink, ThreadCalls
+from services.sim.pty_link import PtyEmulator
 from shared.protocols import grbl
 from shared.protocols.grbl import MachineState
 
 __all__ = ["GrblEmulatorConfig", "GrblEmulatorStats", "GrblEmulator"]
 
 log = logging.getLogger(__name__)
-
-T = TypeVar("T")
 
 _DEFAULT_TRAVEL: dict[str, tuple[float, float]] = {
     "X": (0.0, 3000.0),
@@ -90,7 +87,7 @@ class _Block:
     started_at: float | None = None
 
 
-class GrblEmulator:
+class GrblEmulator(PtyEmulator):
     """grblHAL on a pty: `start()`, point a driver at `port`, `stop()`."""
 
     def __init__(self, config: GrblEmulatorConfig | None = None) -> None:
@@ -98,10 +95,7 @@ class GrblEmulator:
         cfg = self.config
         self._axes = cfg.axes
         self._n = len(cfg.axes)
-        self._link = PtyLink(cfg.name)
-        self._calls = ThreadCalls("grbl")
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        super().__init__(cfg.name, calls_name="grbl")
         # RX buffer: complete lines waiting for the parser, plus the line being received. Grbl's
         # ring buffer keeps one slot free, so it holds rx_buffer_bytes - 1 characters.
         self._rx_capacity = cfg.rx_buffer_bytes - 1
@@ -125,35 +119,11 @@ class GrblEmulator:
         self._status_muted = False
         self._power_on(first=True)
 
-    # ---- lifecycle -------------------------------------------------------------------------
-
-    @property
-    def port(self) -> str:
-        """The serial port path to open (a symlink that survives unplug / replug)."""
-        return self._link.path
-
-    def start(self) -> GrblEmulator:
+    def start(self) -> Self:
         if self._thread is None:
-            self._thread = threading.Thread(
-                target=self._run, name=f"{self.config.name}-emulator", daemon=True
-            )
-            self._thread.start()
+            super().start()
             self._call(self._send_banner)
         return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._link.wake()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-            self._thread = None
-        self._link.close()
-
-    def __enter__(self) -> GrblEmulator:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     # ---- test hooks (each runs on the emulator thread) -------------------------------------
 
@@ -233,24 +203,16 @@ class GrblEmulator:
 
     # ---- thread ----------------------------------------------------------------------------
 
-    def _call(self, fn: Callable[[], T]) -> T:
-        alive = self._thread is not None and self._thread.is_alive()
-        return self._calls.call(fn, on_thread=alive, wake=self._link.wake)
+    def _turn(self) -> None:
+        now = time.monotonic()
+        self._advance(now)
+        data = self._link.read()
+        if data:
+            self._receive(data, now)
+        self._advance(now)
+        self._process_lines(now)
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            now = time.monotonic()
-            self._link.wait(self._next_timeout(now))
-            self._calls.drain()
-            now = time.monotonic()
-            self._advance(now)
-            data = self._link.read()
-            if data:
-                self._receive(data, now)
-            self._advance(now)
-            self._process_lines(now)
-
-    def _next_timeout(self, now: float) -> float:
+    def _wait_s(self, now: float) -> float:
         deadline = now + 0.05
         if self._current is not None and self._current.started_at is not None:
             deadline = min(deadline, self._current.started_at + self._current.duration_s)

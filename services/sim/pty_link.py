@@ -1,8 +1,10 @@
-"""A pseudo-terminal that stands in for a USB serial port, with unplug / replug for tests.
+"""A pseudo-terminal that stands in for a USB serial port, with unplug / replug for tests, and
+the thread skeleton of an emulator served on one.
 
 The emulator owns the master side; drivers open `path` with pyserial. `path` is a symlink that
 follows the current pty (as /dev/serial/by-id does for a real adapter), so a replugged device
-comes back under the same name with a new pty behind it.
+comes back under the same name with a new pty behind it. `PtyEmulator` is what the grblHAL and
+XM430 emulators share: the pty, the one thread that owns the device's state, start / stop.
 """
 
 from __future__ import annotations
@@ -16,10 +18,11 @@ import tempfile
 import threading
 import time
 import tty
+from abc import ABC, abstractmethod
 from collections.abc import Callable
-from typing import Any, TypeVar, cast
+from typing import Any, Self, TypeVar, cast
 
-__all__ = ["PtyLink", "ThreadCalls"]
+__all__ = ["PtyEmulator", "PtyLink", "ThreadCalls"]
 
 T = TypeVar("T")
 
@@ -183,3 +186,63 @@ class ThreadCalls:
             except BaseException as exc:  # handed back to the caller, who re-raises it
                 box.append(exc)
             done.set()
+
+
+class PtyEmulator(ABC):
+    """A serial device on its own pty and thread: `start()`, open `port` with any client, `stop()`.
+
+    All of the device's state belongs to that thread, so a subclass is one plain state machine:
+    each loop pass waits up to `_wait_s` for input or a wake-up, runs the calls other threads
+    queued through `_call`, then `_turn` (advance time, read ``self._link``, answer).
+    """
+
+    def __init__(self, name: str, *, calls_name: str) -> None:
+        self._name = name
+        self._link = PtyLink(name)
+        self._calls = ThreadCalls(calls_name)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def port(self) -> str:
+        """The serial port path to open (a symlink that survives unplug / replug)."""
+        return self._link.path
+
+    def start(self) -> Self:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name=f"{self._name}-emulator", daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._link.wake()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        self._link.close()
+
+    def __enter__(self) -> Self:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _call(self, fn: Callable[[], T]) -> T:
+        """Run `fn` on the emulator thread (directly while it is not running)."""
+        alive = self._thread is not None and self._thread.is_alive()
+        return self._calls.call(fn, on_thread=alive, wake=self._link.wake)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._link.wait(self._wait_s(time.monotonic()))
+            self._calls.drain()
+            self._turn()
+
+    @abstractmethod
+    def _wait_s(self, now: float) -> float:
+        """How long the loop may sleep at monotonic time `now` when no input arrives (s)."""
+
+    @abstractmethod
+    def _turn(self) -> None:
+        """One pass of the device on its own thread, after the queued calls ran."""

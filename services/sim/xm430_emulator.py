@@ -12,20 +12,17 @@ Current at the Goal Current limit and Moving = 0.
 from __future__ import annotations
 
 import logging
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TypeVar
 
-from services.sim.pty_link import PtyLink, ThreadCalls
+from services.sim.pty_link import PtyEmulator
 from shared.protocols import dynamixel as dxl
 
 __all__ = ["XM430Emulator", "XM430Field", "XM430_FIELDS", "Obstacle"]
 
 log = logging.getLogger(__name__)
 
-T = TypeVar("T")
 Obstacle = Callable[[], float | None]
 
 
@@ -108,7 +105,7 @@ _RPM_PER_UNIT = 0.229
 _TICKS_PER_REV = 4096
 
 
-class XM430Emulator:
+class XM430Emulator(PtyEmulator):
     """One XM430 on its own pty; `start()`, open `port` with any Protocol 2.0 client, `stop()`."""
 
     def __init__(
@@ -123,8 +120,7 @@ class XM430Emulator:
     ) -> None:
         # A stall at Current Limit (plain position mode) for this long trips the overload latch.
         self._overload_after_s = overload_after_s
-        self._link = PtyLink(name)
-        self._name = name
+        super().__init__(name, calls_name="xm430")
         self._obstacle = obstacle or (lambda: None)
         self._speed_override = speed_ticks_per_s
         self._parser = dxl.PacketParser()
@@ -139,39 +135,10 @@ class XM430Emulator:
         self._stall_since: float | None = None
         self._last_packet_at = time.monotonic()
         self._last_step_at = time.monotonic()
-        self._calls = ThreadCalls("xm430")
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
         self.crc_errors = 0
         self.packets_seen = 0
         self.torque_off_at: list[float] = []  # monotonic times of every torque-off write, for latency tests
         self._sync_present()
-
-    # ---- lifecycle -------------------------------------------------------------------------
-
-    @property
-    def port(self) -> str:
-        return self._link.path
-
-    def start(self) -> XM430Emulator:
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._run, name=f"{self._name}-emulator", daemon=True)
-            self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._link.wake()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-            self._thread = None
-        self._link.close()
-
-    def __enter__(self) -> XM430Emulator:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     # ---- test hooks ------------------------------------------------------------------------
 
@@ -199,24 +166,20 @@ class XM430Emulator:
 
     # ---- thread ----------------------------------------------------------------------------
 
-    def _call(self, fn: Callable[[], T]) -> T:
-        alive = self._thread is not None and self._thread.is_alive()
-        return self._calls.call(fn, on_thread=alive, wake=self._link.wake)
+    def _wait_s(self, now: float) -> float:
+        return 0.002 if self._get_name("moving") else 0.02
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            self._link.wait(0.002 if self._get_name("moving") else 0.02)
-            self._calls.drain()
-            now = time.monotonic()
-            self._step(now)
-            self._check_overload(now)
-            data = self._link.read()
-            if data:
-                crc_before = self._parser.crc_errors
-                for packet in self._parser.feed(data):
-                    self._handle(packet, time.monotonic())
-                self.crc_errors += self._parser.crc_errors - crc_before
-            self._watchdog(time.monotonic())
+    def _turn(self) -> None:
+        now = time.monotonic()
+        self._step(now)
+        self._check_overload(now)
+        data = self._link.read()
+        if data:
+            crc_before = self._parser.crc_errors
+            for packet in self._parser.feed(data):
+                self._handle(packet, time.monotonic())
+            self.crc_errors += self._parser.crc_errors - crc_before
+        self._watchdog(time.monotonic())
 
     # ---- control table ---------------------------------------------------------------------
 
