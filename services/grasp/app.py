@@ -15,7 +15,8 @@ from fastapi import Path as PathParam
 from fastapi.responses import Response
 
 from services.grasp.model_slot import ModelInfo
-from services.grasp.service import ConfigUpdate, ConfigView, GraspService, SampleLogView
+from services.grasp.sample_log import SampleLogStats
+from services.grasp.service import ConfigUpdate, ConfigView, GraspService
 from services.grasp.settings import GraspSettings
 from shared.http import (
     ErrorBody,
@@ -76,8 +77,8 @@ def create_app(settings: GraspSettings | None = None) -> FastAPI:
         """Serve the previous model again (409 when there is none)."""
         return await service.rollback()
 
-    @app.get("/v1/samples/stats", response_model=SampleLogView, tags=["samples"])
-    async def sample_stats() -> SampleLogView:
+    @app.get("/v1/samples/stats", response_model=SampleLogStats, tags=["samples"])
+    async def sample_stats() -> SampleLogStats:
         """Counts and cursors of the sample log (the trainer pulls samples over Zenoh)."""
         return await service.sample_stats()
 

@@ -1,15 +1,15 @@
 """GraspPointCNN inference for the grasp service: onnxruntime only (this module never imports torch).
 
 `GraspCNN` loads `model.onnx` + `manifest.json` from a directory, checks the file's sha256 and the
-graph's input/output against the manifest, and scores raw [N, 9, 32, 32] patches. `confidence`
-turns a score into the weight the hybrid fusion gives it.
+graph's input/output against the manifest, and scores raw [N, 9, 32, 32] patches (how far a
+score is trusted is the fusion's business: `services.grasp.decision.confidence`).
 """
 
 from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Any, overload
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -33,29 +33,13 @@ from shared.patch_spec import (
     check_patches,
 )
 
-__all__ = ["GraspCNN", "confidence", "CANARY_ATOL"]
+__all__ = ["GraspCNN", "CANARY_ATOL"]
 
 log = logging.getLogger(__name__)
 
 # Scores on the canary batch may drift between CPUs/kernels by float rounding, never by more.
 CANARY_ATOL = 1e-3
 _ORT_FLOAT = "tensor(float)"
-
-
-@overload
-def confidence(score: float) -> float: ...
-@overload
-def confidence(score: npt.NDArray[np.floating[Any]]) -> npt.NDArray[np.float32]: ...
-def confidence(score: float | npt.NDArray[np.floating[Any]]) -> float | npt.NDArray[np.float32]:
-    """C = |S - 0.5| * 2: 1 for a decided score (0 or 1), 0 for a coin flip (0.5).
-
-    DESIGN.md erratum: the paper prints C = 1 - |S - 0.5| * 2, which gives the *lowest* confidence
-    to extreme predictions, contradicting its own next sentence; this is the stated intent.
-    """
-    if isinstance(score, np.ndarray):
-        out: npt.NDArray[np.float32] = np.abs(score.astype(np.float32) - np.float32(0.5)) * np.float32(2.0)
-        return out
-    return abs(float(score) - 0.5) * 2.0
 
 
 class GraspCNN:

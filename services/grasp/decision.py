@@ -8,13 +8,30 @@ geometric (S_CV), neural (S_ML alone ranks), static (fixed blend). The ablation
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, overload
 
 import numpy as np
+import numpy.typing as npt
 
-from services.grasp.cnn import confidence
 from services.grasp.config import GraspConfig
 
-__all__ = ["Decision", "decide"]
+__all__ = ["Decision", "confidence", "decide"]
+
+
+@overload
+def confidence(score: float) -> float: ...
+@overload
+def confidence(score: npt.NDArray[np.floating[Any]]) -> npt.NDArray[np.float32]: ...
+def confidence(score: float | npt.NDArray[np.floating[Any]]) -> float | npt.NDArray[np.float32]:
+    """C = |S - 0.5| * 2: 1 for a decided score (0 or 1), 0 for a coin flip (0.5).
+
+    DESIGN.md erratum: the paper prints C = 1 - |S - 0.5| * 2, which gives the *lowest* confidence
+    to extreme predictions, contradicting its own next sentence; this is the stated intent.
+    """
+    if isinstance(score, np.ndarray):
+        out: npt.NDArray[np.float32] = np.abs(score.astype(np.float32) - np.float32(0.5)) * np.float32(2.0)
+        return out
+    return abs(float(score) - 0.5) * 2.0
 
 
 @dataclass

@@ -134,6 +134,8 @@ class LoggedCandidate:
 
 @dataclass(frozen=True, slots=True)
 class SampleLogStats:
+    """Counts and cursors of the log; also the body of the grasp service's ``GET /v1/samples/stats``."""
+
     plans: int
     pending_candidates: int
     samples: int

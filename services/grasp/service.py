@@ -39,7 +39,7 @@ from services.grasp.cnn import GraspCNN
 from services.grasp.config import GraspConfig, GraspWeights, LeafWeights
 from services.grasp.model_slot import ModelInfo, ModelSlot, ReleaseRejected
 from services.grasp.planner import GraspPlanner, PlanResult
-from services.grasp.sample_log import LoggedCandidate, SampleLog
+from services.grasp.sample_log import LoggedCandidate, SampleLog, SampleLogStats
 from services.grasp.settings import GraspSettings
 from shared.errors import BadInput, LeafGraspError, ModelError, NotFound
 from shared.messages import GraspOutcome, ModelStatus, PlanRequest, SampleAck, SampleBatch
@@ -59,7 +59,6 @@ __all__ = [
     "ConfigUpdate",
     "ConfigView",
     "GraspService",
-    "SampleLogView",
     "valid_depth_fractions",
 ]
 
@@ -99,17 +98,6 @@ class ConfigView(BaseModel):
     without: list[str]
     revision: int = Field(description="increases with every accepted PUT")
     updated_at: datetime
-
-
-class SampleLogView(BaseModel):
-    """``GET /v1/samples/stats``."""
-
-    plans: int
-    pending_candidates: int
-    samples: int
-    labelled_samples: int
-    max_cursor: int
-    acked_cursor: int
 
 
 # --------------------------------------------------------------------------------------------
@@ -560,18 +548,10 @@ class GraspService:
             raise BadInput(f"parameter include must be 'labelled' or 'all', got {include[:40]!r}")
         return await self.samples_batch(after, limit, include)  # type: ignore[arg-type]
 
-    async def sample_stats(self) -> SampleLogView:
+    async def sample_stats(self) -> SampleLogStats:
         assert self.sample_log is not None
         loop = asyncio.get_running_loop()
-        stats = await loop.run_in_executor(self._log_pool, self.sample_log.stats)
-        return SampleLogView(
-            plans=stats.plans,
-            pending_candidates=stats.pending_candidates,
-            samples=stats.samples,
-            labelled_samples=stats.labelled_samples,
-            max_cursor=stats.max_cursor,
-            acked_cursor=stats.acked_cursor,
-        )
+        return await loop.run_in_executor(self._log_pool, self.sample_log.stats)
 
     async def _prune_forever(self) -> None:
         loop = asyncio.get_running_loop()

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from services.grasp.cnn import GraspCNN, confidence
+from services.grasp.cnn import GraspCNN
+from services.grasp.decision import confidence
 from services.trainer.export import export_model, export_onnx
 from services.trainer.model import GraspPointCNN, ScoreModel
 from shared.errors import BadInput, ModelError
