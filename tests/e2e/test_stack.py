@@ -10,9 +10,9 @@ those samples from both gantries; the trainer's champion release reaches both gr
 from __future__ import annotations
 
 import asyncio
+import functools
 import os
 import signal
-import time
 from pathlib import Path
 
 import httpx
@@ -21,22 +21,14 @@ import pytest
 from services.stack import TRAINER_PORT, StackLayout, gantry_ports, stack_specs
 from services.supervisor import Supervisor
 from services.up import ensure_keys
+from tests.support.wait import async_wait_for
 
 pytestmark = pytest.mark.timeout(600)
 
 
-async def _wait(predicate, timeout_s: float, what: str, interval_s: float = 0.5):  # noqa: ANN001, ANN202
-    deadline = time.monotonic() + timeout_s
-    last = None
-    while time.monotonic() < deadline:
-        try:
-            last = await predicate()
-            if last:
-                return last
-        except httpx.HTTPError as exc:
-            last = exc
-        await asyncio.sleep(interval_s)
-    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what} (last: {last!r})")
+# The services answer over HTTP only once up (and not while a router restarts): a connection
+# error is "not yet"; polls are slow because the whole stack shares two cores.
+_wait = functools.partial(async_wait_for, interval_s=0.5, retry_on=(httpx.HTTPError,))
 
 
 async def _scenario(root: Path) -> None:

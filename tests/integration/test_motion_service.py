@@ -25,6 +25,7 @@ from shared.http import running_server
 from shared.messages import StereoFrameInfo
 from shared.protocols.grbl import MachineState
 from shared.wire import decode
+from tests.support.wait import async_wait_for
 from tests.unit.test_motion_jobs import FAST, FixedPlans, HangingPlans, no_target, sim_settings, world_plan
 
 pytestmark = pytest.mark.anyio
@@ -68,14 +69,12 @@ async def stack(tmp_path: Path, plans: PlansFor | None = None, **motion: Any) ->
 
 
 async def wait_job(client: httpx.AsyncClient, job_id: str, timeout_s: float = 60.0) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    while True:
+    async def ended() -> dict[str, Any] | None:
         body: dict[str, Any] = (await client.get(f"/v1/jobs/{job_id}")).json()
-        if body["status"] in ("done", "failed", "cancelled"):
-            return body
-        if time.monotonic() > deadline:
-            raise AssertionError(f"job {job_id} still {body['status']}")
-        await asyncio.sleep(0.05)
+        return body if body["status"] in ("done", "failed", "cancelled") else None
+
+    body: dict[str, Any] = await async_wait_for(ended, timeout_s, f"job {job_id} to end", interval_s=0.05)
+    return body
 
 
 def error_code(response: httpx.Response) -> str:

@@ -233,17 +233,6 @@ def stack(tmp_path_factory: pytest.TempPathFactory, small_scenes: list[Generated
 # Helpers
 
 
-async def until(check: Callable[[], Any], timeout_s: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        result = check()
-        if result:
-            return result
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"{what} within {timeout_s} s")
-        await asyncio.sleep(0.01)
-
-
 def scene_payload(scene: LeafScene, scene_id: str, cycle_id: str | None = None) -> bytes:
     info = scene.info.model_copy(update={"scene_id": scene_id, "cycle_id": cycle_id})
     return encode_scene(replace(scene, info=info))

@@ -16,7 +16,7 @@ import hashlib
 import re
 import time
 import urllib.parse
-from collections.abc import Awaitable, Callable
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -45,25 +45,13 @@ from shared.zenoh_io.liveliness import declare_alive
 from shared.zenoh_io.pubsub import AsyncSubscriber
 from shared.zenoh_io.query import QueryRequest, declare_queryable, get_one
 from tests.integration.conftest import RouterProcess
+from tests.support.wait import async_wait_for
 
 pytestmark = pytest.mark.anyio
 
 TOKEN = "trainer-test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 MASK = PATCH_CHANNELS.index("mask")
-
-
-async def until(check: Callable[[], Awaitable[bool] | bool], timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        result = check()
-        if isinstance(result, Awaitable):
-            result = await result
-        if result:
-            return
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"{what} within {timeout_s} s")
-        await asyncio.sleep(0.05)
 
 
 def make_samples(
@@ -253,7 +241,7 @@ async def wait_job(http: httpx.AsyncClient, job_id: str, timeout_s: float) -> tu
         assert 0 <= final["epoch"] <= final["total_epochs"]
         return final["state"] not in ("queued", "running")
 
-    await until(done, timeout_s, f"job {job_id} finished")
+    await async_wait_for(done, timeout_s, f"job {job_id} finished", interval_s=0.05)
     return final, phases
 
 
@@ -287,7 +275,7 @@ async def test_trainer_end_to_end(
             cursors = {g["gantry_id"]: g["cursor"] for g in view["gantries"]}
             return cursors == {"g1": 40, "g2": 30} and g1.acked == 40 and g2.acked == 30
 
-        await until(pulled_all, 15, "both gantries pulled and acknowledged")
+        await async_wait_for(pulled_all, 15, "both gantries pulled and acknowledged", interval_s=0.05)
         t_pulled = time.monotonic()
         view = (await http.get("/v1/gantries")).json()
         by_id = {g["gantry_id"]: g for g in view["gantries"]}
@@ -302,7 +290,7 @@ async def test_trainer_end_to_end(
         async def auto_job() -> bool:
             return bool((await http.get("/v1/jobs")).json()["jobs"])
 
-        await until(auto_job, 10, "a training job triggered by new samples")
+        await async_wait_for(auto_job, 10, "a training job triggered by new samples", interval_s=0.05)
         (job,) = (await http.get("/v1/jobs")).json()["jobs"]
         assert job["trigger"] == "samples" and job["total_epochs"] == 3
         final, phases = await wait_job(http, job["job_id"], 60)
@@ -328,7 +316,7 @@ async def test_trainer_end_to_end(
             view = (await http.get("/v1/gantries")).json()
             return {g["gantry_id"]: g["alive"] for g in view["gantries"]}.get("g2") is expected
 
-        await until(lambda: g2_alive(False), 10, "g2 seen gone")
+        await async_wait_for(lambda: g2_alive(False), 10, "g2 seen gone", interval_s=0.05)
         g2.go_alive()
         # A (re)appearing gantry gets the champion again (it may have missed a release).
         await releases.wait_for("graspcnn-2", timeout_s=10)
@@ -341,7 +329,7 @@ async def test_trainer_end_to_end(
             cursors = {g["gantry_id"]: g["cursor"] for g in view["gantries"]}
             return cursors == {"g1": 43, "g2": 35} and g2.acked == 35
 
-        await until(caught_up, 30, "pulling resumed after the router restart")
+        await async_wait_for(caught_up, 30, "pulling resumed after the router restart", interval_s=0.05)
 
         # --- a requested job; one job at a time
         r = await http.post("/v1/train", json={"note": "operator asked"}, headers=AUTH)

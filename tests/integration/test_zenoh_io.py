@@ -32,6 +32,7 @@ from shared.zenoh_io.pubsub import AsyncSubscriber
 from shared.zenoh_io.query import QueryReply, QueryRequest, declare_queryable, get, get_one
 from shared.zenoh_io.session import client_config, open_session
 from tests.integration.conftest import RouterProcess, free_port
+from tests.support.wait import async_wait_for
 
 pytestmark = pytest.mark.anyio
 
@@ -44,15 +45,6 @@ class Ping(BaseModel):
 
     seq: int
     note: str = ""
-
-
-async def until(check: Callable[[], bool], timeout_s: float, what: str) -> None:
-    """Poll `check` until true; TimeoutError naming `what` after `timeout_s`."""
-    deadline = time.monotonic() + timeout_s
-    while not check():
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"{what} within {timeout_s} s")
-        await asyncio.sleep(0.01)
 
 
 async def probe(pub: zenoh.Session, key: str, sub: AsyncSubscriber, timeout_s: float = 10.0) -> zenoh.Sample:
@@ -167,7 +159,7 @@ async def test_slow_consumer_drops_oldest(zenoh_session: OpenSession) -> None:
         await probe(pub, probe_key, probe_sub)
         for i in range(10):
             pub.put(data_key, f"m{i}".encode())
-        await until(lambda: sub.received == 10, 10, "10 samples handed over")
+        await async_wait_for(lambda: sub.received == 10, 10, "10 samples handed over", interval_s=0.01)
         assert sub.dropped == 8
         assert sub.qsize() == 2
         assert [(await sub.recv()).payload.to_bytes() for _ in range(2)] == [b"m8", b"m9"]

@@ -6,8 +6,7 @@ import http.server
 import json
 import socket
 import threading
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -33,17 +32,10 @@ from shared.images import write_png
 from shared.messages import StereoFrameInfo
 from shared.scene import CameraPose
 from shared.wire import EncodedImage, encode
+from tests.support.wait import wait_for
 
 W, H = 80, 64
 CALIB = StereoCalibration(width=W, height=H, fx=100.0, fy=100.0, cx=39.5, cy=31.5, baseline_m=0.05)
-
-
-def until(check: Callable[[], bool], timeout_s: float = 5.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not check():
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"{what} within {timeout_s} s")
-        time.sleep(0.002)
 
 
 def pair(value: int) -> tuple[np.ndarray, np.ndarray]:
@@ -202,7 +194,7 @@ def test_opencv_side_by_side_next_frame_and_latest(calib_file: Path) -> None:
         fake.paused.set()
         with pytest.raises(DeviceTimeout, match="no frame within"):
             cam.grab(0.05)
-        until(lambda: _too_old(cam, 0.03), what="latest frame older than 30 ms")
+        wait_for(lambda: _too_old(cam, 0.03), timeout_s=5.0, what="latest frame older than 30 ms")
         fake.paused.clear()
         assert cam.grab(2.0).left_bgr.shape == (H, W, 3)
     assert fake.released and not cam.is_connected
@@ -234,11 +226,11 @@ def test_opencv_failing_device_counts_as_disconnected_then_recovers(calib_file: 
     with cam:
         cam.grab(2.0)
         fake.broken.set()
-        until(lambda: not cam.is_connected, what="failing device seen as disconnected")
+        wait_for(lambda: not cam.is_connected, timeout_s=5.0, what="failing device seen as disconnected")
         with pytest.raises(DeviceNotConnected):
             cam.grab(0.1)
         fake.broken.clear()
-        until(lambda: cam.is_connected, what="device back")
+        wait_for(lambda: cam.is_connected, timeout_s=5.0, what="device back")
         cam.grab(2.0)
     assert cam.dropped_reads >= 5
 

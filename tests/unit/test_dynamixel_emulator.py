@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import dynamixel_sdk as sdk
 import pytest
@@ -12,14 +11,7 @@ from dynamixel_sdk import port_handler
 
 from services.sim.xm430_emulator import XM430Emulator
 from shared.protocols import dynamixel as dxl
-
-
-def wait_for(predicate: Callable[[], object], timeout_s: float = 3.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.002)
+from tests.support.wait import wait_for
 
 
 @pytest.fixture

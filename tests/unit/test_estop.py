@@ -7,7 +7,7 @@ import logging
 import statistics
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import pytest
 
@@ -18,17 +18,10 @@ from services.sim.grbl_emulator import GrblEmulator, GrblEmulatorConfig
 from services.sim.xm430_emulator import XM430Emulator
 from shared.errors import DeviceError
 from shared.protocols.grbl import FEED_HOLD, MachineState
+from tests.support.wait import wait_for
 
 log = logging.getLogger(__name__)
 TRIALS = 40
-
-
-def wait_for(predicate: Callable[[], object], timeout_s: float = 3.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.001)
 
 
 @pytest.fixture

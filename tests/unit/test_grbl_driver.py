@@ -18,15 +18,7 @@ from services.motion.limits import MachinePose
 from services.sim.grbl_emulator import GrblEmulator, GrblEmulatorConfig
 from shared.errors import BadInput, DeviceNotConnected, DeviceTimeout, UnsafeCommand
 from shared.protocols.grbl import MachineState
-
-
-def wait_for(predicate: Callable[[], object], timeout_s: float = 3.0, what: str = "condition") -> None:
-    """Poll `predicate` until true, failing after `timeout_s` (a deadline, not a sleep)."""
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.002)
+from tests.support.wait import wait_for
 
 
 def make_driver(emu: GrblEmulator, **overrides: object) -> GrblDriver:

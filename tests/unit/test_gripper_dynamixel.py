@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import pytest
 
@@ -12,14 +11,7 @@ from services.motion.errors import GripperOverload
 from services.motion.gripper import GripOutcome
 from services.sim.xm430_emulator import XM430Emulator
 from shared.errors import DeviceTimeout, UnsafeCommand
-
-
-def wait_for(predicate: Callable[[], object], timeout_s: float = 3.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.002)
+from tests.support.wait import wait_for
 
 
 class Leaf:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import pytest
 
@@ -13,14 +13,7 @@ from services.motion.grbl_driver import GrblConfig, GrblDriver
 from services.motion.lease import HeartbeatLease, LeaseExpiry, hold_motion_on_expiry
 from services.sim.grbl_emulator import GrblEmulator, GrblEmulatorConfig
 from shared.protocols.grbl import FEED_HOLD, JOG_CANCEL, MachineState
-
-
-def wait_for(predicate: Callable[[], object], timeout_s: float = 3.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.002)
+from tests.support.wait import wait_for
 
 
 def test_expiry_fires_once_and_latches() -> None:

@@ -29,6 +29,7 @@ from shared.errors import BadInput, Conflict
 from shared.plan import Grasp, GraspPlan, GraspScores
 from shared.protocols.grbl import FEED_HOLD, MachineState
 from shared.scene import CameraPose
+from tests.support.wait import async_wait_for
 
 pytestmark = pytest.mark.anyio
 
@@ -171,14 +172,6 @@ def unreachable(cycle_id: str, plant_id: str, camera_pose: CameraPose) -> GraspP
     return plan(cycle_id, plant_id, camera_pose)
 
 
-async def wait_for(predicate: Callable[[], object], timeout_s: float = 10.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        await asyncio.sleep(0.002)
-
-
 # ---- tests ---------------------------------------------------------------------------------
 
 
@@ -246,7 +239,7 @@ async def test_plan_source_that_goes_quiet_lets_the_lease_expire(twin: SimTwin, 
         assert refused.value.code == "estopped"
         state = await svc.reset()
         assert not state.estopped and not state.homed  # a reset drops the held motion and homing
-        await wait_for(lambda: twin.gantry.state != MachineState.HOLD, what="gantry out of hold")
+        await async_wait_for(lambda: twin.gantry.state != MachineState.HOLD, what="gantry out of hold")
 
 
 async def test_estop_mid_job_holds_the_gantry_and_drops_torque_fast(twin: SimTwin, tmp_path: Path) -> None:
@@ -257,14 +250,15 @@ async def test_estop_mid_job_holds_the_gantry_and_drops_torque_fast(twin: SimTwi
         job, _ = await svc.submit(["A04"])
         queued, _ = await svc.submit(["A01"])
         # The job's own travel: the emulator may still be in RUN from before the job took over.
-        await wait_for(lambda: svc.job_running and twin.gantry.state == MachineState.RUN,
-                       what="the job's gantry travelling")
+        await async_wait_for(
+            lambda: svc.job_running and twin.gantry.state == MachineState.RUN, what="the job's gantry travelling"
+        )
         holds_before = len(twin.gantry.snapshot_stats().realtime_at.get(FEED_HOLD[0], []))
         offs_before = len(twin.servo.torque_off_at)
         called = time.monotonic()
         result = await svc.estop("test e-stop")
         assert result.errors == [] and result.job_id == job.job_id
-        await wait_for(lambda: len(twin.servo.torque_off_at) > offs_before, 1.0, "torque off at the servo")
+        await async_wait_for(lambda: len(twin.servo.torque_off_at) > offs_before, 1.0, "torque off at the servo")
         stats = twin.gantry.snapshot_stats()
         hold_at = stats.realtime_at[FEED_HOLD[0]][holds_before]
         assert hold_at - called < 0.100
@@ -274,7 +268,7 @@ async def test_estop_mid_job_holds_the_gantry_and_drops_torque_fast(twin: SimTwi
         assert [c.outcome for c in failed.cycles] == ["fault"]
         behind = await svc.get_job(queued.job_id)
         assert behind.status == "failed" and "e-stop" in (behind.reason or "")
-        await wait_for(lambda: twin.gantry.state == MachineState.HOLD, 2.0, "gantry held")
+        await async_wait_for(lambda: twin.gantry.state == MachineState.HOLD, 2.0, "gantry held")
         position = twin.gantry.position()
         await asyncio.sleep(0.2)
         assert twin.gantry.position() == position  # it stays where it stopped
