@@ -23,7 +23,7 @@ from services.supervisor import Supervisor
 from services.up import ensure_keys
 from tests.support.wait import async_wait_for
 
-pytestmark = pytest.mark.timeout(600)
+pytestmark = [pytest.mark.timeout(600), pytest.mark.slow]
 
 
 # The services answer over HTTP only once up (and not while a router restarts): a connection

@@ -148,6 +148,7 @@ def test_tolerances_and_unmeasurable_sets() -> None:
     assert decide_gate(candidate, None).reasons == ["no champion to compare with"]
 
 
+@pytest.mark.slow  # builds gate data from generated scenes and benchmarks two models
 def test_real_models_on_real_gate_data(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The shipped model against an untrained one, on one generated scene of each kind."""
     data = GateData.load_or_build(tmp_path, SeedRange(first=1900, count=1), SeedRange(first=1950, count=1))

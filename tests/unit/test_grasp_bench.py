@@ -11,6 +11,7 @@ from shared.errors import BadInput
 MODEL = Path("services/grasp/default_model")
 
 
+@pytest.mark.slow  # the grasp benchmark itself, on three scenes
 def test_bench_reports_the_mixed_and_the_crowded_sets_apart(tmp_path):
     report = run_bench(2, 50000, MODEL, dense=1, dense_seed=55000, progress=False)
     assert [s["seed"] for s in report["scenes"]] == [50000, 50001, 55000]

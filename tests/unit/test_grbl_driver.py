@@ -162,6 +162,7 @@ def test_full_pose_move_and_command_ids(homed: GrblDriver) -> None:
 # ---- streaming ------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # streams a thousand moves
 def test_thousand_lines_one_ack_each_in_order_within_rx_budget(
     homed: GrblDriver, emulator: GrblEmulator
 ) -> None:

@@ -175,6 +175,7 @@ def unreachable(cycle_id: str, plant_id: str, camera_pose: CameraPose) -> GraspP
 # ---- tests ---------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # five whole grasp cycles in the simulated world
 async def test_job_outcomes_are_decided_by_the_world(twin: SimTwin, tmp_path: Path) -> None:
     held, held_point = world_plan(twin, "A01", "held")
     air, _ = world_plan(twin, "A02", "air")

@@ -39,6 +39,7 @@ def separable(n: int, scenes: int, seed: int = 0) -> PatchDataset:
     )
 
 
+@pytest.mark.slow  # a 12-epoch training run
 def test_tiny_run_learns_a_separable_problem() -> None:
     ds = separable(240, 24)
     config = TrainConfig(max_epochs=12, patience=4, augment_copies=1, seed=1)
