@@ -9,7 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from services.grasp.config import GraspWeights, LeafWeights
 from shared.plan import Mode
 
-__all__ = ["ConfigUpdate", "ConfigView", "SampleLogView"]
+__all__ = ["ConfigUpdate", "ConfigView"]
 
 
 
@@ -36,14 +36,3 @@ class ConfigView(BaseModel):
     without: list[str]
     revision: int = Field(description="increases with every accepted PUT")
     updated_at: datetime
-
-
-class SampleLogView(BaseModel):
-    """``GET /v1/samples/stats``."""
-
-    plans: int
-    pending_candidates: int
-    samples: int
-    labelled_samples: int
-    max_cursor: int
-    acked_cursor: int

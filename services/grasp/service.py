@@ -40,8 +40,8 @@ from services.grasp.config import GraspConfig, updated_config
 from services.grasp.metrics import GraspMetrics
 from services.grasp.model_slot import ModelInfo, ModelSlot, ReleaseRejected
 from services.grasp.planner import GraspPlanner, PlanResult
-from services.grasp.sample_log import LoggedCandidate, SampleLog
-from services.grasp.schemas import ConfigUpdate, ConfigView, SampleLogView
+from services.grasp.sample_log import LoggedCandidate, SampleLog, SampleLogStats
+from services.grasp.schemas import ConfigUpdate, ConfigView
 from services.grasp.settings import GraspSettings
 from shared.errors import BadInput, LeafGraspError, ModelError, NotFound
 from shared.messages import GraspOutcome, ModelStatus, PlanRequest, SampleAck, SampleBatch
@@ -403,18 +403,10 @@ class GraspService:
             raise BadInput(f"parameter include must be 'labelled' or 'all', got {include[:40]!r}")
         return await self.samples_batch(after, limit, include)  # type: ignore[arg-type]
 
-    async def sample_stats(self) -> SampleLogView:
+    async def sample_stats(self) -> SampleLogStats:
         assert self.sample_log is not None
         loop = asyncio.get_running_loop()
-        stats = await loop.run_in_executor(self._log_pool, self.sample_log.stats)
-        return SampleLogView(
-            plans=stats.plans,
-            pending_candidates=stats.pending_candidates,
-            samples=stats.samples,
-            labelled_samples=stats.labelled_samples,
-            max_cursor=stats.max_cursor,
-            acked_cursor=stats.acked_cursor,
-        )
+        return await loop.run_in_executor(self._log_pool, self.sample_log.stats)
 
     async def _prune_forever(self) -> None:
         loop = asyncio.get_running_loop()

@@ -172,7 +172,7 @@ def encode_release(
 
 
 class TrainerService:
-    """Owns the trainer's stores, Zenoh session and background work; start/close in the loop."""
+    """Owns the trainer's stores, Zenoh node and background work; start/stop in the loop."""
 
     def __init__(self, settings: TrainerSettings, metrics: TrainerMetrics) -> None:
         self.settings = settings
@@ -192,6 +192,15 @@ class TrainerService:
     # ------------------------------------------------------------------ lifecycle
 
     async def start(self) -> None:
+        """Open the stores and the signing key, start connecting; a start that fails half-way
+        undoes what it opened (the app's lifespan never reaches `stop` then)."""
+        try:
+            await self._start()
+        except BaseException:
+            await self.stop()
+            raise
+
+    async def _start(self) -> None:
         s = self.settings
         s.data_dir.mkdir(parents=True, exist_ok=True)
         self.store = await asyncio.to_thread(SiteDataset, s.dataset_sqlalchemy_url)
@@ -234,7 +243,7 @@ class TrainerService:
         if s.publish_on_start:
             await asyncio.to_thread(self._put, self._current)
 
-    async def close(self) -> None:
+    async def stop(self) -> None:
         self.started = False
         if self._republish is not None:
             self._republish.cancel()

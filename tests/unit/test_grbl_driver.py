@@ -18,15 +18,7 @@ from services.sim.grbl_emulator import GrblEmulator, GrblEmulatorConfig
 from shared.errors import BadInput, DeviceNotConnected, DeviceTimeout, UnsafeCommand
 from shared.machine.limits import MachinePose
 from shared.protocols.grbl import MachineState
-
-
-def wait_for(predicate: Callable[[], object], timeout_s: float = 3.0, what: str = "condition") -> None:
-    """Poll `predicate` until true, failing after `timeout_s` (a deadline, not a sleep)."""
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.002)
+from tests.support.wait import wait_for
 
 
 def make_driver(emu: GrblEmulator, **overrides: object) -> GrblDriver:
@@ -170,6 +162,7 @@ def test_full_pose_move_and_command_ids(homed: GrblDriver) -> None:
 # ---- streaming ------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # streams a thousand moves
 def test_thousand_lines_one_ack_each_in_order_within_rx_budget(
     homed: GrblDriver, emulator: GrblEmulator
 ) -> None:
