@@ -88,8 +88,7 @@ services:
       LEAFGRASP_MOTION_HTTP_PORT: "8103"
       LEAFGRASP_MOTION_GANTRY_PORT: /data/g1/sim/gantry
       LEAFGRASP_MOTION_GRIPPER_PORT: /data/g1/sim/gripper
-      LEAFGRASP_MOTION_SIM_URL: http://sim:8105
-      LEAFGRASP_MOTION_PLAN_SOURCE: services.motion.zenoh_link:zenoh_plan_source
+      LEAFGRASP_MOTION_PLAN_SOURCE: zenoh
     volumes: ["gantry-data:/data", "/dev/pts:/dev/pts"]
     depends_on:
       router: {condition: service_started}

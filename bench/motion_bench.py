@@ -282,7 +282,8 @@ async def run_benchmark(
     twin = SimTwin(sim_settings).start()
     try:
         await asyncio.to_thread(twin.world.warm)
-        settings = MotionSettings(data_dir=data_dir, api_token=TOKEN, plan_source="", gantry_banner_wait_s=0.2)
+        settings = MotionSettings(data_dir=data_dir, api_token=TOKEN, plan_source="none", zenoh_connect="",
+                                  gantry_banner_wait_s=0.2)
         real_source = LocalPlanSource(TwinCamera(twin), threads=max(1, min(2, os.cpu_count() or 1)))
         plans = SwitchablePlans(GroundTruthPlans(twin))
         svc = MotionService(settings, plan_source=plans)

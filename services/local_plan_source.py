@@ -1,10 +1,10 @@
 """An in-process `PlanSource`: the simulated camera, perception and the grasp planner in one process.
 
-A composition module (it may import sim, perception and grasp; motion never imports it, it is
-named in ``LEAFGRASP_MOTION_PLAN_SOURCE``). The camera is either the sim twin in this process
-(`TwinCamera`, renders at the emulated gantry's current pose) or a sim service over HTTP
-(`HttpSimCamera`, ``GET /v1/camera/stereo``). Over Zenoh the perception and grasp services will
-take this module's place.
+A composition module (it may import sim, perception and grasp; motion never imports it: the
+source is handed to `MotionService(plan_source=…)` / `create_app(plan_source=…)` as an object).
+The camera is either the sim twin in this process (`TwinCamera`, renders at the emulated
+gantry's current pose) or a sim service over HTTP (`HttpSimCamera`, ``GET /v1/camera/stereo``).
+Motion's own default is the perception and grasp services over Zenoh.
 """
 
 from __future__ import annotations
@@ -29,10 +29,9 @@ from shared.scene import CameraPose
 from shared.wire import decode
 
 if TYPE_CHECKING:
-    from services.motion.config import MotionSettings
     from services.sim.app import SimTwin
 
-__all__ = ["StereoFrame", "SimCamera", "TwinCamera", "HttpSimCamera", "LocalPlanSource", "sim_http_plan_source"]
+__all__ = ["StereoFrame", "SimCamera", "TwinCamera", "HttpSimCamera", "LocalPlanSource"]
 
 log = logging.getLogger(__name__)
 
@@ -143,7 +142,3 @@ class LocalPlanSource(PlanSource):
     async def aclose(self) -> None:
         await self.camera.aclose()
 
-
-def sim_http_plan_source(settings: MotionSettings) -> LocalPlanSource:
-    """The motion service's default plan source: the sim service's camera, planned in-process."""
-    return LocalPlanSource(HttpSimCamera(settings.sim_url), threads=settings.threads)

@@ -89,8 +89,7 @@ def _gantry_env(layout: StackLayout, index: int) -> dict[str, dict[str, str]]:
                   "LEAFGRASP_GRASP_PUBLIC_KEY": str(layout.public_key)},
         "motion": {**common, "LEAFGRASP_MOTION_HTTP_PORT": str(ports.motion),
                    "LEAFGRASP_MOTION_GANTRY_PORT": gantry_link, "LEAFGRASP_MOTION_GRIPPER_PORT": gripper_link,
-                   "LEAFGRASP_MOTION_SIM_URL": f"http://{layout.host}:{ports.sim}",
-                   "LEAFGRASP_MOTION_PLAN_SOURCE": "services.motion.zenoh_link:zenoh_plan_source"},
+                   "LEAFGRASP_MOTION_PLAN_SOURCE": "zenoh"},
     }
 
 

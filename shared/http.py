@@ -364,15 +364,18 @@ def json_response(model: BaseModel) -> Response:
 
 
 def service_app(*, title: str, summary: str, service: ServiceLifecycle, threads: int,
-                registry: CollectorRegistry) -> FastAPI:
+                registry: CollectorRegistry, start: Callable[[], Awaitable[None]] | None = None) -> FastAPI:
     """A service's FastAPI app with the house conventions: thread budget and start/stop in the
-    lifespan, typed errors, /healthz /readyz /metrics; the caller adds its /v1 routes."""
+    lifespan, typed errors, /healthz /readyz /metrics; the caller adds its /v1 routes.
+
+    `start`: awaited instead of ``service.start()`` where starting takes options (motion waiting
+    for its devices)."""
     from shared.threads import apply_thread_budget
 
     @contextlib.asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
         apply_thread_budget(threads)
-        await service.start()
+        await (start() if start is not None else service.start())
         try:
             yield
         finally:

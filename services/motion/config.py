@@ -100,7 +100,11 @@ def default_motion_calibration() -> MotionCalibration:
 
 
 class MotionSettings(ServiceSettings):
-    """Every field is read from ``LEAFGRASP_MOTION_<FIELD>`` (shared ones also from ``LEAFGRASP_<FIELD>``)."""
+    """Every field is read from ``LEAFGRASP_MOTION_<FIELD>`` (shared ones also from ``LEAFGRASP_<FIELD>``).
+
+    Motion is on Zenoh (e-stop requests, state, outcome delivery, liveliness) whenever the shared
+    ``zenoh_connect`` is non-empty, whatever the plan source; an empty one keeps it off Zenoh.
+    """
 
     model_config = SettingsConfigDict(env_prefix="LEAFGRASP_MOTION_", extra="ignore", validate_default=True)
 
@@ -153,15 +157,25 @@ class MotionSettings(ServiceSettings):
     # safety and jobs
     lease_period_s: float = Field(20.0, gt=0, description="the planner side must answer within this")
     home_timeout_s: float = Field(120.0, gt=0)
-    plan_source: str = Field(
-        "services.local_plan_source:sim_http_plan_source",
-        description="'module:factory' called with these settings, returning a PlanSource; empty: none",
+    plan_source: Literal["zenoh", "none"] = Field(
+        "zenoh",
+        description="'zenoh': perception and grasp over Zenoh; 'none': no planner, jobs fail (unless the "
+        "caller hands the service a PlanSource object: tests, the in-process site layer)",
     )
-    sim_url: str = "http://127.0.0.1:8105"
     capture_timeout_s: float = Field(15.0, gt=0, description="a plan source's capture step (Zenoh: perception/capture)")
     plan_timeout_s: float = Field(10.0, gt=0, description="a plan source's planning step (Zenoh: grasp/plan_request)")
     events_ring: int = Field(1000, ge=10, description="server-sent events kept for Last-Event-ID resume")
     state_event_period_s: float = Field(0.0, ge=0, description="periodic 'state' events (0: only on changes)")
+
+    @model_validator(mode="after")
+    def _zenoh_plan_source_needs_zenoh(self) -> MotionSettings:
+        if self.plan_source == "zenoh" and not self.uses_zenoh:
+            raise ValueError("plan_source 'zenoh' needs zenoh_connect (a router endpoint); use plan_source 'none'")
+        return self
+
+    @property
+    def uses_zenoh(self) -> bool:
+        return bool(self.zenoh_connect.strip())
 
     def resolved_gantry_port(self) -> str:
         return self.gantry_port or str(self.data_dir / "sim" / "gantry")

@@ -1,6 +1,6 @@
 """The gantry controller interface: what the motion service and job runner call, whatever the driver.
 
-Blocking methods (they wait on serial I/O); async callers use `services.motion.aio.AsyncGantry`.
+Blocking methods (they wait on serial I/O); async callers run them in worker threads.
 `feed_hold`, `jog_cancel` and `stop` only write a real-time byte and return at once, so they are
 safe from any thread, an e-stop path included.
 """

@@ -17,8 +17,9 @@ import threading
 from datetime import UTC, datetime
 from pathlib import Path
 
-from services.motion.jobs import JobRecord
+from services.motion.records import JobRecord
 from shared.errors import Conflict
+from shared.sqlite import open_wal
 
 __all__ = ["JobStore", "request_hash"]
 
@@ -45,12 +46,8 @@ def request_hash(body: object) -> str:
 class JobStore:
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
-        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
-        self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute("PRAGMA synchronous=NORMAL")
-        self._db.execute("PRAGMA busy_timeout=5000")
+        self._db = open_wal(self.path)
         self._db.executescript(_SCHEMA)
 
     def close(self) -> None:

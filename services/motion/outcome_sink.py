@@ -1,7 +1,8 @@
 """Where grasp outcomes go once a cycle ends: an interface, an in-memory list and a JSONL file.
 
-Zenoh drops puts made while the router is away (PLATFORM.md), so the JSONL log is the durable
-record that nothing is lost; a Zenoh sink will be added beside these.
+Zenoh drops puts made while the router is away (PLATFORM.md), so the JSONL log is the local
+durable record; with Zenoh configured the service adds the outbox (`outbox.py`), from which its
+Zenoh node delivers every outcome to grasp until grasp confirms it.
 """
 
 from __future__ import annotations

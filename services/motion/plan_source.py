@@ -1,20 +1,18 @@
 """Where the job runner gets its grasp plans: a small async interface, implemented elsewhere.
 
 Motion knows plans only as `shared.plan.GraspPlan` messages; it never imports perception or
-grasp. Implementations: `services.local_plan_source` (in-process perception + planner on the
-simulated camera), and over Zenoh the perception/grasp services (another module).
+grasp. Implementations: over Zenoh the perception and grasp services
+(`services.motion.zenoh_plan_source`, motion's default), and in-process perception + planner on
+the simulated camera (`services.local_plan_source`, composed outside motion and handed in as an
+object by tests and tools).
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import TYPE_CHECKING
 
 from shared.plan import GraspPlan
 from shared.scene import CameraPose
-
-if TYPE_CHECKING:
-    from services.motion.service import MotionService
 
 __all__ = ["PlanSource"]
 
@@ -35,11 +33,6 @@ class PlanSource(ABC):
     async def plan(self, *, cycle_id: str, plant_id: str, camera_pose: CameraPose) -> GraspPlan:
         """A plan whose ``grasp.point_m`` is in the camera frame of `camera_pose` (gantry frame)."""
 
-    async def attach(self, service: MotionService) -> None:
-        """Called once the motion service has started, for sources that also join it (outcome
-        delivery, state publishing, e-stop subscriptions); the default does nothing."""
-        return None
-
     async def aclose(self) -> None:
-        """Release what the source holds (sessions, clients); the default holds nothing."""
+        """Release what the source holds (clients, models); the default holds nothing."""
         return None

@@ -21,11 +21,25 @@ from services.motion.config import MotionSettings
 from services.motion.plan_source import PlanSource
 from services.sim.app import SimTwin
 from services.sim.app import create_app as create_sim_app
+from shared.errors import DependencyUnavailable
 from shared.http import running_server
-from shared.messages import StereoFrameInfo
+from shared.messages import EstopRequest, GraspOutcome, MotionState, StereoFrameInfo
 from shared.protocols.grbl import MachineState
-from shared.wire import decode
-from tests.unit.test_motion_jobs import FAST, FixedPlans, HangingPlans, no_target, sim_settings, world_plan
+from shared.wire import decode, encode
+from shared.zenoh_io.keys import Topic, alive_key, alive_pattern, key_for
+from shared.zenoh_io.liveliness import Discovery
+from shared.zenoh_io.pubsub import AsyncSubscriber
+from shared.zenoh_io.query import QueryRequest, declare_queryable
+from tests.support.wait import async_wait_for
+from tests.unit.test_motion_jobs import (
+    FAST,
+    FixedPlans,
+    HangingPlans,
+    motion_service,
+    no_target,
+    sim_settings,
+    world_plan,
+)
 
 pytestmark = pytest.mark.anyio
 
@@ -56,7 +70,7 @@ async def stack(tmp_path: Path, plans: PlansFor | None = None, **motion: Any) ->
     sim_app = create_sim_app(twin.settings.model_copy(update={"api_token": TOKEN}), twin=twin)
     async with running_server(sim_app) as sim_url:
         twin.world.warm()
-        settings = MotionSettings(data_dir=tmp_path, api_token=TOKEN, sim_url=sim_url, **{**FAST, **motion})
+        settings = MotionSettings(data_dir=tmp_path, api_token=TOKEN, **{**FAST, **motion})
         source = plans(twin, sim_url) if plans is not None else FixedPlans({})
         app = create_motion_app(settings, plan_source=source, wait_connected_s=10.0)
         async with (
@@ -276,6 +290,79 @@ async def test_sim_service_endpoints_and_the_http_plan_source(tmp_path: Path) ->
         assert (await s.sim.get("/v1/world")).json()["attempts"] == []
 
 
+async def _next_state(states: AsyncSubscriber, predicate: Callable[[MotionState], bool]) -> MotionState:
+    """The first state published on Zenoh that satisfies `predicate` (10 s at most)."""
+    async with asyncio.timeout(10.0):
+        while True:
+            state, _ = decode((await states.recv()).payload.to_bytes(), MotionState)
+            if predicate(state):
+                return state
+
+
+async def test_motion_is_on_zenoh_whatever_its_plan_source(
+    tmp_path: Path, zenoh_router: str, zenoh_session: Callable[[], Any]
+) -> None:
+    """With Zenoh configured and an in-process plan source, motion still declares itself alive,
+    publishes its state, delivers every outcome to grasp's queryable (retrying a refusal) and
+    latches on an e-stop request over Zenoh, even one it cannot decode."""
+    peer = zenoh_session()
+    stored: list[GraspOutcome] = []
+    refusals = 0
+
+    async def grasp_stand_in(query: QueryRequest) -> bytes:
+        nonlocal refusals
+        if refusals == 0:
+            refusals += 1
+            raise DependencyUnavailable("sample log not open yet")
+        assert query.payload is not None
+        outcome, _ = decode(query.payload, GraspOutcome)
+        stored.append(outcome)
+        return b"stored"
+
+    stand_in = declare_queryable(peer, key_for("g1", Topic.GRASP_OUTCOME), grasp_stand_in)
+    states = AsyncSubscriber(peer, key_for("g1", Topic.MOTION_STATE), maxsize=256)
+    published = AsyncSubscriber(peer, key_for("g1", Topic.MOTION_OUTCOME), maxsize=16)
+    source = FixedPlans({"A03": no_target})
+    try:
+        with SimTwin(sim_settings(tmp_path)) as twin:
+            twin.world.warm()
+            async with (
+                motion_service(tmp_path, source, zenoh_connect=zenoh_router) as svc,
+                Discovery(peer, alive_pattern("g1", "motion")) as discovery,
+            ):
+                assert svc.zenoh is not None and svc.plan_source is source
+                await discovery.wait_for(alive_key("g1", "motion"), timeout_s=10.0)
+                state = await _next_state(states, lambda s: s.connected)
+                assert state.gantry_id == "g1" and not state.estopped
+
+                job, _ = await svc.jobs.submit(["A03"])
+                done = await svc.jobs.wait(job.job_id, 20.0)
+                assert [c.outcome for c in done.cycles] == ["no_target"]
+                await async_wait_for(lambda: stored, what="the outcome stored by grasp's stand-in")
+                assert refusals == 1 and [o.cycle_id for o in stored] == [done.cycles[0].cycle_id]
+                seen, _ = decode((await published.recv(timeout_s=10.0)).payload.to_bytes(), GraspOutcome)
+                assert seen.outcome_id == stored[0].outcome_id and seen.outcome == "no_target"
+                outbox = svc.zenoh.outbox
+                await async_wait_for(lambda: outbox.counts() == {"total": 1, "pending": 0}, what="outbox delivered")
+
+                peer.put(key_for("g1", Topic.MOTION_ESTOP), encode(EstopRequest(reason="drill over zenoh")))
+                await async_wait_for(lambda: svc.latch is not None, what="the e-stop latch")
+                assert svc.latch is not None and (svc.latch.source, svc.latch.reason) == ("zenoh", "drill over zenoh")
+                await _next_state(states, lambda s: s.estopped)
+                await svc.reset()
+                # A payload nobody can decode is still an e-stop, and the follower goes on.
+                peer.put(key_for("g1", Topic.MOTION_ESTOP), b"\x00 not a message")
+                await async_wait_for(lambda: svc.latch is not None, what="the e-stop latch, undecodable request")
+                assert svc.latch is not None and "undecodable" in svc.latch.reason
+                await svc.reset()
+                peer.put(key_for("g1", Topic.MOTION_ESTOP), encode(EstopRequest(reason="again")))
+                await async_wait_for(lambda: svc.latch is not None and svc.latch.reason == "again", what="a third e-stop")
+    finally:
+        published.close()
+        states.close()
+        stand_in.close()
+
+
 def _free_port() -> int:
     import socket
 
@@ -299,7 +386,8 @@ def test_python_m_services_sim_and_motion_start_from_the_environment(tmp_path: P
         "LEAFGRASP_SIM_HTTP_PORT": str(sim_port),
         "LEAFGRASP_SIM_HOMING_DURATION_S": "0.05",
         "LEAFGRASP_MOTION_HTTP_PORT": str(motion_port),
-        "LEAFGRASP_MOTION_PLAN_SOURCE": "",
+        "LEAFGRASP_MOTION_PLAN_SOURCE": "none",
+        "LEAFGRASP_MOTION_ZENOH_CONNECT": "",
         "LEAFGRASP_MOTION_GANTRY_BANNER_WAIT_S": "0.05",
         "LEAFGRASP_API_TOKEN": TOKEN,
     }

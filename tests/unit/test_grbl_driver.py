@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -10,7 +9,6 @@ from collections.abc import Callable, Iterator
 import pytest
 import serial
 
-from services.motion.aio import AsyncGantry
 from services.motion.errors import ControllerReset, GrblAlarm, MotionHeld
 from services.motion.gantry import GantryEvent
 from services.motion.grbl_driver import GrblConfig, GrblDriver
@@ -346,28 +344,6 @@ def test_stale_status_refuses_motion(emulator: GrblEmulator) -> None:
             drv.move_to({"X": 10.0})
     finally:
         drv.close()
-
-
-def test_async_wrapper_moves_without_blocking_the_loop(homed: GrblDriver) -> None:
-    gantry = AsyncGantry(homed)
-
-    async def run() -> tuple[float, int]:
-        ticks = 0
-
-        async def ticker() -> None:
-            nonlocal ticks
-            while True:
-                ticks += 1
-                await asyncio.sleep(0.01)
-
-        task = asyncio.create_task(ticker(), name="ticker")
-        await gantry.move_to({"X": 20.0}, feed_mm_per_min=6000)
-        task.cancel()
-        return gantry.status().position["X"], ticks
-
-    x, ticks = asyncio.run(run())
-    assert x == pytest.approx(20.0)
-    assert ticks >= 5  # the loop kept running during the 0.2 s move
 
 
 def test_push_lines_are_never_taken_as_acks(emulator: GrblEmulator) -> None:

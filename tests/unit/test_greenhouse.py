@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from services.motion import kinematics as kin
 from services.motion.config import default_motion_calibration, grid_bed
-from services.motion.jobs import camera_pose_message, imaging_pose
+from services.motion.job_runner import camera_pose_message, imaging_pose
 from services.motion.limits import MachinePose
 from services.sim.greenhouse import (
     Greenhouse,

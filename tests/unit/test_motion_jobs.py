@@ -19,8 +19,8 @@ import pytest
 from services.motion import kinematics as kin
 from services.motion.config import MotionSettings
 from services.motion.job_store import JobStore
-from services.motion.jobs import JobRecord
 from services.motion.plan_source import PlanSource
+from services.motion.records import JobRecord
 from services.motion.service import MotionService
 from services.sim.app import SimTwin
 from services.sim.config import SimSettings
@@ -45,7 +45,8 @@ FAST: dict[str, object] = dict(
     retract_feed_mm_per_min=120000.0,
     needle_dwell_s=0.0,
     lease_period_s=5.0,
-    plan_source="",
+    plan_source="none",
+    zenoh_connect="",
 )
 
 
@@ -188,9 +189,9 @@ async def test_job_outcomes_are_decided_by_the_world(twin: SimTwin, tmp_path: Pa
     stem, _ = world_plan(twin, "B01", "stem")
     source = FixedPlans({"A01": held, "A02": air, "A03": no_target, "A04": unreachable, "B01": stem})
     async with motion_service(tmp_path, source) as svc:
-        job, created = await svc.submit(["A01", "A02", "A03", "A04", "B01"])
+        job, created = await svc.jobs.submit(["A01", "A02", "A03", "A04", "B01"])
         assert created and job.status == "queued"
-        done = await svc.wait_job(job.job_id, 60.0)
+        done = await svc.jobs.wait(job.job_id, 60.0)
         outcomes = svc.memory_sink.outcomes
         state = svc.state()
     assert done.status == "done", done.reason
@@ -226,10 +227,10 @@ async def test_job_outcomes_are_decided_by_the_world(twin: SimTwin, tmp_path: Pa
 async def test_plan_source_that_goes_quiet_lets_the_lease_expire(twin: SimTwin, tmp_path: Path) -> None:
     source = HangingPlans()
     async with motion_service(tmp_path, source, lease_period_s=0.6) as svc:
-        job, _ = await svc.submit(["A02", "A03"])
+        job, _ = await svc.jobs.submit(["A02", "A03"])
         await asyncio.wait_for(source.asked.wait(), 10.0)
         asked_at = time.monotonic()
-        failed = await svc.wait_job(job.job_id, 10.0)
+        failed = await svc.jobs.wait(job.job_id, 10.0)
         assert time.monotonic() - asked_at < 3.0
         assert failed.status == "failed"
         assert failed.reason is not None and "lease expired" in failed.reason
@@ -242,7 +243,7 @@ async def test_plan_source_that_goes_quiet_lets_the_lease_expire(twin: SimTwin, 
         assert twin.gantry.state == MachineState.HOLD
         assert svc.latch is not None and svc.latch.kind == "lease_expired"
         with pytest.raises(Conflict) as refused:
-            await svc.submit(["A01"])
+            await svc.jobs.submit(["A01"])
         assert refused.value.code == "estopped"
         state = await svc.reset()
         assert not state.estopped and not state.homed  # a reset drops the held motion and homing
@@ -254,10 +255,10 @@ async def test_estop_mid_job_holds_the_gantry_and_drops_torque_fast(twin: SimTwi
     source = FixedPlans({"A04": held, "A01": held})
     # A slow travel so that the e-stop lands while the gantry moves.
     async with motion_service(tmp_path, source, travel_feed_mm_per_min=6000.0) as svc:
-        job, _ = await svc.submit(["A04"])
-        queued, _ = await svc.submit(["A01"])
+        job, _ = await svc.jobs.submit(["A04"])
+        queued, _ = await svc.jobs.submit(["A01"])
         # The job's own travel: the emulator may still be in RUN from before the job took over.
-        await wait_for(lambda: svc.job_running and twin.gantry.state == MachineState.RUN,
+        await wait_for(lambda: svc.jobs.job_running and twin.gantry.state == MachineState.RUN,
                        what="the job's gantry travelling")
         holds_before = len(twin.gantry.snapshot_stats().realtime_at.get(FEED_HOLD[0], []))
         offs_before = len(twin.servo.torque_off_at)
@@ -269,10 +270,10 @@ async def test_estop_mid_job_holds_the_gantry_and_drops_torque_fast(twin: SimTwi
         hold_at = stats.realtime_at[FEED_HOLD[0]][holds_before]
         assert hold_at - called < 0.100
         assert twin.servo.torque_off_at[offs_before] - called < 0.100
-        failed = await svc.wait_job(job.job_id, 10.0)
+        failed = await svc.jobs.wait(job.job_id, 10.0)
         assert failed.status == "failed" and failed.reason is not None and "e-stop" in failed.reason
         assert [c.outcome for c in failed.cycles] == ["fault"]
-        behind = await svc.get_job(queued.job_id)
+        behind = await svc.jobs.get(queued.job_id)
         assert behind.status == "failed" and "e-stop" in (behind.reason or "")
         await wait_for(lambda: twin.gantry.state == MachineState.HOLD, 2.0, "gantry held")
         position = twin.gantry.position()
@@ -290,37 +291,37 @@ async def test_unknown_plant_idempotency_cancel_and_restart(twin: SimTwin, tmp_p
     source = FixedPlans({"A03": no_target})
     async with motion_service(tmp_path, source) as svc:
         with pytest.raises(BadInput) as unknown:
-            await svc.submit(["A01", "Z99"])
+            await svc.jobs.submit(["A01", "Z99"])
         assert unknown.value.code == "unknown_plant" and "Z99" in unknown.value.message
-        job, created = await svc.submit(["A03"], idempotency_key="key-1")
-        again, created_again = await svc.submit(["A03"], idempotency_key="key-1")
+        job, created = await svc.jobs.submit(["A03"], idempotency_key="key-1")
+        again, created_again = await svc.jobs.submit(["A03"], idempotency_key="key-1")
         assert created and not created_again and again.job_id == job.job_id
         with pytest.raises(Conflict) as clash:
-            await svc.submit(["A03", "A03"], idempotency_key="key-1")
+            await svc.jobs.submit(["A03", "A03"], idempotency_key="key-1")
         assert clash.value.code == "idempotency_conflict"
-        done = await svc.wait_job(job.job_id, 20.0)
+        done = await svc.jobs.wait(job.job_id, 20.0)
         assert done.status == "done" and [c.outcome for c in done.cycles] == ["no_target"]
     # A restarted service still knows the job and the key.
     async with motion_service(tmp_path, source) as svc:
-        assert (await svc.get_job(job.job_id)).status == "done"
-        replay, created = await svc.submit(["A03"], idempotency_key="key-1")
+        assert (await svc.jobs.get(job.job_id)).status == "done"
+        replay, created = await svc.jobs.submit(["A03"], idempotency_key="key-1")
         assert replay.job_id == job.job_id and not created
 
 
 async def test_cancel_a_queued_job_and_a_running_one(twin: SimTwin, tmp_path: Path) -> None:
     source = HangingPlans()
     async with motion_service(tmp_path, source) as svc:
-        running, _ = await svc.submit(["A01", "A02"])
+        running, _ = await svc.jobs.submit(["A01", "A02"])
         await asyncio.wait_for(source.asked.wait(), 10.0)
-        queued, _ = await svc.submit(["A01"])
-        assert (await svc.cancel_job(queued.job_id)).status == "cancelled"  # at once
-        await svc.cancel_job(running.job_id)
-        cancelled = await svc.wait_job(running.job_id, 5.0)
+        queued, _ = await svc.jobs.submit(["A01"])
+        assert (await svc.jobs.cancel(queued.job_id)).status == "cancelled"  # at once
+        await svc.jobs.cancel(running.job_id)
+        cancelled = await svc.jobs.wait(running.job_id, 5.0)
         assert cancelled.status == "cancelled" and cancelled.cycles == []
         assert cancelled.reason == "cancelled by request"
         # A cancel is not an e-stop: nothing latched, the gantry not held.
         assert svc.latch is None and twin.gantry.state != MachineState.HOLD
-        assert (await svc.cancel_job(queued.job_id)).status == "cancelled"  # idempotent
+        assert (await svc.jobs.cancel(queued.job_id)).status == "cancelled"  # idempotent
         assert len(source.calls) == 1
 
 

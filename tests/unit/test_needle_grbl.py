@@ -6,8 +6,11 @@ import threading
 from collections.abc import Iterator
 
 import pytest
+from pydantic import ValidationError
 
+from services.motion.config import MotionSettings
 from services.motion.devices import make_gantry, make_gripper, make_needle
+from services.motion.dynamixel_gripper import DynamixelGripper
 from services.motion.grbl_driver import GrblConfig, GrblDriver
 from services.motion.grbl_needle import GrblNeedle, GrblNeedleConfig
 from services.sim.grbl_emulator import GrblEmulator, GrblEmulatorConfig
@@ -69,13 +72,14 @@ def test_needle_refuses_unsafe_strokes_before_sending(rig: tuple[GrblEmulator, G
 
 def test_devices_are_built_by_config_name(rig: tuple[GrblEmulator, GrblDriver]) -> None:
     emu, drv = rig
-    gantry = make_gantry("grbl", {"port": emu.port})
-    assert isinstance(gantry, GrblDriver) and not gantry.is_connected
-    needle = make_needle("grbl-axis", drv, {"max_depth_mm": 12.0})
-    assert isinstance(needle, GrblNeedle) and needle.config.max_depth_mm == 12.0
-    gripper = make_gripper("dynamixel", {"port": "/dev/null-gripper", "dxl_id": 3})
-    assert not gripper.is_connected
-    with pytest.raises(BadInput, match="unknown gantry"):
-        make_gantry("marlin", {})
-    with pytest.raises(BadInput):
-        make_needle("solenoid", drv)
+    settings = MotionSettings(gantry_port=emu.port, gripper_port="/dev/null-gripper", gripper_id=3)
+    gantry = make_gantry(settings)
+    assert isinstance(gantry, GrblDriver) and not gantry.is_connected and gantry.config.port == emu.port
+    needle = make_needle(settings, drv)
+    assert isinstance(needle, GrblNeedle) and needle.config == GrblNeedleConfig()
+    gripper = make_gripper(settings)
+    assert isinstance(gripper, DynamixelGripper) and gripper.config.dxl_id == 3 and not gripper.is_connected
+    with pytest.raises(ValidationError, match="gantry_driver"):
+        MotionSettings(gantry_driver="marlin")
+    with pytest.raises(BadInput, match="grbl gantry"):
+        make_needle(settings, object())  # type: ignore[arg-type]

@@ -1,4 +1,4 @@
-"""Sampling jobs: the records (CONTRACTS.md "Sampling jobs") and the runner that performs the cycles.
+"""The job runner: performs one sampling job's cycles on the devices (records in `records.py`).
 
 Per plant: home if needed → camera to the plant's imaging pose → ask the `PlanSource` → plan to
 gantry targets (kinematics) with limit checks → pre-grasp → vertical descent → close → needle if
@@ -22,33 +22,28 @@ import logging
 import math
 import threading
 import time
-import uuid
 from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Literal, TypeVar
 
 import numpy as np
-from pydantic import BaseModel, Field
 
 from services.motion import kinematics as kin
-from services.motion.aio import AsyncGantry, AsyncGripper, AsyncNeedle
 from services.motion.config import BedPlant
 from services.motion.errors import GripperFault, MotionHeld
-from services.motion.gripper import GripResult
+from services.motion.gantry import GantryController
+from services.motion.gripper import Gripper, GripResult
 from services.motion.lease import HeartbeatLease
 from services.motion.limits import MachinePose, WorkspaceLimits
+from services.motion.needle import Needle
 from services.motion.plan_source import PlanSource
+from services.motion.records import CycleOutcome, CycleRecord, JobRecord
 from shared.errors import BadInput, LeafGraspError, UnsafeCommand
-from shared.messages import GraspOutcome, OutcomeKind
 from shared.plan import GraspPlan
 from shared.scene import CameraPose
 
 __all__ = [
-    "JobStatus",
-    "CycleOutcome",
-    "CycleRecord",
-    "JobRecord",
     "RunnerConfig",
     "DeviceGate",
     "JobAborted",
@@ -56,59 +51,11 @@ __all__ = [
     "JobRunner",
     "imaging_pose",
     "camera_pose_message",
-    "outcome_message",
 ]
 
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
-
-JobStatus = Literal["queued", "running", "done", "failed", "cancelled"]
-CycleOutcome = Literal["sampled", "empty", "no_target", "fault"]
-FINISHED: frozenset[str] = frozenset({"done", "failed", "cancelled"})
-
-_OUTCOME_KIND: dict[str, OutcomeKind] = {
-    "sampled": "held",
-    "empty": "empty",
-    "no_target": "no_target",
-    "fault": "fault",
-}
-
-
-class CycleRecord(BaseModel):
-    """One plant's cycle; the first six fields are the contract's, the rest extend it."""
-
-    plant_id: str
-    outcome: CycleOutcome
-    reason: str
-    plan_id: str | None = None
-    grasp_point_gantry_m: tuple[float, float, float] | None = None
-    duration_s: float = 0.0
-    cycle_id: str
-    started_at: datetime
-    grasp_cycle_s: float | None = Field(None, description="pre-grasp → retract, seconds")
-    steps_s: dict[str, float] = Field(default_factory=dict)
-    yaw_deg: float | None = None
-    leaf_id: int | None = None
-    gripper_position_ticks: int | None = None
-    gripper_current_ma: float | None = None
-    gripper_shortfall_ticks: int | None = None
-
-
-class JobRecord(BaseModel):
-    job_id: str
-    status: JobStatus
-    plants: list[str]
-    cycles: list[CycleRecord] = Field(default_factory=list)
-    reason: str | None = None
-    created_at: datetime
-    started_at: datetime | None = None
-    finished_at: datetime | None = None
-
-    @property
-    def finished(self) -> bool:
-        return self.status in FINISHED
-
 
 @dataclass(frozen=True)
 class RunnerConfig:
@@ -189,26 +136,9 @@ def camera_pose_message(cal: kin.MotionCalibration, machine: MachinePose) -> Cam
     )
 
 
-def outcome_message(gantry_id: str, cycle: CycleRecord) -> GraspOutcome:
-    return GraspOutcome(
-        outcome_id=uuid.uuid4().hex,
-        plan_id=cycle.plan_id,
-        cycle_id=cycle.cycle_id,
-        gantry_id=gantry_id,
-        plant_id=cycle.plant_id,
-        outcome=_OUTCOME_KIND[cycle.outcome],
-        reason=cycle.reason,
-        gripper_position_ticks=cycle.gripper_position_ticks,
-        gripper_current_ma=cycle.gripper_current_ma,
-        grasp_point_gantry_m=cycle.grasp_point_gantry_m,
-        duration_s=cycle.duration_s,
-        at=datetime.now(UTC),
-    )
-
-
 @dataclass
 class CycleTracker:
-    """The cycle in progress, readable by the service when it aborts the job mid-cycle."""
+    """The cycle in progress, readable by the job queue when it aborts the job mid-cycle."""
 
     plant_id: str
     cycle_id: str
@@ -242,14 +172,16 @@ class _CycleFault(Exception):
 
 
 class JobRunner:
-    """Runs one job's cycles on the devices; the service supervises it (lease, e-stop, cancel)."""
+    """Runs one job's cycles on the devices; the job queue supervises it (lease, e-stop, cancel).
+
+    Device calls are the drivers' blocking ones, each run in a worker thread behind the gate."""
 
     def __init__(
         self,
         config: RunnerConfig,
-        gantry: AsyncGantry,
-        gripper: AsyncGripper,
-        needle: AsyncNeedle,
+        gantry: GantryController,
+        gripper: Gripper,
+        needle: Needle,
         plan_source: PlanSource | None,
         gate: DeviceGate,
     ) -> None:
@@ -301,7 +233,7 @@ class JobRunner:
         """Every remaining plant of `job` gets a cycle (appended via `on_cycle`); raises
         `JobAborted` when the job cannot go on."""
         cfg = self.config
-        gantry, gripper = self.gantry.sync, self.gripper.sync
+        gantry, gripper = self.gantry, self.gripper
         done_plants = len(job.cycles)
         try:
             if not gantry.status().homed:
@@ -332,7 +264,7 @@ class JobRunner:
         if status.position.get("Z", z) < z - 1e-6:
             await self._device(
                 lease,
-                lambda: self.gantry.sync.move_to(
+                lambda: self.gantry.move_to(
                     {"Z": z}, feed_mm_per_min=self.config.retract_feed_mm_per_min, timeout_s=self.config.move_timeout_s
                 ),
             )
@@ -348,7 +280,7 @@ class JobRunner:
         tracker = self.current
         assert tracker is not None
         plant = cfg.bed[plant_id]
-        gantry = self.gantry.sync
+        gantry = self.gantry
         step_started = time.monotonic()
 
         def step(name: str) -> None:
@@ -424,7 +356,7 @@ class JobRunner:
         extra: dict[str, object] = {"yaw_deg": round(targets.yaw_deg, 3), "leaf_id": plan.leaf_id}
         outcome: CycleOutcome
         try:
-            grip: GripResult = await self._device(lease, self.gripper.sync.close_fingers)
+            grip: GripResult = await self._device(lease, self.gripper.close_fingers)
         except GripperFault as exc:
             step("close")
             await self._recover(lease, pre)
@@ -446,7 +378,7 @@ class JobRunner:
         elif grip.held:
             try:
                 await self._device(
-                    lease, lambda: self.needle.sync.sample(cfg.needle_depth_mm, cfg.needle_dwell_s)
+                    lease, lambda: self.needle.sample(cfg.needle_depth_mm, cfg.needle_dwell_s)
                 )
             except (UnsafeCommand, BadInput) as exc:
                 step("needle")
@@ -472,7 +404,7 @@ class JobRunner:
         tracker = self.current
         t0 = time.monotonic()
         try:
-            await self._device(lease, self.gripper.sync.open_fingers)
+            await self._device(lease, self.gripper.open_fingers)
         except LeafGraspError as exc:
             raise JobAborted(f"gripper did not open: {exc.message}") from exc
         t1 = time.monotonic()
@@ -484,7 +416,7 @@ class JobRunner:
     async def _gantry_path(
         self, lease: HeartbeatLease, path: Sequence[MachinePose | Mapping[str, float]], feed: float
     ) -> None:
-        gantry = self.gantry.sync
+        gantry = self.gantry
         timeout = self.config.move_timeout_s
 
         def go() -> None:
