@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The whole test suite: lint, types, tests. Creates .venv first if needed. Arguments go to pytest.
+# The whole test suite: lint, types, import contracts, tests. Creates .venv first if needed. Arguments go to pytest.
 # Tests run in two passes: everything but the slow ones (benchmarks, long runs) first, so that a
 # failure shows early, then the slow ones. A pass that selects nothing (pytest's exit 5) is fine
 # as long as the other selected something; a caller's own `-m` makes it one pass.
@@ -8,6 +8,7 @@ cd "$(dirname "$0")/.."
 ./scripts/setup.sh
 .venv/bin/ruff check shared services tests bench
 .venv/bin/mypy
+.venv/bin/lint-imports  # the layering and no-cycle contracts of pyproject.toml (ARCHITECTURE.md)
 
 pytest_pass() {
     local rc=0

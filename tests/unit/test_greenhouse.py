@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.motion.jobs import camera_pose_message, imaging_pose
+from services.motion.job_runner import camera_pose_message, imaging_pose
 from services.sim.greenhouse import (
     Greenhouse,
     GreenhouseConfig,
