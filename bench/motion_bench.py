@@ -52,7 +52,7 @@ from services.motion.service import MotionService
 from services.sim.app import SimTwin
 from services.sim.config import SimSettings
 from services.sim.outcome import find_target
-from services.site.local_plan_source import LocalPlanSource, TwinCamera
+from services.site.local_plan_source import LocalPlanSource, TwinStereoCamera
 from shared.errors import DeviceError
 from shared.http import running_server
 from shared.machine import kinematics as kin
@@ -284,7 +284,7 @@ async def run_benchmark(
         await asyncio.to_thread(twin.world.warm)
         settings = MotionSettings(data_dir=data_dir, api_token=TOKEN, plan_source="none", zenoh_connect="",
                                   gantry_banner_wait_s=0.2)
-        real_source = LocalPlanSource(TwinCamera(twin), threads=max(1, min(2, os.cpu_count() or 1)))
+        real_source = LocalPlanSource(TwinStereoCamera(twin), threads=max(1, min(2, os.cpu_count() or 1)))
         plans = SwitchablePlans(GroundTruthPlans(twin))
         svc = MotionService(settings, plan_source=plans)
         app = create_app(settings, service=svc, wait_connected_s=20.0)

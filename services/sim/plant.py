@@ -151,6 +151,19 @@ def _rotation(azimuth: float, elevation: float, roll: float) -> np.ndarray:
     return (r_az @ r_elev @ r_roll).astype(np.float32)
 
 
+def _distance_to_outline_px(inside: np.ndarray) -> np.ndarray:
+    """Exact Euclidean distance of each inside pixel to the nearest outside pixel, in pixels.
+
+    OpenCV's precise distance transform is this exact distance, but its float32 result is not
+    bit-reproducible: the last bit differs from call to call on the same raster (measured:
+    alternate calls disagree, whatever the thread count). The squared distance is a whole
+    number of pixels², so rounding it recovers the exact value and a scene is the same for a
+    seed in every process and run.
+    """
+    dist = cv2.distanceTransform(np.pad(inside.astype(np.uint8), 1), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    return np.sqrt(np.rint(dist.astype(np.float64) ** 2)).astype(np.float32)
+
+
 def sample_leaf(spec: LeafSpec, spacing_m: float) -> SurfacePoints:
     """Sample one leaf's surface on a grid of `spacing_m` in leaf space."""
     n_x = max(8, int(np.ceil(spec.length_m / spacing_m)) + 1)
@@ -165,9 +178,7 @@ def sample_leaf(spec: LeafSpec, spacing_m: float) -> SurfacePoints:
         # Teeth point towards the tip and fade out at base and tip.
         width = width * (1.0 + spec.serration * (saw - 0.5) * np.sqrt(np.clip(np.sin(np.pi * s), 0.0, 1.0)))
     inside = np.abs(y)[:, None] <= width[None, :]  # (n_y, n_x) leaf-space raster
-    edge_px = cv2.distanceTransform(
-        np.pad(inside.astype(np.uint8), 1), cv2.DIST_L2, cv2.DIST_MASK_PRECISE
-    )[1:-1, 1:-1]
+    edge_px = _distance_to_outline_px(inside)
     iy, ix = np.nonzero(inside)
     lx, ly = x[ix], y[iy]
     lz = -spec.droop_per_m * lx * lx + spec.cup_per_m * ly * ly

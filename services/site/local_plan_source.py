@@ -1,10 +1,10 @@
-"""An in-process `PlanSource`: the simulated camera, perception and the grasp planner in one process.
+"""An in-process `PlanSource`: a stereo camera, perception and the grasp planner in one process.
 
 A composition module (it may import sim, perception and grasp; motion never imports it: the
 source is handed to `MotionService(plan_source=…)` / `create_app(plan_source=…)` as an object).
-The camera is either the sim twin in this process (`TwinCamera`, renders at the emulated
-gantry's current pose) or a sim service over HTTP (`HttpSimCamera`, ``GET /v1/camera/stereo``).
-Motion's own default is the perception and grasp services over Zenoh.
+The camera is any of perception's `StereoCamera`s: the sim service over HTTP (`SimStereoCamera`)
+or the sim twin in this process (`TwinStereoCamera`, renders at the emulated gantry's current
+pose). Motion's own default is the perception and grasp services over Zenoh.
 """
 
 from __future__ import annotations
@@ -12,80 +12,64 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from abc import ABC, abstractmethod
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
-
-import httpx
-import numpy as np
 
 from services.grasp.commands import load_planner
 from services.grasp.planner import GraspPlanner
 from services.motion.plan_source import PlanSource
+from services.perception.cameras.camera import StereoCamera, StereoFrame
 from services.perception.pipeline import Perception
 from shared.calibration import StereoCalibration
-from shared.errors import DependencyUnavailable, LeafGraspError
-from shared.messages import StereoFrameInfo
+from shared.errors import LeafGraspError
 from shared.plan import GraspPlan
 from shared.scene import CameraPose
-from shared.wire import decode
 
 if TYPE_CHECKING:
     from services.sim.app import SimTwin
 
-__all__ = ["StereoFrame", "SimCamera", "TwinCamera", "HttpSimCamera", "LocalPlanSource"]
+__all__ = ["TwinStereoCamera", "LocalPlanSource"]
 
 log = logging.getLogger(__name__)
 
 
-@dataclass
-class StereoFrame:
-    left_bgr: np.ndarray
-    right_bgr: np.ndarray
-    calibration: StereoCalibration
-    plant_id: str | None
-    camera_pose: CameraPose | None  # where the sim says the camera was
+class TwinStereoCamera(StereoCamera):
+    """The in-process twin's view at its gantry's current pose, rendered on `grab`."""
 
-
-class SimCamera(ABC):
-    @abstractmethod
-    async def capture(self) -> StereoFrame: ...
-
-    async def aclose(self) -> None:
-        return None
-
-
-class TwinCamera(SimCamera):
-    """Renders the in-process twin's view at its gantry's current pose (in a worker thread)."""
+    driver = "twin"
 
     def __init__(self, twin: SimTwin) -> None:
+        super().__init__()
         self.twin = twin
+        self._connected = False
 
-    async def capture(self) -> StereoFrame:
-        view = await asyncio.to_thread(self.twin.render_current)
-        return StereoFrame(view.pair.left_bgr, view.pair.right_bgr, view.calibration, view.plant.plant_id, view.camera_pose)
+    @property
+    def is_connected(self) -> bool:
+        return self._connected
 
+    @property
+    def calibration(self) -> StereoCalibration | None:
+        return self.twin.greenhouse.calibration
 
-class HttpSimCamera(SimCamera):
-    """``GET <sim>/v1/camera/stereo`` (the wire format of `shared.wire`)."""
+    def connect(self) -> None:
+        self._connected = True
 
-    def __init__(self, base_url: str, *, timeout_s: float = 30.0) -> None:
-        self.base_url = base_url.rstrip("/")
-        self._client = httpx.AsyncClient(base_url=self.base_url, timeout=timeout_s)
+    def close(self) -> None:
+        self._connected = False
 
-    async def capture(self) -> StereoFrame:
-        try:
-            response = await self._client.get("/v1/camera/stereo")
-        except httpx.HTTPError as exc:
-            raise DependencyUnavailable(f"sim camera at {self.base_url} unreachable: {exc}") from exc
-        if response.status_code != 200:
-            raise DependencyUnavailable(f"sim camera answered {response.status_code}: {response.text[:200]}")
-        info, arrays = await asyncio.to_thread(decode, response.content, StereoFrameInfo)
-        return StereoFrame(arrays["left_bgr"], arrays["right_bgr"], info.calibration, info.plant_id, info.camera_pose)
-
-    async def aclose(self) -> None:
-        await self._client.aclose()
+    def _grab(self, timeout_s: float) -> StereoFrame:
+        view = self.twin.render_current()
+        stamp, mono = self._stamp()
+        return StereoFrame(
+            left_bgr=view.pair.left_bgr,
+            right_bgr=view.pair.right_bgr,
+            calibration=view.calibration,
+            captured_at=stamp,
+            monotonic_s=mono,
+            camera_pose=view.camera_pose,
+            plant_id=view.plant.plant_id,
+            source="twin",
+        )
 
 
 class LocalPlanSource(PlanSource):
@@ -95,8 +79,9 @@ class LocalPlanSource(PlanSource):
 
     def __init__(
         self,
-        camera: SimCamera,
+        camera: StereoCamera,
         *,
+        grab_timeout_s: float = 30.0,
         mode: str = "hybrid",
         model_dir: Path | None = None,
         threads: int = 1,
@@ -104,6 +89,7 @@ class LocalPlanSource(PlanSource):
         planner: GraspPlanner | None = None,
     ) -> None:
         self.camera = camera
+        self.grab_timeout_s = grab_timeout_s
         self.perception = perception if perception is not None else Perception()
         self.planner = planner if planner is not None else load_planner(mode, [], model_dir, threads)
         self._lock = asyncio.Lock()
@@ -112,7 +98,7 @@ class LocalPlanSource(PlanSource):
     async def plan(self, *, cycle_id: str, plant_id: str, camera_pose: CameraPose) -> GraspPlan:
         async with self._lock:
             t0 = time.perf_counter()
-            frame = await self.camera.capture()
+            frame = await asyncio.to_thread(self._grab)
             t1 = time.perf_counter()
             if frame.plant_id is not None and frame.plant_id != plant_id:
                 return GraspPlan(
@@ -130,6 +116,11 @@ class LocalPlanSource(PlanSource):
                      plan.reason or plan.decided_by, t2 - t0)
             return plan
 
+    def _grab(self) -> StereoFrame:
+        if not self.camera.is_connected:
+            self.camera.connect()
+        return self.camera.grab(self.grab_timeout_s)
+
     def _perceive_and_plan(self, frame: StereoFrame, cycle_id: str, plant_id: str, pose: CameraPose) -> GraspPlan:
         scene = self.perception.perceive(
             frame.left_bgr, frame.right_bgr, frame.calibration,
@@ -140,5 +131,5 @@ class LocalPlanSource(PlanSource):
         return plan
 
     async def aclose(self) -> None:
-        await self.camera.aclose()
+        await asyncio.to_thread(self.camera.close)
 

@@ -18,9 +18,11 @@ import pytest
 from services.motion.app import create_app as create_motion_app
 from services.motion.config import MotionSettings
 from services.motion.plan_source import PlanSource
+from services.perception.cameras.configs import SimCameraConfig
+from services.perception.cameras.sim import SimStereoCamera
 from services.sim.app import SimTwin
 from services.sim.app import create_app as create_sim_app
-from services.site.local_plan_source import HttpSimCamera, LocalPlanSource
+from services.site.local_plan_source import LocalPlanSource
 from shared.errors import DependencyUnavailable
 from shared.http import running_server
 from shared.messages import EstopRequest, GraspOutcome, MotionState, StereoFrameInfo
@@ -267,7 +269,7 @@ async def test_sim_service_endpoints_and_the_http_plan_source(tmp_path: Path) ->
         assert len(bed["plants"]) == 8 and bed["bed_seed"] == 0
     # One real cycle end to end: the sim camera over HTTP → perception → planner with the default
     # model → grasp → the world decides.
-    async with stack(tmp_path, lambda twin, url: LocalPlanSource(HttpSimCamera(url))) as s:
+    async with stack(tmp_path, lambda twin, url: LocalPlanSource(SimStereoCamera(SimCameraConfig(url=url)))) as s:
         r = await s.motion.post("/v1/jobs", json={"plants": ["A01"]}, headers=AUTH)
         job = await wait_job(s.motion, r.json()["job_id"], 60.0)
         assert job["status"] == "done", job

@@ -37,6 +37,7 @@ class StereoFrame:
     monotonic_s: float
     frame_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
     camera_pose: CameraPose | None = None
+    plant_id: str | None = None  # what a simulated camera says it sees (a check on bed layouts)
     source: str | None = None
 
     def age_s(self, now_monotonic_s: float | None = None) -> float:

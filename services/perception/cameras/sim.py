@@ -96,6 +96,7 @@ class SimStereoCamera(StereoCamera):
             monotonic_s=mono,
             frame_id=info.frame_id,
             camera_pose=info.camera_pose,
+            plant_id=info.plant_id,
             source="sim",
         )
 
