@@ -19,6 +19,7 @@ __all__ = [
     "LeafSpec",
     "TubeSpec",
     "PlantWorld",
+    "SolidBox",
     "SurfacePoints",
     "DIFFICULTIES",
     "ALL_DIFFICULTIES",
@@ -70,6 +71,15 @@ class TubeSpec:
     colour_bgr: tuple[float, float, float]
 
 
+@dataclass(frozen=True)
+class SolidBox:
+    """An axis-aligned box in world metres (z up, the pot's soil at z = 0)."""
+
+    min_m: tuple[float, float, float]
+    max_m: tuple[float, float, float]
+    kind: str  # "tray_rim" | "bench" | "label" | …
+
+
 @dataclass
 class PlantWorld:
     """Everything the renderer and the grasp judge need to know about one plant."""
@@ -91,6 +101,9 @@ class PlantWorld:
     camera_tilt_deg: tuple[float, float]  # about camera x, about camera y
     camera_offset_m: tuple[float, float]
     extra: dict[str, float] = field(default_factory=dict)
+    # Solid things of the scene that are no plant (tray walls, bench edges, label stakes): what the
+    # descending fingers can hit besides leaves, stems and the pot (whose rim follows from the pot).
+    solids: list[SolidBox] = field(default_factory=list)
 
 
 @dataclass
