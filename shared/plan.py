@@ -69,4 +69,7 @@ class GraspPlan(BaseModel):
     mode: str = "hybrid"
     decided_by: str | None = Field(None, description="hybrid | geometric | neural | static | geometric_fallback")
     model_version: str | None = None
+    vertical: str | None = Field(None, description=(
+        "where the descent direction came from: pose (the gantry's reported camera pose), ground_plane "
+        "(estimated from the soil/tray/bench plane; no pose) or camera_axis (neither; margins widened)"))
     timing_ms: dict[str, float] = Field(default_factory=dict)

@@ -82,6 +82,27 @@ class GraspConfig(BaseModel):
     corridor_margin_m: float = Field(0.005, ge=0, description="something this much above the point blocks it")
     corridor_max_blocked_mm2: float = Field(14.0, ge=0, description=(
         "more surface than this (mm², at its own depth) above the point inside the corridor blocks it"))
+    # The corridor is checked in 3D along the gantry's vertical (services.grasp.corridor): up to
+    # where an overhanging neighbour still meets the descending tool, and the target leaf's own
+    # lamina only above the slot's top (its tilt inside the slot is the tilt rule's business).
+    corridor_height_m: float = Field(0.15, gt=0, description="how far above the point the corridor is checked")
+    corridor_own_margin_m: float = Field(0.012, ge=0, description=(
+        "the target leaf's own surface this much above the point (the 12 mm slot's top) blocks"))
+    stem_clearance_mm: float = Field(12.0, ge=0, description=(
+        "a detected stem or petiole this close to the vertical through the point (in the corridor's height "
+        "band) rejects it: a finger width plus positioning error"))
+    min_point_edge_mm: float = Field(8.0, ge=0, description=(
+        "perceived distance from the point to its leaf's outline: needle array half-diagonal 4.2 mm + "
+        "positioning error 2 mm + tissue the pads need ≈ 2 mm"))
+    min_graspable_area_mm2: float = Field(0.0, ge=0, description=(
+        "leaves with less lamina than this at least min_point_edge_mm inside their outline are skipped"))
+    graspable_area_ref_mm2: float = Field(0.0, ge=0, description=(
+        "leaf ranking: the weighted score times A/(A + ref), A the leaf's graspable area (0: off)"))
+    estimate_vertical: bool = Field(True, description=(
+        "without a camera pose, estimate the vertical from the ground plane (else the camera axis)"))
+    no_pose_margin_mm: float = Field(5.0, ge=0, description=(
+        "added to the corridor radius, stem clearance and edge margin when the vertical is only the "
+        "camera axis (no pose, no ground plane): a 5–8° tilt moves the descent 5–10 mm over its height"))
     workspace_depth_m: tuple[float, float] = Field((0.2, 0.8), description="reachable camera depth range")
     workspace_half_width_m: float = Field(0.25, gt=0, description="reachable |X|, |Y| in the camera frame")
     kalman_process_noise_m: float = Field(0.003, gt=0)

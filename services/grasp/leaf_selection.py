@@ -4,13 +4,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from services.grasp.config import GraspConfig
+from services.grasp.score_maps import lamina_extent
 from shared.calibration import StereoCalibration
 from shared.scene import LeafProperties
 
-__all__ = ["LeafScore", "score_leaves", "pareto_front", "eligible"]
+__all__ = ["LeafScore", "score_leaves", "pareto_front", "eligible", "graspable_area_mm2"]
 
 
 @dataclass(frozen=True)
@@ -59,3 +61,23 @@ def pareto_front(scores: list[LeafScore]) -> list[int]:
         if not dominated:
             front.append(s.leaf.id)
     return sorted(front)
+
+
+def graspable_area_mm2(labels: np.ndarray, leaf: LeafProperties, calib: StereoCalibration, margin_mm: float,
+                       *, max_side_px: int = 160) -> float:
+    """Lamina of `leaf` (mm², at its mean depth) at least `margin_mm` inside its outline: where the
+    needle array, the positioning error and the pads' tissue fit. The deepest point alone says a
+    point exists; this says how much room a leaf offers (a leaflet 20 mm wide has almost none).
+
+    Measured on the leaf's crop at most `max_side_px` on a side (the area is a ranking input, a few
+    percent of resolution do not matter; the planner measures its chosen point at full resolution).
+    """
+    x0, y0, x1, y1 = leaf.bbox_px
+    crop = labels[y0:y1, x0:x1] == leaf.id
+    if not crop.any():
+        return 0.0
+    step = max(1, int(np.ceil(max(crop.shape) / max_side_px)))
+    small = crop[::step, ::step]
+    dist_px = cv2.distanceTransform(np.pad(lamina_extent(small), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+    mm_per_px = step * leaf.mean_distance_m * 1000.0 / calib.fx
+    return float(np.count_nonzero(small & (dist_px * mm_per_px >= margin_mm)) * mm_per_px * mm_per_px)

@@ -12,9 +12,10 @@ import numpy as np
 from services.grasp.candidates import extract_patches, top_candidates
 from services.grasp.cnn import GraspCNN
 from services.grasp.config import GraspConfig
+from services.grasp.corridor import VerticalEstimate, estimate_vertical
 from services.grasp.decision import decide
 from services.grasp.kalman import PointFilter
-from services.grasp.leaf_selection import eligible, pareto_front, score_leaves
+from services.grasp.leaf_selection import eligible, graspable_area_mm2, pareto_front, score_leaves
 from services.grasp.score_maps import ScoreMaps, compute_score_maps
 from services.grasp.validation import validate_point
 from shared.plan import Candidate, Grasp, GraspPlan, GraspScores, LeafSummary
@@ -66,7 +67,12 @@ class GraspPlanner:
     def _plan_into(self, scene: LeafScene, result: PlanResult, smooth_key: str | None) -> None:
         cfg, plan = self.config, result.plan
         calib = scene.info.calibration
-        approach = scene.info.approach_in_camera()
+        vertical = self._vertical(scene)
+        plan.vertical = vertical.source
+        approach = vertical.down_cam
+        # Without a pose or a ground plane the descent may run 5–10 mm off the optical axis over its
+        # height: every clearance grows by that much.
+        extra_mm = cfg.no_pose_margin_mm if vertical.source == "camera_axis" else 0.0
         candidates_leaves = [leaf for leaf in scene.leaves if eligible(leaf, cfg, approach)]
         if not scene.leaves:
             plan.reason = "no leaves in view"
@@ -75,7 +81,17 @@ class GraspPlanner:
             plan.reason = (f"no leaf of at least {cfg.min_leaf_area_cm2} cm² with enough depth and at most "
                            f"{cfg.max_leaf_tilt_deg:g}° from the vertical")
             return
-        ranked = score_leaves(candidates_leaves, calib, cfg)
+        margin_mm = cfg.min_point_edge_mm + extra_mm
+        room = {leaf.id: graspable_area_mm2(scene.labels, leaf, calib, margin_mm) for leaf in candidates_leaves}
+        roomy = [leaf for leaf in candidates_leaves if room[leaf.id] >= max(cfg.min_graspable_area_mm2, 1e-9)]
+        if not roomy:
+            plan.reason = "; ".join(f"leaf {leaf.id}: too narrow (no lamina {margin_mm:g} mm inside its outline)"
+                                    for leaf in candidates_leaves)
+            return
+        ranked = score_leaves(roomy, calib, cfg)
+        if cfg.graspable_area_ref_mm2 > 0:
+            ref = cfg.graspable_area_ref_mm2
+            ranked.sort(key=lambda s: (-s.total * room[s.leaf.id] / (room[s.leaf.id] + ref), s.leaf.id))
         plan.leaves = [LeafSummary(id=s.leaf.id, score=s.total, centroid_m=s.leaf.centroid_m, area_cm2=s.leaf.area_cm2,
                                    pixels=s.leaf.pixels, touches_border=s.leaf.touches_border, clutter=s.clutter,
                                    distance=s.distance, visibility=s.visibility) for s in ranked]
@@ -85,9 +101,10 @@ class GraspPlanner:
             leaf = leaf_score.leaf
             maps = compute_score_maps(scene.depth_m, scene.labels, scene.stem_mask, leaf.id, leaf.bbox_px, calib,
                                       approach, cfg)
-            if maps.inscribed_radius_mm < cfg.min_inscribed_radius_mm:
+            need_mm = max(cfg.min_inscribed_radius_mm, cfg.min_point_edge_mm + extra_mm)
+            if maps.inscribed_radius_mm < need_mm:
                 reasons.append(f"leaf {leaf.id}: too narrow (deepest point {maps.inscribed_radius_mm:.1f} mm "
-                               f"from its margin, needs {cfg.min_inscribed_radius_mm:g} mm)")
+                               f"from its margin, needs {need_mm:g} mm)")
                 continue
             pixels = top_candidates(maps, cfg.candidates, cfg.candidate_separation_px)
             if len(pixels) == 0:
@@ -109,7 +126,13 @@ class GraspPlanner:
             for i in order:
                 u, v = int(pixels[i, 0]), int(pixels[i, 1])
                 point = self._point(scene, u, v)
-                why = validate_point((u, v), point, leaf.id, scene.depth_m, scene.labels, scene.stem_mask, calib, cfg)
+                edge_mm = float(maps.edge_mm[v - maps.y0, u - maps.x0])
+                need_mm = cfg.min_point_edge_mm + extra_mm
+                if edge_mm < need_mm:
+                    cands[i].rejected = f"{edge_mm:.1f} mm from the leaf's outline, needs {need_mm:g} mm"
+                    continue
+                why = validate_point((u, v), point, leaf.id, scene.depth_m, scene.labels, scene.stem_mask, calib, cfg,
+                                     down_cam=approach, extra_margin_mm=extra_mm)
                 if why:
                     cands[i].rejected = why
                     continue
@@ -136,6 +159,16 @@ class GraspPlanner:
             reasons.append(f"leaf {leaf.id}: every candidate failed validation ({cands[int(order[0])].rejected})")
             plan.candidates = cands
         plan.reason = "; ".join(reasons)
+
+    def _vertical(self, scene: LeafScene) -> VerticalEstimate:
+        """The gantry's vertical in the camera frame: from the pose when the camera reports one."""
+        if scene.info.camera_pose is not None:
+            down = scene.info.approach_in_camera()
+            tilt = float(np.degrees(np.arccos(np.clip(down[2], -1.0, 1.0))))
+            return VerticalEstimate(down, "pose", tilt)
+        if self.config.estimate_vertical:
+            return estimate_vertical(scene.depth_m, scene.labels, scene.stem_mask, scene.info.calibration)
+        return VerticalEstimate(np.array([0.0, 0.0, 1.0]), "camera_axis", 0.0, 0.0)
 
     @staticmethod
     def _point(scene: LeafScene, u: int, v: int) -> np.ndarray:

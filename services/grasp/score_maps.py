@@ -19,7 +19,7 @@ import numpy as np
 from services.grasp.config import GraspConfig
 from shared.calibration import StereoCalibration
 
-__all__ = ["ScoreMaps", "compute_score_maps"]
+__all__ = ["ScoreMaps", "compute_score_maps", "lamina_extent"]
 
 MAP_NAMES = ("flatness", "approach_ray", "approach_normal", "edge", "accessibility", "stem", "geometric")
 
@@ -89,7 +89,7 @@ def _plane_slopes(depth_m: np.ndarray, known: np.ndarray, z_ref_m: float,
     return slopes[0], slopes[1]
 
 
-def _lamina_extent(mask: np.ndarray) -> np.ndarray:
+def lamina_extent(mask: np.ndarray) -> np.ndarray:
     """uint8 mask of the lamina the edge distance measures to: the leaf with its holes filled.
 
     A hole inside a segmented leaf (a stereo hole, a specular spot, a small leaf lying on it) is
@@ -150,7 +150,7 @@ def compute_score_maps(
     approach_ray = np.abs(rx * v[0] + ry * v[1] + v[2]) / ray_norm
     # |n·v| with n ∝ (dZ/dX, dZ/dY, −1), the local normal facing the camera
     approach_normal = np.abs(gx * v[0] + gy * v[1] - v[2]) / np.sqrt(gx * gx + gy * gy + 1.0)
-    edge_px = cv2.distanceTransform(np.pad(_lamina_extent(mask), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+    edge_px = cv2.distanceTransform(np.pad(lamina_extent(mask), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
     edge_mm = edge_px * (z / calib.fx) * 1000.0
     inscribed_radius_mm = float(edge_mm[mask].max()) if mask.any() else 0.0
     edge = np.minimum(1.0, edge_mm / _edge_reference_mm(inscribed_radius_mm, config))

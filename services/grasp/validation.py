@@ -1,13 +1,25 @@
-"""Pre-grasp validation: the point lies in the workspace and the gripper's corridor above it is free."""
+"""Pre-grasp validation: the point lies in the workspace, the fingers' corridor above it is free
+and no stem stands beside it (`services.grasp.corridor` measures both in 3D)."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from services.grasp.config import GraspConfig
+from services.grasp.corridor import CorridorRule, check_corridor
 from shared.calibration import StereoCalibration
 
-__all__ = ["validate_point"]
+__all__ = ["validate_point", "corridor_rule"]
+
+
+def corridor_rule(config: GraspConfig, extra_margin_mm: float = 0.0) -> CorridorRule:
+    return CorridorRule(
+        radius_m=config.gripper_clearance_radius_m + extra_margin_mm / 1000.0,
+        height_m=config.corridor_height_m,
+        other_margin_m=config.corridor_margin_m,
+        own_margin_m=config.corridor_own_margin_m,
+        max_blocked_mm2=config.corridor_max_blocked_mm2,
+    )
 
 
 def validate_point(
@@ -19,8 +31,12 @@ def validate_point(
     stem_mask: np.ndarray,
     calib: StereoCalibration,
     config: GraspConfig,
+    down_cam: np.ndarray | None = None,
+    extra_margin_mm: float = 0.0,
 ) -> str | None:
-    """None when the grasp may be attempted, else the reason it may not."""
+    """None when the grasp may be attempted, else the reason it may not. `down_cam`: the gantry's
+    vertical in the camera frame (default the optical axis); `extra_margin_mm` widens the
+    corridor and the stem clearance when that vertical is uncertain."""
     if not np.all(np.isfinite(point_m)):
         return "no depth at the point"
     near, far = config.workspace_depth_m
@@ -28,22 +44,16 @@ def validate_point(
         return f"depth {point_m[2]:.3f} m outside the workspace {near}–{far} m"
     if max(abs(point_m[0]), abs(point_m[1])) > config.workspace_half_width_m:
         return "point outside the reachable workspace"
-    # The fingers descend vertically around the point: anything clearly above it within the
-    # gripper's radius (another leaf, a stem) would be hit first.
-    u, v = pixel
-    r_px = int(np.ceil(config.gripper_clearance_radius_m * calib.fx / point_m[2]))
-    h, w = labels.shape
-    x0, x1, y0, y1 = max(0, u - r_px), min(w, u + r_px + 1), max(0, v - r_px), min(h, v + r_px + 1)
-    yy, xx = np.mgrid[y0:y1, x0:x1]
-    disk = (xx - u) ** 2 + (yy - v) ** 2 <= r_px * r_px
-    lab = labels[y0:y1, x0:x1]
-    z = depth_m[y0:y1, x0:x1]
-    # Any surface but the target leaf counts, segmented or not: an unsegmented leaf fragment or
-    # petiole is as solid to a finger as a labelled one.
-    other = disk & ((lab != leaf_id) | stem_mask[y0:y1, x0:x1])
-    above = other & np.isfinite(z) & (z < point_m[2] - config.corridor_margin_m)
-    # Each pixel's area at its own depth: a petiole across the corridor is a few mm², not a share.
-    blocked_mm2 = float(np.sum((z[above] * 1000.0 / calib.fx) ** 2))
-    if blocked_mm2 > config.corridor_max_blocked_mm2:
-        return f"approach corridor blocked by another leaf or a stem ({blocked_mm2:.0f} mm² above the point)"
+    down = np.array([0.0, 0.0, 1.0]) if down_cam is None else np.asarray(down_cam, np.float64)
+    rule = corridor_rule(config, extra_margin_mm)
+    corridor = check_corridor(point_m, down, depth_m, labels, leaf_id, calib, rule)
+    if corridor.blocked(rule):
+        return (f"approach corridor blocked ({corridor.blocked_mm2:.0f} mm² of surface up to "
+                f"{corridor.highest_m * 1000:.0f} mm above the point)")
+    clearance_mm = config.stem_clearance_mm + extra_margin_mm
+    stem_mm = check_corridor(point_m, down, np.where(stem_mask, depth_m, np.nan), labels, -1, calib,
+                             CorridorRule(clearance_mm / 1000.0, config.corridor_height_m,
+                                          -config.corridor_own_margin_m, 0.0, 0.0))
+    if stem_mm.blocked_mm2 > 0 and clearance_mm > 0:
+        return f"a stem within {clearance_mm:g} mm of the descent"
     return None

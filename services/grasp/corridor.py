@@ -1,0 +1,179 @@
+"""The fingers' descent corridor in 3D, and the gantry's vertical when the camera reports no pose.
+
+The open fingers descend along the gantry's vertical onto the point. What they can hit is what
+lies inside the cylinder of the footprint's radius around that vertical line, from a little above
+the point up to the approach height: in the image that cylinder is a slanted, perspective-widened
+region (a leaf 8 cm above the point and 12 mm to the side projects far from the point's pixel
+under a tilted camera), so the check back-projects every pixel the depth map knows in the
+cylinder's image bounds and measures it in the gantry frame — segmented or not, inside the target
+leaf's mask or not (a merged segment is as solid as a separate one).
+
+Two heights count (`CorridorRule`): anything but the target leaf that stands more than
+`other_margin_m` above the point is met before the lamina is in the slot; the target leaf's own
+pixels count only above `own_margin_m` (the slot depth: a tilted or curled lamina rises inside the
+footprint, and that is the tilt rule's business, but lamina above the slot's top is something the
+fingers hit — often another leaf the segmentation merged in).
+
+Without a camera pose the vertical is estimated from the ground the plant stands on: the plane of
+the far background (soil, tray, bench) fitted with RANSAC to the unlabelled depth. When that fails
+the camera axis stands in, and the planner widens its margins (`VerticalEstimate.source`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from shared.calibration import StereoCalibration
+
+__all__ = ["CorridorRule", "CorridorCheck", "VerticalEstimate", "check_corridor", "estimate_vertical"]
+
+VerticalSource = Literal["pose", "ground_plane", "camera_axis"]
+
+
+@dataclass(frozen=True)
+class CorridorRule:
+    radius_m: float  # the footprint around the vertical the open fingers sweep
+    height_m: float  # how far up the corridor is checked (the approach height above the point)
+    other_margin_m: float  # other surfaces above the point by more than this block
+    own_margin_m: float  # the target leaf's own surface above this blocks (the slot's top)
+    max_blocked_mm2: float  # blocking area, at its own depth, tolerated (slivers brushed aside)
+
+
+@dataclass(frozen=True)
+class CorridorCheck:
+    blocked_mm2: float  # surface inside the corridor above its margin, mm² at its own depth
+    highest_m: float  # the highest such surface above the point (0 when none)
+
+    def blocked(self, rule: CorridorRule) -> bool:
+        return self.blocked_mm2 > rule.max_blocked_mm2
+
+
+@dataclass(frozen=True)
+class VerticalEstimate:
+    down_cam: np.ndarray  # unit vector: the gantry's downward vertical in the camera frame
+    source: VerticalSource
+    tilt_deg: float  # angle between it and the optical axis
+    inlier_share: float = 1.0  # ground-plane fit: share of sampled ground points within the tolerance
+
+
+def _project(points_cam: np.ndarray, calib: StereoCalibration) -> np.ndarray:
+    z = np.maximum(points_cam[:, 2], 1e-6)
+    return np.stack([calib.fx * points_cam[:, 0] / z + calib.cx, calib.fy * points_cam[:, 1] / z + calib.cy], axis=1)
+
+
+def check_corridor(
+    point_m: np.ndarray,
+    down_cam: np.ndarray,
+    depth_m: np.ndarray,
+    labels: np.ndarray,
+    leaf_id: int,
+    calib: StereoCalibration,
+    rule: CorridorRule,
+) -> CorridorCheck:
+    """What the depth map sees inside the descent corridor above `point_m` (camera frame)."""
+    down = np.asarray(down_cam, np.float64)
+    down = down / np.linalg.norm(down)
+    p = np.asarray(point_m, np.float64)
+    # The corridor's image bounds: its axis from the point up to the approach height, widened by
+    # the radius at the nearest depth along it.
+    axis = np.array([p - down * t for t in np.linspace(0.0, rule.height_m, 9)])
+    axis = axis[axis[:, 2] > 0.02]
+    if len(axis) == 0:
+        return CorridorCheck(0.0, 0.0)
+    uv = _project(axis, calib)
+    r_px = rule.radius_m * calib.fx / float(axis[:, 2].min())
+    h, w = depth_m.shape
+    x0 = int(max(0, np.floor(uv[:, 0].min() - r_px)))
+    x1 = int(min(w, np.ceil(uv[:, 0].max() + r_px) + 1))
+    y0 = int(max(0, np.floor(uv[:, 1].min() - r_px)))
+    y1 = int(min(h, np.ceil(uv[:, 1].max() + r_px) + 1))
+    if x0 >= x1 or y0 >= y1:
+        return CorridorCheck(0.0, 0.0)
+    z = depth_m[y0:y1, x0:x1].astype(np.float64)
+    known = np.isfinite(z) & (z > 0)
+    if not known.any():
+        return CorridorCheck(0.0, 0.0)
+    vv, uu = np.nonzero(known)
+    zk = z[vv, uu]
+    xs = (uu + x0 - calib.cx) * zk / calib.fx
+    ys = (vv + y0 - calib.cy) * zk / calib.fy
+    d = np.stack([xs, ys, zk], axis=1) - p
+    above_m = -(d @ down)  # height above the point along the vertical
+    radial_m = np.linalg.norm(d + np.outer(above_m, down), axis=1)
+    inside = (radial_m <= rule.radius_m) & (above_m <= rule.height_m)
+    own = labels[y0:y1, x0:x1][vv, uu] == leaf_id
+    hit = inside & (above_m > np.where(own, rule.own_margin_m, rule.other_margin_m))
+    if not hit.any():
+        return CorridorCheck(0.0, 0.0)
+    # Each pixel's footprint at its own depth: a petiole across the corridor is a few mm².
+    area_mm2 = float(np.sum((zk[hit] * 1000.0 / calib.fx) ** 2))
+    return CorridorCheck(area_mm2, float(above_m[hit].max()))
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    out: np.ndarray = v / np.linalg.norm(v)
+    return out
+
+
+def estimate_vertical(
+    depth_m: np.ndarray,
+    labels: np.ndarray,
+    stem_mask: np.ndarray,
+    calib: StereoCalibration,
+    *,
+    far_share: float = 0.5,
+    tolerance_m: float = 0.006,
+    min_inlier_share: float = 0.6,
+    max_tilt_deg: float = 20.0,
+    samples: int = 4000,
+    iterations: int = 200,
+    seed: int = 0,
+) -> VerticalEstimate:
+    """The downward vertical in the camera frame from the ground plane under the plant.
+
+    The ground is the far half (`far_share`) of the unlabelled, non-stem depth: soil, tray,
+    bench. A plane through it (RANSAC, `tolerance_m`) is level in a greenhouse, so its normal is
+    the vertical. The optical axis stands in (source ``camera_axis``) when too little of that
+    ground fits one plane (`min_inlier_share`) or the plane is implausibly steep (`max_tilt_deg`:
+    the gantry's camera looks down within a few degrees).
+    """
+    optical = np.array([0.0, 0.0, 1.0])
+    fallback = VerticalEstimate(optical, "camera_axis", 0.0, 0.0)
+    step = max(1, int(np.sqrt(depth_m.size / 60000)))
+    z = depth_m[::step, ::step]
+    ground = np.isfinite(z) & (labels[::step, ::step] == 0) & ~stem_mask[::step, ::step]
+    if ground.sum() < 200:
+        return fallback
+    far = ground & (z >= np.quantile(z[ground], 1.0 - far_share))
+    vv, uu = np.nonzero(far)
+    zk = z[vv, uu].astype(np.float64)
+    pts = np.stack([(uu * step - calib.cx) * zk / calib.fx, (vv * step - calib.cy) * zk / calib.fy, zk], axis=1)
+    rng = np.random.default_rng(seed)
+    if len(pts) > samples:
+        pts = pts[rng.choice(len(pts), samples, replace=False)]
+    best_inliers = np.zeros(len(pts), bool)
+    for _ in range(iterations):
+        a, b, c = pts[rng.choice(len(pts), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        norm = np.linalg.norm(n)
+        if norm < 1e-9:
+            continue
+        n /= norm
+        inliers = np.abs((pts - a) @ n) < tolerance_m
+        if inliers.sum() > best_inliers.sum():
+            best_inliers = inliers
+    share = float(best_inliers.mean())
+    if share < min_inlier_share:
+        return VerticalEstimate(optical, "camera_axis", 0.0, share)
+    # Least-squares refit on the inliers: the normal is the smallest principal axis.
+    q = pts[best_inliers]
+    _, _, vt = np.linalg.svd(q - q.mean(axis=0), full_matrices=False)
+    n = vt[2]
+    down = _unit(n if n[2] > 0 else -n)  # the ground lies away from the camera: down points +z-ish
+    tilt = float(np.degrees(np.arccos(np.clip(down[2], -1.0, 1.0))))
+    if tilt > max_tilt_deg:
+        return VerticalEstimate(optical, "camera_axis", 0.0, share)
+    return VerticalEstimate(down, "ground_plane", tilt, share)
