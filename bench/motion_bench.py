@@ -105,7 +105,7 @@ class GroundTruthPlans(PlanSource):
 
     async def plan(self, *, cycle_id: str, plant_id: str, camera_pose: CameraPose) -> GraspPlan:
         plant = self.twin.greenhouse.plant(plant_id)
-        target = find_target(plant, self.twin.world.samples_for(plant), "held")
+        target = find_target(plant, self.twin.world.surfaces_for(plant), "held")
         point_g = np.asarray(target.surface_point_local_m) + plant.origin_m
         closing = np.asarray(target.closing_dir_local)
         cam = kin.as_pose_matrix(camera_pose)  # type: ignore[arg-type]

@@ -31,7 +31,7 @@ from pydantic import BaseModel, Field
 from services.sim.config import SimSettings
 from services.sim.grbl_emulator import GrblEmulator, GrblEmulatorConfig
 from services.sim.greenhouse import CameraView, Greenhouse, GreenhouseConfig, machine_pose_from_axes
-from services.sim.outcome import FingerGeometry, GraspAttempt, GraspWorld, OutcomeConfig, WorldXM430
+from services.sim.outcome import GraspAttempt, GraspWorld, OutcomeConfig, WorldXM430
 from shared.errors import DependencyUnavailable
 from shared.http import new_registry, require_token, service_app
 from shared.machine.bed import BedPlant
@@ -157,9 +157,7 @@ class SimTwin:
         self.world = GraspWorld(
             self.greenhouse,
             self.gantry.position,
-            OutcomeConfig(
-                fingers=FingerGeometry(), min_coverage=cfg.min_coverage, min_edge_margin_mm=cfg.min_edge_margin_mm
-            ),
+            OutcomeConfig(),
             on_attempt=lambda a: self.metrics.attempts.labels(outcome=a.outcome).inc(),
         )
         self.servo = WorldXM430(

@@ -43,10 +43,6 @@ class SimSettings(ServiceSettings):
     stereo_calibration_file: Path | None = None
     render_scale: float = Field(1.0, gt=0, le=1.0, description="render at this share of the calibration's size")
 
-    # outcome physics
-    min_coverage: float = Field(0.85, gt=0, le=1.0)
-    min_edge_margin_mm: float = Field(2.0, ge=0)
-
     def resolved_gantry_link(self) -> Path:
         return self.gantry_link or self.data_dir / "sim" / "gantry"
 

@@ -1,34 +1,32 @@
-"""Grasp outcome physics: whether the fingers close on leaf tissue, decided from the plant's geometry.
+"""The greenhouse's grasp outcomes: the XM430 emulator's close decided by the one grasp physics.
 
 The gripper's XM430 emulator asks `GraspWorld.obstacle` where its fingers meet something. When a
-close starts (torque on, goal on the closed side), the world looks at the tool's pose (tool point
-and yaw from the gantry's machine position, through the motion calibration) and at the dense
-surface samples of the plant in view, inside the finger slot:
+close starts (torque on, goal on the closed side), the world takes the tool's pose (fingertip
+centre and closing axis from the gantry's machine position, through the motion calibration) and
+asks `services.sim.grasp_physics.check_grasp` what the fingers met on their way down the true
+vertical and what they close on, over every plant of the bed within the fingers' reach (a
+neighbour's leaves too, seen by the camera or not). The physical consequence for the servo:
 
-    closing axis (tool X) ± opening/2, finger width (tool Y) ± width/2,
-    tool Z from −slot_depth (up the fingers) to +tip_tolerance (just below the tips).
-
-- a stem, petiole or rachis in the slot: the fingers stall on it, at its diameter plus the pads
-  (a gap far wider than a leaf). Recorded as ``stem``; the gripper reads HELD and the motion
+- ``held``: the pads stall at one leaf thickness plus the pads;
+- ``double``: they stall at two leaf thicknesses: the gripper reads HELD and the needle fires
+  through two leaves (the world records it as ``double``);
+- ``stem``: they stall at the stem's diameter plus the pads, far wider than a leaf; the motion
   service tells it from a leaf by that gap (`max_held_shortfall_ticks`) and reports the cycle
-  ``empty`` with a "thicker than a leaf" reason, without firing the needle;
-- one leaf whose tissue covers at least `min_coverage` of the slot footprint and whose pinch
-  zone (|x| ≤ pinch_band) lies at least `min_edge_margin_mm` inside that leaf's true outline:
-  ``held``, the fingers stall at leaf thickness plus the pads;
-- anything else (no tissue, a leaf only partly across the slot, a pinch at its edge): ``empty``,
-  the fingers close fully.
+  ``empty`` without firing the needle;
+- ``blocked``: the fingers close on air (a rigid obstacle stopped the descent above the lamina, or a
+  leaf in the way pushed the target out of the slot): the gripper reads EMPTY;
+- ``miss``, ``edge``, ``tilt``, ``curl``, ``depth``: nothing stays between the pads; EMPTY.
 
 The decision is latched for the whole close and cleared when the fingers open, so a pose change
-with the fingers shut never creates a phantom obstacle. Simplifications: leaves are rigid sheets
-(fingers pass through them on the way down and nothing is pushed aside); only the plant in view
-is considered (see `greenhouse`). Every close is recorded as a `GraspAttempt`.
+with the fingers shut never creates a phantom obstacle. Every close is recorded as a
+`GraspAttempt`: `outcome` is what the gripper physically got (held, empty, stem, blocked,
+double), `rule` the physics' machine code.
 """
 
 from __future__ import annotations
 
 import itertools
 import logging
-import math
 import threading
 from collections import deque
 from collections.abc import Callable, Mapping
@@ -39,20 +37,25 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel
 
+from services.sim.grasp_physics import (
+    EndEffector,
+    GraspCheck,
+    PhysicalOutcome,
+    Rule,
+    Surfaces,
+    WorldPart,
+    check_grasp,
+    physical_outcome,
+    surfaces_of_world,
+)
 from services.sim.greenhouse import Greenhouse, SimPlant, machine_pose_from_axes
-from services.sim.plant import sample_leaf, sample_tube
 from services.sim.xm430_emulator import XM430Emulator
 from shared.machine.limits import MachinePose
 
 __all__ = [
-    "FingerGeometry",
     "OutcomeConfig",
-    "PlantSamples",
-    "SlotDecision",
     "GraspAttempt",
-    "sample_plant",
-    "cached_samples",
-    "decide_slot",
+    "cached_surfaces",
     "GroundTruthTarget",
     "tool_pose_local",
     "find_target",
@@ -62,76 +65,27 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-SlotOutcome = Literal["held", "empty", "stem"]
-
-
-@dataclass(frozen=True)
-class FingerGeometry:
-    """The two-finger slot and how the servo's ticks map to the gap between the pads."""
-
-    opening_m: float = 0.020  # gap between the pads with the fingers open
-    width_m: float = 0.012  # finger width, along tool Y
-    slot_depth_m: float = 0.020  # from the fingertips up the fingers (tool −Z)
-    tip_tolerance_m: float = 0.001  # tissue this far below the tips is still caught
-    open_ticks: int = 2900
-    closed_ticks: int = 1100
-    pads_m: float = 0.001  # both silicone pads together, fully compressed
-    leaf_thickness_m: float = 0.0004
-
-    def ticks_for_gap(self, gap_m: float) -> float:
-        """Servo position at which the pads are `gap_m` apart (linear linkage)."""
-        frac = min(1.0, max(0.0, gap_m / self.opening_m))
-        return self.closed_ticks + frac * (self.open_ticks - self.closed_ticks)
-
-    @property
-    def closing_sign(self) -> int:
-        return 1 if self.closed_ticks > self.open_ticks else -1
-
 
 @dataclass(frozen=True)
 class OutcomeConfig:
-    fingers: FingerGeometry = field(default_factory=FingerGeometry)
-    sample_spacing_m: float = 0.0005
-    bin_m: float = 0.001  # footprint cells for the coverage measure
-    min_coverage: float = 0.85
-    pinch_band_m: float = 0.002
-    min_edge_margin_mm: float = 2.0
-
-
-@dataclass
-class PlantSamples:
-    """Dense surface samples of one plant in its own frame (leaves and tubes apart)."""
-
-    leaf_xyz: np.ndarray  # (N, 3) float32
-    leaf_id: np.ndarray  # (N,) int32
-    leaf_edge_mm: np.ndarray  # (N,) float32: distance to that leaf's true outline
-    tube_xyz: np.ndarray  # (M, 3)
-    tube_radius_m: np.ndarray  # (M,)
-
-
-@dataclass(frozen=True)
-class SlotDecision:
-    outcome: SlotOutcome
-    reason: str
-    leaf_id: int | None = None
-    coverage: float = 0.0
-    edge_margin_mm: float | None = None
-    gap_m: float | None = None  # where the pads stall (None: they close fully)
-    leaves_in_slot: tuple[int, ...] = ()
+    end_effector: EndEffector = field(default_factory=EndEffector)
+    sample_spacing_m: float = 0.001
 
 
 class GraspAttempt(BaseModel):
-    """One close of the fingers, as the world judged it."""
+    """One close of the fingers, as the world judged it (the world's truth, on GET /v1/world)."""
 
     attempt_id: int
     at: datetime
     plant_id: str | None
-    outcome: SlotOutcome
+    outcome: PhysicalOutcome  # what the gripper got: held | empty | stem | blocked | double
+    rule: Rule | None = None  # the physics' machine code (grasp_physics.RULES)
     reason: str
     leaf_id: int | None = None
     coverage: float = 0.0
     edge_margin_mm: float | None = None
     leaves_in_slot: list[int] = []
+    blocked_by: str | None = None
     obstacle_ticks: float | None = None
     machine_position: dict[str, float]
     tool_point_gantry_m: tuple[float, float, float]
@@ -139,29 +93,14 @@ class GraspAttempt(BaseModel):
     tool_yaw_deg: float
 
 
-def sample_plant(plant: SimPlant, spacing_m: float = 0.0005) -> PlantSamples:
-    world = plant.world
-    leaves = [sample_leaf(leaf, spacing_m) for leaf in world.leaves]
-    tubes = [sample_tube(t, spacing_m, world.seed + i) for i, t in enumerate(world.tubes)]
-    radii = [np.full(len(s.xyz), t.radius_m, np.float32) for s, t in zip(tubes, world.tubes, strict=True)]
-    empty3 = np.zeros((0, 3), np.float32)
-    return PlantSamples(
-        leaf_xyz=np.concatenate([s.xyz for s in leaves]) if leaves else empty3,
-        leaf_id=np.concatenate([s.instance for s in leaves]) if leaves else np.zeros(0, np.int32),
-        leaf_edge_mm=np.concatenate([s.edge_mm for s in leaves]) if leaves else np.zeros(0, np.float32),
-        tube_xyz=np.concatenate([s.xyz for s in tubes]) if tubes else empty3,
-        tube_radius_m=np.concatenate(radii) if radii else np.zeros(0, np.float32),
-    )
-
-
 _CACHE_LOCK = threading.Lock()
-_CACHE: dict[tuple[int, str, float], PlantSamples] = {}
+_CACHE: dict[tuple[int, str, float], Surfaces] = {}
 _KEY_LOCKS: dict[tuple[int, str, float], threading.Lock] = {}
 _CACHE_MAX = 64
 
 
-def cached_samples(plant: SimPlant, spacing_m: float = 0.0005) -> PlantSamples:
-    """`sample_plant`, computed once per process for a plant (a plant is its seed and
+def cached_surfaces(plant: SimPlant, spacing_m: float = 0.001) -> Surfaces:
+    """`surfaces_of_world` of a plant, computed once per process (a plant is its seed and
     difficulty: `generate_world` is deterministic); concurrent callers for the same plant wait
     for one computation, others do not wait at all."""
     key = (plant.seed, plant.world.difficulty, spacing_m)
@@ -174,7 +113,9 @@ def cached_samples(plant: SimPlant, spacing_m: float = 0.0005) -> PlantSamples:
         with _CACHE_LOCK:
             found = _CACHE.get(key)
         if found is None:
-            found = sample_plant(plant, spacing_m)
+            found = surfaces_of_world(plant.world, spacing_m)
+            found.grid("leaf")
+            found.grid("tube")
             with _CACHE_LOCK:
                 if len(_CACHE) >= _CACHE_MAX:
                     old = next(iter(_CACHE))
@@ -184,87 +125,15 @@ def cached_samples(plant: SimPlant, spacing_m: float = 0.0005) -> PlantSamples:
         return found
 
 
-def _in_slot(points_local: np.ndarray, tool_local: np.ndarray, f: FingerGeometry) -> tuple[np.ndarray, np.ndarray]:
-    """Tool-frame coordinates of the points and a mask of those inside the slot volume."""
-    rot, origin = tool_local[:3, :3], tool_local[:3, 3]
-    reach = math.hypot(f.opening_m, f.width_m, f.slot_depth_m)
-    near = np.nonzero(np.abs(points_local - origin).max(axis=1) <= reach)[0]
-    p = (points_local[near] - origin) @ rot  # world → tool: Rᵀ(p − t)
-    inside = (
-        (np.abs(p[:, 0]) <= f.opening_m / 2)
-        & (np.abs(p[:, 1]) <= f.width_m / 2)
-        & (p[:, 2] >= -f.slot_depth_m)
-        & (p[:, 2] <= f.tip_tolerance_m)
-    )
-    full = np.zeros(len(points_local), bool)
-    full[near[inside]] = True
-    tool = np.zeros((len(points_local), 3), np.float64)
-    tool[near] = p
-    return tool, full
-
-
-def decide_slot(samples: PlantSamples, tool_local: np.ndarray, config: OutcomeConfig | None = None) -> SlotDecision:
-    """What the fingers would close on with the tool at `tool_local` (4×4, the plant's frame)."""
-    cfg = config or OutcomeConfig()
-    f = cfg.fingers
-    _, tube_in = _in_slot(samples.tube_xyz, tool_local, f)
-    tool_pts, leaf_in = _in_slot(samples.leaf_xyz, tool_local, f)
-    ids = np.unique(samples.leaf_id[leaf_in])
-    leaves_in = tuple(int(i) for i in ids)
-    if tube_in.any():
-        radius = float(samples.tube_radius_m[tube_in].max())
-        gap = 2 * radius + f.pads_m
-        return SlotDecision(
-            "stem", f"stem in slot ({2000 * radius:.1f} mm thick)", gap_m=gap, leaves_in_slot=leaves_in
-        )
-    if not leaves_in:
-        return SlotDecision("empty", "no leaf tissue between the fingers")
-    nx = max(1, round(f.opening_m / cfg.bin_m))
-    ny = max(1, round(f.width_m / cfg.bin_m))
-    best: SlotDecision | None = None
-    for leaf_id in leaves_in:
-        sel = leaf_in & (samples.leaf_id == leaf_id)
-        p = tool_pts[sel]
-        bx = np.clip(((p[:, 0] + f.opening_m / 2) / f.opening_m * nx).astype(int), 0, nx - 1)
-        by = np.clip(((p[:, 1] + f.width_m / 2) / f.width_m * ny).astype(int), 0, ny - 1)
-        cells = np.zeros((nx, ny), bool)
-        cells[bx, by] = True
-        coverage = float(cells.mean())
-        pinch = np.abs(p[:, 0]) <= cfg.pinch_band_m
-        margin = float(samples.leaf_edge_mm[sel][pinch].min()) if pinch.any() else 0.0
-        if coverage < cfg.min_coverage:
-            decision = SlotDecision(
-                "empty",
-                f"leaf {leaf_id} covers only {coverage:.0%} of the slot (needs {cfg.min_coverage:.0%})",
-                leaf_id, coverage, margin, leaves_in_slot=leaves_in,
-            )
-        elif margin < cfg.min_edge_margin_mm:
-            decision = SlotDecision(
-                "empty",
-                f"pinch {margin:.1f} mm from leaf {leaf_id}'s edge (needs {cfg.min_edge_margin_mm:g} mm): it slips out",
-                leaf_id, coverage, margin, leaves_in_slot=leaves_in,
-            )
-        else:
-            decision = SlotDecision(
-                "held",
-                f"leaf {leaf_id} across the slot ({coverage:.0%} covered, pinch {margin:.1f} mm inside its edge)",
-                leaf_id, coverage, margin, gap_m=f.leaf_thickness_m + f.pads_m, leaves_in_slot=leaves_in,
-            )
-        if best is None or (decision.outcome == "held", decision.coverage) > (best.outcome == "held", best.coverage):
-            best = decision
-    assert best is not None
-    return best
-
-
 @dataclass(frozen=True)
 class GroundTruthTarget:
-    """A tool placement chosen from the plant's true geometry, and what the world decides there."""
+    """A tool placement chosen from the plant's true geometry, and what the physics decides there."""
 
     plant_id: str
     surface_point_local_m: tuple[float, float, float]  # the point a planner would return (plant frame)
     closing_dir_local: tuple[float, float, float]  # horizontal unit vector the fingers close along
     depth_m: float  # the fingertips sit this far below the surface point
-    decision: SlotDecision
+    decision: GraspCheck
 
     def tool_pose_local(self) -> np.ndarray:
         return tool_pose_local(np.asarray(self.surface_point_local_m), np.asarray(self.closing_dir_local), self.depth_m)
@@ -285,25 +154,29 @@ def tool_pose_local(point_m: np.ndarray, closing_dir: np.ndarray, depth_m: float
 
 def find_target(
     plant: SimPlant,
-    samples: PlantSamples,
-    want: Literal["held", "edge", "air"],
+    surfaces: Surfaces,
+    want: Literal["held", "edge", "air", "stem"],
     *,
     depth_m: float = 0.006,
     config: OutcomeConfig | None = None,
 ) -> GroundTruthTarget:
-    """A ground-truth placement for tests and benchmarks, checked with `decide_slot`:
+    """A ground-truth placement for tests and benchmarks, checked with the grasp physics on the
+    plant alone:
 
-    - ``held``: a leaf-interior point, fingers closing across the midrib → HELD;
-    - ``edge``: a point on a leaf's true margin, fingers closing across the margin → EMPTY;
-    - ``air``: beside the pot, with no tissue or stem anywhere near the slot → EMPTY.
+    - ``held``: a leaf-interior point, fingers closing across the midrib → held;
+    - ``edge``: a point on a leaf's true margin, fingers closing across the margin → edge;
+    - ``air``: beside the pot, with no tissue or stem anywhere near the slot → miss;
+    - ``stem``: on top of a stem, petiole or rachis → stem.
     """
     cfg = config or OutcomeConfig()
+    ee = cfg.end_effector
+    parts = [WorldPart(surfaces, (0.0, 0.0, 0.0), plant.plant_id)]
     specs = {leaf.instance_id: leaf for leaf in plant.world.leaves}
 
-    def check(point: np.ndarray, closing: np.ndarray, expect: SlotOutcome) -> GroundTruthTarget | None:
-        pose = tool_pose_local(point, closing, depth_m)
-        decision = decide_slot(samples, pose, cfg)
-        if decision.outcome != expect:
+    def check(point: np.ndarray, closing: np.ndarray, expect: Rule) -> GroundTruthTarget | None:
+        tip = np.asarray(point, float) - np.array([0.0, 0.0, depth_m])
+        decision = check_grasp(parts, tip, closing, ee, lamina_height_m=depth_m)
+        if decision.rule != expect:
             return None
         as_tuple = (float(point[0]), float(point[1]), float(point[2]))
         close = (float(closing[0]), float(closing[1]), 0.0)
@@ -313,38 +186,47 @@ def find_target(
         for radius in (0.16, 0.2, 0.12, 0.24):
             for angle in np.linspace(0.0, 2 * np.pi, 24, endpoint=False):
                 point = np.array([radius * np.cos(angle), radius * np.sin(angle), 0.03])
-                near_leaf = np.linalg.norm(samples.leaf_xyz - point, axis=1).min(initial=1.0) < 0.04
-                near_tube = np.linalg.norm(samples.tube_xyz - point, axis=1).min(initial=1.0) < 0.04
+                near_leaf = np.linalg.norm(surfaces.leaf_xyz - point, axis=1).min(initial=1.0) < 0.04
+                near_tube = np.linalg.norm(surfaces.tube_xyz - point, axis=1).min(initial=1.0) < 0.04
                 if near_leaf or near_tube:
                     continue
-                found = check(point, np.array([1.0, 0.0, 0.0]), "empty")
+                found = check(point, np.array([1.0, 0.0, 0.0]), "miss")
                 if found is not None:
                     return found
         raise LookupError(f"no clear air beside plant {plant.plant_id}")
-    order = np.argsort(-samples.leaf_edge_mm if want == "held" else samples.leaf_edge_mm, kind="stable")
+    if want == "stem":
+        # The top of a tube: its highest surface samples first, fingers closing along X or Y.
+        order = np.argsort(-surfaces.tube_xyz[:, 2], kind="stable")
+        for i in order[:: max(1, len(order) // 2000)][:2000]:
+            for closing in (np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])):
+                found = check(surfaces.tube_xyz[i].astype(float), closing, "stem")
+                if found is not None:
+                    return found
+        raise LookupError(f"no stem target found on plant {plant.plant_id}")
+    order = np.argsort(-surfaces.leaf_edge_mm if want == "held" else surfaces.leaf_edge_mm, kind="stable")
     tried = 0
     for i in order[:: max(1, len(order) // 4000)]:
-        edge = float(samples.leaf_edge_mm[i])
-        if want == "edge" and edge > 0.6:
+        edge = float(surfaces.leaf_edge_mm[i])
+        if want == "edge" and edge > 1.5 * surfaces.spacing_m * 1000.0:
             break
         if want == "held" and edge < 10.0:
             break
-        spec = specs[int(samples.leaf_id[i])]
+        spec = specs[int(surfaces.leaf_id[i])]
         midrib = np.array([np.cos(spec.azimuth_rad), np.sin(spec.azimuth_rad), 0.0])
         across = np.array([-midrib[1], midrib[0], 0.0])
-        point = samples.leaf_xyz[i].astype(float)
+        point = surfaces.leaf_xyz[i].astype(float)
         if want == "edge":
             # Close along the outward direction at the margin: half the slot is off the leaf.
-            same = samples.leaf_id == samples.leaf_id[i]
-            centre = samples.leaf_xyz[same].mean(axis=0)
+            same = surfaces.leaf_id == surfaces.leaf_id[i]
+            centre = surfaces.leaf_xyz[same].mean(axis=0)
             outward = point - centre
             outward[2] = 0.0
             if np.linalg.norm(outward) < 1e-6:
                 continue
             across = outward / np.linalg.norm(outward)
-        found = check(point, across, "held" if want == "held" else "empty")
+        found = check(point, across, "held" if want == "held" else "edge")
         tried += 1
-        if found is not None and (want == "held" or found.decision.leaf_id is not None):
+        if found is not None:
             return found
         if tried > 400:
             break
@@ -389,7 +271,7 @@ class GraspWorld:
         if self._finger_state is None:
             return None
         pos, goal, torque = self._finger_state()
-        sign = self.config.fingers.closing_sign
+        sign = self.config.end_effector.closing_sign
         # Stalled on a leaf still counts as closing: the goal stays beyond the present position.
         closing = torque and (goal - pos) * sign > 0.5
         if not closing:
@@ -408,8 +290,8 @@ class GraspWorld:
 
     # ---- judging ---------------------------------------------------------------------------
 
-    def samples_for(self, plant: SimPlant) -> PlantSamples:
-        return cached_samples(plant, self.config.sample_spacing_m)
+    def surfaces_for(self, plant: SimPlant) -> Surfaces:
+        return cached_surfaces(plant, self.config.sample_spacing_m)
 
     def warm(self, stop: threading.Event | None = None) -> None:
         """Sample every plant of the bed now (a second or so) instead of at its first close,
@@ -417,31 +299,55 @@ class GraspWorld:
         for plant in self.greenhouse.plants():
             if stop is not None and stop.is_set():
                 return
-            self.samples_for(plant)
+            self.surfaces_for(plant)
 
-    def judge(self, machine: MachinePose) -> tuple[SlotDecision, SimPlant, np.ndarray]:
-        """The slot decision with the gantry at `machine` (no side effects)."""
+    def parts_near(self, x_m: float, y_m: float) -> list[WorldPart]:
+        """Every plant of the bed whose surfaces come within the fingers' reach of (x, y) in G,
+        placed in G; the nearest plant always (its pot and the floor under it)."""
+        reach = self.config.end_effector.reach_m + self.config.end_effector.stem_clearance_mm / 1000.0
+        nearest = self.greenhouse.nearest_plant(x_m, y_m)
+        parts = []
+        for plant in self.greenhouse.plants():
+            surfaces = self.surfaces_for(plant)
+            x0, x1, y0, y1 = surfaces.bounds_xy()
+            lx, ly = x_m - plant.x_m, y_m - plant.y_m
+            inside = x0 - reach <= lx <= x1 + reach and y0 - reach <= ly <= y1 + reach
+            if inside or plant.plant_id == nearest.plant_id:
+                parts.append(WorldPart(surfaces, (plant.x_m, plant.y_m, plant.z_m), plant.plant_id))
+        return parts
+
+    def judge(self, machine: MachinePose) -> tuple[GraspCheck, SimPlant, np.ndarray]:
+        """The physics' decision with the gantry at `machine` (no side effects): the plant of the
+        target leaf (the nearest plant when there is none) and the tool pose in G."""
         tool_g = self.greenhouse.tool_pose_g(machine)
-        plant = self.greenhouse.nearest_plant(float(tool_g[0, 3]), float(tool_g[1, 3]))
-        decision = decide_slot(self.samples_for(plant), plant.to_local(tool_g), self.config)
+        tip = tool_g[:3, 3]
+        parts = self.parts_near(float(tip[0]), float(tip[1]))
+        decision = check_grasp(parts, tip, tool_g[:3, 0], self.config.end_effector)
+        if decision.target_part is not None:
+            plant = self.greenhouse.plant(decision.target_part)
+        else:
+            plant = self.greenhouse.nearest_plant(float(tip[0]), float(tip[1]))
         return decision, plant, tool_g
 
     def _judge_close(self) -> float | None:
         axes = dict(self._machine_position())
         machine = machine_pose_from_axes(axes)
         decision, plant, tool_g = self.judge(machine)
-        ticks = None if decision.gap_m is None else self.config.fingers.ticks_for_gap(decision.gap_m)
+        ee = self.config.end_effector
+        ticks = None if decision.gap_m is None else ee.ticks_for_gap(decision.gap_m)
         local = plant.to_local(tool_g)[:3, 3]
         attempt = GraspAttempt(
             attempt_id=next(self._ids),
             at=datetime.now(UTC),
             plant_id=plant.plant_id,
-            outcome=decision.outcome,
+            outcome=physical_outcome(decision.rule),
+            rule=decision.rule,
             reason=decision.reason,
             leaf_id=decision.leaf_id,
             coverage=decision.coverage,
-            edge_margin_mm=decision.edge_margin_mm,
+            edge_margin_mm=decision.edge_mm,
             leaves_in_slot=list(decision.leaves_in_slot),
+            blocked_by=decision.blocked_by,
             obstacle_ticks=ticks,
             machine_position=axes,
             tool_point_gantry_m=(float(tool_g[0, 3]), float(tool_g[1, 3]), float(tool_g[2, 3])),
@@ -453,7 +359,7 @@ class GraspWorld:
         if self._on_attempt is not None:
             self._on_attempt(attempt)
         log.info(
-            "grasp attempt %d on %s: %s (%s)", attempt.attempt_id, plant.plant_id, decision.outcome, decision.reason
+            "grasp attempt %d on %s: %s (%s)", attempt.attempt_id, plant.plant_id, decision.rule, decision.reason
         )
         return ticks
 
@@ -477,7 +383,7 @@ class WorldXM430(XM430Emulator):
     """The XM430 emulator with its obstacle decided by a `GraspWorld`."""
 
     def __init__(self, world: GraspWorld, **kwargs: Any) -> None:
-        kwargs.setdefault("initial_position_ticks", float(world.config.fingers.open_ticks))
+        kwargs.setdefault("initial_position_ticks", float(world.config.end_effector.open_ticks))
         super().__init__(obstacle=world.obstacle, **kwargs)
         world.bind_servo(self._finger_state_on_thread)
 

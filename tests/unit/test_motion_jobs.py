@@ -151,14 +151,9 @@ def grasp_plan_at(point_g: np.ndarray, closing_dir_g: np.ndarray) -> PlanFn:
 def world_plan(twin: SimTwin, plant_id: str, kind: str) -> tuple[PlanFn, np.ndarray]:
     """A plan at a ground-truth target of the twin's world ('held', 'air', 'edge' or 'stem')."""
     plant = twin.greenhouse.plant(plant_id)
-    if kind == "stem":
-        stem = plant.world.tubes[0]
-        surface = 0.5 * (np.asarray(stem.start_m) + np.asarray(stem.end_m)) + np.array([0.0, 0.0, 0.006])
-        closing = np.array([1.0, 0.0, 0.0])
-    else:
-        target = find_target(plant, twin.world.samples_for(plant), kind)  # type: ignore[arg-type]
-        surface, closing = np.asarray(target.surface_point_local_m), np.asarray(target.closing_dir_local)
-        assert target.tool_pose_local()[:3, 3] == pytest.approx(tool_pose_local(surface, closing, 0.006)[:3, 3])
+    target = find_target(plant, twin.world.surfaces_for(plant), kind)  # type: ignore[arg-type]
+    surface, closing = np.asarray(target.surface_point_local_m), np.asarray(target.closing_dir_local)
+    assert target.tool_pose_local()[:3, 3] == pytest.approx(tool_pose_local(surface, closing, 0.006)[:3, 3])
     point_g = surface + plant.origin_m
     return grasp_plan_at(point_g, closing), point_g
 

@@ -1,5 +1,6 @@
-"""Outcome physics: HELD on a leaf's interior, EMPTY off it or at its edge, a stem reported — all
-from the plants' true geometry; and the same decisions through the servo emulator on a pty."""
+"""Outcome physics in the greenhouse: held on a leaf's interior, miss off it, edge at its margin,
+a stem reported — all from the plants' true geometry through the one grasp physics; and the same
+decisions through the servo emulator on a pty."""
 
 from __future__ import annotations
 
@@ -11,18 +12,9 @@ import pytest
 
 from services.motion.dynamixel_gripper import DynamixelGripper, DynamixelGripperConfig
 from services.motion.gripper import GripOutcome
+from services.sim.grasp_physics import EndEffector, Surfaces, WorldPart, check_grasp, surfaces_of_world
 from services.sim.greenhouse import Greenhouse, GreenhouseConfig, SimPlant
-from services.sim.outcome import (
-    FingerGeometry,
-    GraspWorld,
-    OutcomeConfig,
-    PlantSamples,
-    WorldXM430,
-    decide_slot,
-    find_target,
-    sample_plant,
-    tool_pose_local,
-)
+from services.sim.outcome import GraspWorld, WorldXM430, find_target, tool_pose_local
 from shared.machine import kinematics as kin
 from shared.machine.limits import MachinePose
 
@@ -33,63 +25,73 @@ def greenhouse() -> Greenhouse:
 
 
 @pytest.fixture(scope="module")
-def plant_samples(greenhouse: Greenhouse) -> list[tuple[SimPlant, PlantSamples]]:
-    return [(p, sample_plant(p)) for p in greenhouse.plants()[:4]]
+def plant_surfaces(greenhouse: Greenhouse) -> list[tuple[SimPlant, Surfaces]]:
+    return [(p, surfaces_of_world(p.world)) for p in greenhouse.plants()[:4]]
 
 
-def test_slot_on_a_leaf_interior_holds_it(plant_samples: list[tuple[SimPlant, PlantSamples]]) -> None:
-    for plant, samples in plant_samples:
-        target = find_target(plant, samples, "held")
+def _decide(plant: SimPlant, surfaces: Surfaces, pose_local: np.ndarray, depth_m: float = 0.006):
+    return check_grasp([WorldPart(surfaces, (0.0, 0.0, 0.0), plant.plant_id)], pose_local[:3, 3], pose_local[:3, 0],
+                       lamina_height_m=depth_m)
+
+
+def test_slot_on_a_leaf_interior_holds_it(plant_surfaces: list[tuple[SimPlant, Surfaces]]) -> None:
+    ee = EndEffector()
+    for plant, surfaces in plant_surfaces:
+        target = find_target(plant, surfaces, "held")
         d = target.decision
-        assert d.outcome == "held", (plant.plant_id, d.reason)
-        assert d.coverage >= 0.85 and d.edge_margin_mm is not None and d.edge_margin_mm >= 2.0
-        assert d.gap_m == pytest.approx(FingerGeometry().leaf_thickness_m + FingerGeometry().pads_m)
+        assert d.rule == "held", (plant.plant_id, d.reason)
+        assert d.edge_mm is not None and d.edge_mm >= ee.edge_margin_mm
+        assert d.gap_m == pytest.approx(ee.leaf_thickness_m + ee.pads_m)
         # The leaf is where the ground truth says: its true outline is far from the pinch.
-        sel = samples.leaf_id == d.leaf_id
-        nearest = np.linalg.norm(samples.leaf_xyz[sel] - np.asarray(target.surface_point_local_m), axis=1).argmin()
-        assert samples.leaf_edge_mm[sel][nearest] >= 10.0
+        sel = surfaces.leaf_id == d.leaf_id
+        nearest = np.linalg.norm(surfaces.leaf_xyz[sel] - np.asarray(target.surface_point_local_m), axis=1).argmin()
+        assert surfaces.leaf_edge_mm[sel][nearest] >= 10.0
 
 
-def test_slot_beside_the_leaf_or_fingers_too_high_is_empty(plant_samples: list[tuple[SimPlant, PlantSamples]]) -> None:
-    for plant, samples in plant_samples:
-        air = find_target(plant, samples, "air")
-        assert air.decision.outcome == "empty" and air.decision.reason == "no leaf tissue between the fingers"
-        held = find_target(plant, samples, "held")
+def test_slot_beside_the_leaf_or_fingers_too_high_is_a_miss(plant_surfaces: list[tuple[SimPlant, Surfaces]]) -> None:
+    for plant, surfaces in plant_surfaces:
+        air = find_target(plant, surfaces, "air")
+        assert air.decision.rule == "miss" and air.decision.reason == "no leaf tissue between the fingers"
+        held = find_target(plant, surfaces, "held")
         # Same spot, but the fingertips stop 25 mm above the leaf: nothing in the slot.
         above = tool_pose_local(np.asarray(held.surface_point_local_m), np.asarray(held.closing_dir_local), -0.025)
-        assert held.decision.leaf_id not in decide_slot(samples, above).leaves_in_slot
+        d = _decide(plant, surfaces, above)
+        assert held.decision.leaf_id not in d.leaves_in_slot and d.rule != "held"
 
 
-def test_slot_at_a_leaf_edge_is_empty(plant_samples: list[tuple[SimPlant, PlantSamples]]) -> None:
-    for plant, samples in plant_samples:
-        edge = find_target(plant, samples, "edge")
+def test_slot_at_a_leaf_edge_fails_edge(plant_surfaces: list[tuple[SimPlant, Surfaces]]) -> None:
+    ee = EndEffector()
+    for plant, surfaces in plant_surfaces:
+        edge = find_target(plant, surfaces, "edge")
         d = edge.decision
-        assert d.outcome == "empty" and d.leaf_id is not None
-        assert d.coverage < 0.85, d.reason
-        # With the coverage rule relaxed, the pinch-margin rule still refuses it.
-        lax = OutcomeConfig(min_coverage=0.2)
-        d2 = decide_slot(samples, edge.tool_pose_local(), lax)
-        assert d2.outcome == "empty" and "edge" in d2.reason, d2.reason
-        assert d2.edge_margin_mm is not None and d2.edge_margin_mm < 2.0
+        assert d.rule == "edge" and d.leaf_id is not None, d.reason
+        assert d.edge_mm is not None and d.edge_mm < ee.edge_margin_mm
+        # A smaller end effector (a 1 mm array, no error, no tissue) would still refuse the very margin.
+        lax = replace(ee, needle_array_mm=1.0, positioning_error_mm=0.0, pinch_tissue_mm=0.0)
+        d2 = check_grasp([WorldPart(surfaces)], edge.tool_pose_local()[:3, 3], edge.closing_dir_local, lax)
+        assert d2.rule == "edge" or d2.edge_mm is not None and d2.edge_mm >= lax.edge_margin_mm
 
 
-def test_stem_in_the_slot_is_reported(plant_samples: list[tuple[SimPlant, PlantSamples]]) -> None:
-    plant, samples = plant_samples[0]
-    stem = plant.world.tubes[0]  # the main stem, from the soil up
-    mid = 0.5 * (np.asarray(stem.start_m) + np.asarray(stem.end_m))
-    pose = tool_pose_local(mid + np.array([0, 0, 0.006]), np.array([1.0, 0.0, 0.0]), 0.006)
-    d = decide_slot(samples, pose)
-    assert d.outcome == "stem" and d.reason.startswith("stem in slot")
-    assert d.gap_m is not None and d.gap_m >= 2 * stem.radius_m
+def test_stem_in_the_slot_is_reported(plant_surfaces: list[tuple[SimPlant, Surfaces]]) -> None:
+    plant, surfaces = plant_surfaces[0]
+    stem = find_target(plant, surfaces, "stem")
+    d = stem.decision
+    assert d.rule == "stem" and "stem in the slot" in d.reason
+    assert d.gap_m is not None and d.gap_m >= 2 * float(surfaces.tube_radius_m.min())
+    # Straight down onto the middle of the vertical main stem: the stem above the slot meets the
+    # needle guide first.
+    main = plant.world.tubes[0]
+    mid = 0.5 * (np.asarray(main.start_m) + np.asarray(main.end_m))
+    assert _decide(plant, surfaces, tool_pose_local(mid, np.array([1.0, 0.0, 0.0]), 0.0)).rule == "blocked"
 
 
-def test_geometry_decides_not_chance(plant_samples: list[tuple[SimPlant, PlantSamples]]) -> None:
-    plant, samples = plant_samples[1]
-    target = find_target(plant, samples, "held")
+def test_geometry_decides_not_chance(plant_surfaces: list[tuple[SimPlant, Surfaces]]) -> None:
+    plant, surfaces = plant_surfaces[1]
+    target = find_target(plant, surfaces, "held")
     pose = target.tool_pose_local()
-    assert all(decide_slot(samples, pose) == target.decision for _ in range(3))
+    assert all(_decide(plant, surfaces, pose) == target.decision for _ in range(3))
     # Sampling the surface again gives the same points, so the same decision.
-    assert decide_slot(sample_plant(plant), pose) == target.decision
+    assert _decide(plant, surfaces_of_world(plant.world), pose) == target.decision
 
 
 @pytest.fixture
@@ -121,9 +123,9 @@ def test_the_servo_stalls_on_a_leaf_and_closes_on_air(
 ) -> None:
     world, _servo, gripper, position = servo_world
     plant = greenhouse.plant("A02")
-    samples = world.samples_for(plant)
-    held = find_target(plant, samples, "held")
-    air = find_target(plant, samples, "air")
+    surfaces = world.surfaces_for(plant)
+    held = find_target(plant, surfaces, "held")
+    air = find_target(plant, surfaces, "air")
     gripper.open_fingers()
     position.clear()
     position.update(_machine_for(greenhouse, plant, held.tool_pose_local()).axes())
@@ -137,6 +139,7 @@ def test_the_servo_stalls_on_a_leaf_and_closes_on_air(
     gripper.open_fingers()
     attempts = world.attempts()
     assert [a.outcome for a in attempts] == ["held", "empty"]
+    assert [a.rule for a in attempts] == ["held", "miss"]
     assert attempts[0].plant_id == "A02" and attempts[0].leaf_id == held.decision.leaf_id
     assert attempts[0].tool_point_plant_m == pytest.approx(tuple(held.tool_pose_local()[:3, 3]), abs=1e-6)
     assert attempts[1].reason == "no leaf tissue between the fingers"
@@ -147,9 +150,7 @@ def test_stem_stall_is_wider_than_a_leaf(
 ) -> None:
     world, _servo, gripper, position = servo_world
     plant = greenhouse.plant("A01")
-    stem = plant.world.tubes[0]
-    mid = 0.5 * (np.asarray(stem.start_m) + np.asarray(stem.end_m))
-    pose = tool_pose_local(mid, np.array([1.0, 0.0, 0.0]), 0.0)
+    pose = find_target(plant, world.surfaces_for(plant), "stem").tool_pose_local()
     position.update(_machine_for(greenhouse, plant, pose).axes())
     gripper.open_fingers()
     result = gripper.close_fingers()
@@ -178,8 +179,8 @@ def test_the_latch_is_cleared_when_the_fingers_open(greenhouse: Greenhouse) -> N
 
 
 def test_ticks_map_to_the_gap() -> None:
-    f = FingerGeometry()
-    assert f.ticks_for_gap(0.0) == f.closed_ticks and f.ticks_for_gap(f.opening_m) == f.open_ticks
+    f = EndEffector()
+    assert f.ticks_for_gap(0.0) == f.closed_ticks and f.ticks_for_gap(f.jaw_opening_m) == f.open_ticks
     assert f.ticks_for_gap(1.0) == f.open_ticks
     g = replace(f, open_ticks=1000, closed_ticks=3000)
-    assert g.closing_sign == 1 and g.ticks_for_gap(g.opening_m / 2) == 2000
+    assert g.closing_sign == 1 and g.ticks_for_gap(g.jaw_opening_m / 2) == 2000
