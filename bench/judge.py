@@ -1,10 +1,17 @@
 """The grasp-success judge and the paper's metrics, computed from simulator ground truth only.
 
-Nothing here reads perception output: a planned grasp is a pixel plus a camera-frame point, and
-whether the end effector would take a sample there is decided from the GT maps of the rendered
-scene (leaf instance, depth, stems, normals, distance to the true outline and to the midrib).
-The thresholds come from the end effector's geometry (`JudgeThresholds`); the metric rules
-(FAS, ECH, the expert point) from the paper's §4 (`MetricRules`).
+Nothing here reads perception output: a planned grasp is a pixel plus a camera-frame point (and
+the midrib's image angle, which sets the wrist yaw). Two yardsticks (`JudgeMode`):
+
+- ``physics`` (the truth): the scene's world and camera extrinsics turn the plan into the tool's
+  descent along the gantry's true vertical, and `services.sim.grasp_physics` — the same code the
+  simulated greenhouse's gripper closes with — decides it against every surface of the world,
+  visible or not; thresholds from its `EndEffector`;
+- ``image`` (the old judge, kept so the same planner's numbers can be shown under both): the GT
+  maps of the rendered left view at the pixel, blocking checked in the image footprint at the
+  target's depth, thresholds `JudgeThresholds` (a 6 mm edge margin).
+
+The metric rules (FAS, ECH, the expert point) come from the paper's §4 (`MetricRules`).
 """
 
 from __future__ import annotations
@@ -12,13 +19,15 @@ from __future__ import annotations
 import inspect
 import math
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal
 
 import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+
+from services.sim.grasp_physics import EndEffector, GraspCheck, WorldPart, check_grasp, surfaces_of_world
 
 if TYPE_CHECKING:
     from services.sim.plant import LeafSpec
@@ -28,6 +37,11 @@ if TYPE_CHECKING:
 
 __all__ = [
     "FAILURE_REASONS",
+    "JUDGE_MODES",
+    "JudgeMode",
+    "PhysicsTruth",
+    "physics_truth_from_scene",
+    "judge_physics",
     "JudgeThresholds",
     "MetricRules",
     "LeafTruth",
@@ -49,12 +63,16 @@ __all__ = [
     "criteria_markdown",
 ]
 
-FailureReason = Literal["miss", "depth", "edge", "stem", "tilt", "blocked"]
-FAILURE_REASONS: tuple[str, ...] = ("miss", "depth", "edge", "stem", "tilt", "blocked")
+FailureReason = Literal["blocked", "double", "miss", "edge", "stem", "tilt", "curl", "depth"]
+# The physics' rules in its order; the image judge uses a subset (no double, no curl).
+FAILURE_REASONS: tuple[str, ...] = ("blocked", "double", "miss", "edge", "stem", "tilt", "curl", "depth")
+JudgeMode = Literal["image", "physics"]
+JUDGE_MODES: tuple[JudgeMode, ...] = ("physics", "image")
 
 
 class JudgeThresholds(BaseModel):
-    """When a planned grasp takes a sample, from the end effector of the paper (§4.1.1).
+    """The IMAGE judge's thresholds (the old yardstick, kept for comparison; the truth is
+    `services.sim.grasp_physics.EndEffector`), from the end effector of the paper (§4.1.1).
 
     The paper's end effector has two lateral grippers closed by a Dynamixel, a vertical stepper
     lowering a microneedle array, and a 1440×1080 stereo pair with an 80 mm baseline. It prints
@@ -97,6 +115,14 @@ class JudgeThresholds(BaseModel):
         "blocking surface area (mm², at its own depth) inside the footprint that counts: ≈ a 3 × 3 mm "
         "patch. Smaller slivers (a serration tooth, a leaf tip) are brushed aside by a descending finger; "
         "a 2 mm petiole across 5 mm of the footprint already counts."))
+
+
+def _image_prefilter(ee: EndEffector) -> JudgeThresholds:
+    """The image maps' cheap checks with the physics' thresholds: the expert search's first cut
+    before the physics decides (nothing the physics refuses passes, hidden stems aside)."""
+    return JudgeThresholds(depth_tolerance_mm=ee.depth_tolerance_mm, min_edge_mm=ee.edge_margin_mm,
+                           min_stem_mm=ee.stem_clearance_mm, max_tilt_deg=ee.max_tilt_deg,
+                           footprint_radius_mm=ee.jaw_opening_m / 2 * 1000.0)
 
 
 class MetricRules(BaseModel):
@@ -210,6 +236,9 @@ class Verdict(BaseModel):
     stem_mm: float | None = None
     tilt_deg: float | None = None
     blocked_area_mm2: float | None = None
+    curl_mm: float | None = None
+    detail: str | None = None  # the physics' sentence
+    mode: JudgeMode = "image"
 
 
 def _blocked_area_mm2(truth: GroundTruth, u: int, v: int, leaf_id: int, z_m: float, th: JudgeThresholds) -> float:
@@ -268,6 +297,72 @@ def judge_grasp(truth: GroundTruth, pixel: tuple[float, float], point_m: Sequenc
     return out
 
 
+@dataclass
+class PhysicsTruth:
+    """What the physics judge needs of a scene: its world's surfaces, where the camera was (the
+    gantry knows its kinematics whether or not the pair reported a pose), the end effector."""
+
+    parts: list[WorldPart]
+    camera_rotation: np.ndarray  # (3, 3) camera → world (z up)
+    camera_centre_m: np.ndarray  # (3,)
+    end_effector: EndEffector
+    leaf_azimuth_rad: dict[int, float]  # each leaf's midrib direction, for the expert's yaw
+
+    def to_world(self, point_cam_m: Sequence[float]) -> np.ndarray:
+        result: np.ndarray = self.camera_rotation @ np.asarray(point_cam_m, np.float64) + self.camera_centre_m
+        return result
+
+    def tool_for_plan(self, point_cam_m: Sequence[float], leaf_axis_rad: float) -> tuple[np.ndarray, np.ndarray]:
+        """(fingertip centre, closing direction) in the world, as motion executes a plan: the
+        fingertips `grasp_depth_m` below the point along the true vertical, the fingers closing
+        across the midrib seen from above (`shared.machine.kinematics.grasp_targets`)."""
+        midrib = self.camera_rotation @ np.array([math.cos(leaf_axis_rad), math.sin(leaf_axis_rad), 0.0])
+        if math.hypot(midrib[0], midrib[1]) < 1e-6:
+            midrib = np.array([1.0, 0.0, 0.0])
+        closing = np.array([-midrib[1], midrib[0], 0.0])
+        tip = self.to_world(point_cam_m) - np.array([0.0, 0.0, self.end_effector.grasp_depth_m])
+        return tip, closing
+
+    def check_world(self, point_world_m: np.ndarray, closing: np.ndarray) -> GraspCheck:
+        tip = np.asarray(point_world_m, np.float64) - np.array([0.0, 0.0, self.end_effector.grasp_depth_m])
+        return check_grasp(self.parts, tip, closing, self.end_effector)
+
+    def expert_accept(self, truth: GroundTruth, leaf_id: int) -> Callable[[int, int], bool]:
+        """For the expert search: the GT surface point at (x, y), fingers across the leaf's midrib."""
+        az = self.leaf_azimuth_rad.get(leaf_id, 0.0)
+        closing = np.array([-math.sin(az), math.cos(az), 0.0])
+
+        def accept(x: int, y: int) -> bool:
+            return self.check_world(self.to_world(truth.points_m[y, x]), closing).success
+        return accept
+
+
+def physics_truth_from_scene(scene: GeneratedScene, end_effector: EndEffector | None = None) -> PhysicsTruth:
+    """The physics judge's truth of a generated scene: its world sampled for the grasp physics."""
+    from services.sim.render import camera_for_world
+
+    cam = camera_for_world(scene.world)
+    surfaces = surfaces_of_world(scene.world)
+    return PhysicsTruth([WorldPart(surfaces, (0.0, 0.0, 0.0), "")], cam.rotation.astype(np.float64),
+                        cam.centre_m.astype(np.float64), end_effector or EndEffector(),
+                        {leaf.instance_id: leaf.azimuth_rad for leaf in scene.world.leaves})
+
+
+def judge_physics(physics: PhysicsTruth, point_m: Sequence[float], leaf_axis_rad: float = 0.0) -> Verdict:
+    """Would the end effector take a sample executing a plan at `point_m` (camera frame, m) with the
+    midrib at `leaf_axis_rad` in the image? Decided by the grasp physics along the true vertical."""
+    if not np.all(np.isfinite(np.asarray(point_m, np.float64))):
+        return Verdict(success=False, reason="depth", detail="the plan's point is not finite", mode="physics")
+    tip, closing = physics.tool_for_plan(point_m, leaf_axis_rad)
+    check = check_grasp(physics.parts, tip, closing, physics.end_effector)
+    depth_err = None if check.lamina_height_mm is None else \
+        abs(check.lamina_height_mm - physics.end_effector.grasp_depth_m * 1000.0)
+    return Verdict(success=check.success, reason=None if check.success else check.rule,  # type: ignore[arg-type]
+                   leaf_id=check.leaf_id, depth_error_mm=depth_err, edge_mm=check.edge_mm, stem_mm=check.stem_mm,
+                   tilt_deg=check.tilt_deg, blocked_area_mm2=check.blocked_area_mm2, curl_mm=check.curl_mm,
+                   detail=check.reason, mode="physics")
+
+
 class ExpertPoint(BaseModel):
     """Where a horticulturist would grasp one leaf (GT), and whether the judge accepts it."""
 
@@ -283,7 +378,8 @@ _MAX_BLOCK_CHECKS = 3000  # per leaf: bounds the worst case of a leaf buried und
 
 
 def expert_point(truth: GroundTruth, leaf_id: int, thresholds: JudgeThresholds | None = None,
-                 rules: MetricRules | None = None) -> ExpertPoint | None:
+                 rules: MetricRules | None = None, *, accept: Callable[[int, int], bool] | None = None,
+                 max_checks: int | None = None) -> ExpertPoint | None:
     """The expert grasp point of a GT leaf: on the midrib where the leaf is widest, if graspable.
 
     Among the leaf's visible pixels (on a grid of `expert_grid_mm`) that pass the judge at their
@@ -317,9 +413,12 @@ def expert_point(truth: GroundTruth, leaf_id: int, thresholds: JudgeThresholds |
         return ExpertPoint(leaf_id=leaf_id, pixel=(x, y), point_m=(float(p[0]), float(p[1]), float(p[2])),
                            edge_mm=float(edge[k]), midrib_mm=float(mid[k]), passes=passes)
 
-    for k in np.concatenate([first, rest])[:_MAX_BLOCK_CHECKS]:
+    if accept is None:
+        def accept(x: int, y: int) -> bool:
+            return _blocked_area_mm2(truth, x, y, leaf_id, float(truth.depth_m[y, x]), th) <= th.blocked_min_area_mm2
+    for k in np.concatenate([first, rest])[:max_checks or _MAX_BLOCK_CHECKS]:
         y, x = int(ys[k]), int(xs[k])
-        if _blocked_area_mm2(truth, x, y, leaf_id, float(truth.depth_m[y, x]), th) <= th.blocked_min_area_mm2:
+        if accept(x, y):
             return make(int(k), True)
     # Nothing graspable: still say where an expert would aim (the widest midrib point, or nearest it).
     order = np.lexsort((-edge, np.where(band, 0.0, mid)))
@@ -393,12 +492,24 @@ class Oracle:
         return any(e.passes for e in self.experts.values())
 
 
+_PHYSICS_EXPERT_CHECKS = 40  # per leaf: the physics is ~1 ms a check; the image prefilter orders them
+
+
 def scene_oracle(truth: GroundTruth, thresholds: JudgeThresholds | None = None,
-                 rules: MetricRules | None = None) -> Oracle:
+                 rules: MetricRules | None = None, *, physics: PhysicsTruth | None = None) -> Oracle:
+    """Every visible leaf's expert point and the best leaf, under the image judge or (with
+    `physics`) under the physics, whose expert search is prefiltered by the image maps with the
+    physics' thresholds and then decided by the physics, fingers across the midrib."""
     experts = {}
+    if physics is not None:
+        thresholds = _image_prefilter(physics.end_effector)
     for leaf_id in sorted(truth.leaves):
         if truth.leaves[leaf_id].visible_px:
-            e = expert_point(truth, leaf_id, thresholds, rules)
+            if physics is not None:
+                e = expert_point(truth, leaf_id, thresholds, rules, accept=physics.expert_accept(truth, leaf_id),
+                                 max_checks=_PHYSICS_EXPERT_CHECKS)
+            else:
+                e = expert_point(truth, leaf_id, thresholds, rules)
             if e is not None:
                 experts[leaf_id] = e
     passing = [e for e in experts.values() if e.passes]
@@ -414,8 +525,10 @@ def scene_oracle(truth: GroundTruth, thresholds: JudgeThresholds | None = None,
 def judge_record(truth: GroundTruth, oracle: Oracle, *, scene: str, difficulty: str, status: str,
                  pixel: tuple[float, float] | None, point_m: Sequence[float] | None,
                  total_ms: float | None = None, grasp_ms: float | None = None, decided_by: str | None = None,
-                 thresholds: JudgeThresholds | None = None, rules: MetricRules | None = None) -> GraspRecord:
-    """Judge one method's plan on one scene and measure it against the expert (GT only)."""
+                 thresholds: JudgeThresholds | None = None, rules: MetricRules | None = None,
+                 leaf_axis_rad: float = 0.0, physics: PhysicsTruth | None = None) -> GraspRecord:
+    """Judge one method's plan on one scene and measure it against the expert (GT only): by the
+    physics when `physics` is given (pass the oracle built with it), else by the image judge."""
     rl = rules or MetricRules()
     common = dict(scene=scene, difficulty=difficulty, status=status, graspable_scene=oracle.graspable,
                   total_ms=total_ms, grasp_ms=grasp_ms, decided_by=decided_by)
@@ -425,11 +538,14 @@ def judge_record(truth: GroundTruth, oracle: Oracle, *, scene: str, difficulty: 
         compound = leaf is not None and truth.leaves[leaf].compound
         return GraspRecord(success=False, reason="error" if status == "error" else "no_target", leaf_id=leaf,
                            edge_case=kinds, compound_leaf=compound, **common)  # type: ignore[arg-type]
-    verdict = judge_grasp(truth, pixel, point_m, thresholds)
+    if physics is not None:
+        verdict = judge_physics(physics, point_m, leaf_axis_rad)
+    else:
+        verdict = judge_grasp(truth, pixel, point_m, thresholds)
     h, w = truth.labels.shape
     u = min(max(int(round(pixel[0])), 0), w - 1)
     v = min(max(int(round(pixel[1])), 0), h - 1)
-    leaf = truth.nearest_leaf(u, v)
+    leaf = verdict.leaf_id if physics is not None and verdict.leaf_id is not None else truth.nearest_leaf(u, v)
     expert = oracle.experts.get(leaf) if leaf is not None else None
     dist = float(np.linalg.norm(np.asarray(point_m, np.float64) - np.asarray(expert.point_m)) * 1000.0) \
         if expert is not None and np.all(np.isfinite(point_m)) else None
