@@ -2,10 +2,13 @@
 
 Each scene is rendered and perceived once; every planner configuration plans on that same
 LeafScene (planning is deterministic given the scene), the classical baseline runs on the raw
-pair, and `bench.judge` scores all of them against the GT. Seeds start at 50000: training uses
-1000–1999 and the tests 9001–9010, so no benchmark scene was ever trained or tuned on.
+pair, and `bench.judge` scores all of them against the GT twice: by the grasp physics along the
+true vertical (the truth, what the tables show) and by the old image judge (beside it, so the
+change of yardstick is visible). Scenes come in named sets (`bench.seeds.BENCH_SETS`: mixed,
+crowded, compound, tilted-without-pose), each with the plain baseline and paired tests; their
+seeds are disjoint from training, test and validation seeds (`bench.seeds`).
 
-    python -m bench.grasp_bench --n 100 --seed 50000 --model services/grasp/default_model \\
+    python -m bench.grasp_bench --n 100 --seed 50000 --dense 30 --model services/grasp/default_model \\
         --out bench/results/grasp.json
 """
 
@@ -28,17 +31,22 @@ from typing import Any
 from bench.grasp_bench_options import add_arguments
 from bench.judge import (
     FAILURE_REASONS,
+    JUDGE_MODES,
     GraspRecord,
+    JudgeMode,
     JudgeThresholds,
     MetricRules,
     aggregate,
     criteria_markdown,
     judge_record,
     paired_comparison,
+    physics_truth_from_scene,
     scene_oracle,
     truth_from_scene,
 )
+from bench.seeds import BENCH_SETS, RESERVED_SEEDS
 from services.grasp.config import GraspConfig
+from services.sim.grasp_physics import EndEffector
 from shared.errors import BadInput
 
 __all__ = ["Method", "METHODS", "TABLE2", "TABLE3", "PAPER_TABLE2", "PAPER_TABLE3", "run_bench", "render_markdown",
@@ -46,9 +54,7 @@ __all__ = ["Method", "METHODS", "TABLE2", "TABLE3", "PAPER_TABLE2", "PAPER_TABLE
 
 logger = logging.getLogger(__name__)
 
-TRAINING_SEEDS = range(1000, 2000)
-DENSE_SEED = 55000  # the crowded-canopy set (difficulty "dense"), reported apart from the mixed one
-TEST_SEEDS = range(9001, 9011)
+DENSE_SEED = BENCH_SETS["crowded"].seeds.start  # the crowded-canopy set (difficulty "dense"), reported apart
 BASELINE = "baseline"
 
 
@@ -103,7 +109,7 @@ PAPER_TABLE3: dict[str, tuple[float, float, float, float]] = {
 
 def _check_seeds(first: int, n: int) -> None:
     used = range(first, first + n)
-    for name, seeds in (("training", TRAINING_SEEDS), ("test", TEST_SEEDS)):
+    for name, seeds in RESERVED_SEEDS.items():
         if used.start < seeds.stop and seeds.start < used.stop:
             raise BadInput(f"seeds {used.start}–{used.stop - 1} overlap the {name} seeds "
                            f"{seeds.start}–{seeds.stop - 1}; benchmark on unseen scenes (default --seed 50000)")
@@ -149,12 +155,13 @@ def _rounded(value: Any) -> Any:
 
 
 def run_bench(n: int, first_seed: int, model_dir: Path, *, dense: int = 0, dense_seed: int = DENSE_SEED,
+              compound: int = 0, compound_seed: int | None = None, tilted: int = 0, tilted_seed: int | None = None,
               thresholds: JudgeThresholds | None = None, rules: MetricRules | None = None,
-              progress: bool = True) -> dict[str, Any]:
-    """Render, perceive, plan with every method, judge; the whole report as a JSON-able dict.
+              end_effector: EndEffector | None = None, progress: bool = True) -> dict[str, Any]:
+    """Render, perceive, plan with every method, judge under both judges; the report as a JSON-able dict.
 
-    `n` mixed scenes (easy/medium/hard in turn) from `first_seed`, then `dense` crowded-canopy
-    scenes from `dense_seed`, reported apart.
+    `n` mixed scenes from `first_seed`, `dense` crowded ones from `dense_seed`, `compound` and
+    `tilted` (without a reported camera pose) from their sets' first seeds unless given.
     """
     import cv2
 
@@ -163,38 +170,49 @@ def run_bench(n: int, first_seed: int, model_dir: Path, *, dense: int = 0, dense
     from services.perception.pipeline import Perception
     from services.sim.scenes import generate_scene
 
-    if n < 1 or dense < 0:
-        raise BadInput("--n must be at least 1 and --dense at least 0")
-    _check_seeds(first_seed, n)
-    _check_seeds(dense_seed, dense)
-    if dense and first_seed < dense_seed + dense and dense_seed < first_seed + n:
-        raise BadInput(f"the dense seeds {dense_seed}–{dense_seed + dense - 1} overlap the mixed ones")
-    plan_scenes: list[tuple[int, str | None]] = [(seed, None) for seed in range(first_seed, first_seed + n)]
-    plan_scenes += [(seed, "dense") for seed in range(dense_seed, dense_seed + dense)]
-    th, rl = thresholds or JudgeThresholds(), rules or MetricRules()
+    if n < 1 or min(dense, compound, tilted) < 0:
+        raise BadInput("--n must be at least 1 and --dense, --compound, --tilted at least 0")
+    wanted = {"mixed": (first_seed, n), "crowded": (dense_seed, dense),
+              "compound": (BENCH_SETS["compound"].seeds.start if compound_seed is None else compound_seed, compound),
+              "tilted-without-pose": (BENCH_SETS["tilted-without-pose"].seeds.start if tilted_seed is None
+                                      else tilted_seed, tilted)}
+    wanted = {k: v for k, v in wanted.items() if v[1] > 0}
+    for first, count in wanted.values():
+        _check_seeds(first, count)
+    spans = sorted((first, first + count, name) for name, (first, count) in wanted.items())
+    for k, (a0, a1, a) in enumerate(spans):
+        for b0, b1, b in spans[k + 1:]:
+            if b0 < a1 and a0 < b1:
+                raise BadInput(f"the {b} seeds {b0}–{b1 - 1} overlap the {a} ones {a0}–{a1 - 1}")
+    plan_scenes = [(name, seed) for name, (first, count) in wanted.items() for seed in range(first, first + count)]
+    th, rl, ee = thresholds or JudgeThresholds(), rules or MetricRules(), end_effector or EndEffector()
     cv2.setNumThreads(2)
     cnn = _load_cnn(model_dir)
     perception = Perception()
     planners = {m.key: GraspPlanner(m.config, cnn) for m in METHODS if m.config is not None}
-    records: dict[str, list[GraspRecord]] = {m.key: [] for m in METHODS}
+    records: dict[JudgeMode, dict[str, list[GraspRecord]]] = {mode: {m.key: [] for m in METHODS} for mode in JUDGE_MODES}
     scenes: list[dict[str, Any]] = []
     started = time.perf_counter()
     backends: tuple[str, str] = ("", "")
-    for i, (seed, level) in enumerate(plan_scenes, start=1):
+    for i, (set_name, seed) in enumerate(plan_scenes, start=1):
         t0 = time.perf_counter()
-        scene = generate_scene(seed, level)
+        spec = BENCH_SETS[set_name]
+        scene = generate_scene(seed, spec.difficulty)
         truth = truth_from_scene(scene)
-        oracle = scene_oracle(truth, th, rl)
+        physics = physics_truth_from_scene(scene, ee)
+        oracles = {"image": scene_oracle(truth, th, rl), "physics": scene_oracle(truth, th, rl, physics=physics)}
         difficulty = scene.world.difficulty
         try:
-            # The gantry reports the camera pose with every pair: the planner descends along the true vertical.
+            # The gantry reports the camera pose with every pair (the planner descends along the true
+            # vertical), except in the tilted-without-pose set.
             leaf_scene = perception.perceive(scene.pair.left_bgr, scene.pair.right_bgr, scene.calibration,
-                                             scene_id=scene.name, camera_pose=scene.camera_pose)
+                                             scene_id=scene.name,
+                                             camera_pose=scene.camera_pose if spec.camera_pose_reported else None)
             backends = (leaf_scene.info.depth_backend, leaf_scene.info.segmentation_backend)
         except Exception:  # one broken scene must not void the run: it is every planner's "error"
             logger.exception("%s: perception failed", scene.name)
             leaf_scene = None
-        row: dict[str, GraspRecord] = {}
+        plans: dict[str, dict[str, Any]] = {}
         for key, planner in planners.items():
             try:
                 plan = planner.plan(leaf_scene).plan if leaf_scene is not None else None
@@ -202,63 +220,89 @@ def run_bench(n: int, first_seed: int, model_dir: Path, *, dense: int = 0, dense
                 logger.exception("%s: %s planner failed", scene.name, key)
                 plan = None
             g = plan.grasp if plan is not None else None
-            row[key] = judge_record(truth, oracle, scene=scene.name, difficulty=difficulty,
-                                    status=plan.status if plan is not None else "error",
-                                    pixel=g.pixel if g else None, point_m=g.point_m if g else None,
-                                    total_ms=plan.timing_ms.get("total") if plan else None,
-                                    grasp_ms=plan.timing_ms.get("grasp") if plan else None,
-                                    decided_by=plan.decided_by if plan else None, thresholds=th, rules=rl)
+            plans[key] = dict(status=plan.status if plan is not None else "error",
+                              pixel=g.pixel if g else None, point_m=g.point_m if g else None,
+                              leaf_axis_rad=g.leaf_axis_rad if g else 0.0,
+                              total_ms=plan.timing_ms.get("total") if plan else None,
+                              grasp_ms=plan.timing_ms.get("grasp") if plan else None,
+                              decided_by=plan.decided_by if plan else None)
         base = plan_baseline(scene.pair.left_bgr, scene.pair.right_bgr, scene.calibration)
-        row[BASELINE] = judge_record(truth, oracle, scene=scene.name, difficulty=difficulty, status=base.status,
-                                     pixel=base.pixel, point_m=base.point_m, total_ms=base.timing_ms["total"],
-                                     grasp_ms=base.timing_ms["grasp"], decided_by=BASELINE, thresholds=th, rules=rl)
-        for key, rec in row.items():
-            records[key].append(rec)
-        scenes.append({"scene": scene.name, "seed": seed, "difficulty": difficulty, "leaves": len(scene.world.leaves),
-                       "graspable": oracle.graspable, "best_leaf": oracle.best_leaf,
+        plans[BASELINE] = dict(status=base.status, pixel=base.pixel, point_m=base.point_m, leaf_axis_rad=0.0,
+                               total_ms=base.timing_ms["total"], grasp_ms=base.timing_ms["grasp"], decided_by=BASELINE)
+        rows: dict[str, dict[str, GraspRecord]] = {}
+        for mode in JUDGE_MODES:
+            rows[mode] = {key: judge_record(truth, oracles[mode], scene=scene.name, difficulty=difficulty,
+                                            thresholds=th, rules=rl, physics=physics if mode == "physics" else None,
+                                            **plan_args)
+                          for key, plan_args in plans.items()}
+            for key, rec in rows[mode].items():
+                records[mode][key].append(rec)
+        scenes.append({"scene": scene.name, "seed": seed, "set": set_name, "difficulty": difficulty,
+                       "leaves": len(scene.world.leaves), "graspable": oracles["physics"].graspable,
+                       "graspable_image": oracles["image"].graspable, "best_leaf": oracles["physics"].best_leaf,
                        "perception_ms": leaf_scene.info.timing_ms.get("total") if leaf_scene else None,
                        "results": {k: _rounded(r.model_dump(exclude_defaults=True, exclude=_PER_SCENE))
-                                   for k, r in row.items()}})
+                                   for k, r in rows["physics"].items()},
+                       "image_judge": {k: _short(r) for k, r in rows["image"].items()}})
         if progress:
-            shown = " ".join(f"{k}={_short(row[k])}" for k in TABLE2)
-            print(f"[{i}/{len(plan_scenes)}] {scene.name} {difficulty:6s} {shown} ({time.perf_counter() - t0:.1f} s)",
-                  file=sys.stderr, flush=True)
-    return _report(records, scenes, n=n, first_seed=first_seed, dense=dense, dense_seed=dense_seed, cnn=cnn,
-                   th=th, rl=rl, backends=backends, wall_s=time.perf_counter() - started)
+            shown = " ".join(f"{k}={_short(rows['physics'][k])}/{_short(rows['image'][k])}" for k in TABLE2)
+            print(f"[{i}/{len(plan_scenes)}] {scene.name} {set_name} {difficulty:6s} {shown} (physics/image; "
+                  f"{time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)
+    return _report(records, scenes, n=n, first_seed=first_seed, dense=dense, dense_seed=dense_seed,
+                   wanted=wanted, cnn=cnn, th=th, rl=rl, ee=ee, backends=backends,
+                   wall_s=time.perf_counter() - started)
 
 
 def _subset(recs: list[GraspRecord], scenes: set[str]) -> list[GraspRecord]:
     return [r for r in recs if r.scene in scenes]
 
 
-def _report(records: dict[str, list[GraspRecord]], scenes: list[dict[str, Any]], *, n: int, first_seed: int,
-            dense: int, dense_seed: int, cnn: Any, th: JudgeThresholds, rl: MetricRules, backends: tuple[str, str],
+_PAIRS = (("hybrid", "geometric"), ("hybrid", BASELINE))
+_SET_SUFFIX = {"mixed": "", "crowded": "_dense", "compound": "_compound", "tilted-without-pose": "_tilted"}
+
+
+def _report(records: dict[JudgeMode, dict[str, list[GraspRecord]]], scenes: list[dict[str, Any]], *, n: int,
+            first_seed: int, dense: int, dense_seed: int, wanted: dict[str, tuple[int, int]], cnn: Any,
+            th: JudgeThresholds, rl: MetricRules, ee: EndEffector, backends: tuple[str, str],
             wall_s: float) -> dict[str, Any]:
-    by_difficulty = {d: {s["scene"] for s in scenes if s["difficulty"] == d} for d in ("easy", "medium", "hard", "dense")}
-    mixed = by_difficulty["easy"] | by_difficulty["medium"] | by_difficulty["hard"]
-    dense_set = by_difficulty["dense"]
-    compound = {r.scene for key in (BASELINE, "hybrid") for r in records[key]
+    by_set = {name: {s["scene"] for s in scenes if s["set"] == name} for name in wanted}
+    mixed = by_set.get("mixed", set())
+    by_difficulty = {d: {s["scene"] for s in scenes if s["difficulty"] == d and s["scene"] in mixed}
+                     for d in ("easy", "medium", "hard")}
+    by_difficulty["dense"] = by_set.get("crowded", set())
+    phys = records["physics"]
+    compound = {r.scene for key in (BASELINE, "hybrid") for r in phys[key]
                 if r.status == "ok" and r.compound_leaf and r.scene in mixed}
     methods: dict[str, Any] = {}
     for m in METHODS:
-        recs = records[m.key]
+        recs = phys[m.key]
         breakdown = {d: aggregate(_subset(recs, s)).model_dump(include={"osr", "osr_n"}) for d, s in by_difficulty.items()}
         breakdown["compound"] = aggregate(_subset(recs, compound)).model_dump(include={"osr", "osr_n"})
+        sets = {name: {mode: aggregate(_subset(records[mode][m.key], subset)).model_dump(mode="json")
+                       for mode in JUDGE_MODES} for name, subset in by_set.items()}
         methods[m.key] = {
             "label": m.label,
             "config": None if m.config is None else m.config.model_dump(mode="json", include={"mode", "without", "cnn_cap"}),
-            "metrics": aggregate(_subset(recs, mixed)).model_dump(mode="json"),
-            "metrics_dense": aggregate(_subset(recs, dense_set)).model_dump(mode="json") if dense_set else None,
+            "metrics": sets["mixed"]["physics"],
+            "metrics_image": sets["mixed"]["image"],
+            "metrics_dense": sets["crowded"]["physics"] if "crowded" in sets else None,
+            "sets": sets,
             "osr_by_subset": breakdown,
             "decided_by": dict(Counter(r.decided_by or "none" for r in _subset(recs, mixed))),
         }
-    paired = {f"{a}_vs_{b}{suffix}": paired_comparison(_subset(records[a], subset), _subset(records[b], subset))
-              for suffix, subset in (("", mixed), ("_dense", dense_set)) if subset
-              for a, b in (("hybrid", "geometric"), ("hybrid", BASELINE))}
+    paired = {f"{a}_vs_{b}{_SET_SUFFIX[name]}": paired_comparison(_subset(phys[a], subset), _subset(phys[b], subset))
+              for name, subset in by_set.items() for a, b in _PAIRS}
+    paired_image = {f"{a}_vs_{b}{_SET_SUFFIX[name]}": paired_comparison(_subset(records["image"][a], subset),
+                                                                        _subset(records["image"][b], subset))
+                    for name, subset in by_set.items() for a, b in _PAIRS}
     return {
         "meta": {
             "n": n, "first_seed": first_seed, "seeds": [first_seed, first_seed + n - 1],
             "dense": dense, "dense_seeds": [dense_seed, dense_seed + dense - 1] if dense else None,
+            "sets": {name: {"difficulty": BENCH_SETS[name].difficulty or "easy/medium/hard",
+                            "seeds": [first, first + count - 1], "n": count,
+                            "camera_pose_reported": BENCH_SETS[name].camera_pose_reported,
+                            "about": BENCH_SETS[name].about} for name, (first, count) in wanted.items()},
             "difficulty_counts": {d: len(s) for d, s in by_difficulty.items()},
             "compound_scenes": len(compound),
             "ungraspable_scenes": sum(not s["graspable"] for s in scenes if s["scene"] in mixed),
@@ -267,9 +311,11 @@ def _report(records: dict[str, list[GraspRecord]], scenes: list[dict[str, Any]],
             "git_commit": _git_commit(), "python": platform.python_version(), "cpus": os.cpu_count(),
             "wall_s": round(wall_s, 1), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "thresholds": th.model_dump(), "rules": rl.model_dump(mode="json"),
+            "end_effector": {k: v[0] for k, v in ee.thresholds().items()},
         },
         "methods": methods,
         "paired": paired,
+        "paired_image": paired_image,
         "paper": {"table2": PAPER_TABLE2, "table3": PAPER_TABLE3},
         "scenes": scenes,
     }
@@ -342,8 +388,8 @@ def render_markdown(report: dict[str, Any]) -> str:
         out.append(f"| {a} vs {b} | {pc['wins']} | {pc['losses']} | {pc['both_succeed']} | {pc['both_fail']} | "
                    f"{pc['mcnemar_p']:.3g} |")
     reasons = (*FAILURE_REASONS, "no_target", "error")
-    out += ["", f"### Failures by judge reason, mixed set ({meta['ungraspable_scenes']} scenes have no graspable point; a "
-            "refusal there is correct and left out of OSR)", "",
+    out += ["", f"### Failures by rule, mixed set, physics judge ({meta['ungraspable_scenes']} scenes have no "
+            "graspable point; a refusal there is correct and left out of OSR)", "",
             "| Method | " + " | ".join(reasons) + " | correct refusals | decided by |",
             "|" + "---|" * (len(reasons) + 3)]
     for m in METHODS:
@@ -352,9 +398,47 @@ def render_markdown(report: dict[str, Any]) -> str:
         decided = ", ".join(f"{k} {v}" for k, v in sorted(entry["decided_by"].items()))
         out.append(f"| {entry['label']} | " + " | ".join(str(f.get(r, 0)) for r in reasons)
                    + f" | {entry['metrics']['correct_refusals']} | {decided} |")
-    out += ["", "### BENCHMARKS: how a grasp is judged", "", criteria_markdown(
+    out += _sets_markdown(report, reasons)
+    out += ["", "### BENCHMARKS: how a grasp is judged (the old image judge's thresholds)", "", criteria_markdown(
         JudgeThresholds(**meta["thresholds"]), MetricRules(**meta["rules"])), "", METRICS_MD]
     return "\n".join(out) + "\n"
+
+
+def _sets_markdown(report: dict[str, Any], reasons: tuple[str, ...]) -> list[str]:
+    """Every set under the physics judge beside the old image judge: OSR, paired tests, failures by rule."""
+    meta, methods = report["meta"], report["methods"]
+    sets = list(meta["sets"])
+    out = ["", "### Scene sets: OSR (%) under the physics judge | the old image judge (n)", "",
+           "| set | difficulty | seeds | pose reported | " + " | ".join(methods[k]["label"] for k in TABLE2) + " |",
+           "|" + "---|" * (4 + len(TABLE2))]
+    for name in sets:
+        info = meta["sets"][name]
+        cells = []
+        for key in TABLE2:
+            ph, im = (methods[key]["sets"][name][mode] for mode in ("physics", "image"))
+            cells.append(f"{_f(ph['osr'])} \\| {_f(im['osr'])} ({ph['osr_n']})")
+        out.append(f"| {name} | {info['difficulty']} | {info['seeds'][0]}–{info['seeds'][1]} | "
+                   f"{'yes' if info['camera_pose_reported'] else 'no'} | " + " | ".join(cells) + " |")
+    out += ["", "### Paired tests per set (exact McNemar; physics judge, then the old image judge)", "",
+            "| set | A vs B | judge | A wins | B wins | both succeed | both fail | p |", "|---|---|---|---|---|---|---|---|"]
+    for name in sets:
+        for a, b in _PAIRS:
+            key = f"{a}_vs_{b}{_SET_SUFFIX[name]}"
+            for judge, table in (("physics", report["paired"]), ("image", report["paired_image"])):
+                pc = table[key]
+                out.append(f"| {name} | {a} vs {b} | {judge} | {pc['wins']} | {pc['losses']} | {pc['both_succeed']} | "
+                           f"{pc['both_fail']} | {pc['mcnemar_p']:.3g} |")
+    out += ["", "### Failures by rule, every method and set (physics judge / old image judge)", "",
+            "| Method | set | " + " | ".join(reasons) + " |", "|" + "---|" * (len(reasons) + 2)]
+    for m in METHODS:
+        for name in sets:
+            ph, im = (methods[m.key]["sets"][name][mode]["failures"] for mode in ("physics", "image"))
+            out.append(f"| {methods[m.key]['label']} | {name} | "
+                       + " | ".join(f"{ph.get(r, 0)} / {im.get(r, 0)}" for r in reasons) + " |")
+    out += ["", "Physics thresholds, from the end effector (`services.sim.grasp_physics.EndEffector`):", ""]
+    for name, (value, why) in EndEffector().thresholds().items():
+        out.append(f"- `{name}` = {meta['end_effector'].get(name, value):g}: {why}")
+    return out
 
 
 METRICS_MD = """Metrics (GT only, never perception output):
@@ -384,7 +468,8 @@ def report_json(report: dict[str, Any]) -> str:
 
 def run_from_args(args: argparse.Namespace) -> int:
     report = run_bench(args.n, args.seed, args.model, dense=args.dense, dense_seed=args.dense_seed,
-                       progress=not args.quiet)
+                       compound=args.compound, compound_seed=args.compound_seed, tilted=args.tilted,
+                       tilted_seed=args.tilted_seed, progress=not args.quiet)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(report_json(report))
     sys.stdout.write(render_markdown(report))

@@ -1,0 +1,44 @@
+"""Every scene-seed range of the project, in one place, and the benchmark's named scene sets.
+
+Training, tuning (validation) and benchmarking never share a scene: `tests/unit/test_grasp_bench.py`
+asserts that these ranges are disjoint. A benchmark set is (difficulty, seed range, whether the
+camera reports its pose with the pair); adding a difficulty from the scene generator is one line
+in `BENCH_SETS`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["TRAINING_SEEDS", "TEST_SEEDS", "VALIDATION_SEEDS", "STACK_SEEDS", "BenchSet", "BENCH_SETS",
+           "RESERVED_SEEDS"]
+
+TRAINING_SEEDS = range(1000, 2000)  # the CNN's teacher data; the trainer's frozen validation 1900–1939 is inside
+TEST_SEEDS = range(9001, 9011)  # unit and integration tests
+VALIDATION_SEEDS = range(20000, 30000)  # planner tuning: every value chosen on these, never on a benchmark set
+STACK_SEEDS = range(60000, 61000)  # bench/stack_bench.py
+
+
+@dataclass(frozen=True)
+class BenchSet:
+    """A named benchmark set: which generator difficulty, which seeds, whether the pose is reported."""
+
+    name: str
+    difficulty: str | None  # None: easy/medium/hard by seed (scenes.difficulty_for)
+    seeds: range
+    camera_pose_reported: bool
+    about: str
+
+
+# Until the scene generator's wider difficulties land, compound and tilted-without-pose use "hard"
+# (every hard plant has 1–2 compound leaves; camera tilt σ 4°): change the difficulty here then.
+BENCH_SETS: dict[str, BenchSet] = {s.name: s for s in (
+    BenchSet("mixed", None, range(50000, 55000), True, "easy/medium/hard in turn"),
+    BenchSet("crowded", "dense", range(55000, 56000), True, "dense canopies, neighbours reaching in"),
+    BenchSet("compound", "hard", range(56000, 57000), True, "plants with compound (tomato-like) leaves"),
+    BenchSet("tilted-without-pose", "hard", range(57000, 58000), False,
+             "tilted camera, no pose reported: the planner must find the vertical"),
+)}
+
+RESERVED_SEEDS: dict[str, range] = {"training": TRAINING_SEEDS, "test": TEST_SEEDS, "validation": VALIDATION_SEEDS,
+                                    "stack": STACK_SEEDS}
