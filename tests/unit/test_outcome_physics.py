@@ -184,3 +184,37 @@ def test_ticks_map_to_the_gap() -> None:
     assert f.ticks_for_gap(1.0) == f.open_ticks
     g = replace(f, open_ticks=1000, closed_ticks=3000)
     assert g.closing_sign == 1 and g.ticks_for_gap(g.jaw_opening_m / 2) == 2000
+
+
+def test_the_servo_close_and_the_bench_judge_agree(
+    greenhouse: Greenhouse, servo_world: tuple[GraspWorld, WorldXM430, DynamixelGripper, dict[str, float]]
+) -> None:
+    """Same world, same pose: the XM430 emulator's close and the physics judge decide alike (one code
+    path), the judge reaching the pose from a camera-frame plan as motion does."""
+    from bench.judge import PhysicsTruth, judge_physics
+
+    world, _servo, gripper, position = servo_world
+    plant = greenhouse.plant("A03")
+    surfaces = world.surfaces_for(plant)
+    rot = np.diag([1.0, -1.0, -1.0])  # looking straight down, as at the imaging pose
+    centre = plant.origin_m + np.array([0.01, -0.02, 0.5])
+    seen = set()
+    for want in ("held", "edge", "air", "stem"):
+        target = find_target(plant, surfaces, want)  # type: ignore[arg-type]
+        pose = target.tool_pose_local()
+        position.clear()
+        position.update(_machine_for(greenhouse, plant, pose).axes())
+        gripper.open_fingers()
+        gripper.close_fingers()
+        gripper.open_fingers()
+        attempt = world.attempts()[-1]
+        point_g = np.asarray(target.surface_point_local_m) + plant.origin_m
+        parts = world.parts_near(float(point_g[0]), float(point_g[1]))
+        physics = PhysicsTruth(parts, rot, centre, world.config.end_effector, {})
+        closing = np.asarray(target.closing_dir_local)
+        midrib_cam = rot.T @ np.array([closing[1], -closing[0], 0.0])
+        verdict = judge_physics(physics, rot.T @ (point_g - centre), float(np.arctan2(midrib_cam[1], midrib_cam[0])))
+        assert attempt.rule == (verdict.reason or "held") == target.decision.rule, (want, attempt.reason)
+        assert attempt.reason == verdict.detail
+        seen.add(attempt.rule)
+    assert seen == {"held", "edge", "miss", "stem"}
