@@ -543,7 +543,7 @@ def check_grasp(parts: Sequence[WorldPart], tip_m: Sequence[float] | np.ndarray,
 
     # ---- tilt, curl, depth --------------------------------------------------------------------
     if tilt > ee.max_tilt_deg:
-        return GraspCheck("tilt", f"lamina tilted {tilt:.0f}° across the slot (at most {ee.max_tilt_deg:.0f}°): "
+        return GraspCheck("tilt", f"lamina tilted {tilt:.1f}° across the slot (at most {ee.max_tilt_deg:.1f}°): "
                           "a pad pushes it away", **common)  # type: ignore[arg-type]
     if curl > ee.max_curl_mm:
         return GraspCheck("curl", f"lamina bends {curl:.1f} mm across the slot (at most {ee.max_curl_mm:g} mm): "
