@@ -1,10 +1,11 @@
 """Choosing planner values on validation scenes only: perceive each scene once, plan it with every
 candidate configuration, judge every plan on the simulator's ground truth.
 
-The validation seeds (`VALIDATION_SEEDS`) are disjoint from every benchmark seed (`bench.grasp_bench`
-starts at 50000) and from training (1000–1999): a value chosen here was never looked at on the
-benchmark. Each row of the output is one configuration: its success rate per set and its failures
-by the judge's rule.
+Each benchmark set of `bench.seeds.BENCH_SETS` has a validation twin: the same difficulty and the
+same pose rule, its seeds inside `bench.seeds.VALIDATION_SEEDS` (disjoint from every benchmark,
+training and test seed, asserted by the tests): a value chosen here was never looked at on the
+benchmark. Plans are judged by the grasp physics (`bench.judge`, physics mode). Each row of the
+output is one configuration: its success rate per set and its failures by the physics' rule.
 
     python -m bench.validation --n 24 --variants default,no_stem_clearance
 """
@@ -19,15 +20,16 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from bench.judge import judge_record, scene_oracle, truth_from_scene
+from bench.judge import judge_record, physics_truth_from_scene, scene_oracle, truth_from_scene
+from bench.seeds import BENCH_SETS, VALIDATION_SEEDS
 from services.grasp.config import GraspConfig
 
-__all__ = ["VALIDATION_SEEDS", "VARIANTS", "main"]
+__all__ = ["VALIDATION_SETS", "VARIANTS", "main"]
 
-# (set name, difficulty or None for the mixed cycle, first seed): n scenes each from there.
-VALIDATION_SEEDS: tuple[tuple[str, str | None, int], ...] = (
-    ("mixed", None, 40000),
-    ("dense", "dense", 45000),
+# Each benchmark set's validation twin: (set, difficulty, pose reported, first seed), 1000 seeds apart.
+VALIDATION_SETS: tuple[tuple[str, str | None, bool, int], ...] = tuple(
+    (s.name, s.difficulty, s.camera_pose_reported, VALIDATION_SEEDS.start + 1000 * i)
+    for i, s in enumerate(BENCH_SETS.values())
 )
 
 # Named candidate configurations: what a validation run compares.
@@ -51,24 +53,28 @@ class _Perceived:
     difficulty: str
     truth: Any
     oracle: Any
+    physics: Any
     scene: Any  # LeafScene
 
 
-def _perceive_all(n: int, *, drop_pose: bool) -> list[_Perceived]:
+def _perceive_all(n: int, sets: list[str]) -> list[_Perceived]:
     from services.perception.pipeline import Perception
     from services.sim.scenes import generate_scene
 
     perception = Perception()
     out = []
-    for set_name, level, first in VALIDATION_SEEDS:
+    for set_name, level, pose_reported, first in VALIDATION_SETS:
+        if set_name not in sets:
+            continue
         for seed in range(first, first + n):
             generated = generate_scene(seed, level)
             truth = truth_from_scene(generated)
-            pose = None if drop_pose else generated.camera_pose
+            physics = physics_truth_from_scene(generated)
+            pose = generated.camera_pose if pose_reported else None
             scene = perception.perceive(generated.pair.left_bgr, generated.pair.right_bgr, generated.calibration,
                                         scene_id=generated.name, camera_pose=pose)
             out.append(_Perceived(generated.name, set_name, generated.world.difficulty, truth,
-                                  scene_oracle(truth), scene))
+                                  scene_oracle(truth, physics=physics), physics, scene))
             print(f"perceived {generated.name} ({set_name})", file=sys.stderr, flush=True)
     return out
 
@@ -84,7 +90,8 @@ def _evaluate(scenes: list[_Perceived], config: GraspConfig) -> dict[str, Any]:
         plan = planner.plan(p.scene).plan
         g = plan.grasp
         rec = judge_record(p.truth, p.oracle, scene=p.name, difficulty=p.difficulty, status=plan.status,
-                           pixel=g.pixel if g else None, point_m=g.point_m if g else None)
+                           pixel=g.pixel if g else None, point_m=g.point_m if g else None,
+                           leaf_axis_rad=g.leaf_axis_rad if g else 0.0, physics=p.physics)
         grasp_ms.append(plan.timing_ms.get("grasp", 0.0))
         if not p.oracle.graspable:
             continue
@@ -104,20 +111,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.validation", description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=24, help="scenes per validation set")
     parser.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, of {', '.join(VARIANTS)}")
-    parser.add_argument("--no-pose", action="store_true", help="perceive without the camera pose (tilted, no pose)")
+    parser.add_argument("--sets", default=",".join(BENCH_SETS), help="comma-separated validation twins of these sets")
     args = parser.parse_args(argv)
     names = [v.strip() for v in args.variants.split(",") if v.strip()]
-    unknown = [v for v in names if v not in VARIANTS]
+    sets = [s.strip() for s in args.sets.split(",") if s.strip()]
+    unknown = [v for v in names if v not in VARIANTS] + [s for s in sets if s not in BENCH_SETS]
     if unknown or args.n < 1:
-        print(f"bench.validation: unknown variant(s) {unknown} or --n < 1", file=sys.stderr)
+        print(f"bench.validation: unknown variant(s)/set(s) {unknown} or --n < 1", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    scenes = _perceive_all(args.n, drop_pose=args.no_pose)
-    print(f"| variant | {' | '.join(s for s, _, _ in VALIDATION_SEEDS)} | failures by rule | grasp ms |")
-    print(f"|---|{'---|' * len(VALIDATION_SEEDS)}---|---|")
+    scenes = _perceive_all(args.n, sets)
+    print(f"| variant | {' | '.join(sets)} | failures by rule | grasp ms |")
+    print(f"|---|{'---|' * len(sets)}---|---|")
     for name in names:
         r = _evaluate(scenes, VARIANTS[name]())
-        cells = [f"{r['osr'].get(s, float('nan')):.1f} ({r['n'].get(s, 0)})" for s, _, _ in VALIDATION_SEEDS]
+        cells = [f"{r['osr'].get(s, float('nan')):.1f} ({r['n'].get(s, 0)})" for s in sets]
         fails = "; ".join(f"{s}: {d}" for s, d in r["failures"].items()) or "none"
         print(f"| {name} | {' | '.join(cells)} | {fails} | {r['grasp_ms_median']:.1f} |", flush=True)
     print(f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
