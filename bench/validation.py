@@ -41,6 +41,10 @@ VARIANTS: dict[str, Callable[[], GraspConfig]] = {
     "more_leaves": lambda: GraspConfig(mode="geometric", leaves_to_try=8),
     "no_vertical_estimate": lambda: GraspConfig(mode="geometric", estimate_vertical=False),
     "area_rank_200": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=200.0),
+    "area_rank_100": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=100.0),
+    "slot_double_check": lambda: GraspConfig(mode="geometric", corridor_slot_below_m=0.006),
+    "area_200_double_check": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=200.0,
+                                                 corridor_slot_below_m=0.006),
     "area_rank_600": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=600.0),
     "area_rank_600_more_leaves": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=600.0, leaves_to_try=8),
 }

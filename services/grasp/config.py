@@ -88,6 +88,9 @@ class GraspConfig(BaseModel):
     corridor_height_m: float = Field(0.15, gt=0, description="how far above the point the corridor is checked")
     corridor_own_margin_m: float = Field(0.012, ge=0, description=(
         "the target leaf's own surface this much above the point (the 12 mm slot's top) blocks"))
+    corridor_slot_below_m: float = Field(0.0, ge=0, description=(
+        "other leaves' surface from this far below the point up count too: they would lie in the slot "
+        "with the target (two leaves taken); 0 counts only surface above corridor_margin_m"))
     stem_clearance_mm: float = Field(12.0, ge=0, description=(
         "a detected stem or petiole this close to the vertical through the point (in the corridor's height "
         "band) rejects it: a finger width plus positioning error"))

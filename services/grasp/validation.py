@@ -16,7 +16,7 @@ def corridor_rule(config: GraspConfig, extra_margin_mm: float = 0.0) -> Corridor
     return CorridorRule(
         radius_m=config.gripper_clearance_radius_m + extra_margin_mm / 1000.0,
         height_m=config.corridor_height_m,
-        other_margin_m=config.corridor_margin_m,
+        other_margin_m=-config.corridor_slot_below_m if config.corridor_slot_below_m > 0 else config.corridor_margin_m,
         own_margin_m=config.corridor_own_margin_m,
         max_blocked_mm2=config.corridor_max_blocked_mm2,
     )
