@@ -9,6 +9,7 @@ import argparse
 import time
 from pathlib import Path
 
+from services.sim.levels import ALL_DIFFICULTIES
 from shared.errors import BadInput
 
 __all__ = ["register"]
@@ -23,7 +24,7 @@ def cmd_sim_scenes(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         scene = generate_scene(args.seed + i, args.difficulty)
         folder = write_scene_folder(scene, args.out)
-        print(f"{folder}  {scene.world.difficulty:6s} {len(scene.world.leaves):2d} leaves  "
+        print(f"{folder}  {scene.world.difficulty:13s} {len(scene.world.leaves):2d} leaves  "
               f"{time.perf_counter() - t0:.2f} s")
     return 0
 
@@ -35,5 +36,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--n", type=int, required=True)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--difficulty", choices=["easy", "medium", "hard", "dense"], help="default: mixed (easy, medium, hard in turn)")
+    p.add_argument("--difficulty", choices=list(ALL_DIFFICULTIES),
+                   help="default: mixed (easy, medium, hard in turn); the wider world: compound, crowded, tilted, "
+                        "tilted_nopose, wild (README: nuisances)")
     p.set_defaults(func=cmd_sim_scenes)

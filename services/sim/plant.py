@@ -15,24 +15,33 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from services.sim.furniture import (
+    POT_RIM_WIDTH_M,
+    LabelSpec,
+    PotSpec,
+    SolidBox,
+    bench,
+    label_stake,
+    seedling_tray,
+)
+from services.sim.levels import ALL_DIFFICULTIES, DIFFICULTIES, WIDE_DIFFICULTIES
+
 __all__ = [
     "LeafSpec",
     "TubeSpec",
     "PlantWorld",
     "SolidBox",
+    "PotSpec",
+    "LabelSpec",
     "SurfacePoints",
     "DIFFICULTIES",
+    "WIDE_DIFFICULTIES",
     "ALL_DIFFICULTIES",
     "generate_world",
     "sample_leaf",
     "sample_tube",
 ]
 
-DIFFICULTIES = ("easy", "medium", "hard")  # the mixed scene sets cycle through these
-# "dense": a crowded canopy beyond "hard" (more, closer leaves, more compound leaves and neighbours,
-# harsher light and camera tilt), generated only when asked for by name, so the seeds of the mixed
-# sets keep their scenes.
-ALL_DIFFICULTIES = (*DIFFICULTIES, "dense")
 
 # Point kinds in SurfacePoints.kind
 KIND_LEAF = 1
@@ -58,6 +67,7 @@ class LeafSpec:
     colour_bgr: tuple[float, float, float]
     texture_seed: int
     compound_parent: int | None = None  # id of the compound leaf this leaflet belongs to
+    plant: int = 0  # which plant of the scene it grows on: 0 the target, 1… its neighbours
 
 
 @dataclass(frozen=True)
@@ -69,15 +79,7 @@ class TubeSpec:
     end_m: tuple[float, float, float]
     radius_m: float
     colour_bgr: tuple[float, float, float]
-
-
-@dataclass(frozen=True)
-class SolidBox:
-    """An axis-aligned box in world metres (z up, the pot's soil at z = 0)."""
-
-    min_m: tuple[float, float, float]
-    max_m: tuple[float, float, float]
-    kind: str  # "tray_rim" | "bench" | "label" | …
+    plant: int = 0  # which plant it belongs to (0 the target)
 
 
 @dataclass
@@ -104,6 +106,15 @@ class PlantWorld:
     # Solid things of the scene that are no plant (tray walls, bench edges, label stakes): what the
     # descending fingers can hit besides leaves, stems and the pot (whose rim follows from the pot).
     solids: list[SolidBox] = field(default_factory=list)
+    # The wider levels' world (defaults: what the four original levels have always had).
+    pots: list[PotSpec] = field(default_factory=list)  # neighbour plants' pots (the target's is above)
+    labels: list[LabelSpec] = field(default_factory=list)  # printed cards among the solids
+    pose_reported: bool = True  # False: the camera's pose is not reported with the pair
+    floor_z_m: float | None = None  # ground beyond a bench's edge; None: the ground is at -pot_height_m
+    blur_sigma_px: float = 0.6  # lens blur (Gaussian sigma, pixels)
+    specular_strength: float = 0.0  # peak of the leaves' Blinn-Phong highlight, share of full scale
+    specular_exponent: float = 30.0
+    leaf_shadow_strength: float = 0.0  # darkening of leaves in other leaves' shadow (0: none cast)
 
 
 @dataclass
@@ -342,6 +353,8 @@ def generate_world(seed: int, difficulty: str = "medium") -> PlantWorld:
     """A deterministic plant for `seed`; difficulty sets leaf count, overlap and nuisance levels."""
     if difficulty not in ALL_DIFFICULTIES:
         raise ValueError(f"difficulty must be one of {ALL_DIFFICULTIES}, not {difficulty!r}")
+    if difficulty in WIDE_DIFFICULTIES:
+        return _wide_world(seed, difficulty)
     rng = np.random.default_rng(seed)
     level = ALL_DIFFICULTIES.index(difficulty)
     n_simple = int(rng.integers(*((3, 6), (5, 9), (7, 12), (10, 16))[level]))
@@ -422,4 +435,342 @@ def sample_world(world: PlantWorld, spacing_m: float) -> SurfacePoints:
         kind=np.concatenate([p.kind for p in parts]),
         edge_mm=np.concatenate([p.edge_mm for p in parts]),
         midrib_mm=np.concatenate([p.midrib_mm for p in parts]),
+    )
+
+
+# ---- the wider world (issue 10) -------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _WideLevel:
+    """What one wider level draws: counts are half-open integer ranges, the rest uniform ranges."""
+
+    simple_leaves: tuple[int, int]  # the target plant's simple leaves
+    tomato_leaves: tuple[int, int]  # its compound (tomato-like) leaves
+    neighbour_plants: tuple[int, int]  # whole plants in their own pots around it
+    overhangs: tuple[int, int]  # neighbour leaves placed 5–15 cm above one of the target's leaves
+    range_m: tuple[float, float]  # camera height above the highest leaf near the target
+    tilt_deg: tuple[float, float]  # optical axis from the vertical
+    pose_reported: float  # probability that the pose comes with the pair
+    backgrounds: tuple[str, ...]
+    labels: tuple[int, int]  # printed labels on stakes
+    cup_per_m: tuple[float, float]  # curl (edges up when > 0)
+    droop_per_m: tuple[float, float]
+    specular: tuple[float, float]
+    leaf_shadow: tuple[float, float]
+    blur_sigma_px: tuple[float, float]
+    noise_sigma: tuple[float, float]
+
+
+_ALL_BACKGROUNDS = ("soil", "seedling_tray", "wood", "bench")
+_WIDE_LEVELS = {
+    # A tomato plant seen from close: compound leaves with small serrated leaflets, on trays or wood.
+    "compound": _WideLevel((0, 3), (3, 7), (0, 1), (0, 1), (0.25, 0.35), (0.0, 2.0), 1.0,
+                           ("seedling_tray", "wood", "soil"), (0, 2), (-8.0, 25.0), (2.0, 10.0),
+                           (0.0, 0.25), (0.2, 0.45), (0.6, 1.2), (1.0, 3.0)),
+    # Several potted plants per view, neighbours' leaves overhanging the target's from above.
+    "crowded": _WideLevel((5, 10), (0, 3), (2, 5), (1, 3), (0.3, 0.5), (0.0, 2.0), 1.0,
+                          ("bench", "seedling_tray", "soil", "wood"), (0, 3), (-6.0, 15.0), (1.0, 8.0),
+                          (0.0, 0.3), (0.25, 0.5), (0.6, 1.2), (1.0, 3.5)),
+    # A camera mounted 3–10° off the vertical, its pose reported with the pair …
+    "tilted": _WideLevel((5, 9), (0, 2), (0, 2), (0, 1), (0.25, 0.5), (3.0, 10.0), 1.0,
+                         _ALL_BACKGROUNDS, (0, 2), (-6.0, 15.0), (1.0, 8.0),
+                         (0.0, 0.3), (0.2, 0.45), (0.6, 1.2), (1.0, 3.0)),
+    # … or not (GeneratedScene.camera_pose is None).
+    "tilted_nopose": _WideLevel((5, 9), (0, 2), (0, 2), (0, 1), (0.25, 0.5), (3.0, 10.0), 0.0,
+                                _ALL_BACKGROUNDS, (0, 2), (-6.0, 15.0), (1.0, 8.0),
+                                (0.0, 0.3), (0.2, 0.45), (0.6, 1.2), (1.0, 3.0)),
+    # Every nuisance at once, each at its widest.
+    "wild": _WideLevel((3, 12), (0, 4), (0, 4), (0, 3), (0.25, 0.5), (0.0, 10.0), 0.5,
+                       _ALL_BACKGROUNDS, (0, 3), (-10.0, 35.0), (1.0, 14.0),
+                       (0.0, 0.6), (0.0, 0.6), (0.6, 2.0), (1.0, 6.0)),
+}
+# Each level draws from its own stream, so no level's seed shares draws with another's.
+_WIDE_STREAM = {name: 0x77_1D_00 + i for i, name in enumerate(WIDE_DIFFICULTIES)}
+
+# Leaf colours from yellow-green to dark green, and purple-tinged (anthocyanin) greens.
+_PALETTES_BGR: dict[str, tuple[tuple[float, float, float], ...]] = {
+    "yellow_green": ((42.0, 168.0, 150.0), (50.0, 178.0, 140.0), (38.0, 150.0, 128.0)),
+    "green": tuple((float(b), float(g), float(r)) for b, g, r in _LEAF_GREENS_BGR),
+    "dark_green": ((30.0, 80.0, 36.0), (38.0, 92.0, 46.0), (28.0, 68.0, 30.0)),
+}
+_PURPLE_BGR = (110.0, 45.0, 120.0)
+
+
+def _wide_leaf_colour(rng: np.random.Generator, family: str) -> tuple[float, float, float]:
+    """One leaf's albedo in a plant's colour family ("purple" blends a green with purple, 30–70 %)."""
+    if family == "purple":
+        green = np.asarray(_PALETTES_BGR["green"][int(rng.integers(len(_PALETTES_BGR["green"])))])
+        base = green + float(rng.uniform(0.3, 0.7)) * (np.asarray(_PURPLE_BGR) - green)
+    else:
+        options = _PALETTES_BGR[family]
+        base = np.asarray(options[int(rng.integers(len(options)))])
+    base = base * rng.uniform(0.9, 1.1) + rng.normal(0, 4, 3)
+    return (float(base[0]), float(base[1]), float(base[2]))
+
+
+def _point_on_midrib(leaf: LeafSpec, x_m: float) -> np.ndarray:
+    """World point of the midrib `x_m` along it (the leaf surface at y = 0; see `sample_leaf`)."""
+    local = np.array([x_m, 0.0, -leaf.droop_per_m * x_m * x_m], np.float32)
+    rot = _rotation(leaf.azimuth_rad, leaf.elevation_rad, leaf.roll_rad)
+    return np.asarray(rot @ local + np.asarray(leaf.base_m, np.float32), np.float64)
+
+
+def _curl(rng: np.random.Generator, lvl: _WideLevel) -> dict[str, object]:
+    return dict(droop_per_m=float(rng.uniform(*lvl.droop_per_m)), cup_per_m=float(rng.uniform(*lvl.cup_per_m)),
+                roll_rad=float(rng.normal(0, 0.2)))
+
+
+def _tomato_leaf(
+    rng: np.random.Generator, first_id: int, base: np.ndarray, azimuth: float, parent_id: int, plant: int,
+    family: str, lvl: _WideLevel,
+) -> tuple[list[LeafSpec], list[TubeSpec]]:
+    """A tomato leaf: a rachis with a terminal leaflet, 3–5 lateral pairs and small intercalary leaflets.
+
+    Leaflets are 20–70 mm long and 15–34 mm wide (the intercalary ones 15–17 mm), deeply serrated.
+    """
+    rachis_len = float(rng.uniform(0.12, 0.24))
+    elev = float(rng.uniform(0.05, 0.4))
+    direction = np.array([np.cos(azimuth) * np.cos(elev), np.sin(azimuth) * np.cos(elev), np.sin(elev)])
+    tip = base + direction * rachis_len - np.array([0, 0, rng.uniform(0.0, 0.03)])
+    ctrl = base + direction * rachis_len * 0.5 + np.array([0, 0, rng.uniform(0.005, 0.02)])
+    colour = (62.0, 130.0, 100.0)
+    tubes = [TubeSpec(_t3(base), _t3(ctrl), _t3(tip), float(rng.uniform(0.0012, 0.0022)), colour, plant)]
+    leaflets: list[LeafSpec] = []
+    leaf_colour = np.asarray(_wide_leaf_colour(rng, family))
+    teeth, serration = int(rng.integers(7, 15)), float(rng.uniform(0.12, 0.3))
+    next_id = first_id
+
+    def leaflet(at: np.ndarray, ang: float, length_m: float, width_m: float) -> None:
+        nonlocal next_id
+        stalk = float(rng.uniform(0.003, 0.01))
+        leaf_base = at + np.array([np.cos(ang), np.sin(ang), 0.0]) * stalk + np.array([0, 0, 0.002])
+        tubes.append(TubeSpec(_t3(at), _t3((at + leaf_base) / 2), _t3(leaf_base), 0.0009, colour, plant))
+        tint = leaf_colour * rng.uniform(0.94, 1.06, 3)
+        leaflets.append(LeafSpec(
+            instance_id=next_id, base_m=_t3(leaf_base), azimuth_rad=float(ang),
+            elevation_rad=float(rng.uniform(-0.05, 0.35)), length_m=length_m, half_width_m=width_m / 2,
+            shape=str(rng.choice(["ovate", "elliptic", "lanceolate"], p=[0.6, 0.25, 0.15])),
+            teeth=teeth, serration=serration, colour_bgr=(float(tint[0]), float(tint[1]), float(tint[2])),
+            texture_seed=int(rng.integers(2**31)), compound_parent=parent_id, plant=plant,
+            **_curl(rng, lvl),  # type: ignore[arg-type]
+        ))
+        next_id += 1
+
+    length = float(rng.uniform(0.04, 0.07))
+    leaflet(tip, azimuth, length, float(rng.uniform(0.018, 0.034)))  # terminal leaflet
+    pairs = int(rng.integers(3, 6))
+    for k in range(pairs):
+        t = 0.25 + 0.6 * k / (pairs - 1)
+        at = (1 - t) ** 2 * base + 2 * (1 - t) * t * ctrl + t**2 * tip
+        for sign in (-1.0, 1.0):
+            length = float(rng.uniform(0.025, 0.06))
+            width = min(float(rng.uniform(0.015, 0.032)), 0.6 * length)
+            leaflet(at, azimuth + sign * float(rng.uniform(0.9, 1.35)), length, width)
+        if k + 1 < pairs and rng.random() < 0.5:  # an intercalary leaflet between two pairs
+            t_mid = t + 0.3 / (pairs - 1)
+            at = (1 - t_mid) ** 2 * base + 2 * (1 - t_mid) * t_mid * ctrl + t_mid**2 * tip
+            sign = float(rng.choice([-1.0, 1.0]))
+            leaflet(at, azimuth + sign * float(rng.uniform(1.1, 1.5)), float(rng.uniform(0.02, 0.03)),
+                    float(rng.uniform(0.015, 0.017)))
+    return leaflets, tubes
+
+
+def _t3(v: np.ndarray) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def _wide_plant(
+    rng: np.random.Generator, lvl: _WideLevel, plant: int, soil_m: np.ndarray, first_id: int,
+    n_simple: int, n_tomato: int, stem_top_m: float,
+) -> tuple[list[LeafSpec], list[TubeSpec]]:
+    """One whole plant on the stem at `soil_m` (the centre of its pot's soil): leaves, petioles, rachises."""
+    family = str(rng.choice(["yellow_green", "green", "dark_green", "purple"], p=[0.2, 0.4, 0.25, 0.15]))
+    stem_colour = (70.0, 140.0, 120.0)
+    tubes = [TubeSpec(_t3(soil_m), _t3(soil_m + [0.005, -0.004, stem_top_m / 2]), _t3(soil_m + [0, 0, stem_top_m]),
+                      float(rng.uniform(0.003, 0.005)), stem_colour, plant)]
+    leaves: list[LeafSpec] = []
+    next_id = first_id
+    az0 = float(rng.uniform(0, 2 * np.pi))
+    n_attach = n_simple + n_tomato
+    tomato_slots = set(rng.permutation(n_attach)[:n_tomato].tolist())
+    for k in range(n_attach):
+        azimuth = az0 + k * 2.39996 + float(rng.normal(0, 0.25))
+        height = stem_top_m * (0.35 + 0.65 * (k + 1) / n_attach) + float(rng.normal(0, 0.01))
+        attach = soil_m + np.array([0.0, 0.0, height])
+        petiole = float(rng.uniform(0.015, 0.05))
+        base = attach + np.array([np.cos(azimuth), np.sin(azimuth), 0.0]) * petiole + np.array(
+            [0, 0, rng.uniform(-0.005, 0.015)])
+        if k in tomato_slots:
+            leaflets, more = _tomato_leaf(rng, next_id, base, azimuth, 1000 * (plant + 1) + k, plant, family, lvl)
+            leaves.extend(leaflets)
+            tubes.extend(more)
+            next_id += len(leaflets)
+        else:
+            leaves.append(_simple_leaf(rng, next_id, base, azimuth, float(rng.uniform(0.8, 1.2)), plant=plant,
+                                       colour_bgr=_wide_leaf_colour(rng, family), **_curl(rng, lvl)))
+            next_id += 1
+        ctrl = (attach + base) / 2 + np.array([0, 0, 0.01])
+        tubes.append(TubeSpec(_t3(attach), _t3(ctrl), _t3(base), float(rng.uniform(0.0015, 0.0028)), stem_colour, plant))
+    return leaves, tubes
+
+
+def _overhang(
+    rng: np.random.Generator, below: LeafSpec, neighbour: PotSpec, stem_top_m: float, instance_id: int,
+    family: str, lvl: _WideLevel,
+) -> tuple[LeafSpec, TubeSpec] | None:
+    """A leaf of `neighbour`'s plant whose midrib passes 5–15 cm straight above `below`'s midrib centre.
+
+    None when the neighbour stands too close for its leaf to reach over from its own stem.
+    """
+    target = _point_on_midrib(below, 0.5 * below.length_m)
+    stem_xy = np.asarray(neighbour.centre_m[:2], np.float64)
+    to_target = target[:2] - stem_xy
+    dist = float(np.linalg.norm(to_target))
+    d = to_target / max(dist, 1e-9)
+    length = float(rng.uniform(0.08, 0.14))
+    elev, droop = float(rng.uniform(-0.05, 0.15)), float(rng.uniform(1.0, 4.0))
+    above_m = float(rng.uniform(0.05, 0.15))
+    for frac in (float(rng.uniform(0.5, 0.8)), 0.4, 0.3):
+        x = length * frac
+        horiz = x * np.cos(elev) + droop * x * x * np.sin(elev)
+        if dist - horiz >= 0.015:  # room for a petiole from the neighbour's stem
+            break
+    else:
+        return None
+    rise = x * np.sin(elev) - droop * x * x * np.cos(elev)
+    base = np.array([*(target[:2] - d * horiz), target[2] + above_m - rise])
+    leaf = _simple_leaf(rng, instance_id, base, float(np.arctan2(d[1], d[0])), 1.0, length_m=length,
+                        elevation_rad=elev, droop_per_m=droop, roll_rad=0.0, cup_per_m=float(rng.uniform(-4, 6)),
+                        colour_bgr=_wide_leaf_colour(rng, family), plant=neighbour.plant)
+    attach = np.array([stem_xy[0], stem_xy[1], min(base[2], neighbour.centre_m[2] + stem_top_m)])
+    ctrl = (attach + base) / 2 + np.array([0, 0, 0.02])
+    return leaf, TubeSpec(_t3(attach), _t3(ctrl), _t3(base), float(rng.uniform(0.0018, 0.003)),
+                          (70.0, 140.0, 120.0), neighbour.plant)
+
+
+def _tilt_about_xy_deg(tilt_deg: float, azimuth_rad: float) -> tuple[float, float]:
+    """Rotations about camera x and y (as `render.camera_for_world` applies them) that tilt the optical
+    axis exactly `tilt_deg` from straight down, towards `azimuth_rad` in world XY."""
+    s = np.sin(np.radians(tilt_deg))
+    ay = np.arcsin(s * np.cos(azimuth_rad))
+    ax = np.arcsin(s * np.sin(azimuth_rad) / np.cos(ay))
+    return float(np.degrees(ax)), float(np.degrees(ay))
+
+
+def _aimed_offset(tilt_xy_deg: tuple[float, float], height_m: float, aim_m: np.ndarray) -> tuple[float, float]:
+    """Camera XY that puts the tilted optical axis through `aim_m` (the gantry centres the plant)."""
+    ax, ay = np.radians(tilt_xy_deg)
+    axis = np.array([np.sin(ay), np.sin(ax) * np.cos(ay), -np.cos(ax) * np.cos(ay)])
+    t = (height_m - aim_m[2]) / -axis[2]
+    return float(aim_m[0] - t * axis[0]), float(aim_m[1] - t * axis[1])
+
+
+def _wide_world(seed: int, difficulty: str) -> PlantWorld:
+    """A scene of the wider levels: the target plant, neighbours, furniture, camera and light."""
+    lvl = _WIDE_LEVELS[difficulty]
+    rng = np.random.default_rng([seed, _WIDE_STREAM[difficulty]])
+    pot_radius = float(rng.uniform(0.06, 0.09))
+    pot_height = float(rng.uniform(0.1, 0.14))
+    ground_z = -pot_height
+    stem_top = float(rng.uniform(0.1, 0.22))
+    leaves, tubes = _wide_plant(rng, lvl, 0, np.zeros(3), 1, int(rng.integers(*lvl.simple_leaves)),
+                                int(rng.integers(*lvl.tomato_leaves)), stem_top)
+    # Neighbours in their own pots on the same ground, not overlapping any other pot.
+    pots: list[PotSpec] = []
+    footprints = [(0.0, 0.0, pot_radius + POT_RIM_WIDTH_M)]
+    neighbour_stems: list[float] = []
+    for j in range(int(rng.integers(*lvl.neighbour_plants))):
+        radius, height = float(rng.uniform(0.05, 0.085)), float(rng.uniform(0.09, 0.16))
+        for _ in range(30):
+            ang = float(rng.uniform(0, 2 * np.pi))
+            dist = pot_radius + radius + 2 * POT_RIM_WIDTH_M + float(rng.uniform(0.01, 0.1))
+            cx, cy = dist * np.cos(ang), dist * np.sin(ang)
+            if all(np.hypot(cx - x, cy - y) >= r + radius + POT_RIM_WIDTH_M + 0.005 for x, y, r in footprints):
+                break
+        else:
+            continue
+        pot = PotSpec((float(cx), float(cy), ground_z + height), radius, height, j + 1)
+        n_stem = float(rng.uniform(0.15, 0.32))
+        more_leaves, more_tubes = _wide_plant(rng, lvl, j + 1, np.asarray(pot.centre_m), len(leaves) + 1,
+                                              int(rng.integers(4, 9)), int(rng.integers(0, 2)), n_stem)
+        leaves += more_leaves
+        tubes += more_tubes
+        pots.append(pot)
+        footprints.append((pot.centre_m[0], pot.centre_m[1], radius + POT_RIM_WIDTH_M))
+        neighbour_stems.append(n_stem)
+    # Overhangs: a neighbour's leaf 5–15 cm straight above one of the target's leaves.
+    overhangs = 0
+    if pots:
+        own = [leaf for leaf in leaves if leaf.plant == 0 and leaf.length_m >= 0.03]
+        for _ in range(int(rng.integers(*lvl.overhangs))):
+            below = own[int(rng.integers(len(own)))]
+            centre = _point_on_midrib(below, 0.5 * below.length_m)
+            j = int(np.argmin([np.hypot(p.centre_m[0] - centre[0], p.centre_m[1] - centre[1]) for p in pots]))
+            family = str(rng.choice(["yellow_green", "green", "dark_green", "purple"]))
+            made = _overhang(rng, below, pots[j], neighbour_stems[j], len(leaves) + 1, family, lvl)
+            if made is not None:
+                leaves.append(made[0])
+                tubes.append(made[1])
+                overhangs += 1
+    # Background and its solids.
+    background = str(rng.choice(list(lvl.backgrounds)))
+    solids: list[SolidBox] = []
+    floor_z: float | None = None
+    if background == "seedling_tray":
+        solids += seedling_tray(rng, ground_z, footprints)
+    elif background == "bench":
+        boxes, floor_z = bench(rng, ground_z, footprints)
+        solids += boxes
+    labels: list[LabelSpec] = []
+    for _ in range(int(rng.integers(*lvl.labels))):
+        where = int(rng.integers(len(pots) + 1))
+        if where == 0:
+            cx, cy, cz, radius = 0.0, 0.0, 0.0, pot_radius
+        else:
+            pot = pots[where - 1]
+            cx, cy, cz, radius = *pot.centre_m, pot.radius_m
+        ang, r = float(rng.uniform(0, 2 * np.pi)), radius * float(rng.uniform(0.45, 0.8))
+        boxes, label = label_stake(rng, (cx + r * np.cos(ang), cy + r * np.sin(ang), cz), len(solids) + 1)
+        solids += boxes
+        labels.append(label)
+    # Camera: the range is to the highest leaf near the target; a tilted camera still aims at the plant.
+    # The camera also keeps 0.25 m above every leaf near the target (neighbours' overhangs included).
+    near = [leaf for leaf in leaves if np.hypot(leaf.base_m[0], leaf.base_m[1]) < 0.25]
+    range_m = float(rng.uniform(*lvl.range_m))
+    camera_height = max(_top_m([leaf for leaf in leaves if leaf.plant == 0]) + range_m, _top_m(near) + 0.25)
+    tilt_deg, tilt_az = float(rng.uniform(*lvl.tilt_deg)), float(rng.uniform(0, 2 * np.pi))
+    tilt_xy = _tilt_about_xy_deg(tilt_deg, tilt_az)
+    aim = np.array([rng.normal(0, 0.015), rng.normal(0, 0.015), 0.5 * stem_top])
+    light = np.array([rng.normal(0, 0.5), rng.normal(0, 0.5), 1.0])
+    light /= np.linalg.norm(light)
+    warm = float(rng.uniform(-0.15, 0.15))
+    return PlantWorld(
+        seed=seed,
+        difficulty=difficulty,
+        leaves=leaves,
+        tubes=tubes,
+        pot_radius_m=pot_radius,
+        pot_height_m=pot_height,
+        soil_colour_bgr=_soil_colour(rng),
+        background=background,
+        light_dir=(float(light[0]), float(light[1]), float(light[2])),
+        gain=float(rng.uniform(0.7, 1.3)),
+        colour_temperature_bgr=(1.0 - warm, 1.0, 1.0 + warm),
+        shadow_strength=float(rng.uniform(0.2, 0.5)),
+        noise_sigma=float(rng.uniform(*lvl.noise_sigma)),
+        camera_height_m=camera_height,
+        camera_tilt_deg=tilt_xy,
+        camera_offset_m=_aimed_offset(tilt_xy, camera_height, aim),
+        extra={"range_m": range_m, "tilt_deg": tilt_deg, "tilt_azimuth_deg": float(np.degrees(tilt_az)),
+               "overhangs": float(overhangs)},
+        solids=solids,
+        pots=pots,
+        labels=labels,
+        pose_reported=bool(rng.random() < lvl.pose_reported),
+        floor_z_m=floor_z,
+        blur_sigma_px=float(rng.uniform(*lvl.blur_sigma_px)),
+        specular_strength=float(rng.uniform(*lvl.specular)),
+        specular_exponent=float(rng.uniform(15.0, 60.0)),
+        leaf_shadow_strength=float(rng.uniform(*lvl.leaf_shadow)),
     )

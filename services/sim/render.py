@@ -14,7 +14,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from services.sim.plant import KIND_STEM, PlantWorld, SurfacePoints, sample_leaf, sample_tube
+from services.sim.furniture import POT_RIM_WIDTH_M, label_texture
+from services.sim.plant import KIND_LEAF, KIND_STEM, PlantWorld, SurfacePoints, sample_leaf, sample_tube
 from shared.calibration import StereoCalibration
 
 __all__ = ["CameraExtrinsics", "RenderedPair", "camera_for_world", "render_pair", "world_points"]
@@ -111,6 +112,8 @@ def _ground_textures(world: PlantWorld) -> tuple[np.ndarray, np.ndarray]:
     specks = cv2.resize(specks, (_GROUND_RES, _GROUND_RES), interpolation=cv2.INTER_LINEAR)
     soil += 150.0 * specks[..., None]
     ground = np.empty_like(soil)
+    if world.background in _WIDE_GROUNDS:
+        return np.clip(soil, 0, 255), np.clip(_WIDE_GROUNDS[world.background](rng, soil), 0, 255)
     if world.background == "tray":
         ground[:] = (34.0, 34.0, 38.0)
         coords = (np.arange(_GROUND_RES) / _GROUND_RES) * _GROUND_EXTENT_M
@@ -164,7 +167,7 @@ def _background(
 
     t_soil, p_soil = hit(0.0)
     r_soil = np.hypot(p_soil[..., 0], p_soil[..., 1])
-    t_ground, p_ground = hit(-world.pot_height_m)
+    t_ground, p_ground = hit(-world.pot_height_m if world.floor_z_m is None else world.floor_z_m)
     in_pot = r_soil <= world.pot_radius_m
     on_rim = (~in_pot) & (r_soil <= world.pot_radius_m + 0.008)
     use_top = in_pot | on_rim
@@ -197,7 +200,11 @@ def render_pair(world: PlantWorld, calib: StereoCalibration, camera: CameraExtri
     canopy = 0.72 + 0.28 * np.clip(pts.xyz[:, 2] / max(stem_top, 1e-3), 0, 1)
     shaded = pts.colour * (lambert * canopy)[:, None]
     textures = _ground_textures(world)
-    shadows = (_shadow_map(world, pts, 0.0), _shadow_map(world, pts, -world.pot_height_m))
+    shadows = (_shadow_map(world, pts, 0.0),
+               _shadow_map(world, pts, -world.pot_height_m if world.floor_z_m is None else world.floor_z_m))
+    if world.leaf_shadow_strength > 0:
+        shaded *= (1.0 - world.leaf_shadow_strength * _leaf_shadows(world, pts))[:, None]
+    furniture = _Furniture(world, pts, textures) if (world.solids or world.pots) else None
     h, w = calib.height, calib.width
     images: list[np.ndarray] = []
     gt: dict[str, np.ndarray] = {}
@@ -205,11 +212,18 @@ def render_pair(world: PlantWorld, calib: StereoCalibration, camera: CameraExtri
         xyz_side = cam_xyz - np.array([shift_m, 0.0, 0.0], np.float32)
         buf = _splat(xyz_side, calib, u_off)
         bg_col, bg_depth, bg_pts = _background(world, calib, cam, u_off, shift_m, textures, shadows)
+        bg_normal = None
+        if furniture is not None:
+            bg_col, bg_depth, bg_pts, bg_normal = furniture.cast(calib, cam, u_off, shift_m, bg_col, bg_depth, bg_pts)
         has = buf != _EMPTY
         winner = np.where(has, buf & _INDEX_MASK, 0).reshape(h, w)
         pt_depth = np.where(has, (buf >> _INDEX_BITS) * _DEPTH_QUANTUM_M, np.inf).reshape(h, w)
         fg = (pt_depth < bg_depth).astype(bool)
-        img = np.where(fg[..., None], shaded[winner], bg_col)
+        if world.specular_strength > 0:
+            eye = cam.centre_m + cam.rotation[:, 0] * shift_m
+            img = np.where(fg[..., None], shaded[winner] + _specular(world, pts, winner, fg, eye), bg_col)
+        else:
+            img = np.where(fg[..., None], shaded[winner], bg_col)
         images.append(img)
         if side == 0:
             gt["depth"] = np.where(fg, cam_xyz[winner, 2], bg_depth).astype(np.float32)
@@ -217,7 +231,8 @@ def render_pair(world: PlantWorld, calib: StereoCalibration, camera: CameraExtri
             gt["stem"] = fg & (pts.kind[winner] == KIND_STEM)
             n_cam = (pts.normal @ cam.rotation)[winner]
             n_cam = np.where((n_cam[..., 2:3] > 0), -n_cam, n_cam)  # face the camera
-            gt["normals"] = np.where(fg[..., None], n_cam, np.array([0, 0, -1], np.float32)).astype(np.float32)
+            bg_n = np.array([0, 0, -1], np.float32) if bg_normal is None else bg_normal
+            gt["normals"] = np.where(fg[..., None], n_cam, bg_n).astype(np.float32)
             gt["edge"] = np.where(fg & (gt["labels"] > 0), pts.edge_mm[winner], np.nan).astype(np.float32)
             gt["midrib"] = np.where(fg & (gt["labels"] > 0), pts.midrib_mm[winner], np.nan).astype(np.float32)
             gt["points"] = np.where(fg[..., None], cam_xyz[winner], bg_pts).astype(np.float32)
@@ -226,10 +241,255 @@ def render_pair(world: PlantWorld, calib: StereoCalibration, camera: CameraExtri
     out = []
     for side, img in enumerate(images):
         # Lens blur, then sensor: gain, white balance, shot-like noise; the right sensor differs slightly.
-        img = cv2.GaussianBlur(img, (0, 0), 0.6)
+        img = cv2.GaussianBlur(img, (0, 0), world.blur_sigma_px)
         gain = world.gain * (1.0 if side == 0 else float(rng.uniform(0.98, 1.02)))
         img = img * gain * temp
         img = img + rng.normal(0.0, world.noise_sigma, img.shape).astype(np.float32)
         out.append(np.clip(img, 0, 255).astype(np.uint8))
     return RenderedPair(out[0], out[1], gt["depth"], gt["labels"], gt["stem"], gt["normals"], gt["edge"], gt["midrib"],
                         gt["points"])
+
+
+# ---- the wider levels: grounds, furniture, leaf shadows, highlights ------------------------------
+
+
+def _wood_ground(rng: np.random.Generator, soil: np.ndarray) -> np.ndarray:
+    """Wooden planks along world x: 8–15 cm boards with grain and dark seams."""
+    coords = (np.arange(_GROUND_RES, dtype=np.float32) / _GROUND_RES) * _GROUND_EXTENT_M
+    plank_m = float(rng.uniform(0.08, 0.15))
+    board = np.floor(coords / plank_m).astype(np.int64)
+    tone = rng.uniform(0.8, 1.15, board.max() + 1).astype(np.float32)[board]  # per board (rows)
+    warp = _noise_texture(rng, _GROUND_RES, ((8, 0.02), (32, 0.006)))
+    grain = np.sin((coords[:, None] + warp) * 2 * np.pi / float(rng.uniform(0.003, 0.006)))
+    base = np.asarray((70.0, 118.0, 165.0), np.float32) * float(rng.uniform(0.75, 1.1))
+    wood = base[None, None, :] * (tone[:, None, None] * (0.88 + 0.12 * grain[..., None]))
+    wood += _noise_texture(rng, _GROUND_RES, ((256, 5.0), (1024, 7.0)))[..., None]
+    seam = np.abs(((coords / plank_m) % 1.0) - 0.5) > 0.49
+    wood[seam] *= 0.35
+    return wood
+
+
+def _tray_ground(rng: np.random.Generator, soil: np.ndarray) -> np.ndarray:
+    """The soil in a seedling tray's cells (their walls are solids of the world)."""
+    return soil * 0.8 + _noise_texture(rng, _GROUND_RES, ((512, 6.0),))[..., None]
+
+
+def _floor_ground(rng: np.random.Generator, soil: np.ndarray) -> np.ndarray:
+    """A concrete floor (seen beyond a bench's edge)."""
+    floor = np.full_like(soil, 88.0) + _noise_texture(rng, _GROUND_RES, ((64, 10.0), (512, 9.0), (1024, 8.0)))[..., None]
+    return floor * np.asarray((0.95, 1.0, 1.02), np.float32)
+
+
+def _soil_ground(rng: np.random.Generator, soil: np.ndarray) -> np.ndarray:
+    return soil * 0.85 + _noise_texture(rng, _GROUND_RES, ((128, 8.0), (1024, 10.0)))[..., None]
+
+
+_WIDE_GROUNDS = {"wood": _wood_ground, "seedling_tray": _tray_ground, "bench": _floor_ground, "soil_bed": _soil_ground}
+
+
+def _mesh_texture(seed: int) -> np.ndarray:
+    """A galvanised expanded-metal bench top over the world-XY texture grid (BGR float32)."""
+    rng = np.random.default_rng(seed)
+    coords = (np.arange(_GROUND_RES, dtype=np.float32) / _GROUND_RES) * _GROUND_EXTENT_M
+    pitch = float(rng.uniform(0.012, 0.02))
+    a = (coords[None, :] + coords[:, None]) / pitch
+    b = (coords[None, :] - coords[:, None]) / pitch
+    strand = (np.abs((a % 1.0) - 0.5) > 0.38) | (np.abs((b % 1.0) - 0.5) > 0.38)
+    metal = np.where(strand, np.float32(150.0), np.float32(45.0))
+    metal = metal + _noise_texture(rng, _GROUND_RES, ((256, 6.0), (1024, 8.0)))
+    return np.repeat(metal[..., None], 3, axis=2) * np.asarray((1.02, 1.0, 0.97), np.float32)
+
+
+def _world_uv(pw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    scale = _GROUND_RES / _GROUND_EXTENT_M
+    return (((pw[..., 0] + _GROUND_EXTENT_M / 2) * scale).astype(np.float32),
+            ((pw[..., 1] + _GROUND_EXTENT_M / 2) * scale).astype(np.float32))
+
+
+def _sample(tex: np.ndarray, mx: np.ndarray, my: np.ndarray, border: int = cv2.BORDER_REFLECT) -> np.ndarray:
+    """Bilinear texture look-up at float pixel coordinates (2-D maps, as for an image window)."""
+    return cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=border)
+
+
+class _Furniture:
+    """Pots (walls, neighbours' soil and rims) and solid boxes, ray-cast into the background.
+
+    Each object is cast only inside the image box its corners project to, so thin tray walls and
+    small labels cost little.
+    """
+
+    def __init__(self, world: PlantWorld, pts: SurfacePoints, textures: tuple[np.ndarray, np.ndarray]) -> None:
+        self.world = world
+        self.light = np.asarray(world.light_dir, np.float32)
+        self.soil_tex = textures[0]
+        ground_z = -world.pot_height_m
+        rng = np.random.default_rng(world.seed ^ 0xF0_7E)
+        # (centre x, y, outer radius, bottom z, top z, soil radius, BGR)
+        self.pots = [(0.0, 0.0, world.pot_radius_m, ground_z, 0.0, (28.0, 28.0, 30.0))]
+        for pot in world.pots:
+            colour = (30.0, 30.0, 33.0) if rng.random() < 0.6 else (62.0, 98.0, 168.0)  # black or terracotta
+            self.pots.append((pot.centre_m[0], pot.centre_m[1], pot.radius_m, pot.centre_m[2] - pot.height_m,
+                              pot.centre_m[2], colour))
+        self.pot_shadows = {pot.centre_m[2]: _shadow_map(world, pts, pot.centre_m[2]) for pot in world.pots}
+        self.ground_shadow = _shadow_map(world, pts, ground_z) if world.floor_z_m is not None else None
+        self.mesh = _mesh_texture(world.seed ^ 0xBE_4C) if any(b.kind == "bench" for b in world.solids) else None
+        self.cards = {label.card_index: (label_texture(label, world.solids[label.card_index]), label.paper_bgr)
+                      for label in world.labels}
+
+    def cast(
+        self, calib: StereoCalibration, cam: CameraExtrinsics, u_offset_px: float, baseline_x_m: float,
+        colour: np.ndarray, depth: np.ndarray, cam_pts: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Nearer furniture replaces the background's colour, depth and point; returns its normals too."""
+        h, w = calib.height, calib.width
+        colour, depth, cam_pts = colour.copy(), depth.copy(), cam_pts.copy()
+        normals = np.zeros((h, w, 3), np.float32)
+        normals[..., 2] = -1.0
+        origin = (cam.centre_m + cam.rotation[:, 0] * baseline_x_m).astype(np.float64)
+        rot = cam.rotation.astype(np.float64)
+        uu = (np.arange(w, dtype=np.float64) - calib.cx - u_offset_px) / calib.fx
+        vv = (np.arange(h, dtype=np.float64) - calib.cy) / calib.fy
+
+        def roi(lo: np.ndarray, hi: np.ndarray) -> tuple[slice, slice] | None:
+            corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+            c = (corners - origin) @ rot
+            if (c[:, 2] <= 0.02).any():
+                return slice(0, h), slice(0, w)
+            u = calib.fx * c[:, 0] / c[:, 2] + calib.cx + u_offset_px
+            v = calib.fy * c[:, 1] / c[:, 2] + calib.cy
+            c0, c1 = max(int(np.floor(u.min())) - 1, 0), min(int(np.ceil(u.max())) + 2, w)
+            r0, r1 = max(int(np.floor(v.min())) - 1, 0), min(int(np.ceil(v.max())) + 2, h)
+            return None if c0 >= c1 or r0 >= r1 else (slice(r0, r1), slice(c0, c1))
+
+        def rays(win: tuple[slice, slice]) -> tuple[np.ndarray, np.ndarray]:
+            cam_rays = np.empty((win[0].stop - win[0].start, win[1].stop - win[1].start, 3))
+            cam_rays[..., 0], cam_rays[..., 1], cam_rays[..., 2] = uu[None, win[1]], vv[win[0], None], 1.0
+            return cam_rays, cam_rays @ rot.T
+
+        def put(win: tuple[slice, slice], hit: np.ndarray, t: np.ndarray, cam_rays: np.ndarray, col: np.ndarray,
+                n_world: np.ndarray) -> None:
+            shade = 0.55 + 0.45 * np.clip(n_world @ self.light, 0.0, 1.0)
+            sub_c, sub_d, sub_p, sub_n = colour[win], depth[win], cam_pts[win], normals[win]
+            sub_c[hit] = (col * shade[..., None])[hit] * 0.9
+            sub_d[hit] = t[hit]
+            sub_p[hit] = (cam_rays * t[..., None])[hit]
+            sub_n[hit] = (n_world @ rot)[hit]
+
+        for cx, cy, radius, bottom, top, pot_bgr in self.pots:
+            outer = radius + POT_RIM_WIDTH_M
+            win = roi(np.array([cx - outer, cy - outer, bottom]), np.array([cx + outer, cy + outer, top]))
+            if win is None:
+                continue
+            cam_rays, d = rays(win)
+            ox, oy = origin[0] - cx, origin[1] - cy
+            a = d[..., 0] ** 2 + d[..., 1] ** 2
+            b = 2 * (ox * d[..., 0] + oy * d[..., 1])
+            disc = b * b - 4 * a * (ox * ox + oy * oy - outer * outer)
+            t = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * np.maximum(a, 1e-12))
+            z = origin[2] + t * d[..., 2]
+            wall = (disc > 0) & (t > 0) & (z >= bottom) & (z <= top) & (t < depth[win])
+            n_world = np.stack([(ox + t * d[..., 0]) / outer, (oy + t * d[..., 1]) / outer, np.zeros_like(t)], -1)
+            put(win, wall, t, cam_rays, np.broadcast_to(np.asarray(pot_bgr), d.shape), n_world)
+            if top == 0.0 and (cx, cy) == (0.0, 0.0):
+                continue  # the target pot's soil and rim are the background's
+            t = (top - origin[2]) / np.where(np.abs(d[..., 2]) > 1e-9, d[..., 2], -1e-9)
+            p = origin + d * t[..., None]
+            r = np.hypot(p[..., 0] - cx, p[..., 1] - cy)
+            disc_hit = (r <= outer) & (t > 0) & (t < depth[win])
+            mx, my = _world_uv(p)
+            soil = _sample(self.soil_tex, mx, my)
+            shadow = _sample(self.pot_shadows[top], mx, my, cv2.BORDER_CONSTANT)
+            col = np.where((r <= radius)[..., None], soil * (1.0 - shadow[..., None]),
+                           np.asarray(pot_bgr) * 1.1 + 0.0 * soil)
+            up = np.zeros_like(d)
+            up[..., 2] = 1.0
+            put(win, disc_hit, t, cam_rays, col / (0.55 + 0.45 * max(float(self.light[2]), 0.0)), up)
+        for index, box in enumerate(self.world.solids):
+            lo, hi = np.asarray(box.min_m, np.float64), np.asarray(box.max_m, np.float64)
+            win = roi(lo, hi)
+            if win is None:
+                continue
+            cam_rays, d = rays(win)
+            safe = np.where(np.abs(d) > 1e-12, d, 1e-12)
+            t1, t2 = (lo - origin) / safe, (hi - origin) / safe
+            t_lo, t_hi = np.minimum(t1, t2), np.maximum(t1, t2)
+            t_near, t_far = t_lo.max(axis=-1), t_hi.min(axis=-1)
+            hit = (t_near <= t_far) & (t_near > 1e-4) & (t_near < depth[win])
+            if not hit.any():
+                continue
+            axis = t_lo.argmax(axis=-1)
+            n_world = np.zeros_like(d)
+            np.put_along_axis(n_world, axis[..., None], -np.sign(np.take_along_axis(d, axis[..., None], -1)), -1)
+            p = origin + d * t_near[..., None]
+            top_face = axis == 2
+            col = self._box_colour(index, box.kind, p, top_face)
+            put(win, hit, t_near, cam_rays, col, n_world)
+        return colour, depth, cam_pts, normals
+
+    def _box_colour(self, index: int, kind: str, p: np.ndarray, top_face: np.ndarray) -> np.ndarray:
+        """Albedo of a box's visible points: printed card tops, mesh bench tops, black tray plastic."""
+        col = np.empty(p.shape, np.float64)
+        if kind == "label":
+            card = self.world.solids[index]
+            tex, paper = self.cards.get(index, (None, (225.0, 230.0, 230.0)))
+            col[:] = paper
+            if tex is not None:
+                mx = ((p[..., 0] - card.min_m[0]) / (card.max_m[0] - card.min_m[0]) * (tex.shape[1] - 1)).astype(np.float32)
+                # Image rows run along -y (the camera looks down), so the print's rows do too: it reads upright.
+                my = ((card.max_m[1] - p[..., 1]) / (card.max_m[1] - card.min_m[1]) * (tex.shape[0] - 1)).astype(np.float32)
+                col = np.where(top_face[..., None], _sample(tex, mx, my, cv2.BORDER_REPLICATE), col)
+        elif kind == "bench" and self.mesh is not None:
+            col[:] = (120.0, 122.0, 125.0)
+            mx, my = _world_uv(p)
+            top = _sample(self.mesh, mx, my)
+            if self.ground_shadow is not None:
+                top = top * (1.0 - _sample(self.ground_shadow, mx, my, cv2.BORDER_CONSTANT)[..., None])
+            col = np.where(top_face[..., None], top, col)
+        else:  # black tray plastic, a little lighter on the worn rim tops
+            col[:] = (32.0, 32.0, 36.0)
+            col[top_face] = (44.0, 44.0, 48.0)
+        return col
+
+
+def _leaf_shadows(world: PlantWorld, pts: SurfacePoints, cell_m: float = 0.0015) -> np.ndarray:
+    """Per point 1 where another part of the plant lies between it and the light (a shadow map).
+
+    Points are binned across the light direction; each bin keeps the point nearest the light. The
+    tolerance grows with the surface's slope to the light so a leaf does not shadow itself.
+    """
+    light = np.asarray(world.light_dir, np.float64)
+    a = np.cross(light, [1.0, 0.0, 0.0] if abs(light[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(light, a)
+    xyz = pts.xyz.astype(np.float64)
+    pa, pb, toward = xyz @ a, xyz @ b, xyz @ light
+    ia = ((pa - pa.min()) / cell_m).astype(np.int64)
+    ib = ((pb - pb.min()) / cell_m).astype(np.int64)
+    n_a, n_b = int(ia.max()) + 1, int(ib.max()) + 1
+    flat = ib * n_a + ia
+    nearest = np.full(n_a * n_b, -np.inf)
+    np.maximum.at(nearest, flat, toward)
+    grid = cv2.dilate(nearest.reshape(n_b, n_a).astype(np.float32), np.ones((3, 3), np.uint8)).ravel()
+    cos = np.abs(pts.normal.astype(np.float64) @ light)
+    tolerance = 0.003 + 2.5 * cell_m * np.sqrt(1.0 - np.minimum(cos, 1.0) ** 2) / np.maximum(cos, 0.2)
+    return (grid[flat] > toward + tolerance).astype(np.float32)
+
+
+def _specular(world: PlantWorld, pts: SurfacePoints, winner: np.ndarray, fg: np.ndarray, eye_m: np.ndarray) -> np.ndarray:
+    """Blinn-Phong highlight of the visible leaf points as seen from `eye_m`, BGR (view dependent, so
+    the two cameras see it at different places, as on a waxy real leaf)."""
+    idx = winner[fg]
+    xyz, normal = pts.xyz[idx], pts.normal[idx]
+    view = eye_m[None, :] - xyz
+    view /= np.linalg.norm(view, axis=1, keepdims=True)
+    facing = np.sign(np.einsum("ij,ij->i", normal, view))[:, None]
+    normal = normal * facing
+    light = np.asarray(world.light_dir, np.float32)
+    half = view + light[None, :]
+    half /= np.linalg.norm(half, axis=1, keepdims=True)
+    lit = (normal @ light) > 0
+    strength = np.where(lit & (pts.kind[idx] == KIND_LEAF),
+                        np.clip(np.einsum("ij,ij->i", normal, half), 0.0, 1.0) ** world.specular_exponent, 0.0)
+    out = np.zeros((*winner.shape, 3), np.float32)
+    out[fg] = (255.0 * world.specular_strength * strength)[:, None]
+    return out

@@ -41,8 +41,11 @@ class GeneratedScene:
     calibration: StereoCalibration
 
     @property
-    def camera_pose(self) -> CameraPose:
-        """Where the left camera was (world frame, Z up), as a gantry reports it with each pair."""
+    def camera_pose(self) -> CameraPose | None:
+        """Where the left camera was (world frame, Z up), as a gantry reports it with each pair; None
+        where the scene's rig reports no pose (the truth stays `camera_for_world(world)`)."""
+        if not self.world.pose_reported:
+            return None
         cam = camera_for_world(self.world)
         return CameraPose.from_rotation(cam.rotation.astype(np.float64), cam.centre_m.astype(np.float64))
 
@@ -79,11 +82,18 @@ def _world_summary(scene: GeneratedScene) -> dict[str, object]:
         "background": scene.world.background,
         "camera_rotation": cam.rotation.tolist(),
         "camera_centre_m": cam.centre_m.tolist(),
+        "camera_pose_reported": scene.world.pose_reported,
         "leaves": [
             {"id": leaf.instance_id, "shape": leaf.shape, "length_m": leaf.length_m,
-             "compound_parent": leaf.compound_parent, "teeth": leaf.teeth}
+             "width_m": 2 * leaf.half_width_m, "compound_parent": leaf.compound_parent, "teeth": leaf.teeth,
+             "plant": leaf.plant}
             for leaf in scene.world.leaves
         ],
+        "pots": [{"centre_m": list(p.centre_m), "radius_m": p.radius_m, "height_m": p.height_m, "plant": p.plant}
+                 for p in scene.world.pots],
+        "solids": [{"min_m": list(b.min_m), "max_m": list(b.max_m), "kind": b.kind} for b in scene.world.solids],
+        "labels": [{"card_index": label.card_index, "text": label.text} for label in scene.world.labels],
+        "nuisances": dict(scene.world.extra),
     }
 
 
