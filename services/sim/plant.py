@@ -40,6 +40,8 @@ __all__ = [
     "generate_world",
     "sample_leaf",
     "sample_tube",
+    "leaf_half_width_m",
+    "leaf_local_m",
 ]
 
 
@@ -188,6 +190,23 @@ def _distance_to_outline_px(inside: np.ndarray) -> np.ndarray:
     return np.sqrt(np.rint(dist.astype(np.float64) ** 2)).astype(np.float32)
 
 
+def leaf_half_width_m(spec: LeafSpec, x_m: np.ndarray) -> np.ndarray:
+    """The leaf's true outline: half-width (m) at midrib positions `x_m` (m from the base), teeth included."""
+    s = x_m / spec.length_m
+    width = spec.half_width_m * _half_width_profile(spec.shape, s)
+    if spec.teeth > 0:
+        saw = (s * spec.teeth) % 1.0
+        # Teeth point towards the tip and fade out at base and tip.
+        width = width * (1.0 + spec.serration * (saw - 0.5) * np.sqrt(np.clip(np.sin(np.pi * s), 0.0, 1.0)))
+    return width
+
+
+def leaf_local_m(spec: LeafSpec, xyz_world_m: np.ndarray) -> np.ndarray:
+    """World points in the leaf's own frame (x along the midrib, y across, z off the flat blade), metres."""
+    rot = _rotation(spec.azimuth_rad, spec.elevation_rad, spec.roll_rad).astype(np.float64)
+    return np.asarray((np.asarray(xyz_world_m, np.float64) - np.asarray(spec.base_m)) @ rot)
+
+
 def sample_leaf(spec: LeafSpec, spacing_m: float) -> SurfacePoints:
     """Sample one leaf's surface on a grid of `spacing_m` in leaf space."""
     n_x = max(8, int(np.ceil(spec.length_m / spacing_m)) + 1)
@@ -195,12 +214,7 @@ def sample_leaf(spec: LeafSpec, spacing_m: float) -> SurfacePoints:
     x = np.linspace(0.0, spec.length_m, n_x, dtype=np.float32)
     half_span = spec.half_width_m * (1.0 + spec.serration)
     y = np.linspace(-half_span, half_span, n_y, dtype=np.float32)
-    s = x / spec.length_m
-    width = spec.half_width_m * _half_width_profile(spec.shape, s)
-    if spec.teeth > 0:
-        saw = (s * spec.teeth) % 1.0
-        # Teeth point towards the tip and fade out at base and tip.
-        width = width * (1.0 + spec.serration * (saw - 0.5) * np.sqrt(np.clip(np.sin(np.pi * s), 0.0, 1.0)))
+    width = leaf_half_width_m(spec, x)
     inside = np.abs(y)[:, None] <= width[None, :]  # (n_y, n_x) leaf-space raster
     edge_px = _distance_to_outline_px(inside)
     iy, ix = np.nonzero(inside)

@@ -368,14 +368,17 @@ class _Furniture:
 
         def put(win: tuple[slice, slice], hit: np.ndarray, t: np.ndarray, cam_rays: np.ndarray, col: np.ndarray,
                 n_world: np.ndarray) -> None:
-            shade = 0.55 + 0.45 * np.clip(n_world @ self.light, 0.0, 1.0)
+            if not hit.any():
+                return
+            n_hit, t_hit = n_world[hit], t[hit]
+            shade = 0.55 + 0.45 * np.clip(n_hit @ self.light, 0.0, 1.0)
             sub_c, sub_d, sub_p, sub_n = colour[win], depth[win], cam_pts[win], normals[win]
-            sub_c[hit] = (col * shade[..., None])[hit] * 0.9
-            sub_d[hit] = t[hit]
-            sub_p[hit] = (cam_rays * t[..., None])[hit]
-            sub_n[hit] = (n_world @ rot)[hit]
+            sub_c[hit] = col[hit] * shade[:, None] * 0.9
+            sub_d[hit] = t_hit
+            sub_p[hit] = cam_rays[hit] * t_hit[:, None]
+            sub_n[hit] = n_hit @ rot
 
-        for cx, cy, radius, bottom, top, pot_bgr in self.pots:
+        for pot_index, (cx, cy, radius, bottom, top, pot_bgr) in enumerate(self.pots):
             outer = radius + POT_RIM_WIDTH_M
             win = roi(np.array([cx - outer, cy - outer, bottom]), np.array([cx + outer, cy + outer, top]))
             if win is None:
@@ -390,8 +393,8 @@ class _Furniture:
             wall = (disc > 0) & (t > 0) & (z >= bottom) & (z <= top) & (t < depth[win])
             n_world = np.stack([(ox + t * d[..., 0]) / outer, (oy + t * d[..., 1]) / outer, np.zeros_like(t)], -1)
             put(win, wall, t, cam_rays, np.broadcast_to(np.asarray(pot_bgr), d.shape), n_world)
-            if top == 0.0 and (cx, cy) == (0.0, 0.0):
-                continue  # the target pot's soil and rim are the background's
+            if pot_index == 0:
+                continue  # the target pot's soil and rim are the background's (as on the original levels)
             t = (top - origin[2]) / np.where(np.abs(d[..., 2]) > 1e-9, d[..., 2], -1e-9)
             p = origin + d * t[..., None]
             r = np.hypot(p[..., 0] - cx, p[..., 1] - cy)
@@ -399,10 +402,10 @@ class _Furniture:
             mx, my = _world_uv(p)
             soil = _sample(self.soil_tex, mx, my)
             shadow = _sample(self.pot_shadows[top], mx, my, cv2.BORDER_CONSTANT)
-            col = np.where((r <= radius)[..., None], soil * (1.0 - shadow[..., None]),
-                           np.asarray(pot_bgr) * 1.1 + 0.0 * soil)
+            col = np.where((r <= radius)[..., None], soil * (1.0 - shadow[..., None]), np.asarray(pot_bgr) * 1.1)
             up = np.zeros_like(d)
             up[..., 2] = 1.0
+            # Soil is shaded like the ground (shadows, no Lambert term): undo put's shading for it.
             put(win, disc_hit, t, cam_rays, col / (0.55 + 0.45 * max(float(self.light[2]), 0.0)), up)
         for index, box in enumerate(self.world.solids):
             lo, hi = np.asarray(box.min_m, np.float64), np.asarray(box.max_m, np.float64)
