@@ -10,7 +10,7 @@ other leaves).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -535,6 +535,15 @@ def _curl(rng: np.random.Generator, lvl: _WideLevel) -> dict[str, object]:
                 roll_rad=float(rng.normal(0, 0.2)))
 
 
+def _within_curl_limits(leaf: LeafSpec) -> LeafSpec:
+    """Keep curl and droop to shapes the parametric surface represents: the edges rise at most 40 % of
+    the half-width and the tip falls at most half the length (steeper, the grid-sampled sheet would
+    stretch beyond the renderer's hole-free spacing and stop looking like a leaf)."""
+    cup_limit, droop_limit = 0.4 / leaf.half_width_m, 0.5 / leaf.length_m
+    return replace(leaf, cup_per_m=float(np.clip(leaf.cup_per_m, -cup_limit, cup_limit)),
+                   droop_per_m=float(min(leaf.droop_per_m, droop_limit)))
+
+
 def _tomato_leaf(
     rng: np.random.Generator, first_id: int, base: np.ndarray, azimuth: float, parent_id: int, plant: int,
     family: str, lvl: _WideLevel,
@@ -561,14 +570,14 @@ def _tomato_leaf(
         leaf_base = at + np.array([np.cos(ang), np.sin(ang), 0.0]) * stalk + np.array([0, 0, 0.002])
         tubes.append(TubeSpec(_t3(at), _t3((at + leaf_base) / 2), _t3(leaf_base), 0.0009, colour, plant))
         tint = leaf_colour * rng.uniform(0.94, 1.06, 3)
-        leaflets.append(LeafSpec(
+        leaflets.append(_within_curl_limits(LeafSpec(
             instance_id=next_id, base_m=_t3(leaf_base), azimuth_rad=float(ang),
             elevation_rad=float(rng.uniform(-0.05, 0.35)), length_m=length_m, half_width_m=width_m / 2,
             shape=str(rng.choice(["ovate", "elliptic", "lanceolate"], p=[0.6, 0.25, 0.15])),
             teeth=teeth, serration=serration, colour_bgr=(float(tint[0]), float(tint[1]), float(tint[2])),
             texture_seed=int(rng.integers(2**31)), compound_parent=parent_id, plant=plant,
             **_curl(rng, lvl),  # type: ignore[arg-type]
-        ))
+        )))
         next_id += 1
 
     length = float(rng.uniform(0.04, 0.07))
@@ -621,8 +630,9 @@ def _wide_plant(
             tubes.extend(more)
             next_id += len(leaflets)
         else:
-            leaves.append(_simple_leaf(rng, next_id, base, azimuth, float(rng.uniform(0.8, 1.2)), plant=plant,
-                                       colour_bgr=_wide_leaf_colour(rng, family), **_curl(rng, lvl)))
+            leaves.append(_within_curl_limits(_simple_leaf(
+                rng, next_id, base, azimuth, float(rng.uniform(0.8, 1.2)), plant=plant,
+                colour_bgr=_wide_leaf_colour(rng, family), **_curl(rng, lvl))))
             next_id += 1
         ctrl = (attach + base) / 2 + np.array([0, 0, 0.01])
         tubes.append(TubeSpec(_t3(attach), _t3(ctrl), _t3(base), float(rng.uniform(0.0015, 0.0028)), stem_colour, plant))
