@@ -54,7 +54,7 @@ __all__ = ["Method", "METHODS", "TABLE2", "TABLE3", "PAPER_TABLE2", "PAPER_TABLE
 
 logger = logging.getLogger(__name__)
 
-DENSE_SEED = BENCH_SETS["crowded"].seeds.start  # the crowded-canopy set (difficulty "dense"), reported apart
+DENSE_SEED = BENCH_SETS["crowded"].seeds.start  # the crowded set, reported apart
 BASELINE = "baseline"
 
 
@@ -354,7 +354,7 @@ def render_markdown(report: dict[str, Any]) -> str:
                    f"{_cell(m['ech'], p and p[2])} | {m['ech_n']} | {_cell(m['pt_ms'], p and p[3])} | "
                    f"{_f(m['grasp_ms'])} | {_osr_cell(m, p and p[4])} |")
     if meta.get("dense"):
-        out += ["", f"### Table 2 on the crowded-canopy set: {meta['dense']} scenes (difficulty dense, seeds "
+        out += ["", f"### Table 2 on the crowded set: {meta['dense']} scenes (difficulty {BENCH_SETS['crowded'].difficulty}, seeds "
                 f"{meta['dense_seeds'][0]}–{meta['dense_seeds'][1]})", "",
                 "| Method | GPA (mm) ↓ | FAS (%) ↑ | ECH (%) ↑ | ECH n | PT (ms) ↓ | grasp (ms) | OSR (%) ↑ |",
                 "|---|---|---|---|---|---|---|---|"]

@@ -30,14 +30,17 @@ class BenchSet:
     about: str
 
 
-# Until the scene generator's wider difficulties land, compound and tilted-without-pose use "hard"
-# (every hard plant has 1–2 compound leaves; camera tilt σ 4°): change the difficulty here then.
+# The wider generator levels (services/sim/levels.py) make the three hard sets: tomato-like compound
+# leaves at close range, whole neighbour plants overhanging the target, a tilted camera that reports
+# no pose. The mixed set is the original easy/medium/hard cycle.
 BENCH_SETS: dict[str, BenchSet] = {s.name: s for s in (
     BenchSet("mixed", None, range(50000, 55000), True, "easy/medium/hard in turn"),
-    BenchSet("crowded", "dense", range(55000, 56000), True, "dense canopies, neighbours reaching in"),
-    BenchSet("compound", "hard", range(56000, 57000), True, "plants with compound (tomato-like) leaves"),
-    BenchSet("tilted-without-pose", "hard", range(57000, 58000), False,
-             "tilted camera, no pose reported: the planner must find the vertical"),
+    BenchSet("crowded", "crowded", range(55000, 56000), True,
+             "neighbour plants in their own pots, leaves overhanging 5–15 cm above the target's"),
+    BenchSet("compound", "compound", range(56000, 57000), True,
+             "tomato-like compound leaves, leaflets down to 15 mm wide, 0.25–0.35 m range"),
+    BenchSet("tilted-without-pose", "tilted_nopose", range(57000, 58000), False,
+             "camera tilted 3–10°, no pose reported: the planner must find the vertical"),
 )}
 
 RESERVED_SEEDS: dict[str, range] = {"training": TRAINING_SEEDS, "test": TEST_SEEDS, "validation": VALIDATION_SEEDS,

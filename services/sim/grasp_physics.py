@@ -253,7 +253,9 @@ def surfaces_of_world(world: PlantWorld, spacing_m: float = 0.001) -> Surfaces:
         leaf_edge_mm=np.concatenate([s.edge_mm for s in leaves]) if leaves else np.zeros(0, np.float32),
         tube_xyz=np.concatenate([s.xyz for s in tubes]) if tubes else empty3,
         tube_radius_m=np.concatenate(radii) if radii else np.zeros(0, np.float32),
-        pots=(Pot((0.0, 0.0), world.pot_radius_m, 0.0),),
+        # The target's pot (soil at z = 0) and every neighbour plant's own pot.
+        pots=(Pot((0.0, 0.0), world.pot_radius_m, 0.0),)
+        + tuple(Pot((p.centre_m[0], p.centre_m[1]), p.radius_m, p.centre_m[2]) for p in world.pots),
         solids=tuple(world.solids),
         floor_z_m=-world.pot_height_m,
     )
