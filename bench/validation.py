@@ -34,19 +34,26 @@ VALIDATION_SETS: tuple[tuple[str, str | None, bool, int], ...] = tuple(
 
 # Named candidate configurations: what a validation run compares.
 VARIANTS: dict[str, Callable[[], GraspConfig]] = {
-    "default": lambda: GraspConfig(mode="geometric"),
+    "default": lambda: GraspConfig(mode="geometric"),  # the shipped values, geometric mode
     "no_edge_rule": lambda: GraspConfig(mode="geometric", min_point_edge_mm=0.0),
     "no_stem_clearance": lambda: GraspConfig(mode="geometric", stem_clearance_mm=0.0),
     "short_corridor": lambda: GraspConfig(mode="geometric", corridor_height_m=0.02),
-    "more_leaves": lambda: GraspConfig(mode="geometric", leaves_to_try=8),
     "no_vertical_estimate": lambda: GraspConfig(mode="geometric", estimate_vertical=False),
-    "area_rank_200": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=200.0),
+    "more_leaves": lambda: GraspConfig(mode="geometric", leaves_to_try=8),
     "area_rank_100": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=100.0),
+    "area_rank_200": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=200.0),
+    "area_rank_400": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=400.0),
     "slot_double_check": lambda: GraspConfig(mode="geometric", corridor_slot_below_m=0.006),
-    "area_200_double_check": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=200.0,
-                                                 corridor_slot_below_m=0.006),
-    "area_rank_600": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=600.0),
-    "area_rank_600_more_leaves": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=600.0, leaves_to_try=8),
+    "point_tilt_18": lambda: GraspConfig(mode="geometric", max_point_tilt_deg=18.0),
+    "point_tilt_20": lambda: GraspConfig(mode="geometric", max_point_tilt_deg=20.0),
+    "area_200_tilt_18": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=200.0, max_point_tilt_deg=18.0),
+    "area_200_tilt_20": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=200.0, max_point_tilt_deg=20.0),
+    "area_200_tilt_20_leaves_8": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=200.0,
+                                                     max_point_tilt_deg=20.0, leaves_to_try=8),
+    "edge_7": lambda: GraspConfig(mode="geometric", min_point_edge_mm=7.0),
+    "edge_6": lambda: GraspConfig(mode="geometric", min_point_edge_mm=6.0),
+    "edge_9": lambda: GraspConfig(mode="geometric", min_point_edge_mm=9.0),
+    "inscribed_only": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=0.0),
 }
 
 

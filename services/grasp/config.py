@@ -97,9 +97,16 @@ class GraspConfig(BaseModel):
     min_point_edge_mm: float = Field(8.0, ge=0, description=(
         "perceived distance from the point to its leaf's outline: needle array half-diagonal 4.2 mm + "
         "positioning error 2 mm + tissue the pads need ≈ 2 mm"))
+    # Chosen on the validation twins (bench.validation, 20 scenes a set): 18° (the physics takes 21.8°
+    # at the point, minus the plane fit's error) and an area reference of 200 mm² took crowded from
+    # 85 to 100 % with mixed, compound and tilted-without-pose unchanged (100 / 80 / 95 %).
+    max_point_tilt_deg: float = Field(18.0, gt=0, le=90, description=(
+        "candidates whose local lamina (the plane fit at the point) is steeper than this against the "
+        "vertical are rejected: over the 30 mm jaw opening a surface tilted θ rises 15·tanθ each side, "
+        "which must stay in half the 12 mm slot: θ ≤ 21.8°"))
     min_graspable_area_mm2: float = Field(0.0, ge=0, description=(
         "leaves with less lamina than this at least min_point_edge_mm inside their outline are skipped"))
-    graspable_area_ref_mm2: float = Field(0.0, ge=0, description=(
+    graspable_area_ref_mm2: float = Field(200.0, ge=0, description=(
         "leaf ranking: the weighted score times A/(A + ref), A the leaf's graspable area (0: off)"))
     estimate_vertical: bool = Field(True, description=(
         "without a camera pose, estimate the vertical from the ground plane (else the camera axis)"))

@@ -131,6 +131,11 @@ class GraspPlanner:
                 if edge_mm < need_mm:
                     cands[i].rejected = f"{edge_mm:.1f} mm from the leaf's outline, needs {need_mm:g} mm"
                     continue
+                cos_tilt = float(maps.maps["approach_normal"][v - maps.y0, u - maps.x0])
+                tilt_deg = float(np.degrees(np.arccos(min(1.0, max(0.0, cos_tilt)))))
+                if tilt_deg > cfg.max_point_tilt_deg:
+                    cands[i].rejected = f"lamina {tilt_deg:.0f}° from the vertical, at most {cfg.max_point_tilt_deg:g}°"
+                    continue
                 why = validate_point((u, v), point, leaf.id, scene.depth_m, scene.labels, scene.stem_mask, calib, cfg,
                                      down_cam=approach, extra_margin_mm=extra_mm)
                 if why:
