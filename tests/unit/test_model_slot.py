@@ -243,7 +243,10 @@ def scene(small_scenes: list[GeneratedScene]) -> LeafScene:
     return Perception().perceive(g.pair.left_bgr, g.pair.right_bgr, g.calibration, scene_id=g.name)
 
 
-LATE_S = 0.25  # a plan at half resolution takes ~10 ms here; 25x that is late by any measure
+# Late: 25× the median plan of the same run (~10 ms at half resolution on a quiet machine, 100 ms with
+# a benchmark beside it). A budget from the machine at hand, not a constant: the swap must never make
+# a plan wait, however fast or busy the machine is.
+LATE_FACTOR = 25.0
 
 
 def test_swaps_under_plan_load_drop_and_delay_no_plan(slot: ModelSlot, releases: Any, scene: LeafScene) -> None:
@@ -307,10 +310,11 @@ def test_swaps_under_plan_load_drop_and_delay_no_plan(slot: ModelSlot, releases:
         for t in threads:
             t.join(30)
 
-    late = [t for t in timings if t > LATE_S]
     p50 = statistics.median(timings)
+    late_s = LATE_FACTOR * p50
+    late = [t for t in timings if t > late_s]
     p99 = sorted(timings)[int(0.99 * (len(timings) - 1))]
-    print(f"\nhot swap under load: {len(timings)} plans, {len(failures)} failed, {len(late)} late (>{LATE_S} s); "
+    print(f"\nhot swap under load: {len(timings)} plans, {len(failures)} failed, {len(late)} late (>{late_s:.2f} s); "
           f"plan p50 {p50 * 1000:.1f} ms p99 {p99 * 1000:.1f} ms max {max(timings) * 1000:.1f} ms; "
           f"swap/verify {', '.join(f'{s * 1000:.0f}' for s in swap_times)} ms")
     assert failures == []
