@@ -19,7 +19,8 @@ MODEL = Path("services/grasp/default_model")
 def test_bench_reports_the_mixed_and_the_crowded_sets_apart(tmp_path):
     report = run_bench(2, 50000, MODEL, dense=1, dense_seed=55000, tilted=1, progress=False)
     assert [s["seed"] for s in report["scenes"]] == [50000, 50001, 55000, 57000]
-    assert [s["difficulty"] for s in report["scenes"]][2] == "dense"
+    assert [s["difficulty"] for s in report["scenes"]][2:] == [BENCH_SETS["crowded"].difficulty,
+                                                              BENCH_SETS["tilted-without-pose"].difficulty]
     assert report["meta"]["sets"]["tilted-without-pose"]["camera_pose_reported"] is False
     for m in METHODS:
         entry = report["methods"][m.key]
@@ -35,7 +36,7 @@ def test_bench_reports_the_mixed_and_the_crowded_sets_apart(tmp_path):
     md = render_markdown(report)
     assert "Failures by rule, every method and set (physics judge / old image judge)" in md
     assert "edge_margin_mm` = 8.24" in md
-    assert "crowded-canopy set: 1 scenes" in md and "crowded canopy (extra set)" in md
+    assert "crowded set: 1 scenes" in md and "crowded canopy (extra set)" in md
     for key in TABLE2:
         assert report["methods"][key]["label"] in md
     json.loads(report_json(report))  # the file it writes is valid JSON
