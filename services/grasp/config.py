@@ -94,6 +94,8 @@ class GraspConfig(BaseModel):
     stem_clearance_mm: float = Field(12.0, ge=0, description=(
         "a detected stem or petiole this close to the vertical through the point (in the corridor's height "
         "band) rejects it: a finger width plus positioning error"))
+    stem_below_point_mm: float = Field(12.0, ge=0, description=(
+        "how far under the point a stem still meets the descending fingers (their tips go 6 mm below)"))
     min_point_edge_mm: float = Field(8.0, ge=0, description=(
         "perceived distance from the point to its leaf's outline: needle array half-diagonal 4.2 mm + "
         "positioning error 2 mm + tissue the pads need ≈ 2 mm"))

@@ -51,9 +51,9 @@ def validate_point(
         return (f"approach corridor blocked ({corridor.blocked_mm2:.0f} mm² of surface up to "
                 f"{corridor.highest_m * 1000:.0f} mm above the point)")
     clearance_mm = config.stem_clearance_mm + extra_margin_mm
-    stem_mm = check_corridor(point_m, down, np.where(stem_mask, depth_m, np.nan), labels, -1, calib,
-                             CorridorRule(clearance_mm / 1000.0, config.corridor_height_m,
-                                          -config.corridor_own_margin_m, 0.0, 0.0))
-    if stem_mm.blocked_mm2 > 0 and clearance_mm > 0:
+    stems = check_corridor(point_m, down, np.where(stem_mask, depth_m, np.nan), labels, -1, calib,
+                           CorridorRule(clearance_mm / 1000.0, config.corridor_height_m,
+                                        -config.stem_below_point_mm / 1000.0, 0.0, 0.0))
+    if stems.blocked_mm2 > 0 and clearance_mm > 0:
         return f"a stem within {clearance_mm:g} mm of the descent"
     return None
