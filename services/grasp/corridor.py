@@ -72,8 +72,10 @@ def check_corridor(
     leaf_id: int,
     calib: StereoCalibration,
     rule: CorridorRule,
+    only: np.ndarray | None = None,
 ) -> CorridorCheck:
-    """What the depth map sees inside the descent corridor above `point_m` (camera frame)."""
+    """What the depth map sees inside the descent corridor above `point_m` (camera frame);
+    `only` (bool, image-sized) restricts it to those pixels (the stem mask, say)."""
     down = np.asarray(down_cam, np.float64)
     down = down / np.linalg.norm(down)
     p = np.asarray(point_m, np.float64)
@@ -94,18 +96,24 @@ def check_corridor(
         return CorridorCheck(0.0, 0.0)
     z = depth_m[y0:y1, x0:x1].astype(np.float64)
     known = np.isfinite(z) & (z > 0)
+    if only is not None:
+        known &= only[y0:y1, x0:x1]
     if not known.any():
         return CorridorCheck(0.0, 0.0)
     vv, uu = np.nonzero(known)
     zk = z[vv, uu]
-    xs = (uu + x0 - calib.cx) * zk / calib.fx
-    ys = (vv + y0 - calib.cy) * zk / calib.fy
-    d = np.stack([xs, ys, zk], axis=1) - p
+    d = np.stack([(uu + x0 - calib.cx) * zk / calib.fx, (vv + y0 - calib.cy) * zk / calib.fy, zk], axis=1) - p
     above_m = -(d @ down)  # height above the point along the vertical
-    radial_m = np.linalg.norm(d + np.outer(above_m, down), axis=1)
-    inside = (radial_m <= rule.radius_m) & (above_m <= rule.height_m)
+    # Only what stands above the lower of the two margins can count: measure the rest no further.
+    low = min(rule.other_margin_m, rule.own_margin_m)
+    keep = (above_m > low) & (above_m <= rule.height_m)
+    if not keep.any():
+        return CorridorCheck(0.0, 0.0)
+    d, above_m, zk, vv, uu = d[keep], above_m[keep], zk[keep], vv[keep], uu[keep]
+    radial2_m2 = np.einsum("ij,ij->i", d, d) - above_m * above_m
     own = labels[y0:y1, x0:x1][vv, uu] == leaf_id
-    hit = inside & (above_m > np.where(own, rule.own_margin_m, rule.other_margin_m))
+    hit = (radial2_m2 <= rule.radius_m * rule.radius_m) & (above_m > np.where(own, rule.own_margin_m,
+                                                                                 rule.other_margin_m))
     if not hit.any():
         return CorridorCheck(0.0, 0.0)
     # Each pixel's footprint at its own depth: a petiole across the corridor is a few mm².
@@ -154,17 +162,19 @@ def estimate_vertical(
     rng = np.random.default_rng(seed)
     if len(pts) > samples:
         pts = pts[rng.choice(len(pts), samples, replace=False)]
-    best_inliers = np.zeros(len(pts), bool)
-    for _ in range(iterations):
-        a, b, c = pts[rng.choice(len(pts), 3, replace=False)]
-        n = np.cross(b - a, c - a)
-        norm = np.linalg.norm(n)
-        if norm < 1e-9:
-            continue
-        n /= norm
-        inliers = np.abs((pts - a) @ n) < tolerance_m
-        if inliers.sum() > best_inliers.sum():
-            best_inliers = inliers
+    # Every hypothesis at once: one plane per random triple, all residuals in one product.
+    triples = np.array([rng.choice(len(pts), 3, replace=False) for _ in range(iterations)])
+    a, b, c = pts[triples[:, 0]], pts[triples[:, 1]], pts[triples[:, 2]]
+    normals = np.cross(b - a, c - a)
+    norms = np.linalg.norm(normals, axis=1)
+    usable = norms >= 1e-9
+    normals = normals[usable] / norms[usable, None]
+    offsets = np.einsum("ij,ij->i", a[usable], normals)
+    if len(normals) == 0:
+        return VerticalEstimate(optical, "camera_axis", 0.0, 0.0)
+    counts = (np.abs(pts @ normals.T - offsets) < tolerance_m).sum(axis=0)
+    best = int(np.argmax(counts))  # the first of equals, as a sequential search keeps
+    best_inliers = np.abs(pts @ normals[best] - offsets[best]) < tolerance_m
     share = float(best_inliers.mean())
     if share < min_inlier_share:
         return VerticalEstimate(optical, "camera_axis", 0.0, share)

@@ -51,9 +51,9 @@ def validate_point(
         return (f"approach corridor blocked ({corridor.blocked_mm2:.0f} mm² of surface up to "
                 f"{corridor.highest_m * 1000:.0f} mm above the point)")
     clearance_mm = config.stem_clearance_mm + extra_margin_mm
-    stems = check_corridor(point_m, down, np.where(stem_mask, depth_m, np.nan), labels, -1, calib,
+    stems = check_corridor(point_m, down, depth_m, labels, -1, calib,
                            CorridorRule(clearance_mm / 1000.0, config.corridor_height_m,
-                                        -config.stem_below_point_mm / 1000.0, 0.0, 0.0))
+                                        -config.stem_below_point_mm / 1000.0, 0.0, 0.0), only=stem_mask)
     if stems.blocked_mm2 > 0 and clearance_mm > 0:
         return f"a stem within {clearance_mm:g} mm of the descent"
     return None
