@@ -32,32 +32,30 @@ VALIDATION_SETS: tuple[tuple[str, str | None, bool, int], ...] = tuple(
     for i, s in enumerate(BENCH_SETS.values())
 )
 
-# Named candidate configurations: what a validation run compares.
+# Named candidates, each the shipped GraspConfig (geometric mode) with these values changed: what a
+# validation run compares against "default".
+_OVERRIDES: dict[str, dict[str, Any]] = {
+    "default": {},
+    "no_edge_rule": {"min_point_edge_mm": 0.0},
+    "edge_6": {"min_point_edge_mm": 6.0},
+    "edge_7": {"min_point_edge_mm": 7.0},
+    "edge_9": {"min_point_edge_mm": 9.0},
+    "no_stem_clearance": {"stem_clearance_mm": 0.0},
+    "short_corridor": {"corridor_height_m": 0.02},
+    "radius_17": {"gripper_clearance_radius_m": 0.017},
+    "radius_19": {"gripper_clearance_radius_m": 0.019},
+    "radius_19_own_8": {"gripper_clearance_radius_m": 0.019, "corridor_own_margin_m": 0.008},
+    "slot_double_check": {"corridor_slot_below_m": 0.006},
+    "no_vertical_estimate": {"estimate_vertical": False},
+    "more_leaves": {"leaves_to_try": 8},
+    "no_area_rank": {"graspable_area_ref_mm2": 0.0},
+    "area_rank_100": {"graspable_area_ref_mm2": 100.0},
+    "area_rank_400": {"graspable_area_ref_mm2": 400.0},
+    "no_point_tilt": {"max_point_tilt_deg": 90.0},
+    "point_tilt_20": {"max_point_tilt_deg": 20.0},
+}
 VARIANTS: dict[str, Callable[[], GraspConfig]] = {
-    "default": lambda: GraspConfig(mode="geometric"),  # the shipped values, geometric mode
-    "no_edge_rule": lambda: GraspConfig(mode="geometric", min_point_edge_mm=0.0),
-    "no_stem_clearance": lambda: GraspConfig(mode="geometric", stem_clearance_mm=0.0),
-    "short_corridor": lambda: GraspConfig(mode="geometric", corridor_height_m=0.02),
-    "no_vertical_estimate": lambda: GraspConfig(mode="geometric", estimate_vertical=False),
-    "more_leaves": lambda: GraspConfig(mode="geometric", leaves_to_try=8),
-    "area_rank_100": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=100.0),
-    "area_rank_200": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=200.0),
-    "area_rank_400": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=400.0),
-    "slot_double_check": lambda: GraspConfig(mode="geometric", corridor_slot_below_m=0.006),
-    "point_tilt_18": lambda: GraspConfig(mode="geometric", max_point_tilt_deg=18.0),
-    "point_tilt_20": lambda: GraspConfig(mode="geometric", max_point_tilt_deg=20.0),
-    "area_200_tilt_18": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=200.0, max_point_tilt_deg=18.0),
-    "area_200_tilt_20": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=200.0, max_point_tilt_deg=20.0),
-    "area_200_tilt_20_leaves_8": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=200.0,
-                                                     max_point_tilt_deg=20.0, leaves_to_try=8),
-    "radius_19": lambda: GraspConfig(mode="geometric", gripper_clearance_radius_m=0.019),
-    "radius_19_own_8": lambda: GraspConfig(mode="geometric", gripper_clearance_radius_m=0.019,
-                                           corridor_own_margin_m=0.008),
-    "radius_17": lambda: GraspConfig(mode="geometric", gripper_clearance_radius_m=0.017),
-    "edge_7": lambda: GraspConfig(mode="geometric", min_point_edge_mm=7.0),
-    "edge_6": lambda: GraspConfig(mode="geometric", min_point_edge_mm=6.0),
-    "edge_9": lambda: GraspConfig(mode="geometric", min_point_edge_mm=9.0),
-    "inscribed_only": lambda: GraspConfig(mode="geometric", graspable_area_ref_mm2=0.0),
+    name: (lambda o=overrides: GraspConfig(mode="geometric", **o)) for name, overrides in _OVERRIDES.items()
 }
 
 

@@ -47,8 +47,8 @@ class ZenohNode:
         self.service = service
         self.gantry_id = gantry_id
         self.endpoint = endpoint
-        self.tasks = BackgroundTasks(log or logging.getLogger(f"{__name__}.{service}"))
         self._log = log or logging.getLogger(f"{__name__}.{service}")
+        self.tasks = BackgroundTasks(self._log)
         self._declare = declare
         self._session: zenoh.Session | None = None
         self._token: zenoh.LivelinessToken | None = None
