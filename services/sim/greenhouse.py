@@ -17,13 +17,14 @@ plant's pot from afar on a bare ground plane; nothing else is modelled.
 from __future__ import annotations
 
 import threading
+from collections import OrderedDict
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from services.sim.plant import ALL_DIFFICULTIES, DIFFICULTIES, PlantWorld, generate_world
-from services.sim.render import CameraExtrinsics, RenderedPair, render_pair
+from services.sim.render import CameraExtrinsics, RenderedPair, WorldRenderCache, render_pair
 from services.sim.scenes import DEFAULT_CALIBRATION
 from shared.calibration import StereoCalibration
 from shared.errors import BadInput, NotFound
@@ -56,6 +57,9 @@ class GreenhouseConfig:
     difficulty: str = "easy"
     calibration: StereoCalibration = DEFAULT_CALIBRATION
     motion_calibration: MotionCalibration = field(default_factory=default_motion_calibration)
+    # Plants whose render caches are kept (each 0.2–0.4 GB at 1440×1080): a job visits plants in
+    # turn, so the current one, the next (warmed ahead) and one more.
+    render_caches_kept: int = 3
 
 
 @dataclass(frozen=True)
@@ -114,6 +118,7 @@ class Greenhouse:
         self._lock = threading.Lock()
         self._bed_seed = self.config.bed_seed
         self._plants = self._make_plants(self._bed_seed)
+        self._caches: OrderedDict[str, WorldRenderCache] = OrderedDict()
 
     # ---- the bed ---------------------------------------------------------------------------
 
@@ -147,6 +152,7 @@ class Greenhouse:
         plants = self._make_plants(seed)
         with self._lock:
             self._bed_seed, self._plants = seed, plants
+            self._caches.clear()
         return seed
 
     def plants(self) -> list[SimPlant]:
@@ -198,13 +204,36 @@ class Greenhouse:
 
     # ---- rendering -------------------------------------------------------------------------
 
+    def render_cache(self, plant: SimPlant) -> WorldRenderCache:
+        """The render cache of `plant`'s world (the least recently used plant's is dropped)."""
+        with self._lock:
+            cache = self._caches.get(plant.plant_id)
+            if cache is None or cache.world is not plant.world:
+                cache = WorldRenderCache(plant.world)
+                self._caches[plant.plant_id] = cache
+            self._caches.move_to_end(plant.plant_id)
+            while len(self._caches) > max(1, self.config.render_caches_kept):
+                self._caches.popitem(last=False)
+            return cache
+
     def render(self, machine: MachinePose | Mapping[str, float]) -> CameraView:
         """The stereo pair the camera sees with the gantry at `machine` (mm / degrees).
 
-        CPU heavy (about 1–2 s at 1440×1080 on two cores): call it from a worker thread.
+        CPU heavy on a plant's first view (about 1 s at 1440×1080 on two cores), much less once its
+        world's render cache is warm (`warm`): call it from a worker thread. The pair's arrays are
+        read-only (a repeat of the same pose shares them).
         """
         pose = machine if isinstance(machine, MachinePose) else machine_pose_from_axes(machine)
         cam_g = self.camera_pose_g(pose)
         plant = self.plant_in_view(cam_g)
-        pair = render_pair(plant.world, self.config.calibration, self.extrinsics(cam_g, plant))
+        pair = render_pair(plant.world, self.config.calibration, self.extrinsics(cam_g, plant), cache=self.render_cache(plant))
         return CameraView(plant, pair, self.config.calibration, cam_g, camera_pose_from_matrix(cam_g), pose)
+
+    def warm(self, machine: MachinePose, plant: SimPlant) -> None:
+        """Render `plant` as the camera would see it from `machine` moved over that plant (same
+        height and wrist), so its first real view finds the world's caches warm."""
+        cam_g = self.camera_pose_g(machine)
+        here = self.plant_in_view(cam_g)
+        cam_g = cam_g.copy()
+        cam_g[:2, 3] += plant.origin_m[:2] - here.origin_m[:2]
+        render_pair(plant.world, self.config.calibration, self.extrinsics(cam_g, plant), cache=self.render_cache(plant))

@@ -5,11 +5,20 @@ the nearest point (one `np.minimum.at` over a packed depth|index key). Backgroun
 pot rim, seedling tray or bed soil) are ray-plane intersections with world-space textures, so
 both cameras see the same surface and stereo matching behaves as on a real rig. Shading is
 Lambertian (view independent, again for stereo consistency); shadows are cast on the ground.
+
+Most of a render does not change between two renders of the same world: the ground textures and
+the sensor noise are per-world deterministic, the surface samples and their shading change only
+with the camera's height (the sample spacing follows it) and the camera rays only with the
+calibration and the camera's rotation. A `WorldRenderCache` keeps them, so a gantry imaging a
+plant again (or a retry) pays only for what its pose changes; a render through the cache is bit
+for bit the render without it (`tests/unit/test_sim_render_cache.py`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -18,7 +27,7 @@ from services.sim.furniture import POT_RIM_WIDTH_M, label_texture
 from services.sim.plant import KIND_LEAF, KIND_STEM, PlantWorld, SurfacePoints, sample_leaf, sample_tube
 from shared.calibration import StereoCalibration
 
-__all__ = ["CameraExtrinsics", "RenderedPair", "camera_for_world", "render_pair", "world_points"]
+__all__ = ["CameraExtrinsics", "RenderedPair", "WorldRenderCache", "camera_for_world", "render_pair", "world_points"]
 
 _INDEX_BITS = 26
 _INDEX_MASK = (1 << _INDEX_BITS) - 1
@@ -148,34 +157,66 @@ def _shadow_map(world: PlantWorld, pts: SurfacePoints, plane_z: float) -> np.nda
     return np.clip(occ, 0, 1) * world.shadow_strength
 
 
-def _background(
-    world: PlantWorld, calib: StereoCalibration, cam: CameraExtrinsics, u_offset_px: float, baseline_x_m: float,
-    textures: tuple[np.ndarray, np.ndarray], shadows: tuple[np.ndarray, np.ndarray]
+_RAYS_KEPT = 4  # two cameras × two rotations: a gantry's wrist poses repeat
+_rays_lock = threading.Lock()
+_rays: OrderedDict[tuple[object, ...], tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
+
+
+def _camera_rays(
+    calib: StereoCalibration, rotation: np.ndarray, u_offset_px: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-pixel background colour, camera depth and camera-frame point for one camera."""
+    """Per-pixel ray (camera frame, unit z), the same ray in the world frame, (H, W, 3) float32 each,
+    and the world ray's z kept away from 0 (the ground-plane hits divide by it), (H, W).
+
+    They depend only on the calibration and the camera's rotation, which a gantry repeats at every
+    plant, so the last few are kept (read-only: callers share them)."""
+    key = (calib, float(u_offset_px), rotation.dtype.str, rotation.tobytes())
+    with _rays_lock:
+        hit = _rays.get(key)
+        if hit is not None:
+            _rays.move_to_end(key)
+            return hit
     h, w = calib.height, calib.width
     uu = (np.arange(w, dtype=np.float32) - calib.cx - u_offset_px) / calib.fx
     vv = (np.arange(h, dtype=np.float32) - calib.cy) / calib.fy
     rays = np.empty((h, w, 3), np.float32)
     rays[..., 0], rays[..., 1], rays[..., 2] = uu[None, :], vv[:, None], 1.0
-    rays_w = rays @ cam.rotation.T
+    rays_w = rays @ rotation.T
+    ray_dz = np.where(np.abs(rays_w[..., 2]) > 1e-6, rays_w[..., 2], -1e-6)
+    for array in (rays, rays_w, ray_dz):
+        array.flags.writeable = False
+    with _rays_lock:
+        _rays[key] = (rays, rays_w, ray_dz)
+        while len(_rays) > _RAYS_KEPT:
+            _rays.popitem(last=False)
+    return rays, rays_w, ray_dz
+
+
+def _background(
+    world: PlantWorld, calib: StereoCalibration, cam: CameraExtrinsics, u_offset_px: float, baseline_x_m: float,
+    textures: tuple[np.ndarray, np.ndarray], shadows: tuple[np.ndarray, np.ndarray], *, want_points: bool = True,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Per-pixel background colour, camera depth and (when `want_points`) camera-frame point for one camera.
+
+    Only the x and y of the hit points are formed (the texture look-up needs no more); each is the
+    same float32 arithmetic as the full point, so the result is too."""
+    rays, rays_w, ray_dz = _camera_rays(calib, cam.rotation, u_offset_px)
     origin = cam.centre_m + cam.rotation[:, 0] * baseline_x_m
 
-    def hit(plane_z: float) -> tuple[np.ndarray, np.ndarray]:
-        t = (plane_z - origin[2]) / np.where(np.abs(rays_w[..., 2]) > 1e-6, rays_w[..., 2], -1e-6)
-        return t, origin + rays_w * t[..., None]
+    def hit(plane_z: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        t = (plane_z - origin[2]) / ray_dz
+        return t, origin[0] + rays_w[..., 0] * t, origin[1] + rays_w[..., 1] * t
 
-    t_soil, p_soil = hit(0.0)
-    r_soil = np.hypot(p_soil[..., 0], p_soil[..., 1])
-    t_ground, p_ground = hit(-world.pot_height_m if world.floor_z_m is None else world.floor_z_m)
+    t_soil, x_soil, y_soil = hit(0.0)
+    r_soil = np.hypot(x_soil, y_soil)
+    t_ground, x_ground, y_ground = hit(-world.pot_height_m if world.floor_z_m is None else world.floor_z_m)
     in_pot = r_soil <= world.pot_radius_m
     on_rim = (~in_pot) & (r_soil <= world.pot_radius_m + 0.008)
     use_top = in_pot | on_rim
     t = np.where(use_top, t_soil, t_ground)
-    pw = np.where(use_top[..., None], p_soil, p_ground)
     scale = _GROUND_RES / _GROUND_EXTENT_M
-    mx = ((pw[..., 0] + _GROUND_EXTENT_M / 2) * scale).astype(np.float32)
-    my = ((pw[..., 1] + _GROUND_EXTENT_M / 2) * scale).astype(np.float32)
+    mx = ((np.where(use_top, x_soil, x_ground) + _GROUND_EXTENT_M / 2) * scale).astype(np.float32)
+    my = ((np.where(use_top, y_soil, y_ground) + _GROUND_EXTENT_M / 2) * scale).astype(np.float32)
     soil_col = cv2.remap(textures[0], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     ground_col = cv2.remap(textures[1], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     sh_soil = cv2.remap(shadows[0], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
@@ -185,33 +226,130 @@ def _background(
     shadow = np.where(use_top, sh_soil, sh_ground)
     colour = colour * (1.0 - shadow[..., None]) * 0.9
     depth = t.astype(np.float32)  # camera rays have unit z, so the ray parameter is the depth
-    cam_pts = rays * depth[..., None]
+    cam_pts = rays * depth[..., None] if want_points else None
     return colour.astype(np.float32), depth, cam_pts
 
 
-def render_pair(world: PlantWorld, calib: StereoCalibration, camera: CameraExtrinsics | None = None) -> RenderedPair:
-    """Render the rectified pair the calibrated rig sees from `camera` (default: the imaging pose)."""
+@dataclass
+class _SurfaceLayers:
+    """What a render needs of the plant's surface at one sample spacing (one camera height)."""
+
+    pts: SurfacePoints
+    shaded: np.ndarray  # (N, 3) BGR after Lambert, canopy and leaf-on-leaf shadow terms
+    shadows: tuple[np.ndarray, np.ndarray]  # ground shadow factors on the soil and ground planes
+    furniture: _Furniture | None
+    normals_by_rotation: dict[tuple[str, bytes], np.ndarray] = field(default_factory=dict)
+
+
+class WorldRenderCache:
+    """The per-world parts of `render_pair`, kept between renders of the same world.
+
+    Ground textures and sensor noise are the world's own (seeded by it); the surface layers
+    depend on the camera's height through the sample spacing, so the last `heights_kept` of them
+    are kept; the last rendered pair is kept for a repeat of the same pose. Thread-safe: a render
+    holds the cache's lock, so a warm-up and a capture of the same world never both compute.
+    About 0.2–0.4 GB per world at 1440×1080 (textures 2×48 MB, the surface samples, the noise).
+    """
+
+    def __init__(self, world: PlantWorld, *, heights_kept: int = 2) -> None:
+        self.world = world
+        self.heights_kept = heights_kept
+        self.lock = threading.Lock()
+        self._textures: tuple[np.ndarray, np.ndarray] | None = None
+        self._noise: dict[tuple[int, int], tuple[tuple[float, float], tuple[np.ndarray, np.ndarray]]] = {}
+        self._layers: OrderedDict[tuple[float, float], _SurfaceLayers] = OrderedDict()
+        self._last: tuple[tuple[object, ...], RenderedPair] | None = None
+
+    def textures(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._textures is None:
+            self._textures = _ground_textures(self.world)
+        return self._textures
+
+    def noise(self, h: int, w: int) -> tuple[tuple[float, float], tuple[np.ndarray, np.ndarray]]:
+        """Per camera: the sensor gain and the noise field, drawn in the order a render always drew them."""
+        hit = self._noise.get((h, w))
+        if hit is None:
+            world = self.world
+            rng = np.random.default_rng(world.seed ^ 0xC0FFEE)
+            left = rng.normal(0.0, world.noise_sigma, (h, w, 3)).astype(np.float32)
+            gain_right = world.gain * float(rng.uniform(0.98, 1.02))
+            right = rng.normal(0.0, world.noise_sigma, (h, w, 3)).astype(np.float32)
+            hit = ((world.gain * 1.0, gain_right), (left, right))
+            self._noise[(h, w)] = hit
+        return hit
+
+    def normals_in(self, rotation: np.ndarray, surface: _SurfaceLayers) -> np.ndarray:
+        """The surface's normals in a camera of this rotation, (N, 3): kept per rotation, which a
+        gantry's wrist repeats."""
+        key = (rotation.dtype.str, rotation.tobytes())
+        hit = surface.normals_by_rotation.get(key)
+        if hit is None:
+            hit = surface.pts.normal @ rotation
+            surface.normals_by_rotation.clear()  # one wrist pose at a time is the common case
+            surface.normals_by_rotation[key] = hit
+        return hit
+
+    def surface(self, cam: CameraExtrinsics, fx: float) -> _SurfaceLayers:
+        key = (float(cam.centre_m[2]), float(fx))  # all that world_points reads of the camera
+        hit = self._layers.get(key)
+        if hit is not None:
+            self._layers.move_to_end(key)
+            return hit
+        world = self.world
+        pts = world_points(world, cam, fx)
+        light = np.asarray(world.light_dir, np.float32)
+        stem_top = world.tubes[0].end_m[2]  # tube 0 is the main stem
+        lambert = 0.45 + 0.65 * np.abs(pts.normal @ light)
+        canopy = 0.72 + 0.28 * np.clip(pts.xyz[:, 2] / max(stem_top, 1e-3), 0, 1)
+        shaded = pts.colour * (lambert * canopy)[:, None]
+        textures = self.textures()
+        shadows = (_shadow_map(world, pts, 0.0),
+                   _shadow_map(world, pts, -world.pot_height_m if world.floor_z_m is None else world.floor_z_m))
+        if world.leaf_shadow_strength > 0:
+            shaded *= (1.0 - world.leaf_shadow_strength * _leaf_shadows(world, pts))[:, None]
+        furniture = _Furniture(world, pts, textures) if (world.solids or world.pots) else None
+        layers = _SurfaceLayers(pts, shaded, shadows, furniture)
+        self._layers[key] = layers
+        while len(self._layers) > self.heights_kept:
+            self._layers.popitem(last=False)
+        return layers
+
+
+def render_pair(world: PlantWorld, calib: StereoCalibration, camera: CameraExtrinsics | None = None, *,
+                cache: WorldRenderCache | None = None) -> RenderedPair:
+    """Render the rectified pair the calibrated rig sees from `camera` (default: the imaging pose).
+
+    With `cache` (made for this same world) the per-world parts are reused; the pair is the same
+    either way. A repeat of the last pose returns the same, read-only, pair."""
     cam = camera or camera_for_world(world)
-    pts = world_points(world, cam, calib.fx)
+    if cache is None:
+        cache = WorldRenderCache(world)
+    elif cache.world is not world:
+        raise ValueError("a WorldRenderCache renders only the world it was made for")
+    key = (calib, cam.rotation.dtype.str, cam.rotation.tobytes(), cam.centre_m.dtype.str, cam.centre_m.tobytes())
+    with cache.lock:
+        if cache._last is not None and cache._last[0] == key:
+            return cache._last[1]
+        pair = _render(world, calib, cam, cache)
+        for array in vars(pair).values():
+            array.flags.writeable = False
+        cache._last = (key, pair)
+        return pair
+
+
+def _render(world: PlantWorld, calib: StereoCalibration, cam: CameraExtrinsics, cache: WorldRenderCache) -> RenderedPair:
+    surface = cache.surface(cam, calib.fx)
+    pts, shaded, shadows, furniture = surface.pts, surface.shaded, surface.shadows, surface.furniture
+    textures = cache.textures()
     cam_xyz = cam.to_camera(pts.xyz)
-    light = np.asarray(world.light_dir, np.float32)
-    stem_top = world.tubes[0].end_m[2]  # tube 0 is the main stem
-    lambert = 0.45 + 0.65 * np.abs(pts.normal @ light)
-    canopy = 0.72 + 0.28 * np.clip(pts.xyz[:, 2] / max(stem_top, 1e-3), 0, 1)
-    shaded = pts.colour * (lambert * canopy)[:, None]
-    textures = _ground_textures(world)
-    shadows = (_shadow_map(world, pts, 0.0),
-               _shadow_map(world, pts, -world.pot_height_m if world.floor_z_m is None else world.floor_z_m))
-    if world.leaf_shadow_strength > 0:
-        shaded *= (1.0 - world.leaf_shadow_strength * _leaf_shadows(world, pts))[:, None]
-    furniture = _Furniture(world, pts, textures) if (world.solids or world.pots) else None
     h, w = calib.height, calib.width
     images: list[np.ndarray] = []
     gt: dict[str, np.ndarray] = {}
     for side, (shift_m, u_off) in enumerate(((0.0, 0.0), (calib.baseline_m, calib.doffs_px))):
+        left = side == 0  # the ground truth is the left camera's: the right one needs its colours only
         xyz_side = cam_xyz - np.array([shift_m, 0.0, 0.0], np.float32)
         buf = _splat(xyz_side, calib, u_off)
-        bg_col, bg_depth, bg_pts = _background(world, calib, cam, u_off, shift_m, textures, shadows)
+        bg_col, bg_depth, bg_pts = _background(world, calib, cam, u_off, shift_m, textures, shadows, want_points=left)
         bg_normal = None
         if furniture is not None:
             bg_col, bg_depth, bg_pts, bg_normal = furniture.cast(calib, cam, u_off, shift_m, bg_col, bg_depth, bg_pts)
@@ -219,32 +357,46 @@ def render_pair(world: PlantWorld, calib: StereoCalibration, camera: CameraExtri
         winner = np.where(has, buf & _INDEX_MASK, 0).reshape(h, w)
         pt_depth = np.where(has, (buf >> _INDEX_BITS) * _DEPTH_QUANTUM_M, np.inf).reshape(h, w)
         fg = (pt_depth < bg_depth).astype(bool)
+        # Below, a foreground pixel takes its winning point's value and every other pixel keeps the
+        # background's: the same selection as np.where, without gathering points for the background.
+        won = winner[fg]
+        img = bg_col
         if world.specular_strength > 0:
             eye = cam.centre_m + cam.rotation[:, 0] * shift_m
-            img = np.where(fg[..., None], shaded[winner] + _specular(world, pts, winner, fg, eye), bg_col)
+            img[fg] = shaded[won] + _specular(world, pts, winner, fg, eye)[fg]
         else:
-            img = np.where(fg[..., None], shaded[winner], bg_col)
+            img[fg] = shaded[won]
         images.append(img)
-        if side == 0:
-            gt["depth"] = np.where(fg, cam_xyz[winner, 2], bg_depth).astype(np.float32)
-            gt["labels"] = np.where(fg, pts.instance[winner], 0).astype(np.uint16)
-            gt["stem"] = fg & (pts.kind[winner] == KIND_STEM)
-            n_cam = (pts.normal @ cam.rotation)[winner]
-            n_cam = np.where((n_cam[..., 2:3] > 0), -n_cam, n_cam)  # face the camera
-            bg_n = np.array([0, 0, -1], np.float32) if bg_normal is None else bg_normal
-            gt["normals"] = np.where(fg[..., None], n_cam, bg_n).astype(np.float32)
-            gt["edge"] = np.where(fg & (gt["labels"] > 0), pts.edge_mm[winner], np.nan).astype(np.float32)
-            gt["midrib"] = np.where(fg & (gt["labels"] > 0), pts.midrib_mm[winner], np.nan).astype(np.float32)
-            gt["points"] = np.where(fg[..., None], cam_xyz[winner], bg_pts).astype(np.float32)
-    rng = np.random.default_rng(world.seed ^ 0xC0FFEE)
+        if left:
+            assert bg_pts is not None
+            depth = bg_depth.astype(np.float32, copy=True)
+            depth[fg] = cam_xyz[won, 2]
+            labels = np.zeros((h, w), np.uint16)
+            labels[fg] = pts.instance[won]
+            stem = np.zeros((h, w), bool)
+            stem[fg] = pts.kind[won] == KIND_STEM
+            n_won = cache.normals_in(cam.rotation, surface)[won]
+            n_won = np.where((n_won[..., 2:3] > 0), -n_won, n_won)  # face the camera
+            normals = np.empty((h, w, 3), np.float32)
+            normals[:] = np.array([0, 0, -1], np.float32) if bg_normal is None else bg_normal
+            normals[fg] = n_won
+            on_leaf = labels > 0
+            leaf_won = winner[on_leaf]
+            edge = np.full((h, w), np.nan, np.float32)
+            edge[on_leaf] = pts.edge_mm[leaf_won]
+            midrib = np.full((h, w), np.nan, np.float32)
+            midrib[on_leaf] = pts.midrib_mm[leaf_won]
+            points = bg_pts.astype(np.float32, copy=True)
+            points[fg] = cam_xyz[won]
+            gt.update(depth=depth, labels=labels, stem=stem, normals=normals, edge=edge, midrib=midrib, points=points)
+    gains, noise = cache.noise(h, w)
     temp = np.asarray(world.colour_temperature_bgr, np.float32)
     out = []
     for side, img in enumerate(images):
         # Lens blur, then sensor: gain, white balance, shot-like noise; the right sensor differs slightly.
         img = cv2.GaussianBlur(img, (0, 0), world.blur_sigma_px)
-        gain = world.gain * (1.0 if side == 0 else float(rng.uniform(0.98, 1.02)))
-        img = img * gain * temp
-        img = img + rng.normal(0.0, world.noise_sigma, img.shape).astype(np.float32)
+        img = img * gains[side] * temp
+        img = img + noise[side]
         out.append(np.clip(img, 0, 255).astype(np.uint8))
     return RenderedPair(out[0], out[1], gt["depth"], gt["labels"], gt["stem"], gt["normals"], gt["edge"], gt["midrib"],
                         gt["points"])
@@ -338,11 +490,13 @@ class _Furniture:
 
     def cast(
         self, calib: StereoCalibration, cam: CameraExtrinsics, u_offset_px: float, baseline_x_m: float,
-        colour: np.ndarray, depth: np.ndarray, cam_pts: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Nearer furniture replaces the background's colour, depth and point; returns its normals too."""
+        colour: np.ndarray, depth: np.ndarray, cam_pts: np.ndarray | None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+        """Nearer furniture replaces the background's colour, depth and point (when given); returns
+        its normals too."""
         h, w = calib.height, calib.width
-        colour, depth, cam_pts = colour.copy(), depth.copy(), cam_pts.copy()
+        colour, depth = colour.copy(), depth.copy()
+        cam_pts = None if cam_pts is None else cam_pts.copy()
         normals = np.zeros((h, w, 3), np.float32)
         normals[..., 2] = -1.0
         origin = (cam.centre_m + cam.rotation[:, 0] * baseline_x_m).astype(np.float64)
@@ -372,10 +526,11 @@ class _Furniture:
                 return
             n_hit, t_hit = n_world[hit], t[hit]
             shade = 0.55 + 0.45 * np.clip(n_hit @ self.light, 0.0, 1.0)
-            sub_c, sub_d, sub_p, sub_n = colour[win], depth[win], cam_pts[win], normals[win]
+            sub_c, sub_d, sub_n = colour[win], depth[win], normals[win]
             sub_c[hit] = col[hit] * shade[:, None] * 0.9
             sub_d[hit] = t_hit
-            sub_p[hit] = cam_rays[hit] * t_hit[:, None]
+            if cam_pts is not None:
+                cam_pts[win][hit] = cam_rays[hit] * t_hit[:, None]
             sub_n[hit] = n_hit @ rot
 
         for pot_index, (cx, cy, radius, bottom, top, pot_bgr) in enumerate(self.pots):
