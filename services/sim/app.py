@@ -167,6 +167,7 @@ class SimTwin:
         self._started = False
         self._warm_stop = threading.Event()
         self._warmers: list[threading.Thread] = []
+        self._reader: threading.Thread | None = None
 
     def start(self) -> SimTwin:
         if self._started:
@@ -248,11 +249,37 @@ class SimTwin:
         )
 
     def render_current(self) -> CameraView:
-        """The stereo pair at the gantry's current pose (blocking, CPU heavy)."""
+        """The stereo pair at the gantry's current pose (blocking, CPU heavy on a plant's first view)."""
         started = time.perf_counter()
         view = self.greenhouse.render(self.gantry.position())
         self.metrics.renders.observe(time.perf_counter() - started)
+        if self.settings.read_ahead:
+            self._read_ahead(view)
         return view
+
+    def _read_ahead(self, view: CameraView) -> None:
+        """Render the next plant of the bed from the same height and wrist pose, at low priority,
+        while the gantry works on this one: a job visiting the bed in order then finds each plant's
+        pair ready (its first view costs a full render otherwise; the read-ahead yields the CPU to
+        the cycle's own work)."""
+        nxt = self.greenhouse.next_plant(view.plant)
+        if nxt is None or (self._reader is not None and self._reader.is_alive()):
+            return
+        pose = self.greenhouse.pose_over(view.machine, view.plant, nxt)
+
+        def run() -> None:
+            with contextlib.suppress(OSError, AttributeError):  # Linux: a thread has its own nice value
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+            started = time.perf_counter()
+            try:
+                plant = self.greenhouse.warm(pose)
+            except Exception:  # a read-ahead is an optimisation: log it, the real view renders anyway
+                log.exception("sim read-ahead render failed")
+                return
+            log.info("sim read-ahead: %s ready in %.2f s", plant.plant_id, time.perf_counter() - started)
+
+        self._reader = threading.Thread(target=run, name="sim-read-ahead", daemon=True)
+        self._reader.start()
 
     def world_state(self, *, attempts_limit: int = 200) -> WorldState:
         """Emulator states and the grasp log (blocking: asks the emulator threads)."""

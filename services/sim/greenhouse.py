@@ -16,6 +16,7 @@ plant's pot from afar on a bare ground plane; nothing else is modelled.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from collections import OrderedDict
 from collections.abc import Mapping
@@ -36,6 +37,7 @@ from shared.machine.kinematics import (
     tool_pose_in_gantry,
 )
 from shared.machine.limits import MachinePose
+from shared.protocols.grbl import format_number
 from shared.scene import CameraPose, rpy_deg_from_rotation
 
 __all__ = [
@@ -229,11 +231,32 @@ class Greenhouse:
         pair = render_pair(plant.world, self.config.calibration, self.extrinsics(cam_g, plant), cache=self.render_cache(plant))
         return CameraView(plant, pair, self.config.calibration, cam_g, camera_pose_from_matrix(cam_g), pose)
 
-    def warm(self, machine: MachinePose, plant: SimPlant) -> None:
-        """Render `plant` as the camera would see it from `machine` moved over that plant (same
-        height and wrist), so its first real view finds the world's caches warm."""
+    def next_plant(self, plant: SimPlant) -> SimPlant | None:
+        """The plant after `plant` in the bed's order (a job's usual order); None after the last."""
+        order = [p.plant_id for p in self.config.bed.plants]
+        with self._lock:
+            if plant.plant_id not in order:
+                return None
+            for plant_id in order[order.index(plant.plant_id) + 1:]:
+                if plant_id in self._plants:
+                    return self._plants[plant_id]
+        return None
+
+    def pose_over(self, machine: MachinePose, here: SimPlant, there: SimPlant) -> MachinePose:
+        """`machine` moved by the bed offset from `here` to `there`: the same view of the other plant,
+        each axis rounded as the controller reports it (so a camera sent there renders the same pose)."""
+        delta_mm = (there.origin_m - here.origin_m) * 1000.0
+
+        def axis(value: float) -> float:
+            return float(format_number(value))
+
+        return dataclasses.replace(machine, x_mm=axis(machine.x_mm + float(delta_mm[0])),
+                                   y_mm=axis(machine.y_mm + float(delta_mm[1])), z_mm=axis(machine.z_mm + float(delta_mm[2])))
+
+    def warm(self, machine: MachinePose) -> SimPlant:
+        """Render the pair the camera would see at `machine` into its plant's cache (a read-ahead:
+        a later `render` of that pose, or of another at the same height, is then quick)."""
         cam_g = self.camera_pose_g(machine)
-        here = self.plant_in_view(cam_g)
-        cam_g = cam_g.copy()
-        cam_g[:2, 3] += plant.origin_m[:2] - here.origin_m[:2]
+        plant = self.plant_in_view(cam_g)
         render_pair(plant.world, self.config.calibration, self.extrinsics(cam_g, plant), cache=self.render_cache(plant))
+        return plant

@@ -319,12 +319,12 @@ def render_pair(world: PlantWorld, calib: StereoCalibration, camera: CameraExtri
                 cache: WorldRenderCache | None = None) -> RenderedPair:
     """Render the rectified pair the calibrated rig sees from `camera` (default: the imaging pose).
 
-    With `cache` (made for this same world) the per-world parts are reused; the pair is the same
-    either way. A repeat of the last pose returns the same, read-only, pair."""
+    With `cache` (made for this same world) the per-world parts are reused and the pair, the same
+    either way, is read-only: a repeat of the cache's last pose returns that same pair."""
     cam = camera or camera_for_world(world)
     if cache is None:
-        cache = WorldRenderCache(world)
-    elif cache.world is not world:
+        return _render(world, calib, cam, WorldRenderCache(world))  # the caller's own, writable pair
+    if cache.world is not world:
         raise ValueError("a WorldRenderCache renders only the world it was made for")
     key = (calib, cam.rotation.dtype.str, cam.rotation.tobytes(), cam.centre_m.dtype.str, cam.centre_m.tobytes())
     with cache.lock:

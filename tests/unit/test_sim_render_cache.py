@@ -1,0 +1,75 @@
+"""The sim camera's render cache: a render through it is the render without it, bit for bit, and a
+read-ahead of the next plant makes that plant's view a cache hit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.sim.greenhouse import Greenhouse, GreenhouseConfig
+from services.sim.plant import generate_world
+from services.sim.render import CameraExtrinsics, RenderedPair, WorldRenderCache, camera_for_world, render_pair
+from services.sim.scenes import DEFAULT_CALIBRATION
+from shared.machine import kinematics as kin
+from shared.machine.limits import MachinePose
+
+SMALL = DEFAULT_CALIBRATION.scaled(0.25)
+FIELDS = ("left_bgr", "right_bgr", "depth_m", "labels", "stem_mask", "normals", "edge_mm", "midrib_mm", "points_cam_m")
+
+
+def _same(a: RenderedPair, b: RenderedPair) -> None:
+    for name in FIELDS:
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and x.shape == y.shape, name
+        assert np.array_equal(x, y, equal_nan=True), name
+
+
+def _moved(cam: CameraExtrinsics, dx_m: float, dz_m: float) -> CameraExtrinsics:
+    return CameraExtrinsics(cam.rotation, (cam.centre_m + np.array([dx_m, 0.0, dz_m], np.float32)).astype(np.float32))
+
+
+# medium: the original path; crowded: furniture (pots, solids, labels); wild: highlights and leaf shadows
+@pytest.mark.parametrize("level", ["medium", "crowded", "wild"])
+def test_a_cached_render_is_the_uncached_render(level: str) -> None:
+    world = generate_world(73, level)
+    cache = WorldRenderCache(world)
+    cam = camera_for_world(world)
+    # same height (surface layers reused), another height (resampled), then the first pose again
+    for pose in (cam, _moved(cam, 0.01, 0.0), _moved(cam, 0.0, 0.03), cam):
+        _same(render_pair(world, SMALL, pose, cache=cache), render_pair(world, SMALL, pose))
+
+
+def test_a_repeated_pose_is_the_same_read_only_pair_and_a_cache_keeps_to_its_world() -> None:
+    world = generate_world(74, "easy")
+    cache = WorldRenderCache(world)
+    first = render_pair(world, SMALL, cache=cache)
+    assert render_pair(world, SMALL, cache=cache) is first
+    assert not first.left_bgr.flags.writeable
+    with pytest.raises(ValueError, match="only the world it was made for"):
+        render_pair(generate_world(75, "easy"), SMALL, cache=cache)
+
+
+def _imaging_pose(greenhouse: Greenhouse, plant_id: str, height_m: float) -> MachinePose:
+    """As motion's job runner computes it, each axis then as the controller reports it (3 decimals)."""
+    plant = greenhouse.plant(plant_id)
+    c0 = kin.camera_pose_in_gantry(greenhouse.motion_calibration, MachinePose(0.0, 0.0, 0.0))[:3, 3]
+    mm = (np.array([plant.x_m, plant.y_m, plant.z_m + height_m]) - c0) * 1000.0
+    return MachinePose(*(float(f"{v:.3f}") for v in mm))
+
+
+def test_a_read_ahead_of_the_next_plant_is_the_view_a_job_then_takes() -> None:
+    greenhouse = Greenhouse(GreenhouseConfig(calibration=SMALL, difficulty="mixed"))
+    first = greenhouse.render(_imaging_pose(greenhouse, "A01", 0.5))
+    nxt = greenhouse.next_plant(first.plant)
+    assert nxt is not None and nxt.plant_id == "A02"
+    predicted = greenhouse.pose_over(first.machine, first.plant, nxt)
+    assert predicted == _imaging_pose(greenhouse, "A02", 0.5)
+    assert greenhouse.warm(predicted).plant_id == "A02"
+    ready = greenhouse.render_cache(nxt)._last
+    assert ready is not None
+    view = greenhouse.render(_imaging_pose(greenhouse, "A02", 0.5))
+    assert view.plant.plant_id == "A02" and view.pair is ready[1]  # the read-ahead's pair, not a new render
+    fresh = render_pair(nxt.world, SMALL, greenhouse.extrinsics(view.camera_pose_g, nxt))
+    _same(view.pair, fresh)
+    last = greenhouse.plants()[-1]
+    assert greenhouse.next_plant(last) is None
