@@ -22,15 +22,16 @@ from typing import Literal
 
 import cv2
 import numpy as np
-from prometheus_client import CollectorRegistry, Counter, Histogram
-from pydantic import BaseModel
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from pydantic import BaseModel, Field
 
 from services.perception.cameras import StereoCamera, StereoFrame, make_camera
 from services.perception.outputs import scene_overlay
 from services.perception.pipeline import Perception
 from services.perception.settings import PerceptionSettings
+from shared.budget import LearnedBudget
 from shared.calibration import Rectifier, StereoCalibration, parse_calibration
-from shared.errors import BadInput, DeviceNotConnected, LeafGraspError, NotFound
+from shared.errors import BadInput, DeviceNotConnected, DeviceTimeout, LeafGraspError, NotFound
 from shared.images import decode_image
 from shared.messages import CaptureRequest, StereoFrameInfo
 from shared.plan import GraspPlan
@@ -65,6 +66,8 @@ class CameraStatus(BaseModel):
     last_frame_age_s: float | None = None
     frames: int = 0
     last_error: str | None = None
+    frame_budget_s: float | None = Field(None, description="how long a capture waits for a frame now (learned)")
+    frame_budget: str | None = Field(None, description="how that budget was set")
 
 
 # --------------------------------------------------------------------------------------------
@@ -137,6 +140,11 @@ class _Metrics:
         )
         for source in ("capture", "upload"):
             self.scenes.labels(source)
+        self.frame_budget = Gauge(
+            "leafgrasp_perception_frame_budget_seconds",
+            "How long a capture waits for a camera frame: headroom x p95 of recent grabs, floored",
+            registry=registry,
+        )
 
 
 class PerceptionService:
@@ -170,6 +178,18 @@ class PerceptionService:
         self._plans_by_scene: OrderedDict[str, GraspPlan] = OrderedDict()
         self._picture: tuple[tuple[str, str | None], bytes] | None = None
         self._stopping = False
+        # The frame wait is learned from the camera's own grab times on this machine (a sim frame
+        # took 1.2 s idle and 4.5–6.4 s with one busy process beside it; a 5 s constant failed).
+        self.frame_budget = LearnedBudget(
+            "camera frame",
+            floor_s=settings.grab_timeout_s,
+            initial_s=settings.grab_timeout_initial_s,
+            headroom=settings.budget_headroom,
+            ceiling_s=max(settings.grab_timeout_s, settings.grab_timeout_max_s),
+        )
+        self._frame_budget_logged_s = self.frame_budget.timeout_s
+        self.metrics.frame_budget.set(self._frame_budget_logged_s)
+        log.info("%s", self.frame_budget.describe())
 
     # ---------------------------------------------------------------------------------------
     # Lifecycle
@@ -226,6 +246,8 @@ class PerceptionService:
             last_frame_age_s=cam.last_frame_age_s,
             frames=cam.frames,
             last_error=self._camera_error,
+            frame_budget_s=round(self.frame_budget.timeout_s, 3),
+            frame_budget=self.frame_budget.describe(),
         )
 
     # ---------------------------------------------------------------------------------------
@@ -259,9 +281,7 @@ class PerceptionService:
             if not self.camera.is_connected:
                 why = f": {self._camera_error}" if self._camera_error else ""
                 raise DeviceNotConnected(f"{self.camera.driver} camera is not connected{why}")
-            frame: StereoFrame = await loop.run_in_executor(
-                self._camera_pool, self.camera.grab, self.settings.grab_timeout_s
-            )
+            frame = await self._grab(loop)
             pose = request.camera_pose or frame.camera_pose
             scene = await loop.run_in_executor(
                 self._perceive_pool,
@@ -287,6 +307,27 @@ class PerceptionService:
         if self.settings.publish_frames:
             self._tasks.spawn(self._publish_frame(frame, request, pose), f"frame {frame.frame_id}")
         return scene
+
+    async def _grab(self, loop: asyncio.AbstractEventLoop) -> StereoFrame:
+        """One frame within the learned frame budget; its time (or a timeout's full wait) is learned."""
+        budget_s = self.frame_budget.timeout_s
+        t0 = time.perf_counter()
+        try:
+            frame: StereoFrame = await loop.run_in_executor(self._camera_pool, self.camera.grab, budget_s)
+        except DeviceTimeout:
+            self.frame_budget.observe(time.perf_counter() - t0)
+            self._note_budget()
+            raise
+        self.frame_budget.observe(time.perf_counter() - t0)
+        self._note_budget()
+        return frame
+
+    def _note_budget(self) -> None:
+        before, now = self._frame_budget_logged_s, self.frame_budget.timeout_s
+        self.metrics.frame_budget.set(now)
+        if abs(now - before) > 0.25 * before:  # a step worth a line, not every frame
+            self._frame_budget_logged_s = now
+            log.info("%s", self.frame_budget.describe())
 
     async def _on_capture(self, query: QueryRequest) -> bytes:
         try:

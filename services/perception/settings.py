@@ -32,7 +32,9 @@ class PerceptionSettings(ServiceSettings):
     - ``OPENCV_DEVICE`` (default 0), ``OPENCV_RIGHT_DEVICE`` (two-device rigs), ``OPENCV_WIDTH``,
       ``OPENCV_HEIGHT``, ``OPENCV_FPS``, ``OPENCV_FOURCC``; ``CALIBRATION``: the calibration file
       of the ``opencv`` camera (CONTRACTS.md format, one camera's image size);
-    - ``GRAB_TIMEOUT_S``: how long a capture waits for a frame (default 5 s);
+    - ``GRAB_TIMEOUT_S``: the least a capture waits for a frame (default 5 s); the wait is learned:
+      ``BUDGET_HEADROOM`` (3) × the p95 of recent grab times, at most ``GRAB_TIMEOUT_MAX_S`` (120 s),
+      and ``GRAB_TIMEOUT_INITIAL_S`` (30 s) before the first frame was timed;
     - ``DEPTH_BACKEND`` (``sgbm``/``raft_onnx``), ``RAFT_MODEL``, ``SEGMENTATION_BACKEND``
       (``classical``/``yolo_onnx``), ``YOLO_MODEL``;
     - ``PUBLISH_FRAMES``: publish each captured pair on ``…/perception/frame`` (default true);
@@ -54,7 +56,10 @@ class PerceptionSettings(ServiceSettings):
     opencv_fps: float | None = Field(default=None, gt=0)
     opencv_fourcc: str | None = Field(default=None, min_length=4, max_length=4)
     calibration: Path | None = None
-    grab_timeout_s: float = Field(default=5.0, gt=0, le=120)
+    grab_timeout_s: float = Field(default=5.0, gt=0, le=120, description="floor of the learned frame budget")
+    grab_timeout_initial_s: float = Field(default=30.0, gt=0, le=600, description="frame budget before any grab was timed")
+    grab_timeout_max_s: float = Field(default=120.0, gt=0, le=600, description="ceiling of the learned frame budget")
+    budget_headroom: float = Field(default=3.0, ge=1.0, le=20.0, description="learned budget = headroom x p95")
     depth_backend: Literal["sgbm", "raft_onnx"] = "sgbm"
     raft_model: Path | None = None
     segmentation_backend: Literal["classical", "yolo_onnx"] = "classical"

@@ -8,7 +8,13 @@ import pytest
 
 from services.sim.greenhouse import Greenhouse, GreenhouseConfig
 from services.sim.plant import generate_world
-from services.sim.render import CameraExtrinsics, RenderedPair, WorldRenderCache, camera_for_world, render_pair
+from services.sim.render import (
+    CameraExtrinsics,
+    RenderedPair,
+    WorldRenderCache,
+    camera_for_world,
+    render_pair,
+)
 from services.sim.scenes import DEFAULT_CALIBRATION
 from shared.machine import kinematics as kin
 from shared.machine.limits import MachinePose
