@@ -76,15 +76,26 @@ class MotionSettings(ServiceSettings):
     )
 
     # safety and jobs
-    lease_period_s: float = Field(20.0, gt=0, description="the planner side must answer within this")
+    lease_period_s: float = Field(
+        20.0, gt=0, description="device steps must show progress within this; a plan wait gets the plan source's budget if longer"
+    )
     home_timeout_s: float = Field(120.0, gt=0)
     plan_source: Literal["zenoh", "none"] = Field(
         "zenoh",
         description="'zenoh': perception and grasp over Zenoh; 'none': no planner, jobs fail (unless the "
         "caller hands the service a PlanSource object: tests, the in-process site layer)",
     )
-    capture_timeout_s: float = Field(15.0, gt=0, description="a plan source's capture step (Zenoh: perception/capture)")
-    plan_timeout_s: float = Field(10.0, gt=0, description="a plan source's planning step (Zenoh: grasp/plan_request)")
+    capture_timeout_s: float = Field(
+        15.0, gt=0, description="least wait of a plan source's capture step (Zenoh: perception/capture); learned above it"
+    )
+    capture_timeout_max_s: float = Field(120.0, gt=0, description="ceiling of the learned capture wait")
+    plan_timeout_s: float = Field(
+        10.0, gt=0, description="least wait of a plan source's planning step (Zenoh: grasp/plan_request); learned above it"
+    )
+    plan_timeout_max_s: float = Field(60.0, gt=0, description="ceiling of the learned planning wait")
+    budget_headroom: float = Field(3.0, ge=1.0, le=20.0, description="a learned wait is headroom x p95 of recent ones")
+    plan_attempts: int = Field(3, ge=1, le=10, description="tries per cycle for a failed capture or plan, with backoff")
+    retry_backoff_s: float = Field(0.5, ge=0, description="wait before the second try; doubles for each one after")
     events_ring: int = Field(1000, ge=10, description="server-sent events kept for Last-Event-ID resume")
     state_event_period_s: float = Field(0.0, ge=0, description="periodic 'state' events (0: only on changes)")
 

@@ -4,14 +4,22 @@ Per plant: home if needed → camera to the plant's imaging pose → ask the `Pl
 gantry targets (kinematics) with limit checks → pre-grasp → vertical descent → close → needle if
 a leaf is held → open → retract, then one `CycleRecord` and one `GraspOutcome`.
 
-What stops what: a cycle that ends in a known, safe state (no target, planner error, target
-out of reach, gripper neither held nor empty) is a ``fault`` cycle and the job goes on; anything
-that leaves the machine in doubt (gantry alarm, reset or lost link, gripper port lost, a plan
-source that raises, the heartbeat lease, e-stop) ends the job as ``failed`` with the reason.
+What stops what: a cycle that ends in a known, safe state (no target, target out of reach,
+gripper neither held nor empty, and a capture or plan that still fails after its retries) is a
+``fault`` cycle and the job goes on; anything that leaves the machine in doubt (gantry alarm,
+reset or lost link, gripper port lost, the heartbeat lease, e-stop) ends the job as ``failed``
+with the reason.
+
+Planning is the cycle's one step that waits on other processes, so its failures are transient
+more often than not (a camera frame late under load, a query that timed out, a perception or
+planner error on one frame): the camera stands still at the imaging pose, and the runner asks
+again, up to ``plan_attempts`` tries with doubling backoff, each within the plan source's measured
+budget (`PlanSource.budget_s`), before it records the plant as a ``fault`` with the last reason.
 
 Lease: the runner renews the heartbeat lease when the plan source answers and while its own
 device steps make progress, never while it waits for a plan, so a plan source that goes quiet
-lets the lease expire (feed hold, reported by the service).
+lets the lease expire (feed hold, reported by the service); while it waits, the lease period is
+the source's budget when that is longer (`HeartbeatLease.stretched`).
 """
 
 from __future__ import annotations
@@ -75,6 +83,8 @@ class RunnerConfig:
     max_held_shortfall_ticks: int = 200
     home_timeout_s: float = 120.0
     move_timeout_s: float = 120.0
+    plan_attempts: int = 3  # tries per cycle for a failed capture or plan
+    retry_backoff_s: float = 0.5  # before the second try; doubled before each later one
 
 
 class JobAborted(LeafGraspError):
@@ -161,6 +171,14 @@ class CycleTracker:
             steps_s=dict(self.steps_s),
             **extra,  # type: ignore[arg-type]
         )
+
+
+class _PlanFailed(Exception):
+    """One planning try failed in a way a later try may not (a timeout, a dependency away)."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
 
 
 class _CycleFault(Exception):
@@ -308,16 +326,17 @@ class JobRunner:
         # 2. plan at this pose
         camera_pose = camera_pose_message(cfg.calibration, imaging)
         log.info("cycle %s plant %s: asking for a plan", tracker.cycle_id, plant_id)
-        plan = await self._ask_plan(tracker.cycle_id, plant_id, camera_pose, cancel)
-        if plan is None:
+        planned = await self._plan_with_retries(tracker, plant_id, camera_pose, lease, cancel)
+        if planned is None:
             return None
-        lease.renew()  # the planner side answered
         step("plan")
+        if isinstance(planned, str):
+            return tracker.record("fault", planned)
+        plan = planned
         tracker.plan_id = plan.plan_id or None
         if plan.status == "no_target":
             return tracker.record("no_target", plan.reason or "planner found no graspable leaf", leaf_id=plan.leaf_id)
-        if plan.status == "error" or plan.grasp is None:
-            return tracker.record("fault", f"planner error: {plan.error or plan.reason or 'no grasp in an ok plan'}")
+        assert plan.grasp is not None
 
         # 3. plan → gantry targets, limits
         grasp = plan.grasp
@@ -429,11 +448,55 @@ class JobRunner:
         except LeafGraspError as exc:
             raise JobAborted(f"gantry: {exc.message}") from exc
 
+    async def _plan_with_retries(
+        self, tracker: CycleTracker, plant_id: str, camera_pose: CameraPose, lease: HeartbeatLease,
+        cancel: asyncio.Event,
+    ) -> GraspPlan | str | None:
+        """A usable plan (ok with a grasp, or no_target); else the reason the cycle is a fault after
+        its tries; None when the job was cancelled meanwhile."""
+        if self.plan_source is None:
+            raise JobAborted("no plan source configured (lost dependency)")
+        cfg = self.config
+        attempts = max(1, cfg.plan_attempts)
+        failures: list[str] = []
+        for attempt in range(1, attempts + 1):
+            budget_s = self.plan_source.budget_s()
+            t0 = time.monotonic()
+            log.info("cycle %s plant %s: asking for a plan (try %d of %d, budget %s)", tracker.cycle_id, plant_id,
+                     attempt, attempts, "the lease period" if budget_s is None else f"{budget_s:.3g} s")
+            try:
+                with lease.stretched(budget_s):
+                    plan = await self._ask_plan(tracker.cycle_id, plant_id, camera_pose, cancel)
+            except _PlanFailed as exc:
+                reason = exc.reason
+            else:
+                if plan is None:
+                    return None
+                lease.renew()  # the planner side answered
+                if plan.status == "no_target" or (plan.status != "error" and plan.grasp is not None):
+                    return plan
+                reason = f"planner error: {plan.error or plan.reason or 'no grasp in an ok plan'}"
+            lease.renew()  # it answered, with a failure: not silent
+            failures.append(reason)
+            tracker.steps_s[f"plan_try_{attempt}"] = round(time.monotonic() - t0, 4)
+            if attempt == attempts:
+                break
+            backoff_s = cfg.retry_backoff_s * 2 ** (attempt - 1)
+            log.warning("cycle %s plant %s: try %d failed (%s); again in %.2g s", tracker.cycle_id, plant_id,
+                        attempt, reason, backoff_s)
+            with lease.stretched(lease.period_s + backoff_s), contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(backoff_s):  # the runner itself is alive: the lease holds
+                    await cancel.wait()
+            if cancel.is_set():
+                return None
+        log.error("cycle %s plant %s: no plan after %d tries: %s", tracker.cycle_id, plant_id, attempts, failures[-1])
+        return f"no plan after {attempts} tries: {failures[-1]}" + (
+            f" (earlier: {'; '.join(failures[:-1])})" if len(failures) > 1 else "")
+
     async def _ask_plan(
         self, cycle_id: str, plant_id: str, camera_pose: CameraPose, cancel: asyncio.Event
     ) -> GraspPlan | None:
-        if self.plan_source is None:
-            raise JobAborted("no plan source configured (lost dependency)")
+        assert self.plan_source is not None
         planning = asyncio.create_task(
             self.plan_source.plan(cycle_id=cycle_id, plant_id=plant_id, camera_pose=camera_pose),
             name=f"plan-{cycle_id}",
@@ -448,9 +511,10 @@ class JobRunner:
         if not planning.done() or planning.cancelled():
             return None
         exc = planning.exception()
-        if exc is not None:
-            message = exc.message if isinstance(exc, LeafGraspError) else f"{type(exc).__name__}: {exc}"
-            raise JobAborted(f"plan source failed: {message}") from exc
+        if isinstance(exc, LeafGraspError):  # a failed step (timeout, dependency away): retried
+            raise _PlanFailed(f"plan source failed: {exc.message}") from exc
+        if exc is not None:  # not a failure the source knows: a bug, not something a retry fixes
+            raise JobAborted(f"plan source failed: {type(exc).__name__}: {exc}") from exc
         plan = planning.result()
         if not isinstance(plan, GraspPlan):
             raise JobAborted(f"plan source returned {type(plan).__name__}, not a GraspPlan")

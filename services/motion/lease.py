@@ -3,15 +3,17 @@
 The job runner renews the lease while it is alive and making progress; if a renewal is late by
 more than the period, the expiry callback runs once on the lease thread (by default: feed hold +
 jog cancel on the gantry, then a report). An expired lease stays expired: motion never resumes
-by itself.
+by itself. While the runner waits for a plan it widens the period to the plan source's measured
+budget (`stretched`), so a slow machine does not trip the lease but a silent planner still does.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from types import TracebackType
 
@@ -74,6 +76,28 @@ class HeartbeatLease:
                 raise LeaseExpired(f"lease {self.name!r} already expired; motion was held")
             self._last_renewal = time.monotonic()
             self._renewals += 1
+
+    @contextlib.contextmanager
+    def stretched(self, period_s: float | None) -> Iterator[float]:
+        """Within the block the period is at least `period_s` (None: unchanged), counted from now
+        (a renewal); afterwards the configured period again, also counted from then."""
+        base = self.period_s
+        period = base if period_s is None or not period_s > base else float(period_s)
+        with self._cond:
+            if not self._expired:
+                self._last_renewal = time.monotonic()
+            self.period_s = period
+            self._cond.notify_all()
+        if period != base:
+            log.info("lease %s: %.3g s while waiting for a plan (configured %.3g s)", self.name, period, base)
+        try:
+            yield period
+        finally:
+            with self._cond:
+                if not self._expired:
+                    self._last_renewal = time.monotonic()
+                self.period_s = base
+                self._cond.notify_all()
 
     def release(self) -> None:
         """End the lease normally (job finished); no expiry will fire."""

@@ -110,6 +110,8 @@ class MotionService:
                 needle_dwell_s=settings.needle_dwell_s,
                 max_held_shortfall_ticks=settings.max_held_shortfall_ticks,
                 home_timeout_s=settings.home_timeout_s,
+                plan_attempts=settings.plan_attempts,
+                retry_backoff_s=settings.retry_backoff_s,
             ),
             gantry=self.gantry,
             gripper=self.gripper,

@@ -20,8 +20,9 @@ from services.grasp.planner import GraspPlanner
 from services.motion.plan_source import PlanSource
 from services.perception.cameras.camera import StereoCamera, StereoFrame
 from services.perception.pipeline import Perception
+from shared.budget import LearnedBudget
 from shared.calibration import StereoCalibration
-from shared.errors import LeafGraspError
+from shared.errors import DeviceTimeout, LeafGraspError
 from shared.plan import GraspPlan
 from shared.scene import CameraPose
 
@@ -73,7 +74,10 @@ class TwinStereoCamera(StereoCamera):
 
 
 class LocalPlanSource(PlanSource):
-    """Capture → `Perception().perceive` → `GraspPlanner.plan`, one plan at a time, off the loop."""
+    """Capture → `Perception().perceive` → `GraspPlanner.plan`, one plan at a time, off the loop.
+
+    The frame wait and the whole call's budget are learned from their own durations here
+    (`shared.budget`); `grab_timeout_s` is the frame wait before the first frame was timed."""
 
     name = "local"
 
@@ -90,16 +94,28 @@ class LocalPlanSource(PlanSource):
     ) -> None:
         self.camera = camera
         self.grab_timeout_s = grab_timeout_s
+        self.frame_budget = LearnedBudget("camera frame", floor_s=min(5.0, grab_timeout_s), initial_s=grab_timeout_s,
+                                          ceiling_s=max(120.0, grab_timeout_s))
+        self.perceive_budget = LearnedBudget("perceive and plan", floor_s=5.0, initial_s=30.0, ceiling_s=120.0)
         self.perception = perception if perception is not None else Perception()
         self.planner = planner if planner is not None else load_planner(mode, [], model_dir, threads)
         self._lock = asyncio.Lock()
         self.last_timing_s: dict[str, float] = {}
 
+    def budget_s(self) -> float:
+        return self.frame_budget.timeout_s + self.perceive_budget.timeout_s
+
     async def plan(self, *, cycle_id: str, plant_id: str, camera_pose: CameraPose) -> GraspPlan:
         async with self._lock:
             t0 = time.perf_counter()
-            frame = await asyncio.to_thread(self._grab)
+            timeout_s = self.frame_budget.timeout_s
+            try:
+                frame = await asyncio.to_thread(self._grab, timeout_s)
+            except DeviceTimeout:
+                self.frame_budget.observe(time.perf_counter() - t0)
+                raise
             t1 = time.perf_counter()
+            self.frame_budget.observe(t1 - t0)
             if frame.plant_id is not None and frame.plant_id != plant_id:
                 return GraspPlan(
                     scene=f"{cycle_id}", cycle_id=cycle_id, plant_id=plant_id, status="error",
@@ -110,16 +126,17 @@ class LocalPlanSource(PlanSource):
             except LeafGraspError as exc:
                 return GraspPlan(scene=cycle_id, cycle_id=cycle_id, plant_id=plant_id, status="error", error=exc.message)
             t2 = time.perf_counter()
+            self.perceive_budget.observe(t2 - t1)
             self.last_timing_s = {"capture": t1 - t0, "perceive_and_plan": t2 - t1}
             plan.timing_ms["capture"] = (t1 - t0) * 1000
             log.info("cycle %s plant %s: plan %s (%s) in %.2f s", cycle_id, plant_id, plan.status,
                      plan.reason or plan.decided_by, t2 - t0)
             return plan
 
-    def _grab(self) -> StereoFrame:
+    def _grab(self, timeout_s: float) -> StereoFrame:
         if not self.camera.is_connected:
             self.camera.connect()
-        return self.camera.grab(self.grab_timeout_s)
+        return self.camera.grab(timeout_s)
 
     def _perceive_and_plan(self, frame: StereoFrame, cycle_id: str, plant_id: str, pose: CameraPose) -> GraspPlan:
         scene = self.perception.perceive(

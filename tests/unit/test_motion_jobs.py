@@ -24,7 +24,7 @@ from services.motion.service import MotionService
 from services.sim.app import SimTwin
 from services.sim.config import SimSettings
 from services.sim.outcome import find_target, tool_pose_local
-from shared.errors import BadInput, Conflict
+from shared.errors import BadInput, Conflict, DeviceTimeout
 from shared.machine import kinematics as kin
 from shared.plan import Grasp, GraspPlan, GraspScores
 from shared.protocols.grbl import FEED_HOLD, MachineState
@@ -332,3 +332,50 @@ def test_jobs_left_unfinished_by_a_crash_are_failed_at_start(tmp_path: Path) -> 
     with pytest.raises(Conflict):
         again.insert(running, idempotency_key="k")
     again.close()
+
+
+class FlakyPlans(FixedPlans):
+    """Fails as a loaded machine does: `failures[plant]` tries fail (a camera timeout raised, or an
+    error plan) before the plant's fixed plan comes back."""
+
+    def __init__(self, plans: dict[str, PlanFn], failures: dict[str, list[str]]) -> None:
+        super().__init__(plans)
+        self.failures = {k: list(v) for k, v in failures.items()}
+
+    def budget_s(self) -> float:
+        return 2.0
+
+    async def plan(self, *, cycle_id: str, plant_id: str, camera_pose: CameraPose) -> GraspPlan:
+        self.calls.append((cycle_id, plant_id, camera_pose))
+        pending = self.failures.get(plant_id, [])
+        if pending:
+            kind = pending.pop(0)
+            if kind == "timeout":
+                raise DeviceTimeout("sim camera sent no frame within 2 s")
+            return GraspPlan(scene=cycle_id, cycle_id=cycle_id, plant_id=plant_id, status="error",
+                             error="perception failed: no valid disparity")
+        return self.plans[plant_id](cycle_id, plant_id, camera_pose)
+
+
+async def test_transient_planning_failures_are_retried_and_a_plant_that_still_fails_is_a_fault(
+    twin: SimTwin, tmp_path: Path
+) -> None:
+    source = FlakyPlans(
+        {"A01": no_target, "A02": no_target, "A03": no_target},
+        {"A01": ["timeout", "error"], "A02": ["timeout", "error", "timeout", "error"]},
+    )
+    # A lease shorter than the source's budget and than the backoff: neither a try nor the wait
+    # between tries may trip it while the runner is alive.
+    async with motion_service(tmp_path, source, plan_attempts=3, retry_backoff_s=0.4, lease_period_s=0.6) as svc:
+        job, _ = await svc.jobs.submit(["A01", "A02", "A03"])
+        done = await svc.jobs.wait(job.job_id, 30.0)
+    assert done.status == "done", done.reason
+    assert [c.outcome for c in done.cycles] == ["no_target", "fault", "no_target"]
+    assert [p for _, p, _ in source.calls] == ["A01"] * 3 + ["A02"] * 3 + ["A03"]
+    retried, failed, _ = done.cycles
+    assert {"plan_try_1", "plan_try_2"} <= set(retried.steps_s) and "plan_try_3" not in retried.steps_s
+    assert retried.steps_s["plan"] >= 0.4 + 0.8  # the doubling backoff between the tries (the second > the lease)
+    assert failed.reason.startswith("no plan after 3 tries: plan source failed: sim camera sent no frame")
+    assert "perception failed: no valid disparity" in failed.reason
+    assert [o.outcome for o in svc.memory_sink.outcomes] == ["no_target", "fault", "no_target"]
+    assert not svc.state().estopped
