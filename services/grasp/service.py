@@ -43,6 +43,7 @@ from services.grasp.planner import GraspPlanner, PlanResult
 from services.grasp.sample_log import LoggedCandidate, SampleLog, SampleLogStats
 from services.grasp.schemas import ConfigUpdate, ConfigView
 from services.grasp.settings import GraspSettings
+from shared.budget import LearnedBudget
 from shared.errors import BadInput, LeafGraspError, ModelError, NotFound
 from shared.messages import GraspOutcome, ModelStatus, PlanRequest, SampleAck, SampleBatch
 from shared.model_manifest import utc_now
@@ -73,6 +74,8 @@ class GraspService:
 
     def __init__(self, settings: GraspSettings, registry: CollectorRegistry) -> None:
         self.settings = settings
+        self.scene_wait = LearnedBudget("scene arrival", floor_s=settings.plan_request_wait_s,
+                                        initial_s=settings.plan_request_wait_s, headroom=3.0, ceiling_s=30.0)
         self.gantry_id = settings.gantry_id
         self.metrics = GraspMetrics(registry)
         self.slot = ModelSlot(
@@ -337,7 +340,13 @@ class GraspService:
         if query.payload is None:
             raise BadInput("a plan request needs a PlanRequest payload")
         request, _ = decode(query.payload, PlanRequest)
-        scene = await self.scene(request.scene_id, self.settings.plan_request_wait_s)
+        # How long a plan request waits for its scene is learned from how late scenes were: on a
+        # busy machine the published scene can trail the capture reply by more than a fixed wait.
+        t0 = time.monotonic()
+        try:
+            scene = await self.scene(request.scene_id, self.scene_wait.timeout_s)
+        finally:
+            self.scene_wait.observe(time.monotonic() - t0)
         plan = await self.plan_scene(scene)
         return encode(plan)
 

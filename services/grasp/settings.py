@@ -32,7 +32,7 @@ class GraspSettings(ServiceSettings):
     - ``PENDING_RETENTION_S``: how long candidates wait for a usable outcome (default 1 day);
     - ``PRUNE_INTERVAL_S``: how often the log is pruned (default 300 s);
     - ``SAMPLES_MAX_LIMIT``: the most samples one ``…/grasp/samples`` reply carries (default 256);
-    - ``PLAN_REQUEST_WAIT_S``: how long a plan request waits for its cycle's scene (default 2 s);
+    - ``PLAN_REQUEST_WAIT_S``: the least a plan request waits for its cycle's scene (default 2 s; learned above it: 3 × p95 of recent waits, at most 30 s);
     - ``FETCH_LATEST_RELEASE``: ask ``leafgrasp/site/models/graspcnn/latest`` at start-up (default true);
     - ``LATEST_RELEASE_TIMEOUT_S``: how long that query waits (default 3 s).
     """
@@ -48,7 +48,7 @@ class GraspSettings(ServiceSettings):
     pending_retention_s: float = Field(default=24 * 3600.0, ge=0)
     prune_interval_s: float = Field(default=300.0, gt=0)
     samples_max_limit: int = Field(default=256, ge=1, le=4096)
-    plan_request_wait_s: float = Field(default=2.0, ge=0, le=60)
+    plan_request_wait_s: float = Field(default=2.0, gt=0, le=60, description="least wait for a plan request's scene; learned above it")
     fetch_latest_release: bool = True
     latest_release_timeout_s: float = Field(default=3.0, gt=0, le=60)
 
