@@ -47,3 +47,11 @@ def test_a_stretched_lease_holds_for_the_budget_then_falls_back_to_its_period() 
             assert period == 0.2
         wait_for(lambda: lease.expired, 2.0, "the lease to expire at its own period")
     assert len(expiries) == 1 and expiries[0].period_s == pytest.approx(0.2)
+
+
+def test_the_suite_runs_beside_a_cpu_hog_unless_told_not_to() -> None:
+    from tests import conftest
+
+    if not conftest._hog_wanted():
+        pytest.skip("LEAFGRASP_TEST_HOG=0: this run is without the hog")
+    assert conftest._HOG is not None and conftest._HOG.poll() is None  # started, still spinning
