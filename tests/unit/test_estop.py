@@ -22,6 +22,9 @@ from tests.support.wait import wait_for
 
 log = logging.getLogger(__name__)
 TRIALS = 40
+# How long a trial's set-up may take to settle (fingers closing, gantry moving): a deadline for a
+# condition, generous because the suite runs beside a CPU hog; the latency itself is what is asserted.
+_SETTLE_S = 15.0
 
 
 @pytest.fixture
@@ -57,10 +60,10 @@ def test_estop_latency_under_100_ms(
         gripper.open_fingers()
         closer = threading.Thread(target=_close_quietly, args=(gripper,), name="gripper-close", daemon=True)
         closer.start()
-        wait_for(lambda: servo.read_field("moving") == 1, what="fingers closing")
+        wait_for(lambda: servo.read_field("moving") == 1, _SETTLE_S, what="fingers closing")
         if emu.state == MachineState.HOLD:
             drv.resume()
-        wait_for(lambda: emu.state == MachineState.RUN, what="gantry moving")
+        wait_for(lambda: emu.state == MachineState.RUN, _SETTLE_S, what="gantry moving")
         holds_before = len(emu.snapshot_stats().realtime_at.get(FEED_HOLD[0], []))
         offs_before = len(servo.torque_off_at)
         started = time.monotonic()
@@ -73,13 +76,13 @@ def test_estop_latency_under_100_ms(
         def hold_seen(n: int = holds_before) -> bool:
             return len(emu.snapshot_stats().realtime_at.get(FEED_HOLD[0], [])) > n
 
-        wait_for(torque_seen, what="torque off at the servo")
-        wait_for(hold_seen, what="feed hold at the controller")
+        wait_for(torque_seen, _SETTLE_S, what="torque off at the servo")
+        wait_for(hold_seen, _SETTLE_S, what="feed hold at the controller")
         hold_at = emu.snapshot_stats().realtime_at[FEED_HOLD[0]][holds_before]
         device_latency_s.append(max(hold_at, servo.torque_off_at[offs_before]) - started)
         call_s.append(report.total_s)
         closer.join(timeout=2.0)
-        wait_for(lambda: emu.state == MachineState.HOLD, what="gantry held")
+        wait_for(lambda: emu.state == MachineState.HOLD, _SETTLE_S, what="gantry held")
     median, p99 = statistics.median(device_latency_s), percentile(device_latency_s, 0.99)
     log.warning(
         "e-stop latency over %d trials: devices median %.2f ms p99 %.2f ms; call median %.2f ms p99 %.2f ms",

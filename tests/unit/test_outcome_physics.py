@@ -100,7 +100,10 @@ def servo_world(greenhouse: Greenhouse) -> Iterator[tuple[GraspWorld, WorldXM430
     world = GraspWorld(greenhouse, lambda: dict(position))
     world.warm()  # as the sim twin does at start: sampling on the servo's thread would delay its replies
     servo = WorldXM430(world, speed_ticks_per_s=20000).start()
-    gripper = DynamixelGripper(DynamixelGripperConfig(port=servo.port))
+    # The emulator answers from a Python thread that judges the close (the world's physics) and
+    # shares two cores with the suite's CPU hog: give its status packets the emulator's time, not
+    # a real servo's 50 ms (what is tested here is the outcome, not the wire's timing).
+    gripper = DynamixelGripper(DynamixelGripperConfig(port=servo.port, reply_timeout_s=0.5))
     gripper.connect()
     yield world, servo, gripper, position
     gripper.close()
