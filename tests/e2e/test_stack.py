@@ -67,8 +67,13 @@ async def _run(layout: StackLayout, supervisor: Supervisor) -> None:
                 assert reply.status_code == 202, reply.text
                 jobs[gid] = reply.json()["job_id"]
 
-            # Kill the router while both jobs run; the supervisor restarts it.
-            await asyncio.sleep(3.0)
+            # Kill the router while both jobs run (both started: a condition, not a fixed time); the
+            # supervisor restarts it.
+            for gid, ports in gantries.items():
+                async def running(ports=ports, job_id=jobs[gid]) -> bool:  # noqa: ANN001
+                    job = (await client.get(f"http://127.0.0.1:{ports.motion}/v1/jobs/{job_id}")).json()
+                    return bool(job["status"] != "queued")
+                await _wait(running, 120, f"{gid} job to start")
             router_pid = supervisor.pid("router")
             assert router_pid is not None
             os.kill(router_pid, signal.SIGKILL)
