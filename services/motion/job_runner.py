@@ -15,6 +15,8 @@ more often than not (a camera frame late under load, a query that timed out, a p
 planner error on one frame): the camera stands still at the imaging pose, and the runner asks
 again, up to ``plan_attempts`` tries with doubling backoff, each within the plan source's measured
 budget (`PlanSource.budget_s`), before it records the plant as a ``fault`` with the last reason.
+When no planner answered any try (a dependency away, not a slow or failed step) for two plants in
+a row, the dependency is lost and the job ends ``failed``.
 
 Lease: the runner renews the heartbeat lease when the plan source answers and while its own
 device steps make progress, never while it waits for a plan, so a plan source that goes quiet
@@ -44,7 +46,7 @@ from services.motion.lease import HeartbeatLease
 from services.motion.needle import Needle
 from services.motion.plan_source import PlanSource
 from services.motion.records import CycleOutcome, CycleRecord, JobRecord
-from shared.errors import BadInput, LeafGraspError, UnsafeCommand
+from shared.errors import BadInput, DependencyUnavailable, DeviceNotConnected, LeafGraspError, UnsafeCommand
 from shared.machine import kinematics as kin
 from shared.machine.bed import BedPlant
 from shared.machine.limits import MachinePose, WorkspaceLimits
@@ -157,6 +159,7 @@ class CycleTracker:
     plan_id: str | None = None
     point_gantry_m: tuple[float, float, float] | None = None
     steps_s: dict[str, float] = field(default_factory=dict)
+    unavailable: bool = False  # no plan because no planner answered any try (a dependency away)
 
     def record(self, outcome: CycleOutcome, reason: str, **extra: object) -> CycleRecord:
         return CycleRecord(
@@ -176,9 +179,10 @@ class CycleTracker:
 class _PlanFailed(Exception):
     """One planning try failed in a way a later try may not (a timeout, a dependency away)."""
 
-    def __init__(self, reason: str) -> None:
+    def __init__(self, reason: str, *, unavailable: bool) -> None:
         super().__init__(reason)
         self.reason = reason
+        self.unavailable = unavailable  # nobody answered at all (DependencyUnavailable, not connected)
 
 
 class _CycleFault(Exception):
@@ -261,16 +265,22 @@ class JobRunner:
         except LeafGraspError as exc:
             raise JobAborted(f"could not prepare the machine: {exc.message}") from exc
         lease.renew()
+        unavailable_before: str | None = None
         for index, plant_id in enumerate(job.plants[done_plants:], start=done_plants):
             if cancel.is_set():
                 return "cancelled"
             cycle_id = f"{job.job_id}-{index + 1:03d}"
-            self.current = CycleTracker(plant_id, cycle_id, datetime.now(UTC), time.monotonic())
+            tracker = self.current = CycleTracker(plant_id, cycle_id, datetime.now(UTC), time.monotonic())
             record = await self._cycle(job, plant_id, lease, cancel)
             self.current = None
             if record is None:
                 return "cancelled"
             await on_cycle(record)
+            # One plant without an answer is a fault; a second in a row is a lost dependency.
+            if tracker.unavailable and unavailable_before is not None:
+                raise JobAborted(f"lost dependency: no planner answered for {unavailable_before} and {plant_id}: "
+                                 f"{record.reason}")
+            unavailable_before = plant_id if tracker.unavailable else None
         with contextlib.suppress(LeafGraspError):
             await self._park(lease)
         return "done"
@@ -459,6 +469,7 @@ class JobRunner:
         cfg = self.config
         attempts = max(1, cfg.plan_attempts)
         failures: list[str] = []
+        unavailable = True
         for attempt in range(1, attempts + 1):
             budget_s = self.plan_source.budget_s()
             t0 = time.monotonic()
@@ -469,6 +480,7 @@ class JobRunner:
                     plan = await self._ask_plan(tracker.cycle_id, plant_id, camera_pose, cancel)
             except _PlanFailed as exc:
                 reason = exc.reason
+                unavailable = unavailable and exc.unavailable
             else:
                 if plan is None:
                     return None
@@ -476,6 +488,7 @@ class JobRunner:
                 if plan.status == "no_target" or (plan.status != "error" and plan.grasp is not None):
                     return plan
                 reason = f"planner error: {plan.error or plan.reason or 'no grasp in an ok plan'}"
+                unavailable = False
             lease.renew()  # it answered, with a failure: not silent
             failures.append(reason)
             tracker.steps_s[f"plan_try_{attempt}"] = round(time.monotonic() - t0, 4)
@@ -490,6 +503,7 @@ class JobRunner:
             if cancel.is_set():
                 return None
         log.error("cycle %s plant %s: no plan after %d tries: %s", tracker.cycle_id, plant_id, attempts, failures[-1])
+        tracker.unavailable = unavailable
         return f"no plan after {attempts} tries: {failures[-1]}" + (
             f" (earlier: {'; '.join(failures[:-1])})" if len(failures) > 1 else "")
 
@@ -512,7 +526,8 @@ class JobRunner:
             return None
         exc = planning.exception()
         if isinstance(exc, LeafGraspError):  # a failed step (timeout, dependency away): retried
-            raise _PlanFailed(f"plan source failed: {exc.message}") from exc
+            unavailable = isinstance(exc, DependencyUnavailable | DeviceNotConnected)
+            raise _PlanFailed(f"plan source failed: {exc.message}", unavailable=unavailable) from exc
         if exc is not None:  # not a failure the source knows: a bug, not something a retry fixes
             raise JobAborted(f"plan source failed: {type(exc).__name__}: {exc}") from exc
         plan = planning.result()

@@ -24,7 +24,7 @@ from services.motion.service import MotionService
 from services.sim.app import SimTwin
 from services.sim.config import SimSettings
 from services.sim.outcome import find_target, tool_pose_local
-from shared.errors import BadInput, Conflict, DeviceTimeout
+from shared.errors import BadInput, Conflict, DependencyUnavailable, DeviceTimeout
 from shared.machine import kinematics as kin
 from shared.plan import Grasp, GraspPlan, GraspScores
 from shared.protocols.grbl import FEED_HOLD, MachineState
@@ -379,3 +379,19 @@ async def test_transient_planning_failures_are_retried_and_a_plant_that_still_fa
     assert "perception failed: no valid disparity" in failed.reason
     assert [o.outcome for o in svc.memory_sink.outcomes] == ["no_target", "fault", "no_target"]
     assert not svc.state().estopped
+
+
+async def test_no_planner_answering_for_two_plants_in_a_row_is_a_lost_dependency(twin: SimTwin, tmp_path: Path) -> None:
+    class Unreachable(FixedPlans):
+        async def plan(self, *, cycle_id: str, plant_id: str, camera_pose: CameraPose) -> GraspPlan:
+            self.calls.append((cycle_id, plant_id, camera_pose))
+            raise DependencyUnavailable("no reply to g1/perception/capture within 15 s")
+
+    source = Unreachable({})
+    async with motion_service(tmp_path, source, plan_attempts=2, retry_backoff_s=0.05) as svc:
+        job, _ = await svc.jobs.submit(["A01", "A02", "A03"])
+        failed = await svc.jobs.wait(job.job_id, 30.0)
+    assert failed.status == "failed" and failed.reason is not None
+    assert failed.reason.startswith("lost dependency: no planner answered for A01 and A02")
+    assert [c.outcome for c in failed.cycles] == ["fault", "fault"]  # both on record, A03 never tried
+    assert [p for _, p, _ in source.calls] == ["A01", "A01", "A02", "A02"]
