@@ -49,8 +49,37 @@ def apply_thread_budget(n: int) -> int:
     for var in THREAD_ENV_VARS:
         os.environ[var] = str(n)
     cv2.setNumThreads(n)
-    log.info("thread budget %d applied (OpenCV, OpenMP, BLAS)", n)
+    blas = _limit_loaded_openblas(n)
+    log.info("thread budget %d applied (OpenCV, OpenMP, BLAS%s)", n, f": {blas}" if blas else " by environment")
     return n
+
+
+_OPENBLAS_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                     "openblas_set_num_threads64_", "openblas_set_num_threads")
+
+
+def _limit_loaded_openblas(n: int) -> str | None:
+    """Resize numpy's OpenBLAS pool now (it started with one thread per core when numpy loaded,
+    before any service could set the environment). Measured on two loaded cores: a (1.8M, 3) @
+    (3, 3) float32 product took 4.1 s with the default two BLAS threads and 0.2 s with one, the same
+    bits either way. Returns the library adjusted, None when there is none to adjust."""
+    import ctypes
+    import glob
+
+    import numpy as np
+
+    libs_dir = os.path.join(os.path.dirname(os.path.dirname(np.__file__)), "numpy.libs")
+    for path in sorted(glob.glob(os.path.join(libs_dir, "*openblas*"))):
+        try:
+            lib = ctypes.CDLL(path)  # already loaded by numpy: this returns that same library
+        except OSError:
+            continue
+        for name in _OPENBLAS_SETTERS:
+            setter = getattr(lib, name, None)
+            if setter is not None:
+                setter(ctypes.c_int(n))
+                return os.path.basename(path)
+    return None
 
 
 def ort_session_options(n: int) -> onnxruntime.SessionOptions:

@@ -74,8 +74,10 @@ class GraspService:
 
     def __init__(self, settings: GraspSettings, registry: CollectorRegistry) -> None:
         self.settings = settings
+        # Until a wait was measured, 5 x the floor: a first scene trailed its capture reply by more
+        # than 2 s beside a CPU hog (and the retry that costs is a whole new capture).
         self.scene_wait = LearnedBudget("scene arrival", floor_s=settings.plan_request_wait_s,
-                                        initial_s=settings.plan_request_wait_s, headroom=3.0, ceiling_s=30.0)
+                                        initial_s=5 * settings.plan_request_wait_s, headroom=3.0, ceiling_s=30.0)
         self.gantry_id = settings.gantry_id
         self.metrics = GraspMetrics(registry)
         self.slot = ModelSlot(

@@ -32,7 +32,7 @@ class GraspSettings(ServiceSettings):
     - ``PENDING_RETENTION_S``: how long candidates wait for a usable outcome (default 1 day);
     - ``PRUNE_INTERVAL_S``: how often the log is pruned (default 300 s);
     - ``SAMPLES_MAX_LIMIT``: the most samples one ``…/grasp/samples`` reply carries (default 256);
-    - ``PLAN_REQUEST_WAIT_S``: the least a plan request waits for its cycle's scene (default 2 s; learned above it: 3 × p95 of recent waits, at most 30 s);
+    - ``PLAN_REQUEST_WAIT_S``: the least a plan request waits for its cycle's scene (default 2 s; learned above it: 3 × p95 of recent waits, 5 × it before any, at most 30 s);
     - ``FETCH_LATEST_RELEASE``: ask ``leafgrasp/site/models/graspcnn/latest`` at start-up (default true);
     - ``LATEST_RELEASE_TIMEOUT_S``: how long that query waits (default 3 s).
     """
