@@ -6,7 +6,7 @@ For each of the bed's first plants, at the imaging pose a job takes (camera `--h
 soil): a cold render (the plant's first view), a warm one (another pose at the same height: the
 plant's render cache is warm, as for a retry or a neighbour's read-ahead) and a repeat of that
 pose. Wall time and the process's CPU time are both reported: on a shared machine the CPU time is
-what an idle machine's wall time would be (OpenCV runs on one thread here). `--hog` runs one
+what an idle machine's wall time would be, roughly (one thread, as the service runs). `--hog` runs one
 busy-loop process beside it for the whole run, as the load tests do.
 
 Run it against another checkout's code with ``PYTHONPATH=<checkout>`` (it only calls
@@ -25,12 +25,12 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from services.sim.greenhouse import Greenhouse, GreenhouseConfig
 from shared.machine import kinematics as kin
 from shared.machine.limits import MachinePose
+from shared.threads import apply_thread_budget
 
 __all__ = ["main", "run_benchmark"]
 
@@ -49,7 +49,7 @@ def _timed(call: object) -> tuple[float, float]:
 
 
 def run_benchmark(plants: int, height_m: float, difficulty: str = "mixed") -> dict[str, object]:
-    cv2.setNumThreads(1)  # the sim service's budget; also makes CPU time comparable with wall time
+    apply_thread_budget(1)  # the sim service's budget (LEAFGRASP_THREADS=1 under `leafgrasp up`)
     greenhouse = Greenhouse(GreenhouseConfig(difficulty=difficulty))
     cal = greenhouse.motion_calibration
     rows: dict[str, list[tuple[float, float]]] = {"cold": [], "warm": [], "repeat": []}
