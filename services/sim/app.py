@@ -12,12 +12,14 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import multiprocessing
 import os
 import secrets
 import threading
 import time
 import uuid
 from collections.abc import Callable
+from concurrent.futures import Future, ProcessPoolExecutor
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated
@@ -32,10 +34,12 @@ from services.sim.config import SimSettings
 from services.sim.grbl_emulator import GrblEmulator, GrblEmulatorConfig
 from services.sim.greenhouse import CameraView, Greenhouse, GreenhouseConfig, machine_pose_from_axes
 from services.sim.outcome import GraspAttempt, GraspWorld, OutcomeConfig, WorldXM430
+from services.sim.render import RenderedPair, render_seeded
 from shared.errors import DependencyUnavailable
 from shared.http import new_registry, require_token, service_app
 from shared.machine.bed import BedPlant
 from shared.messages import StereoFrameInfo
+from shared.threads import apply_thread_budget
 from shared.wire import EncodedImage, encode
 
 __all__ = [
@@ -167,7 +171,8 @@ class SimTwin:
         self._started = False
         self._warm_stop = threading.Event()
         self._warmers: list[threading.Thread] = []
-        self._reader: threading.Thread | None = None
+        self._reader_pool: ProcessPoolExecutor | None = None
+        self._pending: tuple[str, Future[RenderedPair], Callable[[Future[RenderedPair]], None]] | None = None
 
     def start(self) -> SimTwin:
         if self._started:
@@ -201,6 +206,9 @@ class SimTwin:
 
     def stop(self) -> None:
         self._join_warmers()
+        pool, self._reader_pool = self._reader_pool, None
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
         for link, target in self._links:
             _unlink_if_ours(link, target)
         self._links = []
@@ -251,35 +259,67 @@ class SimTwin:
     def render_current(self) -> CameraView:
         """The stereo pair at the gantry's current pose (blocking, CPU heavy on a plant's first view)."""
         started = time.perf_counter()
-        view = self.greenhouse.render(self.gantry.position())
+        position = self.gantry.position()
+        if self._pending is not None:
+            self._wait_read_ahead(self.greenhouse.plant_in_view(
+                self.greenhouse.camera_pose_g(machine_pose_from_axes(position))).plant_id)
+        view = self.greenhouse.render(position)
         self.metrics.renders.observe(time.perf_counter() - started)
         if self.settings.read_ahead:
             self._read_ahead(view)
         return view
 
     def _read_ahead(self, view: CameraView) -> None:
-        """Render the next plant of the bed from the same height and wrist pose, at low priority,
-        while the gantry works on this one: a job visiting the bed in order then finds each plant's
-        pair ready (its first view costs a full render otherwise; the read-ahead yields the CPU to
-        the cycle's own work)."""
+        """Render the next plant of the bed from the same height and wrist pose while the gantry
+        works on this one: a job visiting the bed in order then finds each plant's pair ready (its
+        first view costs a full render otherwise). It runs in a worker process at low priority,
+        not a thread: a render thread here held the GIL long enough that the XM430 emulator's
+        status packets missed the gripper's 50 ms reply timeout (measured in the load runs)."""
         nxt = self.greenhouse.next_plant(view.plant)
-        if nxt is None or (self._reader is not None and self._reader.is_alive()):
+        if nxt is None or self._pending is not None:
             return
         pose = self.greenhouse.pose_over(view.machine, view.plant, nxt)
+        cam_g = self.greenhouse.camera_pose_g(pose)
+        if self.greenhouse.plant_in_view(cam_g).plant_id != nxt.plant_id:
+            return
+        camera = self.greenhouse.extrinsics(cam_g, nxt)
+        calib = self.greenhouse.calibration
+        cache = self.greenhouse.render_cache(nxt)
+        if self._reader_pool is None:
+            self._reader_pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                                    initializer=_reader_init)
+        started = time.perf_counter()
+        future = self._reader_pool.submit(render_seeded, nxt.seed, nxt.world.difficulty, calib,
+                                          camera.rotation, camera.centre_m)
+        stored = threading.Lock()
 
-        def run() -> None:
-            with contextlib.suppress(OSError, AttributeError):  # Linux: a thread has its own nice value
-                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
-            started = time.perf_counter()
-            try:
-                plant = self.greenhouse.warm(pose)
-            except Exception:  # a read-ahead is an optimisation: log it, the real view renders anyway
-                log.exception("sim read-ahead render failed")
+        def finish(f: Future[RenderedPair]) -> None:
+            """Store the pair once (from the pool's callback or from a view that waited for it)."""
+            if not stored.acquire(blocking=False):
                 return
-            log.info("sim read-ahead: %s ready in %.2f s", plant.plant_id, time.perf_counter() - started)
+            if self._pending is not None and self._pending[1] is f:
+                self._pending = None
+            if f.cancelled():
+                return
+            exc = f.exception()
+            if exc is not None:  # an optimisation: the real view renders anyway
+                log.warning("sim read-ahead of %s failed: %r", nxt.plant_id, exc)
+                return
+            cache.offer(calib, camera, f.result())
+            log.info("sim read-ahead: %s ready in %.2f s", nxt.plant_id, time.perf_counter() - started)
 
-        self._reader = threading.Thread(target=run, name="sim-read-ahead", daemon=True)
-        self._reader.start()
+        self._pending = (nxt.plant_id, future, finish)
+        future.add_done_callback(finish)
+
+    def _wait_read_ahead(self, plant_id: str) -> None:
+        """A view of the plant being read ahead waits for that render rather than doing it twice."""
+        pending = self._pending
+        if pending is not None and pending[0] == plant_id:
+            _, future, finish = pending
+            with contextlib.suppress(Exception):  # failed, cancelled or stuck: the view renders itself
+                future.result(timeout=_READ_AHEAD_WAIT_S)
+            if future.done():
+                finish(future)
 
     def world_state(self, *, attempts_limit: int = 200) -> WorldState:
         """Emulator states and the grasp log (blocking: asks the emulator threads)."""
@@ -309,6 +349,16 @@ class SimTwin:
         self._warm_in_background()
         log.info("sim bed reset: seed %d, %d grasp attempt(s) cleared", seed, cleared)
         return ResetResult(bed_seed=seed, attempts_cleared=cleared)
+
+
+_READ_AHEAD_WAIT_S = 120.0  # a stuck worker must not hold a view for ever (its caller's wait ends first)
+
+
+def _reader_init() -> None:
+    """The read-ahead process: below the cycle's own processes, one thread (the sim's budget)."""
+    with contextlib.suppress(OSError):
+        os.nice(10)
+    apply_thread_budget(1)
 
 
 def encode_view(view: CameraView, *, include_truth: bool = False) -> bytes:

@@ -43,7 +43,7 @@ class SimSettings(ServiceSettings):
     stereo_calibration_file: Path | None = None
     render_scale: float = Field(1.0, gt=0, le=1.0, description="render at this share of the calibration's size")
     read_ahead: bool = Field(True, description="after each view, render the bed's next plant from the same height "
-                                               "at low priority, so a job's next capture finds it ready")
+                                               "in a low-priority worker process, so a job's next capture finds it ready")
 
     def resolved_gantry_link(self) -> Path:
         return self.gantry_link or self.data_dir / "sim" / "gantry"

@@ -24,10 +24,19 @@ import cv2
 import numpy as np
 
 from services.sim.furniture import POT_RIM_WIDTH_M, label_texture
-from services.sim.plant import KIND_LEAF, KIND_STEM, PlantWorld, SurfacePoints, sample_leaf, sample_tube
+from services.sim.plant import (
+    KIND_LEAF,
+    KIND_STEM,
+    PlantWorld,
+    SurfacePoints,
+    generate_world,
+    sample_leaf,
+    sample_tube,
+)
 from shared.calibration import StereoCalibration
 
-__all__ = ["CameraExtrinsics", "RenderedPair", "WorldRenderCache", "camera_for_world", "render_pair", "world_points"]
+__all__ = ["CameraExtrinsics", "RenderedPair", "WorldRenderCache", "camera_for_world", "render_pair", "render_seeded",
+           "world_points"]
 
 _INDEX_BITS = 26
 _INDEX_MASK = (1 << _INDEX_BITS) - 1
@@ -260,6 +269,15 @@ class WorldRenderCache:
         self._layers: OrderedDict[tuple[float, float], _SurfaceLayers] = OrderedDict()
         self._last: tuple[tuple[object, ...], RenderedPair] | None = None
 
+    def offer(self, calib: StereoCalibration, camera: CameraExtrinsics, pair: RenderedPair) -> None:
+        """Keep `pair`, rendered elsewhere of this same world from `camera` (a read-ahead in another
+        process: the world is deterministic in its seed), as the last pair; a repeat of that pose
+        then returns it."""
+        for array in vars(pair).values():
+            array.flags.writeable = False
+        with self.lock:
+            self._last = (_pose_key(calib, camera), pair)
+
     def textures(self) -> tuple[np.ndarray, np.ndarray]:
         if self._textures is None:
             self._textures = _ground_textures(self.world)
@@ -326,7 +344,7 @@ def render_pair(world: PlantWorld, calib: StereoCalibration, camera: CameraExtri
         return _render(world, calib, cam, WorldRenderCache(world))  # the caller's own, writable pair
     if cache.world is not world:
         raise ValueError("a WorldRenderCache renders only the world it was made for")
-    key = (calib, cam.rotation.dtype.str, cam.rotation.tobytes(), cam.centre_m.dtype.str, cam.centre_m.tobytes())
+    key = _pose_key(calib, cam)
     with cache.lock:
         if cache._last is not None and cache._last[0] == key:
             return cache._last[1]
@@ -335,6 +353,17 @@ def render_pair(world: PlantWorld, calib: StereoCalibration, camera: CameraExtri
             array.flags.writeable = False
         cache._last = (key, pair)
         return pair
+
+
+def render_seeded(seed: int, difficulty: str, calib: StereoCalibration, rotation: np.ndarray,
+                  centre_m: np.ndarray) -> RenderedPair:
+    """`render_pair` of the world generated from (seed, difficulty), from this camera: what another
+    process renders for the sim's read-ahead (arguments and result travel by pickle)."""
+    return render_pair(generate_world(seed, difficulty), calib, CameraExtrinsics(rotation, centre_m))
+
+
+def _pose_key(calib: StereoCalibration, cam: CameraExtrinsics) -> tuple[object, ...]:
+    return calib, cam.rotation.dtype.str, cam.rotation.tobytes(), cam.centre_m.dtype.str, cam.centre_m.tobytes()
 
 
 def _render(world: PlantWorld, calib: StereoCalibration, cam: CameraExtrinsics, cache: WorldRenderCache) -> RenderedPair:

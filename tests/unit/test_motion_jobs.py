@@ -63,6 +63,7 @@ def sim_settings(data_dir: Path) -> SimSettings:
         gantry_max_rate_mm_per_min=120000.0,
         gripper_speed_ticks_per_s=20000.0,
         render_scale=0.5,
+        read_ahead=False,  # a worker process per twin; tested on its own (test_sim_render_cache.py)
     )
 
 

@@ -79,3 +79,25 @@ def test_a_read_ahead_of_the_next_plant_is_the_view_a_job_then_takes() -> None:
     _same(view.pair, fresh)
     last = greenhouse.plants()[-1]
     assert greenhouse.next_plant(last) is None
+
+
+def test_the_twin_reads_the_next_plant_ahead_in_another_process_and_its_next_view_is_that_pair(tmp_path) -> None:
+    from services.sim.app import SimTwin
+    from services.sim.config import SimSettings
+    from tests.support.wait import wait_for
+
+    settings = SimSettings(data_dir=tmp_path, homing_duration_s=0.05, render_scale=0.25, read_ahead=True)
+    with SimTwin(settings) as twin:
+        first = twin.render_current()  # the gantry at home: the plant nearest it
+        nxt = twin.greenhouse.next_plant(first.plant)
+        assert nxt is not None
+        cache = twin.greenhouse.render_cache(nxt)
+        wait_for(lambda: cache._last is not None, 120.0, f"the read-ahead of {nxt.plant_id}")
+        assert twin._pending is None
+        predicted = twin.greenhouse.pose_over(first.machine, first.plant, nxt)
+        view = twin.greenhouse.render(predicted)
+        assert view.plant.plant_id == nxt.plant_id
+        assert cache._last is not None and view.pair is cache._last[1]  # the worker's pair, not a new render
+        # ... and bit for bit what this process renders of that world from that pose
+        _same(view.pair, render_pair(nxt.world, twin.greenhouse.calibration,
+                                     twin.greenhouse.extrinsics(view.camera_pose_g, nxt)))
