@@ -15,6 +15,8 @@ import logging
 import multiprocessing
 import os
 import secrets
+import shutil
+import tempfile
 import threading
 import time
 import uuid
@@ -34,7 +36,7 @@ from services.sim.config import SimSettings
 from services.sim.grbl_emulator import GrblEmulator, GrblEmulatorConfig
 from services.sim.greenhouse import CameraView, Greenhouse, GreenhouseConfig, machine_pose_from_axes
 from services.sim.outcome import GraspAttempt, GraspWorld, OutcomeConfig, WorldXM430
-from services.sim.render import RenderedPair, render_seeded
+from services.sim.render import load_pair, render_seeded
 from shared.errors import DependencyUnavailable
 from shared.http import new_registry, require_token, service_app
 from shared.machine.bed import BedPlant
@@ -172,7 +174,7 @@ class SimTwin:
         self._warm_stop = threading.Event()
         self._warmers: list[threading.Thread] = []
         self._reader_pool: ProcessPoolExecutor | None = None
-        self._pending: tuple[str, Future[RenderedPair], Callable[[Future[RenderedPair]], None]] | None = None
+        self._pending: tuple[str, Future[dict[str, str]], Callable[[Future[dict[str, str]]], None]] | None = None
 
     def start(self) -> SimTwin:
         if self._started:
@@ -285,27 +287,33 @@ class SimTwin:
         camera = self.greenhouse.extrinsics(cam_g, nxt)
         calib = self.greenhouse.calibration
         cache = self.greenhouse.render_cache(nxt)
+        if cache.has_pose(calib, camera):
+            return  # read ahead already (this view was a retry)
         if self._reader_pool is None:
             self._reader_pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
                                                     initializer=_reader_init)
         started = time.perf_counter()
+        out_dir = tempfile.mkdtemp(prefix="leafgrasp-read-ahead-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
         future = self._reader_pool.submit(render_seeded, nxt.seed, nxt.world.difficulty, calib,
-                                          camera.rotation, camera.centre_m)
+                                          camera.rotation, camera.centre_m, out_dir)
         stored = threading.Lock()
 
-        def finish(f: Future[RenderedPair]) -> None:
+        def finish(f: Future[dict[str, str]]) -> None:
             """Store the pair once (from the pool's callback or from a view that waited for it)."""
             if not stored.acquire(blocking=False):
                 return
             if self._pending is not None and self._pending[1] is f:
                 self._pending = None
-            if f.cancelled():
-                return
-            exc = f.exception()
-            if exc is not None:  # an optimisation: the real view renders anyway
-                log.warning("sim read-ahead of %s failed: %r", nxt.plant_id, exc)
-                return
-            cache.offer(calib, camera, f.result())
+            try:
+                if f.cancelled():
+                    return
+                exc = f.exception()
+                if exc is not None:  # an optimisation: the real view renders anyway
+                    log.warning("sim read-ahead of %s failed: %r", nxt.plant_id, exc)
+                    return
+                cache.offer(calib, camera, load_pair(f.result()))
+            finally:
+                shutil.rmtree(out_dir, ignore_errors=True)
             log.info("sim read-ahead: %s ready in %.2f s", nxt.plant_id, time.perf_counter() - started)
 
         self._pending = (nxt.plant_id, future, finish)

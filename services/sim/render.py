@@ -16,6 +16,8 @@ for bit the render without it (`tests/unit/test_sim_render_cache.py`).
 
 from __future__ import annotations
 
+import contextlib
+import os
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -35,8 +37,8 @@ from services.sim.plant import (
 )
 from shared.calibration import StereoCalibration
 
-__all__ = ["CameraExtrinsics", "RenderedPair", "WorldRenderCache", "camera_for_world", "render_pair", "render_seeded",
-           "world_points"]
+__all__ = ["CameraExtrinsics", "RenderedPair", "WorldRenderCache", "camera_for_world", "load_pair", "render_pair",
+           "render_seeded", "world_points"]
 
 _INDEX_BITS = 26
 _INDEX_MASK = (1 << _INDEX_BITS) - 1
@@ -274,9 +276,15 @@ class WorldRenderCache:
         process: the world is deterministic in its seed), as the last pair; a repeat of that pose
         then returns it."""
         for array in vars(pair).values():
-            array.flags.writeable = False
+            if array.flags.writeable:
+                array.flags.writeable = False
         with self.lock:
             self._last = (_pose_key(calib, camera), pair)
+
+    def has_pose(self, calib: StereoCalibration, camera: CameraExtrinsics) -> bool:
+        """Whether the last pair kept is the one from `camera` (a read-ahead need not render it)."""
+        with self.lock:
+            return self._last is not None and self._last[0] == _pose_key(calib, camera)
 
     def textures(self) -> tuple[np.ndarray, np.ndarray]:
         if self._textures is None:
@@ -356,10 +364,28 @@ def render_pair(world: PlantWorld, calib: StereoCalibration, camera: CameraExtri
 
 
 def render_seeded(seed: int, difficulty: str, calib: StereoCalibration, rotation: np.ndarray,
-                  centre_m: np.ndarray) -> RenderedPair:
-    """`render_pair` of the world generated from (seed, difficulty), from this camera: what another
-    process renders for the sim's read-ahead (arguments and result travel by pickle)."""
-    return render_pair(generate_world(seed, difficulty), calib, CameraExtrinsics(rotation, centre_m))
+                  centre_m: np.ndarray, out_dir: str) -> dict[str, str]:
+    """`render_pair` of the world generated from (seed, difficulty), from this camera, written as
+    one ``.npy`` per field into `out_dir`: what another process renders for the sim's read-ahead.
+    Returns the files by field; `load_pair` maps them back without a copy (a 70 MB pickle would
+    hold the receiving process's GIL for a long while)."""
+    pair = render_pair(generate_world(seed, difficulty), calib, CameraExtrinsics(rotation, centre_m))
+    files = {}
+    for name, array in vars(pair).items():
+        path = os.path.join(out_dir, f"{name}.npy")
+        np.save(path, array)
+        files[name] = path
+    return files
+
+
+def load_pair(files: dict[str, str]) -> RenderedPair:
+    """The pair `render_seeded` wrote, memory-mapped read-only; the files are unlinked (the mapping
+    keeps the pages)."""
+    arrays = {name: np.load(path, mmap_mode="r") for name, path in files.items()}
+    for path in files.values():
+        with contextlib.suppress(OSError):
+            os.unlink(path)
+    return RenderedPair(**arrays)
 
 
 def _pose_key(calib: StereoCalibration, cam: CameraExtrinsics) -> tuple[object, ...]:
