@@ -88,6 +88,8 @@ services:
       LEAFGRASP_MOTION_HTTP_PORT: "8103"
       LEAFGRASP_MOTION_GANTRY_PORT: /data/g1/sim/gantry
       LEAFGRASP_MOTION_GRIPPER_PORT: /data/g1/sim/gripper
+      # the sim's XM430 emulator answers from a Python thread on shared cores, not in a servo's 1 ms
+      LEAFGRASP_MOTION_GRIPPER_REPLY_TIMEOUT_S: "0.25"
       LEAFGRASP_MOTION_PLAN_SOURCE: zenoh
     volumes: ["gantry-data:/data", "/dev/pts:/dev/pts"]
     depends_on:

@@ -89,6 +89,10 @@ def _gantry_env(layout: StackLayout, index: int) -> dict[str, dict[str, str]]:
                   "LEAFGRASP_GRASP_PUBLIC_KEY": str(layout.public_key)},
         "motion": {**common, "LEAFGRASP_MOTION_HTTP_PORT": str(ports.motion),
                    "LEAFGRASP_MOTION_GANTRY_PORT": gantry_link, "LEAFGRASP_MOTION_GRIPPER_PORT": gripper_link,
+                   # The gripper here is the sim's XM430 emulator: it answers from a Python thread
+                   # sharing the cores (a status packet missed the 50 ms a real servo gets, in 4 of
+                   # 10 demo runs beside a CPU hog), so it gets the emulator's time, as the tests do.
+                   "LEAFGRASP_MOTION_GRIPPER_REPLY_TIMEOUT_S": "0.25",
                    "LEAFGRASP_MOTION_PLAN_SOURCE": "zenoh"},
     }
 
