@@ -399,7 +399,9 @@ def test_python_m_services_sim_and_motion_start_from_the_environment(tmp_path: P
     ]
     try:
         with httpx.Client(timeout=5.0) as http:
-            deadline = time.monotonic() + 30.0
+            # Two services importing numpy, OpenCV and FastAPI beside a CPU hog: as long as the stack
+            # supervisor gives a service to come up (`start_timeout_s`).
+            deadline = time.monotonic() + 90.0
             for port in (sim_port, motion_port):
                 while True:
                     with contextlib.suppress(httpx.TransportError):
