@@ -3,12 +3,15 @@
 Each transaction writes one instruction packet and waits for the matching status packet (or
 none, for broadcasts). Idempotent instructions are retried a bounded number of times after a
 missing reply; a nonzero status error raises `DynamixelStatusError`. The alert bit (hardware
-fault) is returned for the caller to act on.
+fault) is returned for the caller to act on. A port that fails (a pulled cable: pyserial raises
+`termios.error`, which is not an OSError, as well as SerialException / OSError) closes the bus, so
+`is_open` turns false and the owner's reconnect loop takes over.
 """
 
 from __future__ import annotations
 
 import logging
+import termios
 import threading
 import time
 from collections.abc import Callable
@@ -19,9 +22,15 @@ from services.motion.errors import DynamixelStatusError
 from shared.errors import DeviceNotConnected, DeviceTimeout
 from shared.protocols import dynamixel as dxl
 
-__all__ = ["DynamixelBus"]
+__all__ = ["DynamixelBus", "PORT_ERRORS"]
 
 log = logging.getLogger(__name__)
+
+# What a serial port that has gone away raises through pyserial. TypeError / AttributeError: its
+# fd vanished under a concurrent close().
+PORT_ERRORS: tuple[type[BaseException], ...] = (
+    serial.SerialException, OSError, termios.error, TypeError, AttributeError,
+)
 
 
 class DynamixelBus:
@@ -53,7 +62,7 @@ class DynamixelBus:
             return
         try:
             self._serial = self._factory(self.port, self.baudrate)
-        except (serial.SerialException, OSError, ValueError) as exc:
+        except (*PORT_ERRORS, ValueError) as exc:
             raise DeviceNotConnected(f"cannot open Dynamixel port {self.port}: {exc}") from exc
 
     def close(self) -> None:
@@ -62,8 +71,19 @@ class DynamixelBus:
         if ser is not None:
             try:
                 ser.close()
-            except (serial.SerialException, OSError) as exc:
+            except PORT_ERRORS as exc:
                 log.debug("closing %s: %s", self.port, exc)
+
+    def _lost(self, ser: serial.Serial, exc: BaseException) -> DeviceNotConnected:
+        """The port failed under a transaction (caller holds the lock): drop it, say why."""
+        if self._serial is ser:
+            self._serial = None
+        try:
+            ser.close()
+        except PORT_ERRORS as close_exc:
+            log.debug("closing lost port %s: %s", self.port, close_exc)
+        log.error("Dynamixel bus %s lost: %s", self.port, exc)
+        return DeviceNotConnected(f"Dynamixel bus {self.port} failed: {type(exc).__name__}: {exc}")
 
     def transact(
         self,
@@ -81,7 +101,10 @@ class DynamixelBus:
             if ser is None:
                 raise DeviceNotConnected(f"Dynamixel bus {self.port} is not open")
             for attempt in range(1, attempts + 1):
-                status = self._once(ser, dxl_id, packet, timeout)
+                try:
+                    status = self._once(ser, dxl_id, packet, timeout)
+                except PORT_ERRORS as exc:
+                    raise self._lost(ser, exc) from exc
                 if status is not None or dxl_id == dxl.BROADCAST_ID:
                     break
                 log.info("Dynamixel id %d: no reply (attempt %d/%d)", dxl_id, attempt, attempts)
@@ -93,22 +116,20 @@ class DynamixelBus:
         return status
 
     def _once(self, ser: serial.Serial, dxl_id: int, packet: bytes, timeout_s: float) -> dxl.Packet | None:
-        try:
-            # Stale bytes (a late reply to an earlier, timed-out request) would be mistaken for ours.
-            ser.reset_input_buffer()
-            self._parser.reset()
-            ser.write(packet)
-            self.last_activity_s = time.monotonic()
-            if dxl_id == dxl.BROADCAST_ID:
-                return None
-            deadline = time.monotonic() + timeout_s
-            while time.monotonic() < deadline:
-                data = ser.read(ser.in_waiting or 1)
-                for reply in self._parser.feed(data):
-                    if reply.is_status and reply.dxl_id == dxl_id:
-                        return reply
-        except (serial.SerialException, OSError) as exc:
-            raise DeviceNotConnected(f"Dynamixel bus {self.port} failed: {exc}") from exc
+        """One write and its reply; port failures propagate (PORT_ERRORS) for `transact`."""
+        # Stale bytes (a late reply to an earlier, timed-out request) would be mistaken for ours.
+        ser.reset_input_buffer()
+        self._parser.reset()
+        ser.write(packet)
+        self.last_activity_s = time.monotonic()
+        if dxl_id == dxl.BROADCAST_ID:
+            return None
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            data = ser.read(ser.in_waiting or 1)
+            for reply in self._parser.feed(data):
+                if reply.is_status and reply.dxl_id == dxl_id:
+                    return reply
         return None
 
     # convenience ---------------------------------------------------------------------------

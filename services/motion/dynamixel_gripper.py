@@ -91,8 +91,11 @@ class DynamixelGripper(Gripper):
         return self._connected and self._bus.is_open
 
     def connect(self) -> None:
+        """Open the port and configure the servo. A reconnect after a lost port keeps an
+        e-stop's torque latch: torque stays off until `enable_torque` (the service's reset)."""
         if self.is_connected:
             return
+        self._stop_keepalive_thread()
         self._bus.open()
         try:
             model, firmware = self._bus.ping(self.config.dxl_id)
@@ -103,7 +106,7 @@ class DynamixelGripper(Gripper):
                 firmware,
                 self.config.port,
             )
-            self._configure()
+            self._configure(enable_torque=not self._torque_latched_off)
         except BaseException:
             self._bus.close()
             raise
@@ -116,14 +119,24 @@ class DynamixelGripper(Gripper):
             self._keepalive.start()
 
     def close(self) -> None:
-        self._stop_keepalive.set()
-        if self._keepalive is not None:
-            self._keepalive.join(timeout=2.0)
-            self._keepalive = None
+        self._stop_keepalive_thread()
         self._connected = False
         self._bus.close()
 
-    def _configure(self) -> None:
+    def check_link(self) -> None:
+        """PING the servo (the service's link watch between transactions): a pulled cable
+        raises DeviceNotConnected and leaves the gripper disconnected; a servo that is merely
+        slow to answer raises DeviceTimeout and stays connected."""
+        self._require_connected()
+        self._bus.ping(self.config.dxl_id)
+
+    def _stop_keepalive_thread(self) -> None:
+        self._stop_keepalive.set()
+        if self._keepalive is not None and self._keepalive is not threading.current_thread():
+            self._keepalive.join(timeout=2.0)
+        self._keepalive = None
+
+    def _configure(self, *, enable_torque: bool = True) -> None:
         bus, dxl_id = self._bus, self.config.dxl_id
         error = bus.read(dxl_id, XM430.HARDWARE_ERROR_STATUS, 1).params[0]
         if error:
@@ -138,6 +151,9 @@ class DynamixelGripper(Gripper):
             bus.write_int(dxl_id, XM430.OPERATING_MODE, XM430.MODE_CURRENT_BASED_POSITION, 1)
         bus.write_int(dxl_id, XM430.GOAL_CURRENT, self._goal_current_raw(), 2)
         bus.write_int(dxl_id, XM430.PROFILE_VELOCITY, self.config.profile_velocity_raw, 4)
+        if not enable_torque:
+            log.warning("gripper reconnected with its e-stop latch kept: torque stays off until reset")
+            return
         bus.write_int(dxl_id, XM430.TORQUE_ENABLE, 1, 1)
         if self.config.bus_watchdog_ms:
             bus.write_int(dxl_id, XM430.BUS_WATCHDOG, self.config.bus_watchdog_ms // 20, 1)

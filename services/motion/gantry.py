@@ -121,14 +121,23 @@ class GantryController(Device):
     @abstractmethod
     def soft_reset(self, *, timeout_s: float | None = None) -> None: ...
 
-    def stop(self) -> None:
-        """Stop all motion now (feed hold + jog cancel); never resumes by itself."""
+    def stop(self) -> str:
+        """Stop all motion now (feed hold + jog cancel); never resumes by itself. Returns what
+        was sent. Drivers whose controller ignores a feed hold in some state (grbl while homing)
+        override this and escalate."""
         self.feed_hold()
         self.jog_cancel()
+        return "feed hold + jog cancel"
 
     # state
     @abstractmethod
     def status(self) -> GantryStatus: ...
+
+    @property
+    def reconnecting(self) -> bool:
+        """True while the driver itself is re-opening a lost port (the service then leaves it
+        alone); drivers without their own reconnect loop never are."""
+        return False
 
     @property
     def is_homed(self) -> bool:

@@ -17,6 +17,7 @@ import contextlib
 import itertools
 import logging
 import math
+import termios
 import threading
 import time
 from collections import deque
@@ -58,7 +59,9 @@ class GrblConfig(BaseModel):
     status_max_age_s: float = Field(default=2.0, gt=0)
     rx_buffer_fallback_bytes: int = Field(default=127, ge=16)
     max_line_chars: int = Field(default=80, ge=16)
-    reconnect_attempts: int = Field(default=8, ge=0)
+    reconnect_attempts: int | None = Field(
+        default=None, ge=0, description="None: keep trying forever (a cable can come back any time)"
+    )
     reconnect_backoff_initial_s: float = Field(default=0.1, gt=0)
     reconnect_backoff_max_s: float = Field(default=2.0, gt=0)
     command_id_prefix: str = "grbl"
@@ -123,12 +126,17 @@ class GrblDriver(GantryController):
         self._interruption: DeviceError | None = None
         self._expect_banner = False
         self._needs_resync = False
+        self.reconnect_attempt = 0  # > 0 while the reader is reconnecting after a lost port
 
     # ---- lifecycle -------------------------------------------------------------------------
 
     @property
     def is_connected(self) -> bool:
         return self._link_up and not self._closing.is_set()
+
+    @property
+    def reconnecting(self) -> bool:
+        return self.reconnect_attempt > 0 and not self._closing.is_set()
 
     @property
     def rx_budget_bytes(self) -> int:
@@ -336,6 +344,33 @@ class GrblDriver(GantryController):
     def jog_cancel(self) -> str:
         return self._realtime(grbl.JOG_CANCEL, "jog_cancel")
 
+    def stop(self) -> str:
+        """E-stop: feed hold + jog cancel, or a soft reset (0x18) while homing: grbl ignores a
+        feed hold in its Home state and would finish the cycle. The reset aborts homing with
+        ALARM:6 and leaves the machine in alarm, unhomed: homing is required again. Writes real-
+        time bytes only and returns at once (the banner is awaited by nobody; the reader takes
+        it as expected)."""
+        if self.homing_in_progress():
+            with self._cond:
+                self._expect_banner = True
+            try:
+                self._realtime(grbl.SOFT_RESET, "soft_reset")
+            except DeviceError:
+                with self._cond:
+                    self._expect_banner = False
+                raise
+            log.error("gantry e-stop during homing: soft reset sent; homing required")
+            self._emit_event("estop_reset", "soft reset during homing (grbl ignores feed hold in Home)")
+            return "soft reset (homing)"
+        return super().stop()
+
+    def homing_in_progress(self) -> bool:
+        """A ``$H`` is unanswered or the last report says Home."""
+        with self._cond:
+            if any(e.line == "$H" for e in self._pending):
+                return True
+            return self._status is not None and self._status.state == MachineState.HOME
+
     def soft_reset(self, *, timeout_s: float | None = None) -> None:
         """Ctrl-X: the controller flushes everything and restarts; homing is lost."""
         with self._cond:
@@ -519,7 +554,7 @@ class GrblDriver(GantryController):
                 raise DeviceNotConnected("gantry not connected")
             try:
                 ser.write(data)
-            except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
+            except (serial.SerialException, OSError, termios.error, TypeError, AttributeError) as exc:
                 # TypeError / AttributeError: pyserial's fd vanished under a concurrent close.
                 raise DeviceNotConnected(f"gantry write failed: {exc}") from exc
 
@@ -604,7 +639,7 @@ class GrblDriver(GantryController):
                 if ser is None:
                     raise serial.SerialException("port closed")
                 data = ser.read(ser.in_waiting or 1)
-            except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
+            except (serial.SerialException, OSError, termios.error, TypeError, AttributeError) as exc:
                 # TypeError / AttributeError: pyserial's fd vanished under a concurrent close().
                 if self._closing.is_set():
                     break
@@ -641,19 +676,25 @@ class GrblDriver(GantryController):
         self._emit_event("disconnected", str(exc))
 
     def _reconnect(self) -> bool:
+        """Reopen the port with capped exponential backoff until it answers, `close()` is
+        called, or `reconnect_attempts` (when set) ran out. `reconnect_attempt` says how far it
+        got (the service's readiness shows it)."""
         delay = self.config.reconnect_backoff_initial_s
-        for attempt in range(1, self.config.reconnect_attempts + 1):
+        limit = self.config.reconnect_attempts
+        for attempt in itertools.count(1) if limit is None else range(1, limit + 1):
+            self.reconnect_attempt = attempt
             if self._closing.wait(delay):
                 return False
             delay = min(delay * 2, self.config.reconnect_backoff_max_s)
             try:
                 ser = self._open()
             except DeviceNotConnected as exc:
-                log.info("gantry reconnect attempt %d failed: %s", attempt, exc)
+                # Quiet after the first few: a cable left out for an hour must not flood the log.
+                log.log(logging.INFO if attempt <= 8 else logging.DEBUG, "gantry reconnect attempt %d failed: %s", attempt, exc)
                 continue
             try:
                 self._handshake(ser)
-            except (DeviceError, serial.SerialException, OSError) as exc:
+            except (DeviceError, serial.SerialException, OSError, termios.error) as exc:
                 log.warning("gantry reconnect attempt %d: handshake failed: %s", attempt, exc)
                 _close_quietly(ser)
                 continue
@@ -665,11 +706,12 @@ class GrblDriver(GantryController):
                 self._homed = False
                 self._link_up = True
                 self._cond.notify_all()
+            self.reconnect_attempt = 0
             log.warning("gantry reconnected after %d attempt(s); homing required", attempt)
             self._emit_event("reconnected", f"after {attempt} attempt(s); unhomed")
             return True
-        log.error("gantry: gave up reconnecting after %d attempts", self.config.reconnect_attempts)
-        self._emit_event("gave_up", f"no connection after {self.config.reconnect_attempts} attempts")
+        log.error("gantry: gave up reconnecting after %s attempts", limit)
+        self._emit_event("gave_up", f"no connection after {limit} attempts")
         return False
 
     # ---- handshake (runs before the reader, or on the reader thread while reconnecting) ----
@@ -677,7 +719,7 @@ class GrblDriver(GantryController):
     def _open(self) -> serial.Serial:
         try:
             return self._serial_factory(self.config)
-        except (serial.SerialException, OSError, ValueError) as exc:
+        except (serial.SerialException, OSError, termios.error, ValueError) as exc:
             raise DeviceNotConnected(f"cannot open gantry port {self.config.port}: {exc}") from exc
 
     def _read_line(self, ser: serial.Serial, deadline: float) -> str | None:

@@ -65,6 +65,12 @@ class Gripper(Device):
     @abstractmethod
     def read(self) -> GripperReading: ...
 
+    def check_link(self) -> None:
+        """Talk to the device once so that a lost port is noticed between commands
+        (DeviceNotConnected, and `is_connected` false, when it is gone). The default has no
+        link to check."""
+        return None
+
     @abstractmethod
     def clear_fault(self) -> None:
         """Clear a latched hardware fault (reboot) and restore the operating configuration."""

@@ -16,6 +16,7 @@ from shared.messages import MotionState
 __all__ = [
     "AXES",
     "Latch",
+    "EstopDeviceResult",
     "EstopResult",
     "JogResult",
     "MotionStatus",
@@ -38,12 +39,25 @@ class Latch(BaseModel):
     at: datetime
 
 
+class EstopDeviceResult(BaseModel):
+    """One device's part of an e-stop."""
+
+    device: str = Field(description="gantry | gripper")
+    ok: bool
+    action: str = Field(description="what was sent: feed hold + jog cancel, soft reset (homing), torque off, …")
+    elapsed_ms: float = Field(description="since the e-stop began, when this device's stop returned")
+    error: str | None = None
+
+
 class EstopResult(BaseModel):
+    """The service is latched (`estopped` true) before any device is tried, whatever they do."""
+
     estopped: bool = True
     reason: str
-    gantry_ms: float | None = Field(None, description="until feed hold + jog cancel were written")
+    gantry_ms: float | None = Field(None, description="until the gantry's stop bytes were written")
     gripper_ms: float | None = Field(None, description="until torque off was written and answered")
     total_ms: float
+    devices: list[EstopDeviceResult] = Field(default_factory=list, description="each device's result")
     errors: list[str] = Field(default_factory=list)
     job_id: str | None = Field(None, description="the job this e-stop failed, if one was running")
 

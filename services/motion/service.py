@@ -33,7 +33,7 @@ from services.motion.needle import Needle
 from services.motion.outbox import OutcomeOutbox
 from services.motion.outcome_sink import FanoutOutcomeSink, JsonlOutcomeSink, MemoryOutcomeSink, OutcomeSink
 from services.motion.plan_source import PlanSource
-from services.motion.schemas import AXES, EstopResult, JogResult, Latch, MotionStatus
+from services.motion.schemas import AXES, EstopDeviceResult, EstopResult, JogResult, Latch, MotionStatus
 from services.motion.zenoh_node import MotionNode
 from services.motion.zenoh_plan_source import ZenohPlanSource
 from shared.errors import (
@@ -189,24 +189,58 @@ class MotionService:
                 log.exception("closing %s failed", type(dev).__name__)
 
     async def _connect_devices(self) -> None:
-        delay = self.settings.connect_retry_s
-        attempt = 0
-        while not (self.gantry.is_connected and self.gripper.is_connected):
-            attempt += 1
-            for name, dev in (("gantry", self.gantry), ("gripper", self.gripper)):
+        """Keep both devices connected for the service's lifetime: connect each with capped
+        exponential backoff whenever it is away (never giving up: a cable can come back at any
+        time), and check the gripper's link between commands (a pulled cable is otherwise only
+        noticed by the next command). The gantry driver reopens a lost port itself; it is left
+        alone while it does. Readiness shows each device as false while it is away."""
+        names = ("gantry", "gripper")
+        devices_by_name: dict[str, GantryController | Gripper] = {"gantry": self.gantry, "gripper": self.gripper}
+        delay_s = dict.fromkeys(names, self.settings.connect_retry_s)
+        next_try = dict.fromkeys(names, 0.0)
+        attempts = dict.fromkeys(names, 0)
+        was_connected = dict.fromkeys(names, False)
+        next_link_check = 0.0
+        while True:
+            now = time.monotonic()
+            for name in names:
+                dev = devices_by_name[name]
                 if dev.is_connected:
+                    delay_s[name], attempts[name] = self.settings.connect_retry_s, 0
+                    was_connected[name] = True
                     continue
+                if was_connected[name]:
+                    was_connected[name] = False
+                    log.error("%s disconnected; reconnecting with backoff", name)
+                    self.events.publish("state", {"kind": f"{name}_disconnected", "detail": ""})
+                if name == "gantry" and self.gantry.reconnecting:
+                    continue
+                if now < next_try[name]:
+                    continue
+                attempts[name] += 1
                 try:
                     await asyncio.to_thread(dev.connect)
                     log.info("%s connected", name)
+                    was_connected[name] = True
                     self.events.publish("state", {"kind": f"{name}_connected", "detail": ""})
                 except LeafGraspError as exc:
-                    level = logging.WARNING if attempt <= self.settings.connect_attempts else logging.DEBUG
-                    log.log(level, "%s not connected (attempt %d): %s", name, attempt, exc.message)
-            if self.gantry.is_connected and self.gripper.is_connected:
-                return
-            await asyncio.sleep(delay)
-            delay = min(delay * 2, 5.0)
+                    level = logging.WARNING if attempts[name] <= self.settings.connect_attempts else logging.DEBUG
+                    log.log(level, "%s not connected (attempt %d): %s", name, attempts[name], exc.message)
+                    next_try[name] = time.monotonic() + delay_s[name]
+                    delay_s[name] = min(delay_s[name] * 2, self.settings.connect_retry_max_s)
+                except Exception:  # a driver bug must not end the watch: log it, back off
+                    log.exception("%s connect failed unexpectedly", name)
+                    next_try[name] = time.monotonic() + delay_s[name]
+                    delay_s[name] = min(delay_s[name] * 2, self.settings.connect_retry_max_s)
+            if self.gripper.is_connected and now >= next_link_check:
+                next_link_check = now + self.settings.gripper_link_check_s
+                try:
+                    await asyncio.to_thread(self.gripper.check_link)
+                except DeviceNotConnected as exc:
+                    log.error("gripper link lost: %s", exc.message)
+                except LeafGraspError as exc:
+                    log.warning("gripper link check: %s", exc.message)
+            await asyncio.sleep(self.settings.device_watch_period_s)
 
     async def _state_ticker(self) -> None:
         while True:
@@ -326,25 +360,50 @@ class MotionService:
     # ---- e-stop, lease, reset ----------------------------------------------------------------
 
     async def estop(self, reason: str, *, source: str = "api") -> EstopResult:
-        """Feed hold + jog cancel + gripper torque off, latched until `reset()`; fails the job."""
-        self.gate.close(f"e-stop: {reason}")
-        loop = asyncio.get_running_loop()
-        report: EstopReport = await loop.run_in_executor(
-            self._estop_pool, emergency_stop, self.gantry, self.gripper
-        )
-        job_id = self.jobs.running_job_id
+        """Latch first, then stop every device (feed hold + jog cancel, a soft reset while homing,
+        gripper torque off) and fail the running and queued jobs. Nothing a device raises stops
+        the rest or unlatches: each device's result is reported. Latched until `reset()`."""
+        # The latch and the gate come before anything that can fail or wait: whatever happens
+        # below, no job, jog or homing starts again until reset.
+        started = time.perf_counter()
         if self.latch is None or self.latch.kind != "estop":
             self.latch = Latch(kind="estop", reason=reason, source=source, at=datetime.now(UTC))
-        self.metrics.estops.labels(source=source).inc()
-        self.metrics.estop_latency.observe(report.total_s)
-        self.jobs.abort(f"e-stop ({source}): {reason}")
-        await self.jobs.fail_queued(f"e-stop ({source}) before the job started: {reason}")
+        self.gate.close(f"e-stop: {reason}")
+        job_id = self.jobs.running_job_id
+        errors: list[str] = []
+        devices: list[EstopDeviceResult] = []
+        try:
+            loop = asyncio.get_running_loop()
+            report: EstopReport = await loop.run_in_executor(
+                self._estop_pool, emergency_stop, self.gantry, self.gripper
+            )
+            errors.extend(report.errors)
+            devices = [
+                EstopDeviceResult(
+                    device=d.device, ok=d.ok, action=d.action, elapsed_ms=d.elapsed_s * 1000, error=d.error
+                )
+                for d in report.devices
+            ]
+        except Exception as exc:  # emergency_stop never raises; the executor itself might
+            log.exception("e-stop: device stop could not run")
+            errors.append(f"devices: {type(exc).__name__}: {exc}")
+        total_s = time.perf_counter() - started
+        try:
+            self.metrics.estops.labels(source=source).inc()
+            self.metrics.estop_latency.observe(total_s)
+            self.jobs.abort(f"e-stop ({source}): {reason}")
+            await self.jobs.fail_queued(f"e-stop ({source}) before the job started: {reason}")
+        except Exception as exc:  # the latch holds; the jobs that could not be failed are reported
+            log.exception("e-stop: failing the jobs failed")
+            errors.append(f"jobs: {type(exc).__name__}: {exc}")
+        by_name = {d.device: d for d in devices}
         result = EstopResult(
             reason=reason,
-            gantry_ms=None if report.gantry_s is None else report.gantry_s * 1000,
-            gripper_ms=None if report.gripper_s is None else report.gripper_s * 1000,
-            total_ms=report.total_s * 1000,
-            errors=list(report.errors),
+            gantry_ms=by_name["gantry"].elapsed_ms if "gantry" in by_name else None,
+            gripper_ms=by_name["gripper"].elapsed_ms if "gripper" in by_name else None,
+            total_ms=total_s * 1000,
+            devices=devices,
+            errors=errors,
             job_id=job_id,
         )
         self.events.publish("estop", {"kind": "estop", "source": source, **result.model_dump(mode="json")})

@@ -157,6 +157,19 @@ class XM430Emulator(PtyEmulator):
 
         self._call(hook)
 
+    def unplug(self) -> None:
+        """Pull the cable: the pty disappears and the client's port fails (as a USB adapter's)."""
+        self._call(self._link.unplug)
+
+    def replug(self) -> None:
+        """Plug back in: a new pty behind the same `port`; the servo powers up (torque off)."""
+
+        def hook() -> None:
+            self._link.plug()
+            self._reboot()
+
+        self._call(hook)
+
     def read_field(self, name: str) -> int:
         return self._call(lambda: self._get_name(name))
 
