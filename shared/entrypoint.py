@@ -51,5 +51,12 @@ def run_service(
     if thread_budget_before_app:
         apply_thread_budget(settings.threads)
     log.info("%s on %s:%d, data in %s", service, settings.http_host, settings.http_port, settings.data_dir)
-    serve(create_app(settings), settings.http_host, settings.http_port, log_level=settings.log_level)
+    app = create_app(settings)
+    serve(app, settings.http_host, settings.http_port, log_level=settings.log_level)
+    # A service that refused to go on (e.g. motion seeing its gantry id taken) sets its status.
+    svc = getattr(getattr(app, "state", None), "service", None)
+    status = getattr(svc, "exit_status", None)
+    if isinstance(status, int) and status != 0:
+        print(f"{service}: {getattr(svc, 'refusal', None) or 'refused to run'}", file=sys.stderr)
+        return status
     return 0

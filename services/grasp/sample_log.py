@@ -18,6 +18,11 @@ unlabelled neighbours of a tried candidate are there for teacher relabelling).
 
 A sample stays until the trainer acknowledges its cursor (SampleAck) *and* the retention has
 passed; candidates that never got a usable outcome are dropped after `pending_retention_s`.
+That pending age is measured on a clock that cannot jump (`monotonic`, within this process): a
+wall-clock step (NTP, a dead RTC battery) never prunes candidates still waiting for their
+outcome, and after a restart every pending plan's age starts again from zero (kept longer,
+never dropped early). The acknowledged samples' retention stays on wall time: the trainer has
+those already, so a jump costs nothing there.
 Thread-safe (one connection, one lock); every method blocks on disk: call from a worker thread.
 """
 
@@ -28,7 +33,7 @@ import logging
 import sqlite3
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -167,16 +172,29 @@ class SampleLog:
         retention_s: float = 7 * 24 * 3600.0,
         pending_retention_s: float = 24 * 3600.0,
         clock: Any = time.time,
+        monotonic: Callable[[], float] = time.monotonic,
     ) -> None:
         self.path = Path(path)
         self.gantry_id = gantry_id
         self.retention_s = float(retention_s)
         self.pending_retention_s = float(pending_retention_s)
         self._clock = clock
+        self._monotonic = monotonic
         self._lock = threading.Lock()
         # FULL: an acknowledged-or-not sample must survive a power cut, not only a crash.
         self._db = open_wal(self.path, synchronous="FULL", busy_timeout_s=10.0, foreign_keys=True)
         self._init_schema()
+        # plan_id → monotonic time this process first saw it waiting (candidates or an early
+        # outcome not yet joined): what pending ages are measured from.
+        self._pending_since: dict[str, float] = {}
+        with self._lock:
+            now = self._monotonic()
+            waiting = self._db.execute(
+                "SELECT plan_id FROM candidates UNION SELECT plan_id FROM outcomes"
+                " WHERE plan_id NOT IN (SELECT plan_id FROM samples)"
+                " UNION SELECT plan_id FROM plans WHERE plan_id NOT IN (SELECT plan_id FROM samples)"
+            ).fetchall()
+            self._pending_since = {str(r[0]): now for r in waiting}
 
     # ---------------------------------------------------------------------------------------
 
@@ -275,6 +293,7 @@ class SampleLog:
             )
             if cur.rowcount == 0:
                 return 0  # logged before
+            self._pending_since.setdefault(plan.plan_id, self._monotonic())
             db.executemany(
                 "INSERT OR IGNORE INTO candidates(sample_id, plan_id, scene_id, candidate_index, chosen, geometric,"
                 " cnn, valid_depth_fraction, created_at, patch, maps_version) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
@@ -303,6 +322,7 @@ class SampleLog:
                     log.warning("plan %s already has outcome %s; %s (%s) ignored", outcome.plan_id, known[0],
                                 outcome.outcome, outcome.outcome_id)
                 return 0
+            self._pending_since.setdefault(outcome.plan_id, self._monotonic())
             db.execute(
                 "INSERT INTO outcomes(plan_id, outcome_id, cycle_id, outcome, reason, received_at)"
                 " VALUES (?, ?, ?, ?, ?, ?)",
@@ -327,6 +347,7 @@ class SampleLog:
         ).rowcount
         db.execute("DELETE FROM candidates WHERE plan_id = ?", (plan_id,))
         if moved:
+            self._pending_since.pop(plan_id, None)  # labelled: no longer waiting
             labelled = db.execute(
                 "SELECT COUNT(*) FROM samples WHERE plan_id = ? AND label IS NOT NULL", (plan_id,)
             ).fetchone()[0]
@@ -348,25 +369,36 @@ class SampleLog:
             return new
 
     def prune(self, now: float | None = None) -> PruneResult:
-        """Delete acknowledged samples older than the retention, and expired pending candidates."""
+        """Delete acknowledged samples older than the retention (wall time `now`), and what has
+        waited for an outcome longer than `pending_retention_s` on the monotonic clock."""
         now = self._clock() if now is None else now
         with self._lock, self._tx() as db:
             acked = int(db.execute("SELECT value FROM meta WHERE key='acked_cursor'").fetchone()[0])
             samples = db.execute(
                 "DELETE FROM samples WHERE cursor <= ? AND labelled_at < ?", (acked, now - self.retention_s)
             ).rowcount
-            pending_cut = now - self.pending_retention_s
-            candidates = db.execute("DELETE FROM candidates WHERE created_at < ?", (pending_cut,)).rowcount
+            mono = self._monotonic()
+            expired = [
+                (pid,) for pid, since in self._pending_since.items() if mono - since > self.pending_retention_s
+            ]
+            db.execute("CREATE TEMP TABLE IF NOT EXISTS expired_plans (plan_id TEXT PRIMARY KEY)")
+            db.execute("DELETE FROM expired_plans")
+            db.executemany("INSERT OR IGNORE INTO expired_plans(plan_id) VALUES (?)", expired)
+            candidates = db.execute(
+                "DELETE FROM candidates WHERE plan_id IN (SELECT plan_id FROM expired_plans)"
+            ).rowcount
             # A plan is kept as long as any sample of it is, so GET /v1/plans/{id} works for those.
             plans = db.execute(
-                "DELETE FROM plans WHERE created_at < ? AND plan_id NOT IN (SELECT plan_id FROM samples)"
-                " AND plan_id NOT IN (SELECT plan_id FROM candidates)",
-                (pending_cut,),
+                "DELETE FROM plans WHERE plan_id IN (SELECT plan_id FROM expired_plans)"
+                " AND plan_id NOT IN (SELECT plan_id FROM samples)"
             ).rowcount
             outcomes = db.execute(
-                "DELETE FROM outcomes WHERE received_at < ? AND plan_id NOT IN (SELECT plan_id FROM samples)",
-                (pending_cut,),
+                "DELETE FROM outcomes WHERE plan_id IN (SELECT plan_id FROM expired_plans)"
+                " AND plan_id NOT IN (SELECT plan_id FROM samples)"
             ).rowcount
+            db.execute("DELETE FROM expired_plans")
+            for (pid,) in expired:
+                self._pending_since.pop(pid, None)
         result = PruneResult(samples, candidates, plans, outcomes)
         if any((samples, candidates, plans, outcomes)):
             log.info("sample log pruned: %s", result)

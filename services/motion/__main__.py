@@ -6,7 +6,11 @@ Settings come from ``LEAFGRASP_MOTION_*`` / ``LEAFGRASP_*`` environment variable
 
 from __future__ import annotations
 
+import os
+import signal
 import sys
+
+from fastapi import FastAPI
 
 from services.motion.app import create_app
 from services.motion.config import MotionSettings
@@ -15,8 +19,16 @@ from shared.entrypoint import run_service
 __all__ = ["main"]
 
 
+def _create_process_app(settings: MotionSettings) -> FastAPI:
+    app = create_app(settings)
+    # A refusal found after start (a duplicate gantry id, seen once Zenoh connects) stops the
+    # process the way SIGTERM does; run_service then returns the service's exit status (2).
+    app.state.service.on_fatal = lambda: os.kill(os.getpid(), signal.SIGTERM)
+    return app
+
+
 def main() -> int:
-    return run_service("motion", MotionSettings, create_app, thread_budget_before_app=True)
+    return run_service("motion", MotionSettings, _create_process_app, thread_budget_before_app=True)
 
 
 if __name__ == "__main__":

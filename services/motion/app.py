@@ -1,7 +1,7 @@
 """The motion service's HTTP API (CONTRACTS.md "Sampling jobs" and "HTTP APIs").
 
 `create_app` builds the `MotionService` (or takes one) and its app through `shared.http.service_app`,
-whose lifespan starts and stops it. Mutating routes require the bearer token when one is configured.
+whose lifespan starts and stops it. Mutating routes require the bearer token when one is configured, except the e-stop.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from services.motion.schemas import (
     JogRequest,
     JogResult,
     MotionStatus,
+    OutboxStatus,
 )
 from services.motion.service import MotionService
 from shared.errors import BadInput
@@ -84,11 +85,26 @@ def create_app(
     async def post_jog(body: JogRequest) -> JogResult:
         return await svc.jog(body.axes, relative=body.relative, feed_mm_per_min=body.feed_mm_per_min)
 
+    # No token on the e-stop, on purpose: whoever can reach the service must be able to stop the
+    # machine (a missing or rotated token must never stand between an operator and a stop).
+    # Clearing it (reset) and every motion route do need the token.
     @router.post(
-        "/estop", response_model=EstopResult, dependencies=auth, summary="Feed hold + torque off, latched until reset"
+        "/estop",
+        response_model=EstopResult,
+        summary="Stop everything, latched until reset (no token needed)",
+        description=(
+            "Latches first, then feed hold + jog cancel on the gantry (a soft reset while homing: "
+            "homing is required again) and gripper torque off. Every device is tried whatever the "
+            "others do; `devices` reports each one's result and `errors` what failed. Needs no "
+            "bearer token; `POST /v1/reset` does."
+        ),
     )
     async def post_estop(body: EstopBody | None = None) -> EstopResult:
         return await svc.estop((body or EstopBody()).reason, source="http")
+
+    @router.get("/outbox", response_model=OutboxStatus, summary="Outcomes waiting for grasp, and dead letters")
+    async def get_outbox() -> OutboxStatus:
+        return await svc.outbox_status()
 
     @router.post("/reset", response_model=MotionStatus, dependencies=auth, summary="Clear the e-stop latch")
     async def post_reset() -> MotionStatus:

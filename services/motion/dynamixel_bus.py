@@ -28,9 +28,10 @@ log = logging.getLogger(__name__)
 
 # What a serial port that has gone away raises through pyserial. TypeError / AttributeError: its
 # fd vanished under a concurrent close().
-PORT_ERRORS: tuple[type[BaseException], ...] = (
+PORT_ERRORS: tuple[type[Exception], ...] = (
     serial.SerialException, OSError, termios.error, TypeError, AttributeError,
 )
+_OPEN_ERRORS: tuple[type[Exception], ...] = (*PORT_ERRORS, ValueError)
 
 
 class DynamixelBus:
@@ -62,7 +63,7 @@ class DynamixelBus:
             return
         try:
             self._serial = self._factory(self.port, self.baudrate)
-        except (*PORT_ERRORS, ValueError) as exc:
+        except _OPEN_ERRORS as exc:
             raise DeviceNotConnected(f"cannot open Dynamixel port {self.port}: {exc}") from exc
 
     def close(self) -> None:

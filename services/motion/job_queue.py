@@ -315,6 +315,9 @@ class JobQueue:
 
     async def _record_cycle(self, job: JobRecord, cycle: CycleRecord) -> None:
         job.cycles.append(cycle)
+        # The outcome (a training label) goes to its sinks first: the outbox keeps it even when
+        # the disk refuses the write; the job store then keeps the record in memory if need be.
+        await self.sink.emit(outcome_message(self.runner_config.gantry_id, cycle))
         await asyncio.to_thread(self._store().update, job)
         self.metrics.cycles.labels(outcome=cycle.outcome).inc()
         self.metrics.cycle_duration.observe(cycle.duration_s)
@@ -324,4 +327,3 @@ class JobQueue:
             "cycle %s plant %s: %s (%s) in %.2f s", cycle.cycle_id, cycle.plant_id, cycle.outcome, cycle.reason, cycle.duration_s
         )
         self.events.publish("cycle", {"job_id": job.job_id, **cycle.model_dump(mode="json")})
-        await self.sink.emit(outcome_message(self.runner_config.gantry_id, cycle))

@@ -1,4 +1,4 @@
-"""The motion service's Prometheus metrics (``GET /metrics``): cycles, jobs, e-stops, lease expiries."""
+"""The motion service's Prometheus metrics (``GET /metrics``): cycles, jobs, e-stops, lease expiries, outbox."""
 
 from __future__ import annotations
 
@@ -36,3 +36,10 @@ class MotionMetrics:
         self.lease_expiries = Counter("leafgrasp_lease_expiries_total", "Heartbeat lease expiries", registry=registry)
         self.jobs = Counter("leafgrasp_jobs_total", "Finished jobs by status", ["status"], registry=registry)
         self.job_running = Gauge("leafgrasp_job_running", "1 while a job runs", registry=registry)
+        self.outbox_outcomes = Gauge(
+            "leafgrasp_outbox_outcomes",
+            "Outcomes in the outbox: pending (to deliver), dead (refused by grasp for good), "
+            "unwritten (waiting in memory: the disk refused them)",
+            ["state"],
+            registry=registry,
+        )

@@ -18,6 +18,8 @@ __all__ = [
     "Latch",
     "EstopDeviceResult",
     "EstopResult",
+    "DeadLetterInfo",
+    "OutboxStatus",
     "JogResult",
     "MotionStatus",
     "JobCreate",
@@ -134,3 +136,23 @@ class JogRequest(BaseModel):
 
 class EstopBody(BaseModel):
     reason: str = Field("operator e-stop", max_length=500)
+
+
+class DeadLetterInfo(BaseModel):
+    outcome_id: str
+    refusals: int = Field(description="error replies grasp gave this outcome")
+    last_error: str | None = None
+    dead_at: datetime | None = None
+
+
+class OutboxStatus(BaseModel):
+    """``GET /v1/outbox``: what still waits for grasp; null counts when Zenoh is not configured."""
+
+    enabled: bool
+    writable: bool = Field(True, description="false while outcomes wait in memory: the disk refused them")
+    last_write_error: str | None = None
+    pending: int = 0
+    dead: int = 0
+    unwritten: int = 0
+    delivered_since_start: int = 0
+    dead_letters: list[DeadLetterInfo] = Field(default_factory=list)

@@ -11,8 +11,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
+import sqlite3
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from datetime import UTC, datetime
 
@@ -33,7 +36,16 @@ from services.motion.needle import Needle
 from services.motion.outbox import OutcomeOutbox
 from services.motion.outcome_sink import FanoutOutcomeSink, JsonlOutcomeSink, MemoryOutcomeSink, OutcomeSink
 from services.motion.plan_source import PlanSource
-from services.motion.schemas import AXES, EstopDeviceResult, EstopResult, JogResult, Latch, MotionStatus
+from services.motion.schemas import (
+    AXES,
+    DeadLetterInfo,
+    EstopDeviceResult,
+    EstopResult,
+    JogResult,
+    Latch,
+    MotionStatus,
+    OutboxStatus,
+)
 from services.motion.zenoh_node import MotionNode
 from services.motion.zenoh_plan_source import ZenohPlanSource
 from shared.errors import (
@@ -50,6 +62,13 @@ from shared.machine.bed import Bed
 __all__ = ["MotionService"]
 
 log = logging.getLogger(__name__)
+
+
+def _outbox_count(outbox: OutcomeOutbox, state: str) -> float:
+    try:
+        return float(outbox.counts()[state])
+    except sqlite3.Error:  # closed at shutdown
+        return float("nan")
 
 
 class MotionService:
@@ -79,10 +98,11 @@ class MotionService:
         self.memory_sink = MemoryOutcomeSink()
         sinks: list[OutcomeSink] = [self.memory_sink, JsonlOutcomeSink(settings.motion_dir() / "outcomes.jsonl")]
         self.zenoh: MotionNode | None = None
+        self.outbox: OutcomeOutbox | None = None
         if settings.uses_zenoh:
-            outbox = OutcomeOutbox(settings.motion_dir() / "outbox.sqlite3")
-            sinks.append(outbox)
-            self.zenoh = MotionNode(settings, self, outbox)
+            self.outbox = OutcomeOutbox(settings.motion_dir() / "outbox.sqlite3")
+            sinks.append(self.outbox)
+            self.zenoh = MotionNode(settings, self, self.outbox)
         if plan_source is None and settings.plan_source == "zenoh" and self.zenoh is not None:
             plan_source = ZenohPlanSource(self.zenoh.node, settings)
         self.plan_source = plan_source
@@ -90,6 +110,13 @@ class MotionService:
         self.events = EventHub(settings.events_ring)
         self.registry = registry if registry is not None else new_registry()
         self.metrics = MotionMetrics(self.registry)
+        if self.outbox is not None:
+            outbox = self.outbox
+            for state in ("pending", "dead", "unwritten"):
+                # Read at scrape time (a COUNT over a small table, microseconds).
+                self.metrics.outbox_outcomes.labels(state=state).set_function(
+                    functools.partial(_outbox_count, outbox, state)
+                )
         self.gate = DeviceGate()
         self.latch: Latch | None = None
         self.jobs = JobQueue(
@@ -128,6 +155,11 @@ class MotionService:
         self._tasks: list[asyncio.Task[None]] = []
         self._loop: asyncio.AbstractEventLoop | None = None
         self._started = False
+        # Set when the service must not go on (another motion service holds this gantry id):
+        # the process's exit status, and what stops the process (the entry point sets it).
+        self.exit_status: int | None = None
+        self.refusal: str | None = None
+        self.on_fatal: Callable[[], None] | None = None
 
     # ---- lifecycle -------------------------------------------------------------------------
 
@@ -140,6 +172,7 @@ class MotionService:
         await self.jobs.open()
         self.gantry.add_listener(self._on_gantry_event)
         self._tasks = [asyncio.create_task(self._connect_devices(), name="motion-connect")]
+        self._tasks.append(asyncio.create_task(self._flush_stores(), name="motion-store-flush"))
         if self.settings.state_event_period_s > 0:
             self._tasks.append(asyncio.create_task(self._state_ticker(), name="motion-state-events"))
         if self.zenoh is not None:
@@ -242,6 +275,20 @@ class MotionService:
                     log.warning("gripper link check: %s", exc.message)
             await asyncio.sleep(self.settings.device_watch_period_s)
 
+    async def _flush_stores(self) -> None:
+        """While a store's disk refuses writes, try again every second (what waits in memory is
+        written as soon as it can be; readiness is false until then)."""
+        while True:
+            await asyncio.sleep(1.0)
+            store, outbox = self.jobs.store, self.outbox
+            try:
+                if store is not None and not store.writable:
+                    await asyncio.to_thread(store.flush)
+                if outbox is not None and not outbox.writable and await asyncio.to_thread(outbox.flush):
+                    outbox.wakeup.set()
+            except Exception:  # never let the retry loop die; the next second tries again
+                log.exception("store flush failed")
+
     async def _state_ticker(self) -> None:
         while True:
             await asyncio.sleep(self.settings.state_event_period_s)
@@ -252,11 +299,51 @@ class MotionService:
         self.events.publish("state", {"kind": f"gantry_{event.kind}", "detail": event.detail})
 
     def readiness(self) -> dict[str, bool]:
-        return {
+        checks = {
             "gantry_serial": self.gantry.is_connected,
             "gripper_serial": self.gripper.is_connected,
             "job_store": self.jobs.store is not None,
+            "job_store_writable": self.jobs.store is not None and self.jobs.store.writable,
+            "gantry_id_unique": self.refusal is None,
         }
+        if self.outbox is not None:
+            checks["outbox_writable"] = self.outbox.writable
+        return checks
+
+    async def outbox_status(self) -> OutboxStatus:
+        outbox = self.outbox
+        if outbox is None or self.zenoh is None:
+            return OutboxStatus(enabled=False)
+        counts, dead = await asyncio.to_thread(lambda: (outbox.counts(), outbox.dead_letters()))
+        return OutboxStatus(
+            enabled=True,
+            writable=outbox.writable,
+            last_write_error=outbox.last_write_error,
+            pending=counts["pending"],
+            dead=counts["dead"],
+            unwritten=counts["unwritten"],
+            delivered_since_start=self.zenoh.delivered,
+            dead_letters=[
+                DeadLetterInfo(
+                    outcome_id=d.outcome_id,
+                    refusals=d.refusals,
+                    last_error=d.last_error,
+                    dead_at=None if d.dead_at is None else datetime.fromtimestamp(d.dead_at, UTC),
+                )
+                for d in dead
+            ],
+        )
+
+    def refuse_start(self, message: str) -> None:
+        """Another motion service is alive under this gantry id: latch (nothing moves), mark
+        the process to exit with status 2 and ask it to stop."""
+        self.refusal = message
+        self.exit_status = 2
+        if self.latch is None:
+            self.latch = Latch(kind="estop", reason=message, source="startup", at=datetime.now(UTC))
+        self.gate.close(message)
+        if self.on_fatal is not None:
+            self.on_fatal()
 
     # ---- state -----------------------------------------------------------------------------
 

@@ -6,7 +6,8 @@ e-stops while the router is away), then follows ``…/motion/estop``, publishes
 ``…/motion/state`` and delivers the outbox's outcomes to grasp's ``…/grasp/outcome``
 queryable, which answers only after storing them; each delivered outcome is also put on
 ``…/motion/outcome`` for other listeners (dashboards). Undelivered outcomes are retried with
-backoff: a router restart loses puts, never the outbox.
+backoff, each on its own (one failing row never holds back the rows after it); rows grasp
+refuses repeatedly are dead-lettered (`outbox.py`): a router restart loses puts, never the outbox.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import sqlite3
 from typing import Protocol
 
 import zenoh
@@ -21,14 +23,15 @@ import zenoh
 from services.motion.config import MotionSettings
 from services.motion.outbox import OutcomeOutbox
 from services.motion.schemas import EstopResult, MotionStatus
-from shared.errors import LeafGraspError
+from shared.errors import DependencyUnavailable, LeafGraspError
 from shared.messages import EstopRequest
 from shared.wire import decode, encode
-from shared.zenoh_io.keys import Topic
+from shared.zenoh_io.keys import Topic, alive_key
+from shared.zenoh_io.liveliness import alive_keys
 from shared.zenoh_io.node import ZenohNode
 from shared.zenoh_io.query import get_one
 
-__all__ = ["MotionControl", "MotionNode"]
+__all__ = ["DuplicateGantry", "MotionControl", "MotionNode"]
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +39,14 @@ STATE_PERIOD_S = 0.2
 _DELIVERY_TIMEOUT_S = 5.0
 _IDLE_RECHECK_S = 2.0
 _BACKOFF_INITIAL_S, _BACKOFF_MAX_S = 0.2, 5.0
+_DUPLICATE_CHECK_S = 1.0  # liveliness get round trip is ~1 ms here; a second is generous
+
+
+class DuplicateGantry(LeafGraspError):
+    """Two motion services claim one gantry id."""
+
+    code = "duplicate_gantry"
+    http_status = 409
 
 
 class MotionControl(Protocol):
@@ -45,6 +56,9 @@ class MotionControl(Protocol):
 
     async def estop(self, reason: str, *, source: str = "api") -> EstopResult: ...
 
+    def refuse_start(self, message: str) -> None:
+        """Another motion service holds this gantry id: stop (the process exits 2)."""
+
 
 class MotionNode:
     """`start()` inside the service's loop, `await stop()` before the outbox closes."""
@@ -52,11 +66,13 @@ class MotionNode:
     def __init__(self, settings: MotionSettings, control: MotionControl, outbox: OutcomeOutbox) -> None:
         self.control = control
         self.outbox = outbox
+        self.gantry_id = settings.gantry_id
         self.node = ZenohNode(
             service="motion", gantry_id=settings.gantry_id, endpoint=settings.zenoh_connect,
             declare=self._declare, log=log,
         )
         self.delivered = 0
+        self.dead_lettered = 0
 
     def start(self) -> None:
         self.node.start()
@@ -65,6 +81,7 @@ class MotionNode:
         await self.node.stop()
 
     async def _declare(self, node: ZenohNode) -> None:
+        await self._refuse_duplicate(node)
         node.subscribe(node.key(Topic.MOTION_ESTOP), self._on_estop, maxsize=16, name="motion-estop-subscriber")
         node.spawn(self._publish_state(), "motion-state-publisher")
         node.spawn(self._deliver_outcomes(), "motion-outcome-delivery")
@@ -73,10 +90,40 @@ class MotionNode:
         try:
             request, _ = decode(payload, EstopRequest)
             reason = request.reason
-        except LeafGraspError:
-            reason = "e-stop request (undecodable payload)"  # an e-stop is honoured whatever it says
+        except Exception:  # an e-stop is honoured whatever it says, however it is malformed
+            reason = "e-stop request (undecodable payload)"
         log.error("e-stop over Zenoh: %s", reason)
-        await self.control.estop(reason, source="zenoh")
+        try:
+            result = await self.control.estop(reason, source="zenoh")
+        except Exception:
+            # `estop` latches before it can fail; whatever went wrong after, the follower must
+            # live on to honour the next e-stop.
+            log.exception("e-stop over Zenoh: the e-stop raised (the service is latched)")
+            return
+        if result.errors:
+            log.error("e-stop over Zenoh done with errors: %s", "; ".join(result.errors))
+
+    async def _refuse_duplicate(self, node: ZenohNode) -> None:
+        """Before this node declares anything: another motion service alive under our gantry id
+        means two processes would drive one gantry's key space (e-stops, plans, outcomes). Refuse:
+        tell the service (it exits 2) and raise so that nothing is declared."""
+        session = node.session
+        assert session is not None
+        key = alive_key(self.gantry_id, "motion")
+        try:
+            alive = await alive_keys(session, key, timeout_s=_DUPLICATE_CHECK_S)
+        except zenoh.ZError as exc:
+            log.warning("duplicate gantry id check failed (%s); going on", exc)
+            return
+        if key in alive:
+            message = (
+                f"another motion service is already alive as gantry {self.gantry_id!r} "
+                f"(liveliness token {key}); refusing to start a second one: give this gantry "
+                "its own LEAFGRASP_GANTRY_ID or stop the other service"
+            )
+            log.critical("%s", message)
+            self.control.refuse_start(message)
+            raise DuplicateGantry(message)
 
     async def _publish_state(self) -> None:
         key = self.node.key(Topic.MOTION_STATE)
@@ -88,22 +135,64 @@ class MotionNode:
             await asyncio.sleep(STATE_PERIOD_S)
 
     async def _deliver_outcomes(self) -> None:
+        """Deliver every pending outcome; each row on its own: one that fails waits out its own
+        backoff while the rows after it go on. A timeout (grasp or the router away) is retried
+        for ever; an error reply (grasp refused it) counts towards the dead letter."""
         outcome_key, published_key = self.node.key(Topic.GRASP_OUTCOME), self.node.key(Topic.MOTION_OUTCOME)
-        backoff = _BACKOFF_INITIAL_S
+        retry_at: dict[str, float] = {}  # outcome_id → monotonic time of its next try
+        backoff_s: dict[str, float] = {}
+        loop = asyncio.get_running_loop()
         while True:
             try:
                 session = await self.node.connected()
                 # Cleared before reading: an outcome stored meanwhile sets it again, none waits.
                 self.outbox.wakeup.clear()
-                for outcome_id, body in await asyncio.to_thread(self.outbox.pending):
-                    await get_one(session, outcome_key, body, timeout_s=_DELIVERY_TIMEOUT_S)
-                    await asyncio.to_thread(self.outbox.mark_delivered, outcome_id)
+                rows = await asyncio.to_thread(self.outbox.pending)
+                live = {outcome_id for outcome_id, _ in rows}
+                for gone in [k for k in retry_at if k not in live]:
+                    retry_at.pop(gone, None)
+                    backoff_s.pop(gone, None)
+                for outcome_id, body in rows:
+                    if retry_at.get(outcome_id, 0.0) > loop.time():
+                        continue
+                    error, refused = await self._deliver_one(session, outcome_key, body)
+                    if error is not None:
+                        self._back_off(outcome_id, retry_at, backoff_s, loop.time())
+                        dead = refused and await asyncio.to_thread(self.outbox.refused, outcome_id, error)
+                        self.dead_lettered += int(dead)
+                        log.warning("outcome %s %s (%s)%s; next try in %.1f s", outcome_id,
+                                    "refused by grasp" if refused else "not delivered", error,
+                                    "; dead-lettered" if dead else "", backoff_s[outcome_id])
+                        continue
+                    await asyncio.to_thread(self.outbox.confirm, outcome_id)
+                    retry_at.pop(outcome_id, None)
+                    backoff_s.pop(outcome_id, None)
                     self.node.put(published_key, body)
                     self.delivered += 1
-                backoff = _BACKOFF_INITIAL_S
+                wait_s = _IDLE_RECHECK_S
+                if retry_at:
+                    wait_s = max(0.05, min(wait_s, min(retry_at.values()) - loop.time()))
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(self.outbox.wakeup.wait(), _IDLE_RECHECK_S)
-            except (LeafGraspError, zenoh.ZError) as exc:
-                log.warning("outcome delivery to grasp failed (%s); retrying in %.1f s", exc, backoff)
-                await asyncio.sleep(backoff)
-                backoff = min(_BACKOFF_MAX_S, backoff * 2)
+                    await asyncio.wait_for(self.outbox.wakeup.wait(), wait_s)
+            except (LeafGraspError, zenoh.ZError, sqlite3.Error) as exc:
+                log.warning("outcome delivery failed (%s); retrying in %.1f s", exc, _BACKOFF_MAX_S)
+                await asyncio.sleep(_BACKOFF_MAX_S)
+
+    @staticmethod
+    async def _deliver_one(session: zenoh.Session, key: str, body: bytes) -> tuple[str | None, bool]:
+        """(None, False) once grasp confirmed; (error, refused) otherwise. `refused`: grasp
+        rejected this outcome itself (a 4xx error reply), which counts towards the dead letter;
+        a timeout, the router away or grasp's own fault (5xx, its disk full) is only retried."""
+        try:
+            await get_one(session, key, body, timeout_s=_DELIVERY_TIMEOUT_S)
+        except (DependencyUnavailable, zenoh.ZError) as exc:
+            return str(exc), False
+        except LeafGraspError as exc:
+            return f"{exc.code}: {exc.message}", exc.http_status < 500
+        return None, False
+
+    @staticmethod
+    def _back_off(outcome_id: str, retry_at: dict[str, float], backoff_s: dict[str, float], now: float) -> None:
+        delay = min(_BACKOFF_MAX_S, backoff_s.get(outcome_id, _BACKOFF_INITIAL_S / 2) * 2)
+        backoff_s[outcome_id] = delay
+        retry_at[outcome_id] = now + delay

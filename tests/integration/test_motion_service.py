@@ -134,7 +134,6 @@ async def test_bearer_token_on_mutating_routes(tmp_path: Path) -> None:
         for path, body in (
             ("/v1/home", None),
             ("/v1/jog", {"axes": {"X": 1.0}, "feed_mm_per_min": 100.0}),
-            ("/v1/estop", None),
             ("/v1/reset", None),
             ("/v1/jobs", {"plants": ["A01"]}),
             ("/v1/jobs/x/cancel", None),
@@ -146,12 +145,18 @@ async def test_bearer_token_on_mutating_routes(tmp_path: Path) -> None:
         for path in ("/v1/state", "/v1/bed", "/healthz", "/metrics", "/openapi.json"):
             assert (await m.get(path)).status_code == 200, path
         assert (await s.sim.post("/v1/reset", json={})).status_code == 401
-        # The e-stop of a gantry still works with the token, and is latched until reset.
-        r = await m.post("/v1/estop", json={"reason": "drill"}, headers=AUTH)
+        # The e-stop needs no token (nor does a wrong one stop it), and is latched until a reset,
+        # which does need the token.
+        r = await m.post("/v1/estop", json={"reason": "drill"}, headers={"Authorization": "Bearer wrong"})
         assert r.status_code == 200 and r.json()["estopped"] and r.json()["total_ms"] < 100
+        r = await m.post("/v1/estop", json={"reason": "drill"})
+        assert r.status_code == 200 and r.json()["estopped"] and r.json()["total_ms"] < 100
+        assert {d["device"]: d["ok"] for d in r.json()["devices"]} == {"gantry": True, "gripper": True}
         r = await m.post("/v1/jobs", json={"plants": ["A01"]}, headers=AUTH)
         assert r.status_code == 409 and error_code(r) == "estopped"
         assert (await m.get("/v1/state")).json()["latch"]["reason"] == "drill"
+        assert (await m.post("/v1/reset")).status_code == 401
+        assert (await m.get("/v1/state")).json()["estopped"] is True
         assert (await m.post("/v1/reset", headers=AUTH)).json()["estopped"] is False
         schema = (await m.get("/openapi.json")).json()
         for model in ("JobCreate", "JobAccepted", "JobRecord", "CycleRecord", "MotionStatus", "JogRequest", "Bed"):

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.grasp.sample_log import LoggedCandidate, SampleLog
+from services.grasp.sample_log import LoggedCandidate, PruneResult, SampleLog
 from shared.errors import BadInput
 from shared.messages import GraspOutcome
 from shared.plan import Candidate, GraspPlan
@@ -50,7 +50,7 @@ def clock() -> Clock:
 @pytest.fixture
 def db(tmp_path: Path, clock: Clock) -> Iterator[SampleLog]:
     log = SampleLog(tmp_path / "grasp" / "samples.sqlite3", GANTRY, retention_s=100.0,
-                    pending_retention_s=50.0, clock=clock)
+                    pending_retention_s=50.0, clock=clock, monotonic=clock)
     yield log
     log.close()
 
@@ -193,6 +193,30 @@ def test_pending_candidates_expire_but_plans_with_samples_stay(db: SampleLog, cl
     assert result.candidates == 3 and result.plans == 1
     assert db.plan("never") is None
     assert db.plan("tried") is not None and db.plan("tried").plan_id == "tried"  # type: ignore[union-attr]
+
+
+def test_a_wall_clock_jump_prunes_no_candidate_waiting_for_its_outcome(tmp_path: Path) -> None:
+    wall, mono = Clock(), Clock()
+    path = tmp_path / "s.sqlite3"
+    log = SampleLog(path, GANTRY, retention_s=100.0, pending_retention_s=50.0, clock=wall, monotonic=mono)
+    record(log, "waiting")
+    log.record_outcome(outcome("early", "held"))  # an outcome ahead of its plan waits too
+    wall.t += 30 * 24 * 3600.0  # NTP corrects a month-slow clock (or an RTC battery died)
+    assert log.prune() == PruneResult(0, 0, 0, 0)
+    record(log, "early")  # the plan arrives: its early outcome still labels it
+    assert [r.plan_id for r in log.batch(0, 10)[0]] == ["early"]
+    log.close()
+    # After a restart the waiting plan's age starts again: kept longer, never dropped early.
+    mono.t += 49
+    log = SampleLog(path, GANTRY, retention_s=100.0, pending_retention_s=50.0, clock=wall, monotonic=mono)
+    mono.t += 49
+    assert log.prune().candidates == 0
+    log.record_outcome(outcome("waiting", "empty"))
+    assert {r.plan_id for r in log.batch(0, 10)[0]} == {"early", "waiting"}
+    record(log, "never")
+    mono.t += 51  # pending retention is 50 s of monotonic time
+    assert log.prune().candidates == 3 and log.plan("never") is None
+    log.close()
 
 
 def test_survives_reopen(tmp_path: Path, clock: Clock) -> None:
