@@ -49,6 +49,8 @@ class MotionSettings(ServiceSettings):
     connect_attempts: int = Field(
         20, ge=1, description="failed connects logged as warnings; it keeps trying (the sim may start later)"
     )
+    gantry_reconnect_backoff_initial_s: float = Field(0.1, gt=0, description="after a lost gantry port; doubles")
+    gantry_reconnect_backoff_max_s: float = Field(2.0, gt=0, description="cap of that delay; it never gives up")
     connect_retry_s: float = Field(0.5, gt=0, description="first reconnect delay; doubles per failure")
     connect_retry_max_s: float = Field(5.0, gt=0, description="reconnect delay cap; retries never stop")
     gripper_link_check_s: float = Field(
@@ -61,6 +63,11 @@ class MotionSettings(ServiceSettings):
     bed_file: Path | None = Field(None, description="Bed JSON (as GET /v1/bed); default: 2 x 4 grid on 3 x 1.5 m")
     imaging_height_m: float = Field(0.5, gt=0, description="camera above the pot's soil surface when imaging")
     approach_height_m: float = Field(0.08, gt=0, description="pre-grasp above the grasp point")
+    envelope_xy_radius_m: float = Field(
+        0.35, gt=0, description="a plan's grasp point lies at most this far (horizontally) from its plant's pot centre"
+    )
+    envelope_min_height_m: float = Field(-0.02, description="… and at least this high above the pot's soil")
+    envelope_max_height_m: float = Field(0.5, gt=0, description="… and at most this high above the pot's soil")
     grasp_depth_m: float = Field(
         0.006, ge=0, description="fingertips go this far below the planned point so the leaf sits in the slot"
     )

@@ -25,6 +25,8 @@ def make_gantry(settings: MotionSettings) -> GantryController:
                 banner_wait_s=settings.gantry_banner_wait_s,
                 command_timeout_s=settings.gantry_command_timeout_s,
                 homing_timeout_s=settings.home_timeout_s,
+                reconnect_backoff_initial_s=settings.gantry_reconnect_backoff_initial_s,
+                reconnect_backoff_max_s=settings.gantry_reconnect_backoff_max_s,
             )
         )
     raise BadInput(f"unknown gantry driver {settings.gantry_driver!r}")

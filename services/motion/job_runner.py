@@ -39,6 +39,7 @@ from services.motion.records import CycleOutcome, CycleRecord, JobRecord
 from shared.errors import BadInput, LeafGraspError, UnsafeCommand
 from shared.machine import kinematics as kin
 from shared.machine.bed import BedPlant
+from shared.machine.envelope import PlantEnvelope
 from shared.machine.limits import MachinePose, WorkspaceLimits
 from shared.plan import GraspPlan
 from shared.scene import CameraPose
@@ -75,6 +76,7 @@ class RunnerConfig:
     max_held_shortfall_ticks: int = 200
     home_timeout_s: float = 120.0
     move_timeout_s: float = 120.0
+    envelope: PlantEnvelope = field(default_factory=PlantEnvelope)
 
 
 class JobAborted(LeafGraspError):
@@ -338,6 +340,15 @@ class JobRunner:
             )
         except (UnsafeCommand, BadInput) as exc:
             return tracker.record("fault", f"grasp unreachable: {exc.message}", leaf_id=plan.leaf_id)
+        outside = cfg.envelope.violations(plant, tracker.point_gantry_m)
+        if outside:
+            # Refused, never clamped: a point outside its plant's envelope is a plan of something else.
+            log.error("cycle %s plant %s: plan %s refused: %s", tracker.cycle_id, plant_id, plan.plan_id,
+                      "; ".join(outside))
+            return tracker.record(
+                "fault", "plan refused: grasp point outside the plant's envelope: " + "; ".join(outside),
+                leaf_id=plan.leaf_id,
+            )
         step("targets")
 
         # 4. pre-grasp → descent → close → needle → open → retract
@@ -454,9 +465,11 @@ class JobRunner:
         plan = planning.result()
         if not isinstance(plan, GraspPlan):
             raise JobAborted(f"plan source returned {type(plan).__name__}, not a GraspPlan")
-        if plan.plant_id not in (None, plant_id) or plan.cycle_id not in (None, cycle_id):
+        if plan.plant_id != plant_id or plan.cycle_id != cycle_id:
+            # A plan must say which cycle and plant it is for: one that does not (or names
+            # another) could be a stale or misrouted answer, and is refused.
             raise JobAborted(
-                f"plan source answered for cycle {plan.cycle_id} / plant {plan.plant_id}, "
+                f"plan refused: it is for cycle {plan.cycle_id} / plant {plan.plant_id}, "
                 f"asked for {cycle_id} / {plant_id}"
             )
         return plan

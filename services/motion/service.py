@@ -58,6 +58,7 @@ from shared.errors import (
 )
 from shared.http import new_registry
 from shared.machine.bed import Bed
+from shared.machine.envelope import PlantEnvelope
 
 __all__ = ["MotionService"]
 
@@ -137,6 +138,11 @@ class MotionService:
                 needle_dwell_s=settings.needle_dwell_s,
                 max_held_shortfall_ticks=settings.max_held_shortfall_ticks,
                 home_timeout_s=settings.home_timeout_s,
+                envelope=PlantEnvelope(
+                    xy_radius_m=settings.envelope_xy_radius_m,
+                    min_height_above_pot_m=settings.envelope_min_height_m,
+                    max_height_above_pot_m=settings.envelope_max_height_m,
+                ),
             ),
             gantry=self.gantry,
             gripper=self.gripper,
