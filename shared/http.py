@@ -307,8 +307,14 @@ def _config(app: ASGIApp, host: str, port: int, log_level: str, access_log: bool
 
 
 def serve(app: ASGIApp, host: str, port: int, *, log_level: str = "info", access_log: bool = False) -> None:
-    """Serve `app` until SIGTERM/SIGINT (blocking; uvicorn installs the signal handlers)."""
-    uvicorn.Server(_config(app, host, port, log_level, access_log)).run()
+    """Serve `app` until SIGTERM/SIGINT (blocking; uvicorn installs the signal handlers). The
+    server is left on ``app.state.server`` so that the service can end it itself
+    (``should_exit``), e.g. when it finds it must not run."""
+    server = uvicorn.Server(_config(app, host, port, log_level, access_log))
+    state = getattr(app, "state", None)
+    if state is not None:
+        state.server = server
+    server.run()
 
 
 def _free_port(host: str) -> int:

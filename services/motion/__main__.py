@@ -6,8 +6,6 @@ Settings come from ``LEAFGRASP_MOTION_*`` / ``LEAFGRASP_*`` environment variable
 
 from __future__ import annotations
 
-import os
-import signal
 import sys
 
 from fastapi import FastAPI
@@ -21,9 +19,15 @@ __all__ = ["main"]
 
 def _create_process_app(settings: MotionSettings) -> FastAPI:
     app = create_app(settings)
-    # A refusal found after start (a duplicate gantry id, seen once Zenoh connects) stops the
-    # process the way SIGTERM does; run_service then returns the service's exit status (2).
-    app.state.service.on_fatal = lambda: os.kill(os.getpid(), signal.SIGTERM)
+    # A refusal found after start (a duplicate gantry id, seen once Zenoh connects) ends the
+    # server as a SIGTERM would (without the signal, which uvicorn would re-raise at exit);
+    # run_service then returns the service's exit status (2).
+    def stop_serving() -> None:
+        server = getattr(app.state, "server", None)
+        if server is not None:
+            server.should_exit = True
+
+    app.state.service.on_fatal = stop_serving
     return app
 
 

@@ -348,7 +348,7 @@ async def test_motion_is_on_zenoh_whatever_its_plan_source(
                 seen, _ = decode((await published.recv(timeout_s=10.0)).payload.to_bytes(), GraspOutcome)
                 assert seen.outcome_id == stored[0].outcome_id and seen.outcome == "no_target"
                 outbox = svc.zenoh.outbox
-                await async_wait_for(lambda: outbox.counts() == {"total": 1, "pending": 0}, what="outbox delivered")
+                await async_wait_for(lambda: outbox.counts() == {"pending": 0, "dead": 0, "unwritten": 0}, what="outbox delivered")
 
                 peer.put(key_for("g1", Topic.MOTION_ESTOP), encode(EstopRequest(reason="drill over zenoh")))
                 await async_wait_for(lambda: svc.latch is not None, what="the e-stop latch")
