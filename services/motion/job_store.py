@@ -74,7 +74,10 @@ class JobStore:
         for job_id in list(self._unwritten):
             self._write_locked(self._unwritten[job_id])
             del self._unwritten[job_id]
-            log.warning("job store: job %s written after waiting in memory", job_id)
+            if self.last_write_error is not None:
+                log.warning("job store: job %s written after waiting in memory", job_id)
+        if self.last_write_error is not None:
+            log.warning("job store writable again (was: %s)", self.last_write_error)
         self.last_write_error = None
 
     def flush(self) -> bool:

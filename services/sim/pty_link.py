@@ -75,10 +75,15 @@ class PtyLink:
         self.wake()
 
     def unplug(self) -> None:
-        """Close both sides: a client holding the port now gets I/O errors, as on a cable pull."""
+        """Close both sides: a client holding the port now gets I/O errors, as on a cable pull.
+        `path` goes too, as /dev/serial/by-id does: left pointing at the closed pty's name, it
+        would open whatever pty the kernel hands that number to next (another process's)."""
         with self._lock:
             master, slave = self._master, self._slave
             self._master = self._slave = None
+            if master is not None:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(self.path)
         for fd in (master, slave):
             if fd is not None:
                 with contextlib.suppress(OSError):
@@ -202,6 +207,11 @@ class PtyEmulator(ABC):
         self._calls = ThreadCalls(calls_name)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+
+    @property
+    def plugged(self) -> bool:
+        """False between `unplug` and `replug` (emulators that offer them)."""
+        return self._link.plugged
 
     @property
     def port(self) -> str:

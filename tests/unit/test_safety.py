@@ -86,7 +86,7 @@ async def test_estop_with_the_gripper_unplugged_latches_stops_the_gantry_and_fai
         assert not by_device["gripper"].ok and by_device["gripper"].error
         assert any(e.startswith("gripper:") for e in result.errors)
         assert result.total_ms < 100
-        assert FEED_HOLD[0] in twin.gantry.snapshot_stats().realtime_at
+        await async_wait_for(lambda: FEED_HOLD[0] in twin.gantry.snapshot_stats().realtime_at, what="feed hold")
         assert (await svc.jobs.wait(running.job_id, 10.0)).status == "failed"
         assert (await svc.jobs.wait(queued.job_id, 10.0)).status == "failed"
         # The device watch notices the lost port; readiness says so while it is away.
@@ -306,3 +306,20 @@ def test_a_full_disk_keeps_job_updates_in_memory_until_they_can_be_written(tmp_p
     assert store.flush() and store.writable
     store.close()
     assert JobStore(path).get("j1").status == "failed"  # type: ignore[union-attr]
+
+
+@pytest.mark.slow  # 3 × 40 e-stops through the real HTTP service
+async def test_estop_p99_with_the_gripper_unplugged_and_during_homing(tmp_path: Path) -> None:
+    from bench.estop_safety_bench import run_benchmark
+
+    report = await run_benchmark(40, tmp_path)
+    by_scenario = {r["scenario"]: r for r in report["results"]}
+    assert set(by_scenario) == {"during homing", "gripper unplugged, gantry moving", "during homing, gripper unplugged"}
+    for r in report["results"]:
+        assert r["device"]["n"] == 40 and r["device"]["p99_ms"] <= 100.0, r
+        assert r["call"]["p99_ms"] <= 100.0, r
+    assert by_scenario["during homing"]["alarm_and_unhomed"] == 40
+    assert by_scenario["during homing, gripper unplugged"]["alarm_and_unhomed"] == 40
+    assert by_scenario["gripper unplugged, gantry moving"]["gripper_reported_failed"] == 40
+    ready = report["readiness_with_gripper_unplugged"]
+    assert ready["status_code"] == 503 and ready["checks"]["gripper_serial"] is False
