@@ -92,6 +92,13 @@ def create_app(
         "/estop",
         response_model=EstopResult,
         summary="Stop everything, latched until reset (no token needed)",
+        # The body is read by hand (below) so that no body, however malformed, stops a stop.
+        openapi_extra={
+            "requestBody": {
+                "required": False,
+                "content": {"application/json": {"schema": EstopBody.model_json_schema()}},
+            }
+        },
         description=(
             "Latches first, then feed hold + jog cancel on the gantry (a soft reset while homing: "
             "homing is required again) and gripper torque off. Every device is tried whatever the "
@@ -99,8 +106,8 @@ def create_app(
             "bearer token; `POST /v1/reset` does."
         ),
     )
-    async def post_estop(body: EstopBody | None = None) -> EstopResult:
-        return await svc.estop((body or EstopBody()).reason, source="http")
+    async def post_estop(request: Request) -> EstopResult:
+        return await svc.estop(await _estop_reason(request), source="http")
 
     @router.get("/outbox", response_model=OutboxStatus, summary="Outcomes waiting for grasp, and dead letters")
     async def get_outbox() -> OutboxStatus:
@@ -164,6 +171,25 @@ def create_app(
 
     app.include_router(router)
     return app
+
+
+_ESTOP_BODY_MAX_BYTES = 4096
+
+
+async def _estop_reason(request: Request) -> str:
+    """The reason an e-stop body gives; a default one for an empty, oversized or malformed body:
+    an e-stop is honoured whatever it says (as on Zenoh), never answered 422."""
+    raw = bytearray()
+    async for chunk in request.stream():
+        raw += chunk
+        if len(raw) > _ESTOP_BODY_MAX_BYTES:
+            return "operator e-stop (oversized request body)"
+    if not raw.strip():
+        return EstopBody().reason
+    try:
+        return EstopBody.model_validate_json(bytes(raw)).reason
+    except ValueError:
+        return "operator e-stop (unreadable request body)"
 
 
 async def _sse(svc: MotionService, resume: int | None, request: Request) -> AsyncIterator[bytes]:

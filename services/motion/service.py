@@ -459,9 +459,9 @@ class MotionService:
         # The latch and the gate come before anything that can fail or wait: whatever happens
         # below, no job, jog or homing starts again until reset.
         started = time.perf_counter()
+        self.gate.close(f"e-stop: {reason}")
         if self.latch is None or self.latch.kind != "estop":
             self.latch = Latch(kind="estop", reason=reason, source=source, at=datetime.now(UTC))
-        self.gate.close(f"e-stop: {reason}")
         job_id = self.jobs.running_job_id
         errors: list[str] = []
         devices: list[EstopDeviceResult] = []

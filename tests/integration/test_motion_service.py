@@ -152,6 +152,10 @@ async def test_bearer_token_on_mutating_routes(tmp_path: Path) -> None:
         r = await m.post("/v1/estop", json={"reason": "drill"})
         assert r.status_code == 200 and r.json()["estopped"] and r.json()["total_ms"] < 100
         assert {d["device"]: d["ok"] for d in r.json()["devices"]} == {"gantry": True, "gripper": True}
+        # A body nobody can read is still an e-stop (never a 422 that leaves the machine moving).
+        r = await m.post("/v1/estop", content=b"{not json", headers={"Content-Type": "application/json"})
+        assert r.status_code == 200 and r.json()["reason"] == "operator e-stop (unreadable request body)"
+        r = await m.post("/v1/estop", json={"reason": "drill"})
         r = await m.post("/v1/jobs", json={"plants": ["A01"]}, headers=AUTH)
         assert r.status_code == 409 and error_code(r) == "estopped"
         assert (await m.get("/v1/state")).json()["latch"]["reason"] == "drill"
