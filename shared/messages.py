@@ -23,6 +23,8 @@ __all__ = [
     "GraspOutcome",
     "MotionState",
     "EstopRequest",
+    "EstopDeviceStatus",
+    "EstopReport",
     "SampleRecord",
     "SampleBatch",
     "SampleAck",
@@ -109,6 +111,31 @@ class EstopRequest(BaseModel):
 
     reason: str
     source: str = "zenoh"
+
+
+class EstopDeviceStatus(BaseModel):
+    device: str
+    ok: bool
+    action: str
+    elapsed_ms: float
+    error: str | None = None
+
+
+class EstopReport(BaseModel):
+    """Published by motion on `…/motion/estop/result` after every e-stop, whatever its source:
+    the latch is set (`estopped`) and what each device did."""
+
+    SCHEMA: ClassVar[str] = "leafgrasp.estop_report/1"
+
+    gantry_id: str
+    reason: str
+    source: str
+    estopped: bool
+    devices: list[EstopDeviceStatus] = Field(default_factory=list)
+    errors: list[str] = Field(default_factory=list)
+    total_ms: float
+    job_id: str | None = None
+    at: datetime
 
 
 class SampleRecord(BaseModel):

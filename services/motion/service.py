@@ -500,6 +500,11 @@ class MotionService:
             job_id=job_id,
         )
         self.events.publish("estop", {"kind": "estop", "source": source, **result.model_dump(mode="json")})
+        if self.zenoh is not None:
+            try:
+                self.zenoh.publish_estop_result(result, source)
+            except Exception:  # the report is for listeners; the stop itself is done
+                log.exception("e-stop: publishing its result on Zenoh failed")
         return result
 
     def _lease_expired_threadsafe(self, info: LeaseExpiry) -> None:

@@ -16,6 +16,7 @@ import asyncio
 import contextlib
 import logging
 import sqlite3
+from datetime import UTC, datetime
 from typing import Protocol
 
 import zenoh
@@ -24,7 +25,7 @@ from services.motion.config import MotionSettings
 from services.motion.outbox import OutcomeOutbox
 from services.motion.schemas import EstopResult, MotionStatus
 from shared.errors import DependencyUnavailable, LeafGraspError
-from shared.messages import EstopRequest
+from shared.messages import EstopDeviceStatus, EstopReport, EstopRequest
 from shared.wire import decode, encode
 from shared.zenoh_io.keys import Topic, alive_key
 from shared.zenoh_io.liveliness import alive_keys
@@ -102,6 +103,24 @@ class MotionNode:
             return
         if result.errors:
             log.error("e-stop over Zenoh done with errors: %s", "; ".join(result.errors))
+
+    def publish_estop_result(self, result: EstopResult, source: str) -> bool:
+        """Put what an e-stop did on ``…/motion/estop/result`` (False while not connected):
+        the Zenoh side's answer, as the HTTP response is the HTTP side's."""
+        report = EstopReport(
+            gantry_id=self.gantry_id,
+            reason=result.reason,
+            source=source,
+            estopped=result.estopped,
+            devices=[EstopDeviceStatus(**d.model_dump()) for d in result.devices],
+            errors=list(result.errors),
+            total_ms=result.total_ms,
+            job_id=result.job_id,
+            at=datetime.now(UTC),
+        )
+        if not self.node.ready:
+            return False
+        return self.node.put(self.node.key(Topic.MOTION_ESTOP_RESULT), encode(report))
 
     async def _refuse_duplicate(self, node: ZenohNode) -> None:
         """Before this node declares anything: another motion service alive under our gantry id

@@ -46,6 +46,7 @@ class Topic(StrEnum):
     MOTION_STATE = "motion/state"
     MOTION_OUTCOME = "motion/outcome"
     MOTION_ESTOP = "motion/estop"
+    MOTION_ESTOP_RESULT = "motion/estop/result"  # what every e-stop did, device by device (EstopReport)
 
 
 class SiteTopic(StrEnum):

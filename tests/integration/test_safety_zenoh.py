@@ -19,10 +19,11 @@ from prometheus_client import generate_latest
 from services.motion.outbox import OutcomeOutbox
 from services.sim.app import SimTwin
 from shared.errors import BadInput
-from shared.messages import EstopRequest, GraspOutcome
+from shared.messages import EstopReport, EstopRequest, GraspOutcome
 from shared.wire import decode, encode
 from shared.zenoh_io.keys import Topic, alive_key, alive_pattern, key_for
 from shared.zenoh_io.liveliness import Discovery
+from shared.zenoh_io.pubsub import AsyncSubscriber
 from shared.zenoh_io.query import QueryRequest, declare_queryable
 from tests.integration.conftest import REPO_ROOT, free_port
 from tests.support.wait import async_wait_for
@@ -44,6 +45,7 @@ async def test_the_zenoh_estop_follower_survives_a_lost_gripper_port(
     tmp_path: Path, zenoh_router: str, zenoh_session: Callable[[], Any]
 ) -> None:
     peer = zenoh_session()
+    results = AsyncSubscriber(peer, key_for("g1", Topic.MOTION_ESTOP_RESULT), maxsize=16)
     with SimTwin(sim_settings(tmp_path)) as twin:
         async with (
             motion_service(tmp_path, None, zenoh_connect=zenoh_router) as svc,
@@ -55,6 +57,11 @@ async def test_the_zenoh_estop_follower_survives_a_lost_gripper_port(
                 peer.put(key_for("g1", Topic.MOTION_ESTOP), encode(EstopRequest(reason=f"drill {n}")))
                 await async_wait_for(lambda n=n: _zenoh_estops(svc) >= n, what=f"zenoh e-stop {n} followed")
                 assert svc.latch is not None and svc.latch.reason == "drill 1"
+                # Each e-stop's device-by-device result comes back on Zenoh.
+                report, _ = decode((await results.recv(timeout_s=10.0)).payload.to_bytes(), EstopReport)
+                assert report.estopped and report.reason == f"drill {n}" and report.source == "zenoh"
+                devices = {d.device: d for d in report.devices}
+                assert devices["gantry"].ok and not devices["gripper"].ok and devices["gripper"].error
             twin.servo.replug()
             await async_wait_for(lambda: svc.readiness()["gripper_serial"], 15.0, what="gripper back")
             await svc.reset()
