@@ -96,7 +96,24 @@ class OutcomeOutbox(OutcomeSink):
             return False
         return True
 
+    def _probe_locked(self) -> bool:
+        """Can the file grow by a page again? (A DELETE succeeds on a full disk; only a write
+        that needs a new page tells.) Rolled back: the probe leaves nothing behind."""
+        try:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                self._db.execute("CREATE TABLE IF NOT EXISTS outbox_probe (b BLOB)")
+                self._db.execute("INSERT INTO outbox_probe VALUES (zeroblob(16384))")
+            finally:
+                self._db.execute("ROLLBACK")
+        except sqlite3.Error as exc:
+            self.last_write_error = f"{type(exc).__name__}: {exc}"
+            return False
+        return True
+
     def _flush_locked(self) -> None:
+        if self.last_write_error is not None and not self._unwritten and not self._probe_locked():
+            return
         while self._unwritten:
             outcome_id, body = next(iter(self._unwritten.items()))
             ok = self._try(
@@ -107,7 +124,8 @@ class OutcomeOutbox(OutcomeSink):
             if not ok:
                 return
             del self._unwritten[outcome_id]
-            log.warning("outbox: outcome %s written after waiting in memory", outcome_id)
+            if self.last_write_error is not None:
+                log.warning("outbox: outcome %s written after waiting in memory", outcome_id)
         if self.last_write_error is not None:
             log.warning("outbox writable again (was: %s)", self.last_write_error)
         self.last_write_error = None
@@ -118,10 +136,10 @@ class OutcomeOutbox(OutcomeSink):
             self._flush_locked()
 
     def flush(self) -> bool:
-        """Write what waits in memory; True when nothing waits any more."""
+        """Write what waits in memory; True when nothing waits and the disk takes writes."""
         with self._lock:
             self._flush_locked()
-            return not self._unwritten
+            return self.writable
 
     async def emit(self, outcome: GraspOutcome) -> None:
         await asyncio.to_thread(self._insert, outcome.outcome_id, encode(outcome))

@@ -288,6 +288,26 @@ async def test_a_full_disk_keeps_outcomes_in_memory_until_they_can_be_written(tm
     await reopened.aclose()
 
 
+async def test_the_outbox_stays_unwritable_until_the_disk_takes_a_write_again(tmp_path: Path) -> None:
+    path = tmp_path / "outbox.sqlite3"
+    db = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+    outbox = OutcomeOutbox(path, db=db)
+    await outbox.emit(_outcome(0))
+    _fill(db)
+    await outbox.emit(_outcome(1))
+    await outbox.emit(_outcome(2))
+    assert outbox.counts()["unwritten"] >= 1 and not outbox.writable
+    outbox.confirm("o1")  # delivered from memory meanwhile: nothing is left to write
+    outbox.confirm("o2")
+    assert outbox.counts() == {"pending": 1, "dead": 0, "unwritten": 0}
+    assert not outbox.flush() and not outbox.writable  # but a probe write says the disk is still full
+    _free(db)
+    assert outbox.flush() and outbox.writable
+    tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    assert tables == {"outbox"}  # the probe was rolled back, table and all
+    await outbox.aclose()
+
+
 def test_a_full_disk_keeps_job_updates_in_memory_until_they_can_be_written(tmp_path: Path) -> None:
     from datetime import UTC, datetime
 
