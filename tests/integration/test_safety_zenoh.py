@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import sqlite3
 import subprocess
 import sys
 from collections.abc import Callable
@@ -153,3 +154,77 @@ async def test_a_second_motion_service_with_a_taken_gantry_id_exits_2(
             assert "another motion service is already alive as gantry 'g1'" in err.decode()
             # The first one is untouched.
             await discovery.wait_for(alive_key("g1", "motion"), timeout_s=1.0)
+
+
+class FullDisk:
+    """A store's real SQLite connection behind a switch: while `full`, every statement that
+    writes fails as SQLite fails on a full disk (SQLITE_FULL); reads and rollbacks go through."""
+
+    _WRITES = ("INSERT", "UPDATE", "DELETE", "REPLACE", "CREATE")
+
+    def __init__(self, db: sqlite3.Connection) -> None:
+        self.db = db
+        self.full = False
+        self.refused = 0
+
+    def execute(self, sql: str, *args: Any) -> sqlite3.Cursor:
+        if self.full and sql.lstrip().upper().startswith(self._WRITES):
+            self.refused += 1
+            raise sqlite3.OperationalError("database or disk is full")
+        return self.db.execute(sql, *args)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.db, name)
+
+
+async def test_a_full_disk_fails_readiness_and_loses_no_label(
+    tmp_path: Path, zenoh_router: str, zenoh_session: Callable[[], Any]
+) -> None:
+    """Both of motion's SQLite stores refuse every write while a job runs (SQLITE_FULL):
+    the job still ends (`done`, answered from memory), readiness is false, the outcome waits in
+    memory; once the disk takes writes again both are written, and grasp gets the outcome."""
+    from tests.unit.test_motion_jobs import FixedPlans, no_target
+
+    peer = zenoh_session()
+    stored: list[str] = []
+    grasp_up = asyncio.Event()
+
+    async def grasp_stand_in(query: QueryRequest) -> bytes:
+        await grasp_up.wait()  # grasp is slow to come back: the outcome must wait somewhere
+        assert query.payload is not None
+        stored.append(decode(query.payload, GraspOutcome)[0].outcome_id)
+        return b"stored"
+
+    stand_in = declare_queryable(peer, key_for("g1", Topic.GRASP_OUTCOME), grasp_stand_in)
+    try:
+        with SimTwin(sim_settings(tmp_path)):
+            async with motion_service(
+                tmp_path, FixedPlans({"A03": no_target, "A04": no_target}), zenoh_connect=zenoh_router
+            ) as svc:
+                assert svc.outbox is not None and svc.jobs.store is not None
+                outbox_db, jobs_db = FullDisk(svc.outbox._db), FullDisk(svc.jobs.store._db)
+                svc.outbox._db, svc.jobs.store._db = outbox_db, jobs_db  # type: ignore[assignment]
+                job, _ = await svc.jobs.submit(["A03", "A04"])
+                outbox_db.full = jobs_db.full = True
+                done = await svc.jobs.wait(job.job_id, 30.0)
+                assert done.status == "done" and [c.outcome for c in done.cycles] == ["no_target", "no_target"]
+                ready = svc.readiness()
+                assert not ready["outbox_writable"] and not ready["job_store_writable"]
+                assert svc.outbox.counts()["unwritten"] >= 1
+                # A new job is refused while the job store cannot write (nothing half-queued).
+                with pytest.raises(Exception, match="cannot write"):
+                    await svc.jobs.submit(["A01"])
+                assert outbox_db.refused and jobs_db.refused
+                outbox_db.full = jobs_db.full = False
+                await async_wait_for(lambda: svc.readiness()["outbox_writable"] and svc.readiness()["job_store_writable"],
+                                     10.0, what="both stores written")
+                on_disk = svc.jobs.store._db.execute("SELECT status, record FROM jobs WHERE job_id = ?",
+                                                     (job.job_id,)).fetchone()
+                assert on_disk[0] == "done" and on_disk[1].count('"outcome":"no_target"') == 2
+                grasp_up.set()
+                await async_wait_for(lambda: len(stored) == 2, 30.0, what="both outcomes delivered")
+                assert sorted(stored) == sorted(o.outcome_id for o in svc.memory_sink.outcomes)  # counts conserved
+                await async_wait_for(lambda: svc.outbox is not None and svc.outbox.counts()["pending"] == 0,
+                                     what="outbox empty")
+    finally:
+        stand_in.close()
