@@ -181,6 +181,7 @@ class SampleLog:
         self._clock = clock
         self._monotonic = monotonic
         self._lock = threading.Lock()
+        self.last_write_error: str | None = None
         # FULL: an acknowledged-or-not sample must survive a power cut, not only a crash.
         self._db = open_wal(self.path, synchronous="FULL", busy_timeout_s=10.0, foreign_keys=True)
         self._init_schema()
@@ -223,18 +224,39 @@ class SampleLog:
                 )
 
     class _Tx:
-        def __init__(self, db: sqlite3.Connection) -> None:
+        def __init__(self, db: sqlite3.Connection, owner: SampleLog) -> None:
             self.db = db
+            self.owner = owner
 
         def __enter__(self) -> sqlite3.Connection:
             self.db.execute("BEGIN IMMEDIATE")
             return self.db
 
         def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
-            self.db.execute("COMMIT" if exc_type is None else "ROLLBACK")
+            try:
+                if exc_type is None:
+                    self.db.execute("COMMIT")
+                elif self.db.in_transaction:  # SQLITE_FULL has rolled it back already
+                    self.db.execute("ROLLBACK")
+            except sqlite3.Error as commit_exc:
+                self.owner.last_write_error = f"{type(commit_exc).__name__}: {commit_exc}"
+                raise
+            if exc_type is None:
+                self.owner.last_write_error = None
+            elif isinstance(exc, sqlite3.Error):
+                # A full disk: the caller's write is refused (an outcome's delivery fails and
+                # motion keeps it); readiness shows it until a write succeeds again.
+                if self.owner.last_write_error is None:
+                    log.error("%s: sample log write failed: %s", self.owner.path, exc)
+                self.owner.last_write_error = f"{type(exc).__name__}: {exc}"
 
     def _tx(self) -> SampleLog._Tx:
-        return SampleLog._Tx(self._db)
+        return SampleLog._Tx(self._db, self)
+
+    @property
+    def writable(self) -> bool:
+        """False since a write failed (a full disk) until one succeeds: grasp's readiness."""
+        return self.last_write_error is None
 
     def close(self) -> None:
         with self._lock:

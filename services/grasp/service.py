@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import sqlite3
 import time
 import uuid
 from collections import OrderedDict
@@ -43,7 +44,7 @@ from services.grasp.planner import GraspPlanner, PlanResult
 from services.grasp.sample_log import LoggedCandidate, SampleLog, SampleLogStats
 from services.grasp.schemas import ConfigUpdate, ConfigView
 from services.grasp.settings import GraspSettings
-from shared.errors import BadInput, LeafGraspError, ModelError, NotFound
+from shared.errors import BadInput, DependencyUnavailable, LeafGraspError, ModelError, NotFound
 from shared.messages import GraspOutcome, ModelStatus, PlanRequest, SampleAck, SampleBatch
 from shared.model_manifest import utc_now
 from shared.plan import GraspPlan
@@ -143,7 +144,11 @@ class GraspService:
             log.error("writing a plan to the sample log failed", exc_info=task.exception())
 
     def readiness(self) -> dict[str, bool]:
-        return {"zenoh": self.node.ready and not self._stopping, "model": self.slot.current is not None}
+        return {
+            "zenoh": self.node.ready and not self._stopping,
+            "model": self.slot.current is not None,
+            "sample_log_writable": self.sample_log is None or self.sample_log.writable,
+        }
 
     @property
     def zenoh_ready(self) -> bool:
@@ -351,7 +356,11 @@ class GraspService:
         self.metrics.outcomes.labels(outcome.outcome).inc()
         assert self.sample_log is not None
         loop = asyncio.get_running_loop()
-        labelled = await loop.run_in_executor(self._log_pool, self.sample_log.record_outcome, outcome)
+        try:
+            labelled = await loop.run_in_executor(self._log_pool, self.sample_log.record_outcome, outcome)
+        except sqlite3.Error as exc:
+            # Not stored: motion's outbox keeps the outcome and retries (a 503 is never dead-lettered).
+            raise DependencyUnavailable(f"the sample log cannot write ({exc}); outcome not stored") from exc
         log.info("cycle %s: outcome %s of plan %s (%d labelled)", outcome.cycle_id, outcome.outcome,
                  outcome.plan_id, labelled)
 

@@ -602,7 +602,7 @@ async def test_services_started_before_the_router_connect_when_it_comes(
     common: dict[str, Any] = {"gantry_id": "early", "zenoh_connect": router.endpoint, "data_dir": tmp_path}
     g_app = create_grasp_app(GraspSettings(**common, fetch_latest_release=False))
     p_app = create_perception_app(PerceptionSettings(**common, camera="files", scenes_dir=tmp_path / "scenes"))
-    not_ready = {"zenoh": False, "model": True}, {"zenoh": False, "camera": True}
+    not_ready = {"zenoh": False, "model": True, "sample_log_writable": True}, {"zenoh": False, "camera": True}
     try:
         async with running_server(g_app) as g_url, running_server(p_app) as p_url, httpx.AsyncClient() as http:
             for url, checks in zip((g_url, p_url), not_ready, strict=True):

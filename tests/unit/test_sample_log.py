@@ -303,3 +303,15 @@ def test_plans_with_nan_scores_read_back(db: SampleLog) -> None:
     back = db.plan("nan")
     assert back is not None and np.isnan(back.candidates[0].geometric)
     assert db.plan("unknown") is None
+
+
+def test_a_full_disk_refuses_the_outcome_and_shows_until_a_write_succeeds(db: SampleLog) -> None:
+    record(db, "p1")
+    pages = db._db.execute("PRAGMA page_count").fetchone()[0]
+    db._db.execute(f"PRAGMA max_page_count = {pages}")
+    with pytest.raises(sqlite3.OperationalError, match="full"):
+        for i in range(50):  # until the log needs a page it may not have
+            record(db, f"more-{i}")
+    assert not db.writable
+    db._db.execute("PRAGMA max_page_count = 1073741823")
+    assert db.record_outcome(outcome("p1", "held")) == 1 and db.writable
