@@ -142,8 +142,9 @@ async def test_bearer_token_on_mutating_routes(tmp_path: Path) -> None:
             assert r.status_code == 401 and error_code(r) == "unauthorized", path
             r = await m.post(path, json=body, headers={"Authorization": "Bearer wrong"})
             assert r.status_code == 401, path
-        for path in ("/v1/state", "/v1/bed", "/healthz", "/metrics", "/openapi.json"):
+        for path in ("/v1/state", "/v1/bed", "/v1/outbox", "/healthz", "/metrics", "/openapi.json"):
             assert (await m.get(path)).status_code == 200, path
+        assert (await m.get("/v1/outbox")).json()["enabled"] is False  # no Zenoh here: no outbox
         assert (await s.sim.post("/v1/reset", json={})).status_code == 401
         # The e-stop needs no token (nor does a wrong one stop it), and is latched until a reset,
         # which does need the token.
