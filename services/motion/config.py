@@ -54,7 +54,7 @@ class MotionSettings(ServiceSettings):
     connect_retry_s: float = Field(0.5, gt=0, description="first reconnect delay; doubles per failure")
     connect_retry_max_s: float = Field(5.0, gt=0, description="reconnect delay cap; retries never stop")
     gripper_link_check_s: float = Field(
-        1.0, gt=0, description="PING the gripper this often between commands so a pulled cable is noticed"
+        1.0, gt=0, description="PING the gripper this often between jobs so a pulled cable is noticed"
     )
     device_watch_period_s: float = Field(0.1, gt=0, description="how often the device watch looks")
 

@@ -128,7 +128,9 @@ class DynamixelGripper(Gripper):
         raises DeviceNotConnected and leaves the gripper disconnected; a servo that is merely
         slow to answer raises DeviceTimeout and stays connected."""
         self._require_connected()
-        self._bus.ping(self.config.dxl_id)
+        # One short try: the bus lock is held meanwhile and an e-stop's torque off waits for it.
+        dxl_id = self.config.dxl_id
+        self._bus.transact(dxl_id, dxl.ping_packet(dxl_id), retry=False, timeout_s=min(0.02, self.config.reply_timeout_s))
 
     def _stop_keepalive_thread(self) -> None:
         self._stop_keepalive.set()

@@ -271,14 +271,16 @@ class MotionService:
                     log.exception("%s connect failed unexpectedly", name)
                     next_try[name] = time.monotonic() + delay_s[name]
                     delay_s[name] = min(delay_s[name] * 2, self.settings.connect_retry_max_s)
-            if self.gripper.is_connected and now >= next_link_check:
+            # Between jobs only: a running job's own gripper commands notice a lost port, and
+            # the check would hold the bus that an e-stop's torque off needs.
+            if self.gripper.is_connected and not self.jobs.job_running and now >= next_link_check:
                 next_link_check = now + self.settings.gripper_link_check_s
                 try:
                     await asyncio.to_thread(self.gripper.check_link)
                 except DeviceNotConnected as exc:
                     log.error("gripper link lost: %s", exc.message)
-                except LeafGraspError as exc:
-                    log.warning("gripper link check: %s", exc.message)
+                except LeafGraspError as exc:  # a slow answer on a loaded machine: still connected
+                    log.debug("gripper link check: %s", exc.message)
             await asyncio.sleep(self.settings.device_watch_period_s)
 
     async def _flush_stores(self) -> None:
