@@ -166,4 +166,6 @@ class DynamixelBus:
 
 
 def _open_serial(port: str, baudrate: int) -> serial.Serial:
-    return serial.Serial(port, baudrate, timeout=0.01, write_timeout=0.5)
+    # exclusive: a second process (a second motion service before its duplicate-gantry check
+    # has run) cannot open the same servo bus and interleave packets with ours.
+    return serial.Serial(port, baudrate, timeout=0.01, write_timeout=0.5, exclusive=True)
