@@ -18,6 +18,11 @@ unlabelled neighbours of a tried candidate are there for teacher relabelling).
 
 A sample stays until the trainer acknowledges its cursor (SampleAck) *and* the retention has
 passed; candidates that never got a usable outcome are dropped after `pending_retention_s`.
+That pending age is measured on a clock that cannot jump (`monotonic`, within this process): a
+wall-clock step (NTP, a dead RTC battery) never prunes candidates still waiting for their
+outcome, and after a restart every pending plan's age starts again from zero (kept longer,
+never dropped early). The acknowledged samples' retention stays on wall time: the trainer has
+those already, so a jump costs nothing there.
 Thread-safe (one connection, one lock); every method blocks on disk: call from a worker thread.
 """
 
@@ -28,7 +33,7 @@ import logging
 import sqlite3
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -167,16 +172,30 @@ class SampleLog:
         retention_s: float = 7 * 24 * 3600.0,
         pending_retention_s: float = 24 * 3600.0,
         clock: Any = time.time,
+        monotonic: Callable[[], float] = time.monotonic,
     ) -> None:
         self.path = Path(path)
         self.gantry_id = gantry_id
         self.retention_s = float(retention_s)
         self.pending_retention_s = float(pending_retention_s)
         self._clock = clock
+        self._monotonic = monotonic
         self._lock = threading.Lock()
+        self.last_write_error: str | None = None
         # FULL: an acknowledged-or-not sample must survive a power cut, not only a crash.
         self._db = open_wal(self.path, synchronous="FULL", busy_timeout_s=10.0, foreign_keys=True)
         self._init_schema()
+        # plan_id → monotonic time this process first saw it waiting (candidates or an early
+        # outcome not yet joined): what pending ages are measured from.
+        self._pending_since: dict[str, float] = {}
+        with self._lock:
+            now = self._monotonic()
+            waiting = self._db.execute(
+                "SELECT plan_id FROM candidates UNION SELECT plan_id FROM outcomes"
+                " WHERE plan_id NOT IN (SELECT plan_id FROM samples)"
+                " UNION SELECT plan_id FROM plans WHERE plan_id NOT IN (SELECT plan_id FROM samples)"
+            ).fetchall()
+            self._pending_since = {str(r[0]): now for r in waiting}
 
     # ---------------------------------------------------------------------------------------
 
@@ -205,18 +224,39 @@ class SampleLog:
                 )
 
     class _Tx:
-        def __init__(self, db: sqlite3.Connection) -> None:
+        def __init__(self, db: sqlite3.Connection, owner: SampleLog) -> None:
             self.db = db
+            self.owner = owner
 
         def __enter__(self) -> sqlite3.Connection:
             self.db.execute("BEGIN IMMEDIATE")
             return self.db
 
         def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
-            self.db.execute("COMMIT" if exc_type is None else "ROLLBACK")
+            try:
+                if exc_type is None:
+                    self.db.execute("COMMIT")
+                elif self.db.in_transaction:  # SQLITE_FULL has rolled it back already
+                    self.db.execute("ROLLBACK")
+            except sqlite3.Error as commit_exc:
+                self.owner.last_write_error = f"{type(commit_exc).__name__}: {commit_exc}"
+                raise
+            if exc_type is None:
+                self.owner.last_write_error = None
+            elif isinstance(exc, sqlite3.Error):
+                # A full disk: the caller's write is refused (an outcome's delivery fails and
+                # motion keeps it); readiness shows it until a write succeeds again.
+                if self.owner.last_write_error is None:
+                    log.error("%s: sample log write failed: %s", self.owner.path, exc)
+                self.owner.last_write_error = f"{type(exc).__name__}: {exc}"
 
     def _tx(self) -> SampleLog._Tx:
-        return SampleLog._Tx(self._db)
+        return SampleLog._Tx(self._db, self)
+
+    @property
+    def writable(self) -> bool:
+        """False since a write failed (a full disk) until one succeeds: grasp's readiness."""
+        return self.last_write_error is None
 
     def close(self) -> None:
         with self._lock:
@@ -275,6 +315,7 @@ class SampleLog:
             )
             if cur.rowcount == 0:
                 return 0  # logged before
+            self._pending_since.setdefault(plan.plan_id, self._monotonic())
             db.executemany(
                 "INSERT OR IGNORE INTO candidates(sample_id, plan_id, scene_id, candidate_index, chosen, geometric,"
                 " cnn, valid_depth_fraction, created_at, patch, maps_version) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
@@ -303,6 +344,7 @@ class SampleLog:
                     log.warning("plan %s already has outcome %s; %s (%s) ignored", outcome.plan_id, known[0],
                                 outcome.outcome, outcome.outcome_id)
                 return 0
+            self._pending_since.setdefault(outcome.plan_id, self._monotonic())
             db.execute(
                 "INSERT INTO outcomes(plan_id, outcome_id, cycle_id, outcome, reason, received_at)"
                 " VALUES (?, ?, ?, ?, ?, ?)",
@@ -327,6 +369,7 @@ class SampleLog:
         ).rowcount
         db.execute("DELETE FROM candidates WHERE plan_id = ?", (plan_id,))
         if moved:
+            self._pending_since.pop(plan_id, None)  # labelled: no longer waiting
             labelled = db.execute(
                 "SELECT COUNT(*) FROM samples WHERE plan_id = ? AND label IS NOT NULL", (plan_id,)
             ).fetchone()[0]
@@ -348,25 +391,36 @@ class SampleLog:
             return new
 
     def prune(self, now: float | None = None) -> PruneResult:
-        """Delete acknowledged samples older than the retention, and expired pending candidates."""
+        """Delete acknowledged samples older than the retention (wall time `now`), and what has
+        waited for an outcome longer than `pending_retention_s` on the monotonic clock."""
         now = self._clock() if now is None else now
         with self._lock, self._tx() as db:
             acked = int(db.execute("SELECT value FROM meta WHERE key='acked_cursor'").fetchone()[0])
             samples = db.execute(
                 "DELETE FROM samples WHERE cursor <= ? AND labelled_at < ?", (acked, now - self.retention_s)
             ).rowcount
-            pending_cut = now - self.pending_retention_s
-            candidates = db.execute("DELETE FROM candidates WHERE created_at < ?", (pending_cut,)).rowcount
+            mono = self._monotonic()
+            expired = [
+                (pid,) for pid, since in self._pending_since.items() if mono - since > self.pending_retention_s
+            ]
+            db.execute("CREATE TEMP TABLE IF NOT EXISTS expired_plans (plan_id TEXT PRIMARY KEY)")
+            db.execute("DELETE FROM expired_plans")
+            db.executemany("INSERT OR IGNORE INTO expired_plans(plan_id) VALUES (?)", expired)
+            candidates = db.execute(
+                "DELETE FROM candidates WHERE plan_id IN (SELECT plan_id FROM expired_plans)"
+            ).rowcount
             # A plan is kept as long as any sample of it is, so GET /v1/plans/{id} works for those.
             plans = db.execute(
-                "DELETE FROM plans WHERE created_at < ? AND plan_id NOT IN (SELECT plan_id FROM samples)"
-                " AND plan_id NOT IN (SELECT plan_id FROM candidates)",
-                (pending_cut,),
+                "DELETE FROM plans WHERE plan_id IN (SELECT plan_id FROM expired_plans)"
+                " AND plan_id NOT IN (SELECT plan_id FROM samples)"
             ).rowcount
             outcomes = db.execute(
-                "DELETE FROM outcomes WHERE received_at < ? AND plan_id NOT IN (SELECT plan_id FROM samples)",
-                (pending_cut,),
+                "DELETE FROM outcomes WHERE plan_id IN (SELECT plan_id FROM expired_plans)"
+                " AND plan_id NOT IN (SELECT plan_id FROM samples)"
             ).rowcount
+            db.execute("DELETE FROM expired_plans")
+            for (pid,) in expired:
+                self._pending_since.pop(pid, None)
         result = PruneResult(samples, candidates, plans, outcomes)
         if any((samples, candidates, plans, outcomes)):
             log.info("sample log pruned: %s", result)

@@ -16,7 +16,10 @@ from shared.messages import MotionState
 __all__ = [
     "AXES",
     "Latch",
+    "EstopDeviceResult",
     "EstopResult",
+    "DeadLetterInfo",
+    "OutboxStatus",
     "JogResult",
     "MotionStatus",
     "JobCreate",
@@ -38,12 +41,25 @@ class Latch(BaseModel):
     at: datetime
 
 
+class EstopDeviceResult(BaseModel):
+    """One device's part of an e-stop."""
+
+    device: str = Field(description="gantry | gripper")
+    ok: bool
+    action: str = Field(description="what was sent: feed hold + jog cancel, soft reset (homing), torque off, …")
+    elapsed_ms: float = Field(description="since the e-stop began, when this device's stop returned")
+    error: str | None = None
+
+
 class EstopResult(BaseModel):
+    """The service is latched (`estopped` true) before any device is tried, whatever they do."""
+
     estopped: bool = True
     reason: str
-    gantry_ms: float | None = Field(None, description="until feed hold + jog cancel were written")
+    gantry_ms: float | None = Field(None, description="until the gantry's stop bytes were written")
     gripper_ms: float | None = Field(None, description="until torque off was written and answered")
     total_ms: float
+    devices: list[EstopDeviceResult] = Field(default_factory=list, description="each device's result")
     errors: list[str] = Field(default_factory=list)
     job_id: str | None = Field(None, description="the job this e-stop failed, if one was running")
 
@@ -120,3 +136,23 @@ class JogRequest(BaseModel):
 
 class EstopBody(BaseModel):
     reason: str = Field("operator e-stop", max_length=500)
+
+
+class DeadLetterInfo(BaseModel):
+    outcome_id: str
+    refusals: int = Field(description="error replies grasp gave this outcome")
+    last_error: str | None = None
+    dead_at: datetime | None = None
+
+
+class OutboxStatus(BaseModel):
+    """``GET /v1/outbox``: what still waits for grasp; null counts when Zenoh is not configured."""
+
+    enabled: bool
+    writable: bool = Field(True, description="false while outcomes wait in memory: the disk refused them")
+    last_write_error: str | None = None
+    pending: int = 0
+    dead: int = 0
+    unwritten: int = 0
+    delivered_since_start: int = 0
+    dead_letters: list[DeadLetterInfo] = Field(default_factory=list)

@@ -11,8 +11,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
+import sqlite3
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from datetime import UTC, datetime
 
@@ -33,7 +36,16 @@ from services.motion.needle import Needle
 from services.motion.outbox import OutcomeOutbox
 from services.motion.outcome_sink import FanoutOutcomeSink, JsonlOutcomeSink, MemoryOutcomeSink, OutcomeSink
 from services.motion.plan_source import PlanSource
-from services.motion.schemas import AXES, EstopResult, JogResult, Latch, MotionStatus
+from services.motion.schemas import (
+    AXES,
+    DeadLetterInfo,
+    EstopDeviceResult,
+    EstopResult,
+    JogResult,
+    Latch,
+    MotionStatus,
+    OutboxStatus,
+)
 from services.motion.zenoh_node import MotionNode
 from services.motion.zenoh_plan_source import ZenohPlanSource
 from shared.errors import (
@@ -46,10 +58,18 @@ from shared.errors import (
 )
 from shared.http import new_registry
 from shared.machine.bed import Bed
+from shared.machine.envelope import PlantEnvelope
 
 __all__ = ["MotionService"]
 
 log = logging.getLogger(__name__)
+
+
+def _outbox_count(outbox: OutcomeOutbox, state: str) -> float:
+    try:
+        return float(outbox.counts()[state])
+    except sqlite3.Error:  # closed at shutdown
+        return float("nan")
 
 
 class MotionService:
@@ -79,10 +99,11 @@ class MotionService:
         self.memory_sink = MemoryOutcomeSink()
         sinks: list[OutcomeSink] = [self.memory_sink, JsonlOutcomeSink(settings.motion_dir() / "outcomes.jsonl")]
         self.zenoh: MotionNode | None = None
+        self.outbox: OutcomeOutbox | None = None
         if settings.uses_zenoh:
-            outbox = OutcomeOutbox(settings.motion_dir() / "outbox.sqlite3")
-            sinks.append(outbox)
-            self.zenoh = MotionNode(settings, self, outbox)
+            self.outbox = OutcomeOutbox(settings.motion_dir() / "outbox.sqlite3")
+            sinks.append(self.outbox)
+            self.zenoh = MotionNode(settings, self, self.outbox)
         if plan_source is None and settings.plan_source == "zenoh" and self.zenoh is not None:
             plan_source = ZenohPlanSource(self.zenoh.node, settings)
         self.plan_source = plan_source
@@ -90,6 +111,13 @@ class MotionService:
         self.events = EventHub(settings.events_ring)
         self.registry = registry if registry is not None else new_registry()
         self.metrics = MotionMetrics(self.registry)
+        if self.outbox is not None:
+            outbox = self.outbox
+            for state in ("pending", "dead", "unwritten"):
+                # Read at scrape time (a COUNT over a small table, microseconds).
+                self.metrics.outbox_outcomes.labels(state=state).set_function(
+                    functools.partial(_outbox_count, outbox, state)
+                )
         self.gate = DeviceGate()
         self.latch: Latch | None = None
         self.jobs = JobQueue(
@@ -110,6 +138,11 @@ class MotionService:
                 needle_dwell_s=settings.needle_dwell_s,
                 max_held_shortfall_ticks=settings.max_held_shortfall_ticks,
                 home_timeout_s=settings.home_timeout_s,
+                envelope=PlantEnvelope(
+                    xy_radius_m=settings.envelope_xy_radius_m,
+                    min_height_above_pot_m=settings.envelope_min_height_m,
+                    max_height_above_pot_m=settings.envelope_max_height_m,
+                ),
             ),
             gantry=self.gantry,
             gripper=self.gripper,
@@ -128,6 +161,11 @@ class MotionService:
         self._tasks: list[asyncio.Task[None]] = []
         self._loop: asyncio.AbstractEventLoop | None = None
         self._started = False
+        # Set when the service must not go on (another motion service holds this gantry id):
+        # the process's exit status, and what stops the process (the entry point sets it).
+        self.exit_status: int | None = None
+        self.refusal: str | None = None
+        self.on_fatal: Callable[[], None] | None = None
 
     # ---- lifecycle -------------------------------------------------------------------------
 
@@ -140,6 +178,7 @@ class MotionService:
         await self.jobs.open()
         self.gantry.add_listener(self._on_gantry_event)
         self._tasks = [asyncio.create_task(self._connect_devices(), name="motion-connect")]
+        self._tasks.append(asyncio.create_task(self._flush_stores(), name="motion-store-flush"))
         if self.settings.state_event_period_s > 0:
             self._tasks.append(asyncio.create_task(self._state_ticker(), name="motion-state-events"))
         if self.zenoh is not None:
@@ -189,24 +228,74 @@ class MotionService:
                 log.exception("closing %s failed", type(dev).__name__)
 
     async def _connect_devices(self) -> None:
-        delay = self.settings.connect_retry_s
-        attempt = 0
-        while not (self.gantry.is_connected and self.gripper.is_connected):
-            attempt += 1
-            for name, dev in (("gantry", self.gantry), ("gripper", self.gripper)):
+        """Keep both devices connected for the service's lifetime: connect each with capped
+        exponential backoff whenever it is away (never giving up: a cable can come back at any
+        time), and check the gripper's link between commands (a pulled cable is otherwise only
+        noticed by the next command). The gantry driver reopens a lost port itself; it is left
+        alone while it does. Readiness shows each device as false while it is away."""
+        names = ("gantry", "gripper")
+        devices_by_name: dict[str, GantryController | Gripper] = {"gantry": self.gantry, "gripper": self.gripper}
+        delay_s = dict.fromkeys(names, self.settings.connect_retry_s)
+        next_try = dict.fromkeys(names, 0.0)
+        attempts = dict.fromkeys(names, 0)
+        was_connected = dict.fromkeys(names, False)
+        next_link_check = 0.0
+        while True:
+            now = time.monotonic()
+            for name in names:
+                dev = devices_by_name[name]
                 if dev.is_connected:
+                    delay_s[name], attempts[name] = self.settings.connect_retry_s, 0
+                    was_connected[name] = True
                     continue
+                if was_connected[name]:
+                    was_connected[name] = False
+                    log.error("%s disconnected; reconnecting with backoff", name)
+                    self.events.publish("state", {"kind": f"{name}_disconnected", "detail": ""})
+                if name == "gantry" and self.gantry.reconnecting:
+                    continue
+                if now < next_try[name]:
+                    continue
+                attempts[name] += 1
                 try:
                     await asyncio.to_thread(dev.connect)
                     log.info("%s connected", name)
+                    was_connected[name] = True
                     self.events.publish("state", {"kind": f"{name}_connected", "detail": ""})
                 except LeafGraspError as exc:
-                    level = logging.WARNING if attempt <= self.settings.connect_attempts else logging.DEBUG
-                    log.log(level, "%s not connected (attempt %d): %s", name, attempt, exc.message)
-            if self.gantry.is_connected and self.gripper.is_connected:
-                return
-            await asyncio.sleep(delay)
-            delay = min(delay * 2, 5.0)
+                    level = logging.WARNING if attempts[name] <= self.settings.connect_attempts else logging.DEBUG
+                    log.log(level, "%s not connected (attempt %d): %s", name, attempts[name], exc.message)
+                    next_try[name] = time.monotonic() + delay_s[name]
+                    delay_s[name] = min(delay_s[name] * 2, self.settings.connect_retry_max_s)
+                except Exception:  # a driver bug must not end the watch: log it, back off
+                    log.exception("%s connect failed unexpectedly", name)
+                    next_try[name] = time.monotonic() + delay_s[name]
+                    delay_s[name] = min(delay_s[name] * 2, self.settings.connect_retry_max_s)
+            # Between jobs only: a running job's own gripper commands notice a lost port, and
+            # the check would hold the bus that an e-stop's torque off needs.
+            if self.gripper.is_connected and not self.jobs.job_running and now >= next_link_check:
+                next_link_check = now + self.settings.gripper_link_check_s
+                try:
+                    await asyncio.to_thread(self.gripper.check_link)
+                except DeviceNotConnected as exc:
+                    log.error("gripper link lost: %s", exc.message)
+                except LeafGraspError as exc:  # a slow answer on a loaded machine: still connected
+                    log.debug("gripper link check: %s", exc.message)
+            await asyncio.sleep(self.settings.device_watch_period_s)
+
+    async def _flush_stores(self) -> None:
+        """While a store's disk refuses writes, try again every second (what waits in memory is
+        written as soon as it can be; readiness is false until then)."""
+        while True:
+            await asyncio.sleep(1.0)
+            store, outbox = self.jobs.store, self.outbox
+            try:
+                if store is not None and not store.writable:
+                    await asyncio.to_thread(store.flush)
+                if outbox is not None and not outbox.writable and await asyncio.to_thread(outbox.flush):
+                    outbox.wakeup.set()
+            except Exception:  # never let the retry loop die; the next second tries again
+                log.exception("store flush failed")
 
     async def _state_ticker(self) -> None:
         while True:
@@ -218,11 +307,51 @@ class MotionService:
         self.events.publish("state", {"kind": f"gantry_{event.kind}", "detail": event.detail})
 
     def readiness(self) -> dict[str, bool]:
-        return {
+        checks = {
             "gantry_serial": self.gantry.is_connected,
             "gripper_serial": self.gripper.is_connected,
             "job_store": self.jobs.store is not None,
+            "job_store_writable": self.jobs.store is not None and self.jobs.store.writable,
+            "gantry_id_unique": self.refusal is None,
         }
+        if self.outbox is not None:
+            checks["outbox_writable"] = self.outbox.writable
+        return checks
+
+    async def outbox_status(self) -> OutboxStatus:
+        outbox = self.outbox
+        if outbox is None or self.zenoh is None:
+            return OutboxStatus(enabled=False)
+        counts, dead = await asyncio.to_thread(lambda: (outbox.counts(), outbox.dead_letters()))
+        return OutboxStatus(
+            enabled=True,
+            writable=outbox.writable,
+            last_write_error=outbox.last_write_error,
+            pending=counts["pending"],
+            dead=counts["dead"],
+            unwritten=counts["unwritten"],
+            delivered_since_start=self.zenoh.delivered,
+            dead_letters=[
+                DeadLetterInfo(
+                    outcome_id=d.outcome_id,
+                    refusals=d.refusals,
+                    last_error=d.last_error,
+                    dead_at=None if d.dead_at is None else datetime.fromtimestamp(d.dead_at, UTC),
+                )
+                for d in dead
+            ],
+        )
+
+    def refuse_start(self, message: str) -> None:
+        """Another motion service is alive under this gantry id: latch (nothing moves), mark
+        the process to exit with status 2 and ask it to stop."""
+        self.refusal = message
+        self.exit_status = 2
+        if self.latch is None:
+            self.latch = Latch(kind="estop", reason=message, source="startup", at=datetime.now(UTC))
+        self.gate.close(message)
+        if self.on_fatal is not None:
+            self.on_fatal()
 
     # ---- state -----------------------------------------------------------------------------
 
@@ -326,28 +455,58 @@ class MotionService:
     # ---- e-stop, lease, reset ----------------------------------------------------------------
 
     async def estop(self, reason: str, *, source: str = "api") -> EstopResult:
-        """Feed hold + jog cancel + gripper torque off, latched until `reset()`; fails the job."""
+        """Latch first, then stop every device (feed hold + jog cancel, a soft reset while homing,
+        gripper torque off) and fail the running and queued jobs. Nothing a device raises stops
+        the rest or unlatches: each device's result is reported. Latched until `reset()`."""
+        # The latch and the gate come before anything that can fail or wait: whatever happens
+        # below, no job, jog or homing starts again until reset.
+        started = time.perf_counter()
         self.gate.close(f"e-stop: {reason}")
-        loop = asyncio.get_running_loop()
-        report: EstopReport = await loop.run_in_executor(
-            self._estop_pool, emergency_stop, self.gantry, self.gripper
-        )
-        job_id = self.jobs.running_job_id
         if self.latch is None or self.latch.kind != "estop":
             self.latch = Latch(kind="estop", reason=reason, source=source, at=datetime.now(UTC))
-        self.metrics.estops.labels(source=source).inc()
-        self.metrics.estop_latency.observe(report.total_s)
-        self.jobs.abort(f"e-stop ({source}): {reason}")
-        await self.jobs.fail_queued(f"e-stop ({source}) before the job started: {reason}")
+        job_id = self.jobs.running_job_id
+        errors: list[str] = []
+        devices: list[EstopDeviceResult] = []
+        try:
+            loop = asyncio.get_running_loop()
+            report: EstopReport = await loop.run_in_executor(
+                self._estop_pool, emergency_stop, self.gantry, self.gripper
+            )
+            errors.extend(report.errors)
+            devices = [
+                EstopDeviceResult(
+                    device=d.device, ok=d.ok, action=d.action, elapsed_ms=d.elapsed_s * 1000, error=d.error
+                )
+                for d in report.devices
+            ]
+        except Exception as exc:  # emergency_stop never raises; the executor itself might
+            log.exception("e-stop: device stop could not run")
+            errors.append(f"devices: {type(exc).__name__}: {exc}")
+        total_s = time.perf_counter() - started
+        try:
+            self.metrics.estops.labels(source=source).inc()
+            self.metrics.estop_latency.observe(total_s)
+            self.jobs.abort(f"e-stop ({source}): {reason}")
+            await self.jobs.fail_queued(f"e-stop ({source}) before the job started: {reason}")
+        except Exception as exc:  # the latch holds; the jobs that could not be failed are reported
+            log.exception("e-stop: failing the jobs failed")
+            errors.append(f"jobs: {type(exc).__name__}: {exc}")
+        by_name = {d.device: d for d in devices}
         result = EstopResult(
             reason=reason,
-            gantry_ms=None if report.gantry_s is None else report.gantry_s * 1000,
-            gripper_ms=None if report.gripper_s is None else report.gripper_s * 1000,
-            total_ms=report.total_s * 1000,
-            errors=list(report.errors),
+            gantry_ms=by_name["gantry"].elapsed_ms if "gantry" in by_name else None,
+            gripper_ms=by_name["gripper"].elapsed_ms if "gripper" in by_name else None,
+            total_ms=total_s * 1000,
+            devices=devices,
+            errors=errors,
             job_id=job_id,
         )
         self.events.publish("estop", {"kind": "estop", "source": source, **result.model_dump(mode="json")})
+        if self.zenoh is not None:
+            try:
+                self.zenoh.publish_estop_result(result, source)
+            except Exception:  # the report is for listeners; the stop itself is done
+                log.exception("e-stop: publishing its result on Zenoh failed")
         return result
 
     def _lease_expired_threadsafe(self, info: LeaseExpiry) -> None:
