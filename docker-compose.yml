@@ -37,6 +37,7 @@ services:
     environment:
       <<: *service-env
       LEAFGRASP_SIM_HTTP_HOST: 0.0.0.0
+      LEAFGRASP_SIM_HTTP_ADVERTISE_URL: http://sim:8105
       LEAFGRASP_SIM_HTTP_PORT: "8105"
       LEAFGRASP_SIM_GANTRY_LINK: /data/g1/sim/gantry
       LEAFGRASP_SIM_GRIPPER_LINK: /data/g1/sim/gripper
@@ -52,6 +53,7 @@ services:
     environment:
       <<: *service-env
       LEAFGRASP_PERCEPTION_HTTP_HOST: 0.0.0.0
+      LEAFGRASP_PERCEPTION_HTTP_ADVERTISE_URL: http://perception:8101
       LEAFGRASP_PERCEPTION_HTTP_PORT: "8101"
       LEAFGRASP_PERCEPTION_CAMERA: sim
       LEAFGRASP_PERCEPTION_SIM_URL: http://sim:8105
@@ -69,6 +71,7 @@ services:
     environment:
       <<: *service-env
       LEAFGRASP_GRASP_HTTP_HOST: 0.0.0.0
+      LEAFGRASP_GRASP_HTTP_ADVERTISE_URL: http://grasp:8102
       LEAFGRASP_GRASP_HTTP_PORT: "8102"
       LEAFGRASP_GRASP_PUBLIC_KEY: /keys/release_signing_key.pub.pem
     volumes: ["gantry-data:/data", "site-keys:/keys:ro"]
@@ -85,6 +88,7 @@ services:
     environment:
       <<: *service-env
       LEAFGRASP_MOTION_HTTP_HOST: 0.0.0.0
+      LEAFGRASP_MOTION_HTTP_ADVERTISE_URL: http://motion:8103
       LEAFGRASP_MOTION_HTTP_PORT: "8103"
       LEAFGRASP_MOTION_GANTRY_PORT: /data/g1/sim/gantry
       LEAFGRASP_MOTION_GRIPPER_PORT: /data/g1/sim/gripper
@@ -108,6 +112,7 @@ services:
       LEAFGRASP_DATA_DIR: /data/trainer
       LEAFGRASP_API_TOKEN: ${LEAFGRASP_API_TOKEN:?set LEAFGRASP_API_TOKEN}
       LEAFGRASP_TRAINER_HTTP_HOST: 0.0.0.0
+      LEAFGRASP_TRAINER_HTTP_ADVERTISE_URL: http://trainer:8104
       LEAFGRASP_TRAINER_HTTP_PORT: "8104"
       LEAFGRASP_TRAINER_DATA_DIR: /data/trainer
       LEAFGRASP_TRAINER_PRIVATE_KEY_PATH: /keys/release_signing_key.pem
@@ -116,6 +121,26 @@ services:
       router: {condition: service_started}
     healthcheck: {<<: *healthcheck, test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8104/readyz')"]}
     ports: ["8104:8104"]
+    restart: unless-stopped
+
+  # The site's API and dashboard: finds every gantry by liveliness (no list of them here) and asks
+  # each service where its HTTP API is (the *_HTTP_ADVERTISE_URL above, names on this network).
+  ops:
+    build: {context: ., dockerfile: docker/Dockerfile}
+    command: ["python", "-m", "services.ops"]
+    environment:
+      LEAFGRASP_ZENOH_CONNECT: tcp/router:7447
+      LEAFGRASP_ENVIRONMENT: production
+      LEAFGRASP_THREADS: "1"
+      LEAFGRASP_DATA_DIR: /data/ops
+      LEAFGRASP_API_TOKEN: ${LEAFGRASP_API_TOKEN:?set LEAFGRASP_API_TOKEN}
+      LEAFGRASP_OPS_HTTP_HOST: 0.0.0.0
+      LEAFGRASP_OPS_HTTP_ADVERTISE_URL: http://ops:8100
+      LEAFGRASP_OPS_HTTP_PORT: "8100"
+    depends_on:
+      router: {condition: service_started}
+    healthcheck: {<<: *healthcheck, test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8100/readyz')"]}
+    ports: ["8100:8100"]
     restart: unless-stopped
 
 volumes:

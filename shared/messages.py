@@ -28,6 +28,7 @@ __all__ = [
     "SampleAck",
     "ModelRelease",
     "ModelStatus",
+    "ServiceEndpoint",
 ]
 
 
@@ -181,3 +182,14 @@ class ModelStatus(BaseModel):
     previous_version: str | None = None
     last_rejected: str | None = None
     last_rejection_reason: str | None = None
+
+
+class ServiceEndpoint(BaseModel):
+    """Reply of `…/<service>/http`: where a service's HTTP API is, so that a site-wide client (the
+    ops service) finds every gantry's APIs from liveliness alone, with no list of ports to keep."""
+
+    SCHEMA: ClassVar[str] = "leafgrasp.service_endpoint/1"
+
+    service: str
+    gantry_id: str | None
+    http_url: str

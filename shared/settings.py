@@ -64,6 +64,8 @@ class ServiceSettings(BaseSettings):
     zenoh_connect: str = "tcp/127.0.0.1:7447"
     http_host: str = "127.0.0.1"
     http_port: int = Field(default=8100, ge=0, le=65535)
+    # What other machines should call (compose: http://motion:8103); derived from host/port if unset.
+    http_advertise_url: str | None = None
     api_token: SecretStr | None = None
     environment: Literal["development", "test", "production"] = "development"
     log_json: bool = False
@@ -83,6 +85,15 @@ class ServiceSettings(BaseSettings):
         # Earlier sources win: arguments, then the service's prefix, then the shared prefix.
         shared = _SharedEnvSource(settings_cls, env_prefix=ENV_PREFIX)
         return (init_settings, env_settings, shared, dotenv_settings, file_secret_settings)
+
+    def advertised_http_url(self) -> str | None:
+        """The base URL this service tells Zenoh peers about; None when it has no fixed port."""
+        if self.http_advertise_url:
+            return self.http_advertise_url.rstrip("/")
+        if self.http_port == 0:
+            return None  # the kernel picks the port (tests): nothing stable to advertise
+        host = "127.0.0.1" if self.http_host in ("0.0.0.0", "::", "") else self.http_host
+        return f"http://{host}:{self.http_port}"
 
     @field_validator("gantry_id")
     @classmethod

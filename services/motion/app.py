@@ -6,17 +6,13 @@ whose lifespan starts and stops it. Mutating routes require the bearer token whe
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import functools
-from collections.abc import AsyncIterator
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, FastAPI, Header, Request
 from fastapi.responses import JSONResponse, StreamingResponse
 
 from services.motion.config import MotionSettings
-from services.motion.events import Event, format_sse
 from services.motion.plan_source import PlanSource
 from services.motion.records import JobRecord
 from services.motion.schemas import (
@@ -30,9 +26,9 @@ from services.motion.schemas import (
     MotionStatus,
 )
 from services.motion.service import MotionService
-from shared.errors import BadInput
 from shared.http import ErrorBody, new_registry, require_token, service_app
 from shared.machine.bed import Bed
+from shared.sse import parse_last_event_id, sse_stream
 
 __all__ = ["create_app"]
 
@@ -134,42 +130,12 @@ def create_app(
         request: Request,
         last_event_id: Annotated[str | None, Header(alias="Last-Event-ID")] = None,
     ) -> StreamingResponse:
-        resume: int | None = None
-        if last_event_id is not None and last_event_id.strip():
-            try:
-                resume = int(last_event_id)
-            except ValueError:
-                raise BadInput(f"Last-Event-ID must be an event id (integer), got {last_event_id!r}") from None
+        resume = parse_last_event_id(last_event_id)
         return StreamingResponse(
-            _sse(svc, resume, request),
+            sse_stream(svc.events, resume, request.is_disconnected, keepalive_s=_KEEPALIVE_S),
             media_type="text/event-stream",
             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
         )
 
     app.include_router(router)
     return app
-
-
-async def _sse(svc: MotionService, resume: int | None, request: Request) -> AsyncIterator[bytes]:
-    yield b"retry: 2000\n\n"
-    events = svc.events.subscribe(resume)
-    pending: asyncio.Future[Event] = asyncio.ensure_future(events.__anext__())
-    try:
-        while True:
-            done, _ = await asyncio.wait({pending}, timeout=_KEEPALIVE_S)
-            if not done:
-                if await request.is_disconnected():
-                    return
-                yield b": keep-alive\n\n"
-                continue
-            try:
-                event = pending.result()
-            except StopAsyncIteration:
-                return
-            yield format_sse(event)
-            pending = asyncio.ensure_future(events.__anext__())
-    finally:
-        pending.cancel()
-        with contextlib.suppress(asyncio.CancelledError, StopAsyncIteration):
-            await pending
-        await events.aclose()

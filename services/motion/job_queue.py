@@ -19,7 +19,6 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Literal
 
-from services.motion.events import EventHub
 from services.motion.gantry import GantryController
 from services.motion.gripper import Gripper
 from services.motion.job_runner import DeviceGate, JobRunner, RunnerConfig
@@ -31,6 +30,7 @@ from services.motion.outcome_sink import OutcomeSink
 from services.motion.plan_source import PlanSource
 from services.motion.records import CycleRecord, JobRecord, outcome_message
 from shared.errors import BadInput, Conflict, DeviceNotConnected, LeafGraspError, NotFound
+from shared.sse import EventHub
 
 __all__ = ["JobQueue"]
 

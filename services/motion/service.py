@@ -22,7 +22,6 @@ from services.motion import devices
 from services.motion.config import MotionSettings
 from services.motion.errors import DynamixelStatusError, GripperFault
 from services.motion.estop import EstopReport, emergency_stop
-from services.motion.events import EventHub
 from services.motion.gantry import GantryController, GantryEvent
 from services.motion.gripper import Gripper
 from services.motion.job_queue import JobQueue
@@ -46,6 +45,7 @@ from shared.errors import (
 )
 from shared.http import new_registry
 from shared.machine.bed import Bed
+from shared.sse import EventHub
 
 __all__ = ["MotionService"]
 

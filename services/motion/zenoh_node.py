@@ -54,7 +54,7 @@ class MotionNode:
         self.outbox = outbox
         self.node = ZenohNode(
             service="motion", gantry_id=settings.gantry_id, endpoint=settings.zenoh_connect,
-            declare=self._declare, log=log,
+            declare=self._declare, log=log, http_url=settings.advertised_http_url(),
         )
         self.delivered = 0
 

@@ -14,10 +14,11 @@ from pathlib import Path
 from services.site.supervisor import ChildSpec
 
 __all__ = ["GantryPorts", "StackLayout", "gantry_ports", "stack_specs", "service_command", "TRAINER_PORT",
-           "ROUTER_PORT", "SERVICES"]
+           "ROUTER_PORT", "SERVICES", "OPS_PORT"]
 
 ROUTER_PORT = 7447
 TRAINER_PORT = 8104
+OPS_PORT = 8100
 # Per-gantry services, in start order; the trainer and the router are site-wide.
 SERVICES = ("sim", "perception", "grasp", "motion")
 
@@ -106,8 +107,20 @@ def trainer_env(layout: StackLayout) -> dict[str, str]:
     }
 
 
+def ops_env(layout: StackLayout) -> dict[str, str]:
+    return {
+        "LEAFGRASP_ZENOH_CONNECT": f"tcp/{layout.host}:{ROUTER_PORT}",
+        "LEAFGRASP_ENVIRONMENT": "development",
+        "LEAFGRASP_THREADS": "1",
+        "LEAFGRASP_DATA_DIR": str(layout.root / "ops"),
+        "LEAFGRASP_OPS_HTTP_PORT": str(OPS_PORT),
+        **layout.extra_env,
+    }
+
+
 def stack_specs(layout: StackLayout, python: str = sys.executable) -> list[ChildSpec]:
-    """Router, then per gantry sim → perception → grasp → motion, then the trainer."""
+    """Router, then per gantry sim → perception → grasp → motion, then the trainer and the ops
+    API/dashboard (which finds the gantries by itself)."""
     base = f"http://{layout.host}"
     specs = [ChildSpec("router", (python, *service_command("router"), "--listen", f"tcp/{layout.host}:{ROUTER_PORT}"),
                        {}, tcp_port=ROUTER_PORT)]
@@ -120,4 +133,6 @@ def stack_specs(layout: StackLayout, python: str = sys.executable) -> list[Child
                                    health_url=f"{base}:{port}/healthz", start_timeout_s=90.0))
     specs.append(ChildSpec("trainer", (python, *service_command("trainer")), trainer_env(layout),
                            health_url=f"{base}:{TRAINER_PORT}/healthz", start_timeout_s=120.0))
+    specs.append(ChildSpec("ops", (python, *service_command("ops")), ops_env(layout),
+                           health_url=f"{base}:{OPS_PORT}/healthz", start_timeout_s=60.0))
     return specs

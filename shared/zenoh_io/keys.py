@@ -23,6 +23,7 @@ __all__ = [
     "parse_alive_key",
     "site_key",
     "every_gantry",
+    "http_key",
 ]
 
 ROOT: Final = "leafgrasp"
@@ -88,6 +89,13 @@ def alive_pattern(gantry_id: str | None = None, service: str | None = None) -> s
     every service or only of `service`."""
     gantry = "*" if gantry_id is None else _check_gantry(gantry_id)
     return f"{ROOT}/{gantry}/alive/{'*' if service is None else _check_path(service)}"
+
+
+def http_key(gantry_id: str | None, service: str) -> str:
+    """Where `service` answers with its HTTP address (`shared.messages.ServiceEndpoint`):
+    ``leafgrasp/<g>/<service>/http``, or ``leafgrasp/site/<service>/http`` for a site-wide one."""
+    path = f"{_check_path(service)}/http"
+    return site_key(path) if gantry_id is None else key_for(gantry_id, path)
 
 
 def every_gantry(topic: str) -> str:

@@ -19,11 +19,13 @@ from typing import Any
 import zenoh
 
 from shared.errors import DependencyUnavailable, LeafGraspError
+from shared.messages import ServiceEndpoint
 from shared.tasks import BackgroundTasks
-from shared.zenoh_io.keys import key_for
+from shared.wire import encode
+from shared.zenoh_io.keys import http_key, key_for
 from shared.zenoh_io.liveliness import declare_alive
 from shared.zenoh_io.pubsub import AsyncSubscriber
-from shared.zenoh_io.query import AsyncQueryable, QueryHandler, declare_queryable
+from shared.zenoh_io.query import AsyncQueryable, QueryHandler, QueryRequest, declare_queryable
 from shared.zenoh_io.session import close_session, connect_until_available
 
 __all__ = ["ZenohNode", "PayloadHandler", "SampleHandler"]
@@ -43,8 +45,10 @@ class ZenohNode:
         endpoint: str | list[str],
         declare: Callable[[ZenohNode], Awaitable[None]] | None = None,
         log: logging.Logger | None = None,
+        http_url: str | None = None,
     ) -> None:
         self.service = service
+        self.http_url = http_url
         self.gantry_id = gantry_id
         self.endpoint = endpoint
         self._log = log or logging.getLogger(f"{__name__}.{service}")
@@ -99,6 +103,14 @@ class ZenohNode:
         self._session = session
         if self._declare is not None:
             await self._declare(self)
+        if self.http_url is not None:
+            # Before the token: whoever sees the service alive can ask where its HTTP API is.
+            endpoint = encode(ServiceEndpoint(service=self.service, gantry_id=self.gantry_id, http_url=self.http_url))
+
+            async def where(_request: QueryRequest) -> bytes:
+                return endpoint
+
+            self.serve(http_key(self.gantry_id, self.service), where)
         if self.gantry_id is not None:
             self._token = declare_alive(session, self.gantry_id, self.service)
         self._connected.set()

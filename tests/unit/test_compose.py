@@ -37,7 +37,7 @@ def test_same_commands_and_environment():
         service = compose[name]
         assert tuple(service["command"][1:]) == spec.argv[1:], name
         env = {k: str(v) for k, v in service["environment"].items()}
-        env = {k: v for k, v in env.items() if k not in DEPLOYMENT_ONLY and not k.endswith("_HTTP_HOST")}
+        env = {k: v for k, v in env.items() if k not in DEPLOYMENT_ONLY and not k.endswith(("_HTTP_HOST", "_HTTP_ADVERTISE_URL"))}
         assert set(env) == set(spec.env), (name, set(env) ^ set(spec.env))
         for key, value in spec.env.items():
             if key not in LOCATION_KEYS:

@@ -1,4 +1,4 @@
-"""Server-sent events of the motion service: numbered events, a bounded replay ring, subscribers.
+"""Server-sent events (motion's stream, the ops service's merged one): numbered events, a bounded replay ring, subscribers.
 
 Every event gets the next integer id (monotonically increasing within a process). A client that
 reconnects with ``Last-Event-ID: N`` is replayed the ring's events after N; when N is older than
@@ -14,12 +14,14 @@ import json
 import logging
 import threading
 from collections import deque
-from collections.abc import AsyncGenerator
+from collections.abc import AsyncGenerator, AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
-__all__ = ["Event", "EventHub", "format_sse"]
+from shared.errors import BadInput
+
+__all__ = ["Event", "EventHub", "format_sse", "parse_last_event_id", "sse_stream"]
 
 log = logging.getLogger(__name__)
 
@@ -139,3 +141,43 @@ def _end(queue: asyncio.Queue[Event | None]) -> None:
         with contextlib.suppress(asyncio.QueueEmpty):
             queue.get_nowait()
     queue.put_nowait(None)
+
+
+def parse_last_event_id(header: str | None) -> int | None:
+    """The ``Last-Event-ID`` a reconnecting EventSource sends (None when absent); BadInput otherwise."""
+    if header is None or not header.strip():
+        return None
+    try:
+        return int(header)
+    except ValueError:
+        raise BadInput(f"Last-Event-ID must be an event id (integer), got {header!r}") from None
+
+
+async def sse_stream(
+    hub: EventHub, resume: int | None, is_disconnected: Callable[[], Awaitable[bool]], *, keepalive_s: float = 15.0
+) -> AsyncIterator[bytes]:
+    """The body of a ``text/event-stream`` response: a retry hint, then `hub`'s events after
+    `resume` and live ones, with a comment line every `keepalive_s` of silence (proxies and
+    browsers drop idle streams; the keep-alive is also where a gone client is noticed)."""
+    yield b"retry: 2000\n\n"
+    events = hub.subscribe(resume)
+    pending: asyncio.Future[Event] = asyncio.ensure_future(events.__anext__())
+    try:
+        while True:
+            done, _ = await asyncio.wait({pending}, timeout=keepalive_s)
+            if not done:
+                if await is_disconnected():
+                    return
+                yield b": keep-alive\n\n"
+                continue
+            try:
+                event = pending.result()
+            except StopAsyncIteration:
+                return
+            yield format_sse(event)
+            pending = asyncio.ensure_future(events.__anext__())
+    finally:
+        pending.cancel()
+        with contextlib.suppress(asyncio.CancelledError, StopAsyncIteration):
+            await pending
+        await events.aclose()
