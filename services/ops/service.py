@@ -220,6 +220,7 @@ class OpsService:
         motion's estop event confirms it. Without that confirmation within 0.3 s (a router away,
         a stream not followed yet), ops also calls motion's ``POST /v1/estop``."""
         entries = [self.entry(g) for g in gantry_ids] if gantry_ids is not None else self.view.alive()
+        log.warning("e-stop of %s: %s", ", ".join(e.gantry_id for e in entries) or "no gantry", reason)
         results = await asyncio.gather(*(self._estop_one(e, reason) for e in entries))
         return EstopReply(results=list(results), all_confirmed=all(r.confirmed for r in results) and bool(results))
 

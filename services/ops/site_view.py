@@ -137,7 +137,21 @@ class SiteView:
         log.info("%s/%s at %s", entry.gantry_id, service, info.http_url)
         if service == "motion" and entry.relay is None:
             entry.relay = self.node.spawn(self._follow_motion(entry), f"ops events {entry.gantry_id}")
+        if service == "grasp" and entry.model is None:
+            await self._read_model(entry, info.http_url)
         self._changed.set()
+
+    async def _read_model(self, entry: GantryEntry, base: str) -> None:
+        """What grasp serves now: ``…/grasp/model`` is put only when it changes, so a late joiner asks."""
+        try:
+            reply = await self.client.get(f"{base}/v1/model", timeout=self.settings.upstream_timeout_s)
+            reply.raise_for_status()
+            body = reply.json()
+            if entry.model is None:
+                entry.model = ModelStatus(gantry_id=entry.gantry_id, version=body.get("version"),
+                                          since=body.get("since") or datetime.now(UTC))
+        except (httpx.HTTPError, ValueError, ValidationError) as exc:
+            log.info("%s: grasp's model could not be read (%s); waiting for its next status", entry.gantry_id, exc)
 
     async def resolve_trainer(self) -> str | None:
         """The site trainer's HTTP address (asked once, and again after a failure)."""
@@ -159,9 +173,14 @@ class SiteView:
             return  # not (yet) alive: discovery decides what a gantry is
         entry.state, entry.state_monotonic = state, time.monotonic()
         if state.estopped != entry.estopped:
+            # Motion's events and its Zenoh state travel apart: a state put just before the latch
+            # can land after the estop event. The latest word wins, and a change is an event, so
+            # the page never keeps the older one.
             entry.estopped = state.estopped
             if not state.estopped:
                 entry.estop_reason = None
+            self.events.publish("state", {"gantry_id": state.gantry_id, "kind": "estop_latch",
+                                          "estopped": state.estopped})
             self._changed.set()
 
     async def _on_model(self, payload: bytes) -> None:

@@ -31,9 +31,9 @@ class GantryPorts:
     sim: int
 
 
-def gantry_ports(index: int) -> GantryPorts:
+def gantry_ports(index: int, port_offset: int = 0) -> GantryPorts:
     """Gantry 1 uses the CONTRACTS.md defaults (8101–8105); gantry k adds 10·(k−1)."""
-    offset = 10 * (index - 1)
+    offset = 10 * (index - 1) + port_offset
     return GantryPorts(8101 + offset, 8102 + offset, 8103 + offset, 8105 + offset)
 
 
@@ -43,6 +43,20 @@ class StackLayout:
     gantries: int = 1
     host: str = "127.0.0.1"
     extra_env: dict[str, str] = field(default_factory=dict)
+    # Added to every port (router, services): a second stack on one machine (tests beside a running site).
+    port_offset: int = 0
+
+    @property
+    def router_port(self) -> int:
+        return ROUTER_PORT + self.port_offset
+
+    @property
+    def trainer_port(self) -> int:
+        return TRAINER_PORT + self.port_offset
+
+    @property
+    def ops_port(self) -> int:
+        return OPS_PORT + self.port_offset
 
     @property
     def keys_dir(self) -> Path:
@@ -69,11 +83,11 @@ def service_command(service: str) -> tuple[str, ...]:
 
 def _gantry_env(layout: StackLayout, index: int) -> dict[str, dict[str, str]]:
     gid = f"g{index}"
-    ports = gantry_ports(index)
+    ports = gantry_ports(index, layout.port_offset)
     data = layout.gantry_dir(gid)
     common = {
         "LEAFGRASP_GANTRY_ID": gid,
-        "LEAFGRASP_ZENOH_CONNECT": f"tcp/{layout.host}:{ROUTER_PORT}",
+        "LEAFGRASP_ZENOH_CONNECT": f"tcp/{layout.host}:{layout.router_port}",
         "LEAFGRASP_ENVIRONMENT": "development",
         "LEAFGRASP_THREADS": "1",
         "LEAFGRASP_DATA_DIR": str(data),
@@ -96,11 +110,11 @@ def _gantry_env(layout: StackLayout, index: int) -> dict[str, dict[str, str]]:
 
 def trainer_env(layout: StackLayout) -> dict[str, str]:
     return {
-        "LEAFGRASP_ZENOH_CONNECT": f"tcp/{layout.host}:{ROUTER_PORT}",
+        "LEAFGRASP_ZENOH_CONNECT": f"tcp/{layout.host}:{layout.router_port}",
         "LEAFGRASP_ENVIRONMENT": "development",
         "LEAFGRASP_THREADS": "1",
         "LEAFGRASP_DATA_DIR": str(layout.root / "trainer"),
-        "LEAFGRASP_TRAINER_HTTP_PORT": str(TRAINER_PORT),
+        "LEAFGRASP_TRAINER_HTTP_PORT": str(layout.trainer_port),
         "LEAFGRASP_TRAINER_DATA_DIR": str(layout.root / "trainer"),
         "LEAFGRASP_TRAINER_PRIVATE_KEY_PATH": str(layout.private_key),
         **layout.extra_env,
@@ -109,11 +123,11 @@ def trainer_env(layout: StackLayout) -> dict[str, str]:
 
 def ops_env(layout: StackLayout) -> dict[str, str]:
     return {
-        "LEAFGRASP_ZENOH_CONNECT": f"tcp/{layout.host}:{ROUTER_PORT}",
+        "LEAFGRASP_ZENOH_CONNECT": f"tcp/{layout.host}:{layout.router_port}",
         "LEAFGRASP_ENVIRONMENT": "development",
         "LEAFGRASP_THREADS": "1",
         "LEAFGRASP_DATA_DIR": str(layout.root / "ops"),
-        "LEAFGRASP_OPS_HTTP_PORT": str(OPS_PORT),
+        "LEAFGRASP_OPS_HTTP_PORT": str(layout.ops_port),
         **layout.extra_env,
     }
 
@@ -122,17 +136,17 @@ def stack_specs(layout: StackLayout, python: str = sys.executable) -> list[Child
     """Router, then per gantry sim → perception → grasp → motion, then the trainer and the ops
     API/dashboard (which finds the gantries by itself)."""
     base = f"http://{layout.host}"
-    specs = [ChildSpec("router", (python, *service_command("router"), "--listen", f"tcp/{layout.host}:{ROUTER_PORT}"),
-                       {}, tcp_port=ROUTER_PORT)]
+    specs = [ChildSpec("router", (python, *service_command("router"), "--listen", f"tcp/{layout.host}:{layout.router_port}"),
+                       {}, tcp_port=layout.router_port)]
     for index in range(1, layout.gantries + 1):
         envs = _gantry_env(layout, index)
-        ports = gantry_ports(index)
+        ports = gantry_ports(index, layout.port_offset)
         for service in SERVICES:
             port = getattr(ports, service)
             specs.append(ChildSpec(f"g{index}-{service}", (python, *service_command(service)), envs[service],
                                    health_url=f"{base}:{port}/healthz", start_timeout_s=90.0))
     specs.append(ChildSpec("trainer", (python, *service_command("trainer")), trainer_env(layout),
-                           health_url=f"{base}:{TRAINER_PORT}/healthz", start_timeout_s=120.0))
+                           health_url=f"{base}:{layout.trainer_port}/healthz", start_timeout_s=120.0))
     specs.append(ChildSpec("ops", (python, *service_command("ops")), ops_env(layout),
-                           health_url=f"{base}:{OPS_PORT}/healthz", start_timeout_s=60.0))
+                           health_url=f"{base}:{layout.ops_port}/healthz", start_timeout_s=60.0))
     return specs

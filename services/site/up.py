@@ -6,7 +6,7 @@ import asyncio
 import contextlib
 import signal
 
-from services.site.stack import OPS_PORT, StackLayout, stack_specs
+from services.site.stack import StackLayout, stack_specs
 from services.site.supervisor import Supervisor
 
 __all__ = ["ensure_keys", "run_stack"]
@@ -30,7 +30,7 @@ async def run_stack(layout: StackLayout, *, until: asyncio.Event | None = None) 
     try:
         await supervisor.start()
         print(f"leafgrasp: stack up ({layout.gantries} gantr{'y' if layout.gantries == 1 else 'ies'}); "
-              f"ops API and dashboard on http://{layout.host}:{OPS_PORT}/; Ctrl-C stops it",
+              f"ops API and dashboard on http://{layout.host}:{layout.ops_port}/; Ctrl-C stops it",
               flush=True)
         await stop.wait()
     finally:
