@@ -48,6 +48,7 @@ from bench.seeds import BENCH_SETS, RESERVED_SEEDS
 from services.grasp.config import GraspConfig
 from services.sim.grasp_physics import EndEffector
 from shared.errors import BadInput
+from shared.progress import progress_bar
 
 __all__ = ["Method", "METHODS", "TABLE2", "TABLE3", "PAPER_TABLE2", "PAPER_TABLE3", "run_bench", "render_markdown",
            "report_json", "run_from_args", "main"]
@@ -194,6 +195,7 @@ def run_bench(n: int, first_seed: int, model_dir: Path, *, dense: int = 0, dense
     scenes: list[dict[str, Any]] = []
     started = time.perf_counter()
     backends: tuple[str, str] = ("", "")
+    bar = progress_bar(len(plan_scenes), "bench") if progress else None
     for i, (set_name, seed) in enumerate(plan_scenes, start=1):
         t0 = time.perf_counter()
         spec = BENCH_SETS[set_name]
@@ -246,8 +248,12 @@ def run_bench(n: int, first_seed: int, model_dir: Path, *, dense: int = 0, dense
                        "image_judge": {k: _short(r) for k, r in rows["image"].items()}})
         if progress:
             shown = " ".join(f"{k}={_short(rows['physics'][k])}/{_short(rows['image'][k])}" for k in TABLE2)
-            print(f"[{i}/{len(plan_scenes)}] {scene.name} {set_name} {difficulty:6s} {shown} (physics/image; "
-                  f"{time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)
+            assert bar is not None
+            bar.write(f"[{i}/{len(plan_scenes)}] {scene.name} {set_name} {difficulty:6s} {shown} (physics/image; "
+                      f"{time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+            bar.update(1)
+    if bar is not None:
+        bar.close()
     return _report(records, scenes, n=n, first_seed=first_seed, dense=dense, dense_seed=dense_seed,
                    wanted=wanted, cnn=cnn, th=th, rl=rl, ee=ee, backends=backends,
                    wall_s=time.perf_counter() - started)

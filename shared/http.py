@@ -64,6 +64,7 @@ __all__ = [
     "json_response",
     "service_app",
     "ServiceLifecycle",
+    "instrument_routes",
 ]
 
 log = logging.getLogger(__name__)
@@ -385,4 +386,27 @@ def service_app(*, title: str, summary: str, service: ServiceLifecycle, threads:
     app.state.service = service
     install_error_handlers(app)
     app.include_router(health_router(service.readiness, registry))
+    instrument_routes(app, registry)
     return app
+
+
+# Streams (server-sent events) last as long as their client stays: a duration there says nothing
+# about the service's speed and would swamp the histogram's top bucket. /metrics is the scraper's.
+STREAMING_OR_SCRAPE_ROUTES = (r".*/events$", r"^/metrics$")
+ROUTE_DURATION_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
+
+
+def instrument_routes(app: FastAPI, registry: CollectorRegistry) -> None:
+    """``leafgrasp_http_request_duration_seconds{handler,method,status}``: one histogram per route
+    template (prometheus-fastapi-instrumentator), streaming routes and /metrics excluded."""
+    from prometheus_fastapi_instrumentator import Instrumentator, metrics
+
+    instrumentator = Instrumentator(
+        should_group_status_codes=True,
+        should_ignore_untemplated=True,  # a scan of random paths must not mint new label values
+        excluded_handlers=list(STREAMING_OR_SCRAPE_ROUTES),
+        registry=registry,
+    )
+    instrumentator.add(metrics.latency(metric_namespace="leafgrasp", buckets=ROUTE_DURATION_BUCKETS_S,
+                                       registry=registry))
+    instrumentator.instrument(app)

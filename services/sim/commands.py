@@ -6,11 +6,13 @@ Light at import: the renderer loads only when the command runs.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
 from services.sim.levels import ALL_DIFFICULTIES
 from shared.errors import BadInput
+from shared.progress import progress_bar
 
 __all__ = ["register"]
 
@@ -20,12 +22,14 @@ def cmd_sim_scenes(args: argparse.Namespace) -> int:
 
     if args.n < 1:
         raise BadInput("--n must be at least 1")
-    for i in range(args.n):
-        t0 = time.perf_counter()
-        scene = generate_scene(args.seed + i, args.difficulty)
-        folder = write_scene_folder(scene, args.out)
-        print(f"{folder}  {scene.world.difficulty:13s} {len(scene.world.leaves):2d} leaves  "
-              f"{time.perf_counter() - t0:.2f} s")
+    with progress_bar(args.n, "sim scenes") as bar:
+        for i in range(args.n):
+            t0 = time.perf_counter()
+            scene = generate_scene(args.seed + i, args.difficulty)
+            folder = write_scene_folder(scene, args.out)
+            bar.write(f"{folder}  {scene.world.difficulty:13s} {len(scene.world.leaves):2d} leaves  "
+                      f"{time.perf_counter() - t0:.2f} s", file=sys.stdout)
+            bar.update(1)
     return 0
 
 

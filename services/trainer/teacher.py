@@ -26,6 +26,7 @@ from services.perception.pipeline import Perception
 from services.sim.scenes import DEFAULT_CALIBRATION, generate_scene
 from services.trainer.dataset import PatchDataset
 from shared.calibration import StereoCalibration
+from shared.progress import progress_bar
 from shared.scene import LeafScene
 
 __all__ = ["TeacherConfig", "teacher_samples", "build_teacher_dataset", "TRAINING_SCALE"]
@@ -136,6 +137,7 @@ def build_teacher_dataset(seeds: Iterable[int], *, calibration: StereoCalibratio
     parts: list[PatchDataset] = []
     t0 = time.perf_counter()
     seeds = list(seeds)
+    bar = progress_bar(len(seeds), "teacher") if progress else None
     for n, seed in enumerate(seeds, start=1):
         generated = generate_scene(seed, None, calib)
         scene = perception.perceive(generated.pair.left_bgr, generated.pair.right_bgr, calib,
@@ -146,7 +148,11 @@ def build_teacher_dataset(seeds: Iterable[int], *, calibration: StereoCalibratio
             n_samples = len(labels)
             parts.append(PatchDataset(patches, labels, np.array([generated.name] * n_samples),
                                       np.array(["teacher"] * n_samples), np.array(ids)))
+        if bar is not None:
+            bar.update(1)
         if progress and (n % 20 == 0 or n == len(seeds)):
             total = sum(len(p) for p in parts)
             logger.warning("teacher: %d/%d scenes, %d samples, %.0f s", n, len(seeds), total, time.perf_counter() - t0)
+    if bar is not None:
+        bar.close()
     return PatchDataset.concat(parts) if parts else PatchDataset.empty()
