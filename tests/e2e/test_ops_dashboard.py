@@ -221,6 +221,27 @@ def test_start_job_from_page_sees_cycles(page: object, site: Site) -> None:
             page.wait_for_selector(sel, state="attached", timeout=30_000)  # type: ignore[attr-defined]
     page.screenshot(path=str(SHOTS / "jobs_done.png"), full_page=True)  # type: ignore[attr-defined]
 
+    # Jobs across gantries, a page at a time: every job once, newest first, filters applied.
+    seen: list[tuple[str, str]] = []
+    cursor = None
+    while True:
+        params = {"limit": 1, **({"cursor": cursor} if cursor else {})}
+        body = httpx.get(f"{site.ops}/v1/jobs", params=params, timeout=10.0).json()
+        seen += [(j["gantry_id"], j["job_id"]) for j in body["jobs"]]
+        cursor = body["next_cursor"]
+        if cursor is None:
+            break
+    everything = httpx.get(f"{site.ops}/v1/jobs", params={"limit": 500}, timeout=10.0).json()["jobs"]
+    assert seen == [(j["gantry_id"], j["job_id"]) for j in everything] and len(seen) >= 2
+    only_g2 = httpx.get(f"{site.ops}/v1/jobs", params={"gantry": "g2", "status": "done"}, timeout=10.0).json()
+    assert only_g2["jobs"] and all(j["gantry_id"] == "g2" and j["status"] == "done" for j in only_g2["jobs"])
+    bad = httpx.get(f"{site.ops}/v1/jobs", params={"cursor": "not-ours"}, timeout=10.0)
+    assert bad.status_code == 422 and bad.json()["error"]["code"] == "bad_cursor"
+    unknown = httpx.post(f"{site.ops}/v1/gantries/g9/jobs", json={"plants": ["A01"]}, timeout=10.0)
+    assert unknown.status_code == 404 and unknown.json()["error"]["code"] == "unknown_gantry"
+    no_plant = httpx.post(f"{site.ops}/v1/gantries/g1/jobs", json={"plants": ["Z99"]}, timeout=10.0)
+    assert 400 <= no_plant.status_code < 500 and no_plant.json()["error"]["message"], no_plant.text
+
 
 def test_estop_button_stops_the_gantry(page: object, site: Site) -> None:
     reply = httpx.post(f"{site.ops}/v1/gantries/g1/jobs", json={"plants": ["A03", "A04", "B01"]}, timeout=10.0)
