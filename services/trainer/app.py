@@ -17,6 +17,7 @@ from pydantic import BaseModel, Field
 from services.trainer.jobs import JobRecord
 from services.trainer.service import (
     GantriesPublic,
+    LeadershipPublic,
     ModelsPublic,
     ReleasePublic,
     TrainerMetrics,
@@ -104,6 +105,11 @@ def create_app(settings: TrainerSettings | None = None) -> FastAPI:
     async def rollback(service: Service) -> ReleasePublic:
         """Champion ← the previous champion, and release it."""
         return await service.rollback()
+
+    @app.get("/v1/leadership", response_model=LeadershipPublic, tags=["leadership"], responses=_responses(503))
+    async def leadership(service: Service) -> LeadershipPublic:
+        """Whether this trainer leads the site (pulls, trains, releases) or stands by."""
+        return service.leadership_state()
 
     @app.get("/v1/gantries", response_model=GantriesPublic, tags=["gantries"], responses=_responses(503))
     async def gantries(service: Service) -> GantriesPublic:

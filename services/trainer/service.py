@@ -10,12 +10,15 @@ the queryable is how a gantry catches up). The HTTP layer (`app.py`) calls the m
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
+import os
+import socket
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import zenoh
@@ -23,6 +26,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from pydantic import BaseModel, Field
 
 from services.trainer.jobs import JobManager, JobRecord
+from services.trainer.leadership import Leadership, LeadershipState
 from services.trainer.puller import PullerConfig, SamplePuller
 from services.trainer.registry import ModelRegistry
 from services.trainer.settings import TrainerSettings
@@ -34,7 +38,7 @@ from shared.signing import ReleaseSigner
 from shared.wire import encode
 from shared.zenoh_io.keys import SiteTopic, site_key
 from shared.zenoh_io.node import ZenohNode
-from shared.zenoh_io.query import QueryRequest
+from shared.zenoh_io.query import AsyncQueryable, QueryRequest
 
 __all__ = [
     "LATEST_KEY",
@@ -103,6 +107,14 @@ class ModelsPublic(BaseModel):
     champion: int | None
     challenger: int | None
     champion_history: list[int]
+
+
+class LeadershipPublic(BaseModel):
+    role: Literal["leader", "standby"] = Field(description="only the leader pulls, trains and releases")
+    holder: str = Field(description="this trainer: host:pid:port")
+    term: int | None = Field(None, description="its leadership term (one row per takeover), while leading")
+    since: datetime | None = None
+    backend: str = Field(description="sqlite (one trainer, always leader) or postgresql (advisory lock)")
 
 
 class ReleasePublic(BaseModel):
@@ -188,6 +200,10 @@ class TrainerService:
         self._current: _Release | None = None
         self._release_lock = threading.Lock()
         self._republish: asyncio.Task[None] | None = None
+        self.leadership: Leadership | None = None
+        self._lead_task: asyncio.Task[None] | None = None
+        self._latest: AsyncQueryable | None = None
+        self._zenoh_up = asyncio.Event()
         self.started = False
 
     # ------------------------------------------------------------------ lifecycle
@@ -217,17 +233,46 @@ class TrainerService:
         self.jobs = JobManager(
             s, self.store, self.registry, self._release_new, on_finished=self._job_finished
         )
+        self.leadership = Leadership(self.store.engine, f"{socket.gethostname()}:{os.getpid()}:{s.http_port}",
+                                     retry_s=s.leader_retry_s)
         self.node.start()
         self.started = True
         log.info("trainer started: champion version %d (%s)", champion, self._current.manifest.version)
-        # Samples that arrived before a restart may already be enough.
-        self.jobs.maybe_trigger()
+        self._lead_task = asyncio.create_task(self.leadership.run(self._lead, self._stand_by), name="leadership")
 
     async def _declare(self, node: ZenohNode) -> None:
-        """Once the router answers: serve the latest release, pull from every gantry, publish."""
+        """Once the router answers: lead if this trainer holds the leadership already."""
+        self._zenoh_up.set()
+
+    async def _lead(self) -> None:
+        """This trainer now leads (a standby taking over, or the only one): pull, train, release.
+
+        The champion is read again: a leader that died may have released a newer one into the
+        shared registry, and that release is published once more (none lost with its leader)."""
+        assert self.registry is not None and self.jobs is not None
+        await self._zenoh_up.wait()
+        champion = await asyncio.to_thread(self.registry.resolve, "champion")
+        if self._current is None or self._current.version != champion:
+            self._current = await asyncio.to_thread(self._build_release, champion)
+            self._set_model_info(self._current)
+        await self._begin_serving(self.node)
+        # Samples that arrived before a restart (or a takeover) may already be enough.
+        self.jobs.maybe_trigger()
+
+    async def _stand_by(self) -> None:
+        """The lock's session broke: stop pulling and releasing until leading again."""
+        if self.puller is not None:
+            await self.puller.close()
+            self.puller = None
+        if self._latest is not None:
+            self._latest.close()
+            self._latest = None
+
+    async def _begin_serving(self, node: ZenohNode) -> None:
+        """Serve the latest release, pull from every gantry, publish."""
         s = self.settings
         assert self.store is not None and node.session is not None and self._current is not None
-        node.serve(LATEST_KEY, self._answer_latest)
+        self._latest = node.serve(LATEST_KEY, self._answer_latest)
         self.puller = SamplePuller(
             node.session,
             self.store,
@@ -246,6 +291,10 @@ class TrainerService:
 
     async def stop(self) -> None:
         self.started = False
+        if self._lead_task is not None:
+            self._lead_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._lead_task
         if self._republish is not None:
             self._republish.cancel()
         if self.puller is not None:
@@ -409,6 +458,12 @@ class TrainerService:
         return current.payload
 
     # ------------------------------------------------------------------ views
+
+    def leadership_state(self) -> LeadershipPublic:
+        if self.leadership is None:
+            raise DependencyUnavailable("the trainer is not started")
+        st: LeadershipState = self.leadership.state
+        return LeadershipPublic(role=st.role, holder=st.holder, term=st.term, since=st.since, backend=st.backend)
 
     async def models(self) -> ModelsPublic:
         registry, _ = self._need()

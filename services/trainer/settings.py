@@ -58,6 +58,10 @@ class TrainerSettings(ServiceSettings):
 
     registry_dir: Path | None = None
     dataset_url: str | None = None
+    # The site's shared database (LEAFGRASP_TRAINER_DATABASE_URL=postgresql+psycopg://user@host/db):
+    # site dataset and leadership there; wins over dataset_url. Unset: SQLite in data_dir.
+    database_url: str | None = None
+    leader_retry_s: float = Field(default=1.0, gt=0, le=10, description="a standby's try for the leader lock")
     private_key_path: Path | None = None
     default_model_dir: Path = DEFAULT_MODEL_DIR
 
@@ -96,7 +100,7 @@ class TrainerSettings(ServiceSettings):
 
     @property
     def dataset_sqlalchemy_url(self) -> str:
-        return self.dataset_url or f"sqlite:///{self.data_dir / 'dataset.db'}"
+        return self.database_url or self.dataset_url or f"sqlite:///{self.data_dir / 'dataset.db'}"
 
     @property
     def private_key_file(self) -> Path:

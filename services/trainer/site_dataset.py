@@ -1,8 +1,9 @@
 """The site dataset: every labelled outcome sample pulled from the gantries, and the pull cursors.
 
 SQLAlchemy Core with portable SQL only (no dialect-specific upserts), so one schema runs on
-SQLite (the default, WAL mode) and PostgreSQL (a ``postgresql+psycopg://`` URL; not exercised in
-this repository's tests: no PostgreSQL server runs here). A sample's `sample_id` is its primary
+SQLite (the default, WAL mode) and PostgreSQL (a ``postgresql+psycopg://`` URL, psycopg 3; the
+same tests run against both). The schema is alembic's (`services.trainer.schema`, migrations in
+``migrations/``), brought to head on open. A sample's `sample_id` is its primary
 key, which de-duplicates re-sent pages; a gantry's batch and its cursor are written in ONE
 transaction (at-least-once: the trainer acknowledges the cursor to the gantry only after this
 commit, so a crash in between costs a re-send, never a loss).
@@ -78,6 +79,15 @@ meta = sa.Table(
     sa.Column("value", sa.String(1024), nullable=False),
 )
 
+# One row per leadership term of the site's trainers (services.trainer.leadership).
+leaders = sa.Table(
+    "leaders",
+    metadata,
+    sa.Column("term", sa.Integer, primary_key=True, autoincrement=True),
+    sa.Column("holder", sa.String(255), nullable=False),
+    sa.Column("since", sa.DateTime(timezone=True), nullable=False),
+)
+
 
 def sqlite_url(path: Path) -> str:
     return f"sqlite:///{Path(path)}"
@@ -125,7 +135,9 @@ class SiteDataset:
         self._engine = self._make_engine(url, echo)
         self._lock = threading.Lock()  # serialises writers in this process (SQLite has one anyway)
         try:
-            metadata.create_all(self._engine)
+            from services.trainer.schema import upgrade
+
+            self.schema_revision = upgrade(self._engine)
         except sa.exc.OperationalError as exc:
             raise DependencyUnavailable(f"site dataset {self._safe_url()} unavailable: {exc}") from exc
         log.info("site dataset at %s (%d samples)", self._safe_url(), self.count())

@@ -25,11 +25,10 @@ def test_on_when_a_terminal() -> None:
     # A terminal 80 columns wide (a fresh pty says 0, and the bar fits itself to the width).
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 80, 0, 0))
     try:
-        with os.fdopen(slave, "w", closefd=True) as tty:
-            with progress_bar(3, "scenes", file=tty) as bar:
-                assert not bar.disable
-                for _ in range(3):
-                    bar.update(1)
+        with os.fdopen(slave, "w", closefd=True) as tty, progress_bar(3, "scenes", file=tty) as bar:
+            assert not bar.disable
+            for _ in range(3):
+                bar.update(1)
         chunks = []
         while True:  # until the closed slave side reads as EIO
             try:

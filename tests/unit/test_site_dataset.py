@@ -1,4 +1,5 @@
-"""Site dataset: de-duplication by sample id, samples and cursor in one transaction, reopening."""
+"""Site dataset: de-duplication by sample id, samples and cursor in one transaction, reopening,
+migrations — every test on SQLite and on PostgreSQL (a real server, a fresh database each)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from services.trainer.site_dataset import SiteDataset, sqlite_url
 from shared.errors import BadInput
 from shared.messages import SampleRecord
 from shared.patch_spec import SCORE_MAPS_VERSION
+from tests.support.postgres import fresh_database, server_available
 
 
 def page(
@@ -46,9 +48,22 @@ def page(
     return records, patches.reshape(n, 9, 32, 32)
 
 
+@pytest.fixture(params=["sqlite", "postgresql"])
+def dataset_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    if request.param == "sqlite":
+        (tmp_path / "site").mkdir()
+        yield sqlite_url(tmp_path / "site" / "dataset.db")
+        return
+    why_not = server_available()
+    if why_not is not None:
+        pytest.skip(why_not)
+    with fresh_database() as url:
+        yield url
+
+
 @pytest.fixture
-def store(tmp_path: Path) -> Iterator[SiteDataset]:
-    s = SiteDataset(sqlite_url(tmp_path / "site" / "dataset.db"))
+def store(dataset_url: str) -> Iterator[SiteDataset]:
+    s = SiteDataset(dataset_url)
     yield s
     s.close()
 
@@ -126,8 +141,8 @@ def test_malformed_pages_write_nothing(store: SiteDataset) -> None:
     assert store.count() == 0 and store.cursor("g1") == 0 and store.cursors() == []
 
 
-def test_reopen_keeps_samples_cursors_and_meta(tmp_path: Path) -> None:
-    url = sqlite_url(tmp_path / "dataset.db")
+def test_reopen_keeps_samples_cursors_and_meta(dataset_url: str) -> None:
+    url = dataset_url
     store = SiteDataset(url)
     for g in ("g1", "g2"):
         records, patches = page(g, 0, 5)
@@ -151,3 +166,36 @@ def test_reopen_keeps_samples_cursors_and_meta(tmp_path: Path) -> None:
         assert reopened.cursor("g1") == 2
     finally:
         reopened.close()
+
+
+def test_schema_is_the_migrations_head_and_matches_the_tables(store: SiteDataset) -> None:
+    from alembic.autogenerate import compare_metadata
+    from alembic.runtime.migration import MigrationContext
+
+    from services.trainer.schema import current_revision, head_revision
+    from services.trainer.site_dataset import metadata
+
+    assert current_revision(store.engine) == head_revision() == store.schema_revision
+    with store.engine.connect() as conn:
+        diffs = compare_metadata(MigrationContext.configure(conn), metadata)
+    assert diffs == [], diffs  # the migrations build exactly the tables the code declares
+
+
+def test_a_dataset_from_before_migrations_is_stamped_and_upgraded(dataset_url: str) -> None:
+    from services.trainer.schema import current_revision, head_revision
+    from services.trainer.site_dataset import cursors, meta, samples
+
+    engine = sa.create_engine(dataset_url)
+    old = sa.MetaData()
+    for table in (samples, cursors, meta):  # what `create_all` made before alembic
+        table.to_metadata(old)
+    old.create_all(engine)
+    with engine.begin() as conn:
+        conn.execute(meta.insert().values(key="labelled_at_last_train", value="3"))
+    engine.dispose()
+    store = SiteDataset(dataset_url)
+    try:
+        assert current_revision(store.engine) == head_revision()
+        assert store.get_meta("labelled_at_last_train") == "3"  # its rows survived
+    finally:
+        store.close()
