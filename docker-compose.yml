@@ -116,11 +116,25 @@ services:
       LEAFGRASP_TRAINER_HTTP_PORT: "8104"
       LEAFGRASP_TRAINER_DATA_DIR: /data/trainer
       LEAFGRASP_TRAINER_PRIVATE_KEY_PATH: /keys/release_signing_key.pem
+      # The site dataset and the trainers' leadership on PostgreSQL: a second trainer with the
+      # same URL (and the same registry and key volumes) stands by and takes over within seconds.
+      LEAFGRASP_TRAINER_DATABASE_URL: postgresql+psycopg://leafgrasp:${LEAFGRASP_POSTGRES_PASSWORD:?set LEAFGRASP_POSTGRES_PASSWORD}@postgres:5432/leafgrasp
     volumes: ["trainer-data:/data", "site-keys:/keys"]
     depends_on:
       router: {condition: service_started}
+      postgres: {condition: service_healthy}
     healthcheck: {<<: *healthcheck, test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8104/readyz')"]}
     ports: ["8104:8104"]
+    restart: unless-stopped
+
+  postgres:
+    image: postgres:15
+    environment:
+      POSTGRES_USER: leafgrasp
+      POSTGRES_DB: leafgrasp
+      POSTGRES_PASSWORD: ${LEAFGRASP_POSTGRES_PASSWORD:?set LEAFGRASP_POSTGRES_PASSWORD}
+    volumes: ["postgres-data:/var/lib/postgresql/data"]
+    healthcheck: {<<: *healthcheck, test: ["CMD", "pg_isready", "-U", "leafgrasp", "-d", "leafgrasp"]}
     restart: unless-stopped
 
   # The site's API and dashboard: finds every gantry by liveliness (no list of them here) and asks
@@ -147,3 +161,4 @@ volumes:
   gantry-data: {}
   trainer-data: {}
   site-keys: {}
+  postgres-data: {}

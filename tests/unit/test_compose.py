@@ -8,7 +8,9 @@ from services.site.stack import StackLayout, stack_specs
 
 ROOT = Path(__file__).resolve().parents[2]
 # Keys only a container deployment needs: binding inside the compose network and its token.
-DEPLOYMENT_ONLY = {"LEAFGRASP_API_TOKEN"}
+DEPLOYMENT_ONLY = {"LEAFGRASP_API_TOKEN", "LEAFGRASP_TRAINER_DATABASE_URL"}
+# Infrastructure only compose runs (`leafgrasp up` keeps the site dataset in SQLite).
+COMPOSE_ONLY = {"postgres"}
 # Values that name addresses or paths: they differ between 127.0.0.1/runs/ and the compose network.
 LOCATION_KEYS = {"LEAFGRASP_ZENOH_CONNECT", "LEAFGRASP_DATA_DIR", "LEAFGRASP_ENVIRONMENT",
                  "LEAFGRASP_PERCEPTION_SIM_URL", "LEAFGRASP_SIM_GANTRY_LINK",
@@ -22,7 +24,7 @@ def _compose():
 
 def test_same_services():
     specs = {s.name.removeprefix("g1-") for s in stack_specs(StackLayout(Path("/tmp/x")))}
-    assert specs == set(_compose())
+    assert specs == set(_compose()) - COMPOSE_ONLY
 
 
 def test_same_commands_and_environment():
