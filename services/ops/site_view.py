@@ -31,7 +31,7 @@ from shared.sse import EventHub
 from shared.wire import decode
 from shared.zenoh_io.keys import http_key, parse_alive_key
 from shared.zenoh_io.node import ZenohNode
-from shared.zenoh_io.query import get_one
+from shared.zenoh_io.query import get, get_one
 
 __all__ = ["GantryEntry", "SiteView"]
 
@@ -160,10 +160,21 @@ class SiteView:
         if self.node is None or self.node.session is None:
             return None
         try:
-            reply = await get_one(self.node.session, http_key(None, "trainer"), timeout_s=_ENDPOINT_TIMEOUT_S)
-            self.trainer_url = decode(reply.payload, ServiceEndpoint)[0].http_url
+            replies = await get(self.node.session, http_key(None, "trainer"), timeout_s=_ENDPOINT_TIMEOUT_S)
+            urls = [decode(r.payload, ServiceEndpoint)[0].http_url for r in replies if r.ok]
         except LeafGraspError as exc:
             log.info("the trainer did not say where its HTTP API is: %s", exc.message)
+            return None
+        # Several trainers may share the site's database: the leader's registry is the current one.
+        for url in urls:
+            try:
+                role = (await self.client.get(f"{url}/v1/leadership", timeout=self.settings.upstream_timeout_s)).json()
+            except (httpx.HTTPError, ValueError):
+                continue
+            if isinstance(role, dict) and role.get("role") == "leader":
+                self.trainer_url = url
+                return url
+        self.trainer_url = urls[0] if urls else None
         return self.trainer_url
 
     async def _on_state(self, payload: bytes) -> None:
