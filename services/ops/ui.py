@@ -36,6 +36,8 @@ def estop_bar(site: GantryList) -> str:
 # No `throttle:` on these triggers: htmx's throttle silences every trigger of the element for its
 # window and drops the last event, so a card could miss the e-stop that followed a state change.
 # While a request is in flight htmx queues the last trigger, which coalesces bursts by itself.
+# The status also refreshes every 2 s: the controller's state (Run, Idle, Hold) changes between
+# events, and its age should visibly grow if motion goes quiet.
 def gantry_cards(gantries: Sequence[GantryView], beds: dict[str, BedView | None]) -> str:
     if not gantries:
         return '<p class="muted" data-testid="no-gantries">No gantry is alive yet: waiting for liveliness tokens…</p>'
@@ -54,7 +56,7 @@ def gantry_cards(gantries: Sequence[GantryView], beds: dict[str, BedView | None]
 <section class="gantry card" id="gantry-{gid}" data-testid="gantry-{gid}">
   <h2>Gantry {gid}</h2>
   <div class="status" hx-get="/ui/gantries/{gid}/status"
-       hx-trigger="load, sse:state, sse:estop, sse:job, sse:cycle, sse:model">…</div>
+       hx-trigger="load, every 2s, sse:state, sse:estop, sse:job, sse:cycle, sse:model">…</div>
   <div class="columns">
     <div class="live" hx-get="/ui/gantries/{gid}/view" hx-trigger="load, sse:plan">…</div>
     <div class="bed" hx-get="/ui/gantries/{gid}/bed" hx-trigger="load, sse:cycle">…</div>
