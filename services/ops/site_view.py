@@ -348,8 +348,10 @@ class SiteView:
         sampled = sum(1 for c in recent if c.outcome == "sampled")
         job_id = state.job_id if state is not None else None
         job = entry.jobs.get(job_id) if job_id else None
-        if job is None:  # the latest job that is not finished, if motion has one queued or running
+        if job is None:  # the job not finished yet, else the latest one (how it ended stays in view)
             job = next((j for j in reversed(entry.jobs.values()) if j.status in ("queued", "running")), None)
+        if job is None and entry.jobs:
+            job = next(reversed(entry.jobs.values()))
         current_plant = None
         if job is not None and job.status == "running" and job.cycles_done < len(job.plants):
             current_plant = job.plants[job.cycles_done]

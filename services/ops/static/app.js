@@ -23,7 +23,8 @@
     },
   });
 
-  var seen = { ids: [], reconnects: 0, opened: 0 };
+  // ids: every event id received; streams: which connection (1, 2, …) each came over.
+  var seen = { ids: [], streams: [], reconnects: 0, opened: 0 };
   window.leafgraspEvents = seen;
 
   document.addEventListener("htmx:configRequest", function (evt) {
@@ -44,7 +45,7 @@
       TYPES.forEach(function (type) {
         source.addEventListener(type, function (e) {
           var id = parseInt(e.lastEventId, 10);
-          if (!isNaN(id)) seen.ids.push(id);
+          if (!isNaN(id)) { seen.ids.push(id); seen.streams.push(seen.opened); }
         });
       });
     }
