@@ -160,7 +160,11 @@ def history_chart(gantry_id: str, cycles: Sequence[CycleView], window: int) -> s
             f'data-cycles="{len(shown)}" aria-label="outcome history">'
             f'<line x1="0" y1="{h - 20}" x2="{w}" y2="{h - 20}" stroke="#ccc"/>'
             f'<line x1="0" y1="10" x2="{w}" y2="10" stroke="#eee"/>'
-            f'<polyline fill="none" stroke="#1f5fa8" stroke-width="2" points="{" ".join(points)}"/>{"".join(bars)}'
+            f'<polyline fill="none" stroke="#1f5fa8" stroke-width="2" points="{" ".join(points)}"/>'
+            # One cycle is one point: a polyline needs two, so the rate shows as a dot then.
+            + (f'<circle cx="{points[0].split(",")[0]}" cy="{points[0].split(",")[1]}" r="3" fill="#1f5fa8"/>'
+               if len(points) == 1 else "")
+            + f'{"".join(bars)}'
             f'</svg><p class="muted">{len(shown)} cycles, {sampled} sampled; the line is the success rate over '
             f"the last {window}.</p>")
 
