@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import sqlite3
 import time
 import uuid
 from collections import OrderedDict
@@ -44,7 +45,7 @@ from services.grasp.sample_log import LoggedCandidate, SampleLog, SampleLogStats
 from services.grasp.schemas import ConfigUpdate, ConfigView
 from services.grasp.settings import GraspSettings
 from shared.budget import LearnedBudget
-from shared.errors import BadInput, LeafGraspError, ModelError, NotFound
+from shared.errors import BadInput, DependencyUnavailable, LeafGraspError, ModelError, NotFound
 from shared.messages import GraspOutcome, ModelStatus, PlanRequest, SampleAck, SampleBatch
 from shared.model_manifest import utc_now
 from shared.plan import GraspPlan
@@ -87,7 +88,8 @@ class GraspService:
         config = GraspConfig(mode=settings.mode)
         self._config_state: tuple[GraspConfig, int, datetime] = (config, 1, utc_now())
         self.node = ZenohNode(
-            service=SERVICE_NAME, gantry_id=self.gantry_id, endpoint=settings.zenoh_connect, declare=self._declare, log=log
+            service=SERVICE_NAME, gantry_id=self.gantry_id, endpoint=settings.zenoh_connect, declare=self._declare, log=log,
+            http_url=settings.advertised_http_url(),
         )
         self._tasks = BackgroundTasks(log)  # plans and pruning; the node owns the subscriptions' tasks
         self._log_tasks: set[asyncio.Task[Any]] = set()
@@ -148,7 +150,11 @@ class GraspService:
             log.error("writing a plan to the sample log failed", exc_info=task.exception())
 
     def readiness(self) -> dict[str, bool]:
-        return {"zenoh": self.node.ready and not self._stopping, "model": self.slot.current is not None}
+        return {
+            "zenoh": self.node.ready and not self._stopping,
+            "model": self.slot.current is not None,
+            "sample_log_writable": self.sample_log is None or self.sample_log.writable,
+        }
 
     @property
     def zenoh_ready(self) -> bool:
@@ -362,7 +368,11 @@ class GraspService:
         self.metrics.outcomes.labels(outcome.outcome).inc()
         assert self.sample_log is not None
         loop = asyncio.get_running_loop()
-        labelled = await loop.run_in_executor(self._log_pool, self.sample_log.record_outcome, outcome)
+        try:
+            labelled = await loop.run_in_executor(self._log_pool, self.sample_log.record_outcome, outcome)
+        except sqlite3.Error as exc:
+            # Not stored: motion's outbox keeps the outcome and retries (a 503 is never dead-lettered).
+            raise DependencyUnavailable(f"the sample log cannot write ({exc}); outcome not stored") from exc
         log.info("cycle %s: outcome %s of plan %s (%d labelled)", outcome.cycle_id, outcome.outcome,
                  outcome.plan_id, labelled)
 

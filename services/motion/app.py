@@ -1,22 +1,18 @@
 """The motion service's HTTP API (CONTRACTS.md "Sampling jobs" and "HTTP APIs").
 
 `create_app` builds the `MotionService` (or takes one) and its app through `shared.http.service_app`,
-whose lifespan starts and stops it. Mutating routes require the bearer token when one is configured.
+whose lifespan starts and stops it. Mutating routes require the bearer token when one is configured, except the e-stop.
 """
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import functools
-from collections.abc import AsyncIterator
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, FastAPI, Header, Request
 from fastapi.responses import JSONResponse, StreamingResponse
 
 from services.motion.config import MotionSettings
-from services.motion.events import Event, format_sse
 from services.motion.plan_source import PlanSource
 from services.motion.records import JobRecord
 from services.motion.schemas import (
@@ -28,11 +24,12 @@ from services.motion.schemas import (
     JogRequest,
     JogResult,
     MotionStatus,
+    OutboxStatus,
 )
 from services.motion.service import MotionService
-from shared.errors import BadInput
 from shared.http import ErrorBody, new_registry, require_token, service_app
 from shared.machine.bed import Bed
+from shared.sse import parse_last_event_id, sse_stream
 
 __all__ = ["create_app"]
 
@@ -84,11 +81,33 @@ def create_app(
     async def post_jog(body: JogRequest) -> JogResult:
         return await svc.jog(body.axes, relative=body.relative, feed_mm_per_min=body.feed_mm_per_min)
 
+    # No token on the e-stop, on purpose: whoever can reach the service must be able to stop the
+    # machine (a missing or rotated token must never stand between an operator and a stop).
+    # Clearing it (reset) and every motion route do need the token.
     @router.post(
-        "/estop", response_model=EstopResult, dependencies=auth, summary="Feed hold + torque off, latched until reset"
+        "/estop",
+        response_model=EstopResult,
+        summary="Stop everything, latched until reset (no token needed)",
+        # The body is read by hand (below) so that no body, however malformed, stops a stop.
+        openapi_extra={
+            "requestBody": {
+                "required": False,
+                "content": {"application/json": {"schema": EstopBody.model_json_schema()}},
+            }
+        },
+        description=(
+            "Latches first, then feed hold + jog cancel on the gantry (a soft reset while homing: "
+            "homing is required again) and gripper torque off. Every device is tried whatever the "
+            "others do; `devices` reports each one's result and `errors` what failed. Needs no "
+            "bearer token; `POST /v1/reset` does."
+        ),
     )
-    async def post_estop(body: EstopBody | None = None) -> EstopResult:
-        return await svc.estop((body or EstopBody()).reason, source="http")
+    async def post_estop(request: Request) -> EstopResult:
+        return await svc.estop(await _estop_reason(request), source="http")
+
+    @router.get("/outbox", response_model=OutboxStatus, summary="Outcomes waiting for grasp, and dead letters")
+    async def get_outbox() -> OutboxStatus:
+        return await svc.outbox_status()
 
     @router.post("/reset", response_model=MotionStatus, dependencies=auth, summary="Clear the e-stop latch")
     async def post_reset() -> MotionStatus:
@@ -134,14 +153,9 @@ def create_app(
         request: Request,
         last_event_id: Annotated[str | None, Header(alias="Last-Event-ID")] = None,
     ) -> StreamingResponse:
-        resume: int | None = None
-        if last_event_id is not None and last_event_id.strip():
-            try:
-                resume = int(last_event_id)
-            except ValueError:
-                raise BadInput(f"Last-Event-ID must be an event id (integer), got {last_event_id!r}") from None
+        resume = parse_last_event_id(last_event_id)
         return StreamingResponse(
-            _sse(svc, resume, request),
+            sse_stream(svc.events, resume, request.is_disconnected, keepalive_s=_KEEPALIVE_S),
             media_type="text/event-stream",
             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
         )
@@ -150,26 +164,20 @@ def create_app(
     return app
 
 
-async def _sse(svc: MotionService, resume: int | None, request: Request) -> AsyncIterator[bytes]:
-    yield b"retry: 2000\n\n"
-    events = svc.events.subscribe(resume)
-    pending: asyncio.Future[Event] = asyncio.ensure_future(events.__anext__())
+_ESTOP_BODY_MAX_BYTES = 4096
+
+
+async def _estop_reason(request: Request) -> str:
+    """The reason an e-stop body gives; a default one for an empty, oversized or malformed body:
+    an e-stop is honoured whatever it says (as on Zenoh), never answered 422."""
+    raw = bytearray()
+    async for chunk in request.stream():
+        raw += chunk
+        if len(raw) > _ESTOP_BODY_MAX_BYTES:
+            return "operator e-stop (oversized request body)"
+    if not raw.strip():
+        return EstopBody().reason
     try:
-        while True:
-            done, _ = await asyncio.wait({pending}, timeout=_KEEPALIVE_S)
-            if not done:
-                if await request.is_disconnected():
-                    return
-                yield b": keep-alive\n\n"
-                continue
-            try:
-                event = pending.result()
-            except StopAsyncIteration:
-                return
-            yield format_sse(event)
-            pending = asyncio.ensure_future(events.__anext__())
-    finally:
-        pending.cancel()
-        with contextlib.suppress(asyncio.CancelledError, StopAsyncIteration):
-            await pending
-        await events.aclose()
+        return EstopBody.model_validate_json(bytes(raw)).reason
+    except ValueError:
+        return "operator e-stop (unreadable request body)"

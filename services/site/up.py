@@ -29,7 +29,8 @@ async def run_stack(layout: StackLayout, *, until: asyncio.Event | None = None) 
         loop.add_signal_handler(sig, stop.set)
     try:
         await supervisor.start()
-        print(f"leafgrasp: stack up ({layout.gantries} gantr{'y' if layout.gantries == 1 else 'ies'}); Ctrl-C stops it",
+        print(f"leafgrasp: stack up ({layout.gantries} gantr{'y' if layout.gantries == 1 else 'ies'}); "
+              f"ops API and dashboard on http://{layout.host}:{layout.ops_port}/; Ctrl-C stops it",
               flush=True)
         await stop.wait()
     finally:

@@ -134,7 +134,6 @@ async def test_bearer_token_on_mutating_routes(tmp_path: Path) -> None:
         for path, body in (
             ("/v1/home", None),
             ("/v1/jog", {"axes": {"X": 1.0}, "feed_mm_per_min": 100.0}),
-            ("/v1/estop", None),
             ("/v1/reset", None),
             ("/v1/jobs", {"plants": ["A01"]}),
             ("/v1/jobs/x/cancel", None),
@@ -143,15 +142,26 @@ async def test_bearer_token_on_mutating_routes(tmp_path: Path) -> None:
             assert r.status_code == 401 and error_code(r) == "unauthorized", path
             r = await m.post(path, json=body, headers={"Authorization": "Bearer wrong"})
             assert r.status_code == 401, path
-        for path in ("/v1/state", "/v1/bed", "/healthz", "/metrics", "/openapi.json"):
+        for path in ("/v1/state", "/v1/bed", "/v1/outbox", "/healthz", "/metrics", "/openapi.json"):
             assert (await m.get(path)).status_code == 200, path
+        assert (await m.get("/v1/outbox")).json()["enabled"] is False  # no Zenoh here: no outbox
         assert (await s.sim.post("/v1/reset", json={})).status_code == 401
-        # The e-stop of a gantry still works with the token, and is latched until reset.
-        r = await m.post("/v1/estop", json={"reason": "drill"}, headers=AUTH)
+        # The e-stop needs no token (nor does a wrong one stop it), and is latched until a reset,
+        # which does need the token.
+        r = await m.post("/v1/estop", json={"reason": "drill"}, headers={"Authorization": "Bearer wrong"})
         assert r.status_code == 200 and r.json()["estopped"] and r.json()["total_ms"] < 100
+        r = await m.post("/v1/estop", json={"reason": "drill"})
+        assert r.status_code == 200 and r.json()["estopped"] and r.json()["total_ms"] < 100
+        assert {d["device"]: d["ok"] for d in r.json()["devices"]} == {"gantry": True, "gripper": True}
+        # A body nobody can read is still an e-stop (never a 422 that leaves the machine moving).
+        r = await m.post("/v1/estop", content=b"{not json", headers={"Content-Type": "application/json"})
+        assert r.status_code == 200 and r.json()["reason"] == "operator e-stop (unreadable request body)"
+        r = await m.post("/v1/estop", json={"reason": "drill"})
         r = await m.post("/v1/jobs", json={"plants": ["A01"]}, headers=AUTH)
         assert r.status_code == 409 and error_code(r) == "estopped"
         assert (await m.get("/v1/state")).json()["latch"]["reason"] == "drill"
+        assert (await m.post("/v1/reset")).status_code == 401
+        assert (await m.get("/v1/state")).json()["estopped"] is True
         assert (await m.post("/v1/reset", headers=AUTH)).json()["estopped"] is False
         schema = (await m.get("/openapi.json")).json()
         for model in ("JobCreate", "JobAccepted", "JobRecord", "CycleRecord", "MotionStatus", "JogRequest", "Bed"):
@@ -343,7 +353,7 @@ async def test_motion_is_on_zenoh_whatever_its_plan_source(
                 seen, _ = decode((await published.recv(timeout_s=10.0)).payload.to_bytes(), GraspOutcome)
                 assert seen.outcome_id == stored[0].outcome_id and seen.outcome == "no_target"
                 outbox = svc.zenoh.outbox
-                await async_wait_for(lambda: outbox.counts() == {"total": 1, "pending": 0}, what="outbox delivered")
+                await async_wait_for(lambda: outbox.counts() == {"pending": 0, "dead": 0, "unwritten": 0}, what="outbox delivered")
 
                 peer.put(key_for("g1", Topic.MOTION_ESTOP), encode(EstopRequest(reason="drill over zenoh")))
                 await async_wait_for(lambda: svc.latch is not None, what="the e-stop latch")
