@@ -4,14 +4,24 @@ Per plant: home if needed → camera to the plant's imaging pose → ask the `Pl
 gantry targets (kinematics) with limit checks → pre-grasp → vertical descent → close → needle if
 a leaf is held → open → retract, then one `CycleRecord` and one `GraspOutcome`.
 
-What stops what: a cycle that ends in a known, safe state (no target, planner error, target
-out of reach, gripper neither held nor empty) is a ``fault`` cycle and the job goes on; anything
-that leaves the machine in doubt (gantry alarm, reset or lost link, gripper port lost, a plan
-source that raises, the heartbeat lease, e-stop) ends the job as ``failed`` with the reason.
+What stops what: a cycle that ends in a known, safe state (no target, target out of reach,
+gripper neither held nor empty, and a capture or plan that still fails after its retries) is a
+``fault`` cycle and the job goes on; anything that leaves the machine in doubt (gantry alarm,
+reset or lost link, gripper port lost, the heartbeat lease, e-stop) ends the job as ``failed``
+with the reason.
+
+Planning is the cycle's one step that waits on other processes, so its failures are transient
+more often than not (a camera frame late under load, a query that timed out, a perception or
+planner error on one frame): the camera stands still at the imaging pose, and the runner asks
+again, up to ``plan_attempts`` tries with doubling backoff, each within the plan source's measured
+budget (`PlanSource.budget_s`), before it records the plant as a ``fault`` with the last reason.
+When no planner answered any try (a dependency away, not a slow or failed step) for two plants in
+a row, the dependency is lost and the job ends ``failed``.
 
 Lease: the runner renews the heartbeat lease when the plan source answers and while its own
 device steps make progress, never while it waits for a plan, so a plan source that goes quiet
-lets the lease expire (feed hold, reported by the service).
+lets the lease expire (feed hold, reported by the service); while it waits, the lease period is
+the source's budget when that is longer (`HeartbeatLease.stretched`).
 """
 
 from __future__ import annotations
@@ -36,7 +46,7 @@ from services.motion.lease import HeartbeatLease
 from services.motion.needle import Needle
 from services.motion.plan_source import PlanSource
 from services.motion.records import CycleOutcome, CycleRecord, JobRecord
-from shared.errors import BadInput, LeafGraspError, UnsafeCommand
+from shared.errors import BadInput, DependencyUnavailable, DeviceNotConnected, LeafGraspError, UnsafeCommand
 from shared.machine import kinematics as kin
 from shared.machine.bed import BedPlant
 from shared.machine.envelope import PlantEnvelope
@@ -77,6 +87,8 @@ class RunnerConfig:
     home_timeout_s: float = 120.0
     move_timeout_s: float = 120.0
     envelope: PlantEnvelope = field(default_factory=PlantEnvelope)
+    plan_attempts: int = 3  # tries per cycle for a failed capture or plan
+    retry_backoff_s: float = 0.5  # before the second try; doubled before each later one
 
 
 class JobAborted(LeafGraspError):
@@ -149,6 +161,7 @@ class CycleTracker:
     plan_id: str | None = None
     point_gantry_m: tuple[float, float, float] | None = None
     steps_s: dict[str, float] = field(default_factory=dict)
+    unavailable: bool = False  # no plan because no planner answered any try (a dependency away)
 
     def record(self, outcome: CycleOutcome, reason: str, **extra: object) -> CycleRecord:
         return CycleRecord(
@@ -163,6 +176,15 @@ class CycleTracker:
             steps_s=dict(self.steps_s),
             **extra,  # type: ignore[arg-type]
         )
+
+
+class _PlanFailed(Exception):
+    """One planning try failed in a way a later try may not (a timeout, a dependency away)."""
+
+    def __init__(self, reason: str, *, unavailable: bool) -> None:
+        super().__init__(reason)
+        self.reason = reason
+        self.unavailable = unavailable  # nobody answered at all (DependencyUnavailable, not connected)
 
 
 class _CycleFault(Exception):
@@ -245,16 +267,22 @@ class JobRunner:
         except LeafGraspError as exc:
             raise JobAborted(f"could not prepare the machine: {exc.message}") from exc
         lease.renew()
+        unavailable_before: str | None = None
         for index, plant_id in enumerate(job.plants[done_plants:], start=done_plants):
             if cancel.is_set():
                 return "cancelled"
             cycle_id = f"{job.job_id}-{index + 1:03d}"
-            self.current = CycleTracker(plant_id, cycle_id, datetime.now(UTC), time.monotonic())
+            tracker = self.current = CycleTracker(plant_id, cycle_id, datetime.now(UTC), time.monotonic())
             record = await self._cycle(job, plant_id, lease, cancel)
             self.current = None
             if record is None:
                 return "cancelled"
             await on_cycle(record)
+            # One plant without an answer is a fault; a second in a row is a lost dependency.
+            if tracker.unavailable and unavailable_before is not None:
+                raise JobAborted(f"lost dependency: no planner answered for {unavailable_before} and {plant_id}: "
+                                 f"{record.reason}")
+            unavailable_before = plant_id if tracker.unavailable else None
         with contextlib.suppress(LeafGraspError):
             await self._park(lease)
         return "done"
@@ -310,16 +338,17 @@ class JobRunner:
         # 2. plan at this pose
         camera_pose = camera_pose_message(cfg.calibration, imaging)
         log.info("cycle %s plant %s: asking for a plan", tracker.cycle_id, plant_id)
-        plan = await self._ask_plan(tracker.cycle_id, plant_id, camera_pose, cancel)
-        if plan is None:
+        planned = await self._plan_with_retries(tracker, plant_id, camera_pose, lease, cancel)
+        if planned is None:
             return None
-        lease.renew()  # the planner side answered
         step("plan")
+        if isinstance(planned, str):
+            return tracker.record("fault", planned)
+        plan = planned
         tracker.plan_id = plan.plan_id or None
         if plan.status == "no_target":
             return tracker.record("no_target", plan.reason or "planner found no graspable leaf", leaf_id=plan.leaf_id)
-        if plan.status == "error" or plan.grasp is None:
-            return tracker.record("fault", f"planner error: {plan.error or plan.reason or 'no grasp in an ok plan'}")
+        assert plan.grasp is not None
 
         # 3. plan → gantry targets, limits
         grasp = plan.grasp
@@ -440,11 +469,59 @@ class JobRunner:
         except LeafGraspError as exc:
             raise JobAborted(f"gantry: {exc.message}") from exc
 
+    async def _plan_with_retries(
+        self, tracker: CycleTracker, plant_id: str, camera_pose: CameraPose, lease: HeartbeatLease,
+        cancel: asyncio.Event,
+    ) -> GraspPlan | str | None:
+        """A usable plan (ok with a grasp, or no_target); else the reason the cycle is a fault after
+        its tries; None when the job was cancelled meanwhile."""
+        if self.plan_source is None:
+            raise JobAborted("no plan source configured (lost dependency)")
+        cfg = self.config
+        attempts = max(1, cfg.plan_attempts)
+        failures: list[str] = []
+        unavailable = True
+        for attempt in range(1, attempts + 1):
+            budget_s = self.plan_source.budget_s()
+            t0 = time.monotonic()
+            log.info("cycle %s plant %s: asking for a plan (try %d of %d, budget %s)", tracker.cycle_id, plant_id,
+                     attempt, attempts, "the lease period" if budget_s is None else f"{budget_s:.3g} s")
+            try:
+                with lease.stretched(budget_s):
+                    plan = await self._ask_plan(tracker.cycle_id, plant_id, camera_pose, cancel)
+            except _PlanFailed as exc:
+                reason = exc.reason
+                unavailable = unavailable and exc.unavailable
+            else:
+                if plan is None:
+                    return None
+                lease.renew()  # the planner side answered
+                if plan.status == "no_target" or (plan.status != "error" and plan.grasp is not None):
+                    return plan
+                reason = f"planner error: {plan.error or plan.reason or 'no grasp in an ok plan'}"
+                unavailable = False
+            lease.renew()  # it answered, with a failure: not silent
+            failures.append(reason)
+            tracker.steps_s[f"plan_try_{attempt}"] = round(time.monotonic() - t0, 4)
+            if attempt == attempts:
+                break
+            backoff_s = cfg.retry_backoff_s * 2 ** (attempt - 1)
+            log.warning("cycle %s plant %s: try %d failed (%s); again in %.2g s", tracker.cycle_id, plant_id,
+                        attempt, reason, backoff_s)
+            with lease.stretched(lease.period_s + backoff_s), contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(backoff_s):  # the runner itself is alive: the lease holds
+                    await cancel.wait()
+            if cancel.is_set():
+                return None
+        log.error("cycle %s plant %s: no plan after %d tries: %s", tracker.cycle_id, plant_id, attempts, failures[-1])
+        tracker.unavailable = unavailable
+        return f"no plan after {attempts} tries: {failures[-1]}" + (
+            f" (earlier: {'; '.join(failures[:-1])})" if len(failures) > 1 else "")
+
     async def _ask_plan(
         self, cycle_id: str, plant_id: str, camera_pose: CameraPose, cancel: asyncio.Event
     ) -> GraspPlan | None:
-        if self.plan_source is None:
-            raise JobAborted("no plan source configured (lost dependency)")
+        assert self.plan_source is not None
         planning = asyncio.create_task(
             self.plan_source.plan(cycle_id=cycle_id, plant_id=plant_id, camera_pose=camera_pose),
             name=f"plan-{cycle_id}",
@@ -459,9 +536,11 @@ class JobRunner:
         if not planning.done() or planning.cancelled():
             return None
         exc = planning.exception()
-        if exc is not None:
-            message = exc.message if isinstance(exc, LeafGraspError) else f"{type(exc).__name__}: {exc}"
-            raise JobAborted(f"plan source failed: {message}") from exc
+        if isinstance(exc, LeafGraspError):  # a failed step (timeout, dependency away): retried
+            unavailable = isinstance(exc, DependencyUnavailable | DeviceNotConnected)
+            raise _PlanFailed(f"plan source failed: {exc.message}", unavailable=unavailable) from exc
+        if exc is not None:  # not a failure the source knows: a bug, not something a retry fixes
+            raise JobAborted(f"plan source failed: {type(exc).__name__}: {exc}") from exc
         plan = planning.result()
         if not isinstance(plan, GraspPlan):
             raise JobAborted(f"plan source returned {type(plan).__name__}, not a GraspPlan")

@@ -143,6 +143,8 @@ class MotionService:
                     min_height_above_pot_m=settings.envelope_min_height_m,
                     max_height_above_pot_m=settings.envelope_max_height_m,
                 ),
+                plan_attempts=settings.plan_attempts,
+                retry_backoff_s=settings.retry_backoff_s,
             ),
             gantry=self.gantry,
             gripper=self.gripper,
