@@ -18,8 +18,10 @@ from functools import partial
 from bench import cli as bench_commands
 from services.grasp import commands as grasp_commands
 from services.perception import commands as perception_commands
+from services.ros2_bridge import commands as ros2_commands
 from services.sim import commands as sim_commands
 from services.site import commands as site_commands
+from services.site import replay as site_replay
 from services.trainer import commands as trainer_commands
 from shared.errors import BadInput, LeafGraspError
 
@@ -38,6 +40,8 @@ _REGISTER = (
     trainer_commands.register,
     bench_commands.register,
     site_commands.register_stack,
+    ros2_commands.register,
+    site_replay.register_replay,
 )
 
 

@@ -24,14 +24,17 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     if args.plants < 1:
         raise BadInput("--plants must be at least 1")
-    return asyncio.run(run_demo(args.root, args.out, plants=args.plants, timeout_s=args.timeout_s))
+    return asyncio.run(run_demo(args.root, args.out, plants=args.plants, timeout_s=args.timeout_s,
+                                ros2_domain=args.ros2_domain))
 
 
 def cmd_up(args: argparse.Namespace) -> int:
     from services.site.stack import StackLayout
     from services.site.up import run_stack
 
-    layout = StackLayout(root=args.root.resolve(), gantries=args.gantries)
+    if args.ros2_domain is not None and not 0 <= args.ros2_domain <= 232:
+        raise BadInput("--ros2-domain must be a ROS 2 domain id, 0..232")
+    layout = StackLayout(root=args.root.resolve(), gantries=args.gantries, ros2_domain=args.ros2_domain)
     return asyncio.run(run_stack(layout))
 
 
@@ -52,6 +55,7 @@ def register_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     p.add_argument("--plants", type=int, default=4, help="plants of the simulated bed to sample")
     p.add_argument("--root", type=Path, default=Path("runs/stack"), help="runtime folder of the stack")
     p.add_argument("--timeout-s", type=float, default=900.0)
+    p.add_argument("--ros2-domain", type=int, default=None, help="also run the ROS 2 bridge, in this domain")
     p.set_defaults(func=cmd_demo)
 
 
@@ -59,6 +63,8 @@ def register_stack(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
     """Add `up` (the whole site as child processes on 127.0.0.1) and `router`."""
     p = sub.add_parser("up", help="router, sim, perception/grasp/motion per gantry and the trainer, as processes")
     p.add_argument("--gantries", type=int, default=1)
+    p.add_argument("--ros2-domain", type=int, default=None,
+                   help="a ROS 2 bridge beside each gantry: its topics on rmw_zenoh keys of this domain")
     p.add_argument("--root", type=Path, default=Path("runs/stack"), help="runtime folder (data, keys)")
     p.set_defaults(func=cmd_up)
     p = sub.add_parser("router", help="a Zenoh router (zenoh-python in router mode)")

@@ -72,8 +72,8 @@ def _bed_picture(bed: list[dict[str, Any]], cycles: list[dict[str, Any]], thumbs
     return np.vstack(rows)
 
 
-async def run_demo(root: Path, out_dir: Path, *, plants: int, timeout_s: float) -> int:
-    layout = StackLayout(root=root.resolve())
+async def run_demo(root: Path, out_dir: Path, *, plants: int, timeout_s: float, ros2_domain: int | None = None) -> int:
+    layout = StackLayout(root=root.resolve(), ros2_domain=ros2_domain)
     ensure_keys(layout)
     supervisor = Supervisor(stack_specs(layout))
     ports = gantry_ports(1)

@@ -13,8 +13,8 @@ from pathlib import Path
 
 from services.site.supervisor import ChildSpec
 
-__all__ = ["GantryPorts", "StackLayout", "gantry_ports", "stack_specs", "service_command", "TRAINER_PORT",
-           "ROUTER_PORT", "SERVICES"]
+__all__ = ["GantryPorts", "StackLayout", "gantry_ports", "ros2_bridge_port", "stack_specs", "service_command",
+           "TRAINER_PORT", "ROUTER_PORT", "SERVICES"]
 
 ROUTER_PORT = 7447
 TRAINER_PORT = 8104
@@ -36,12 +36,18 @@ def gantry_ports(index: int) -> GantryPorts:
     return GantryPorts(8101 + offset, 8102 + offset, 8103 + offset, 8105 + offset)
 
 
+def ros2_bridge_port(index: int) -> int:
+    """The ROS 2 bridge of gantry k (`leafgrasp up --ros2-domain D`): 8106 + 10·(k−1)."""
+    return 8106 + 10 * (index - 1)
+
+
 @dataclass(frozen=True)
 class StackLayout:
     root: Path  # runtime folder: data of every service, keys, logs
     gantries: int = 1
     host: str = "127.0.0.1"
     extra_env: dict[str, str] = field(default_factory=dict)
+    ros2_domain: int | None = None  # a ROS 2 bridge beside each gantry, in this ROS 2 domain
 
     @property
     def keys_dir(self) -> Path:
@@ -118,6 +124,12 @@ def stack_specs(layout: StackLayout, python: str = sys.executable) -> list[Child
             port = getattr(ports, service)
             specs.append(ChildSpec(f"g{index}-{service}", (python, *service_command(service)), envs[service],
                                    health_url=f"{base}:{port}/healthz", start_timeout_s=90.0))
+        if layout.ros2_domain is not None:
+            bridge_env = {**envs["motion"], "LEAFGRASP_ROS2_BRIDGE_HTTP_PORT": str(ros2_bridge_port(index)),
+                          "LEAFGRASP_ROS2_BRIDGE_DOMAIN": str(layout.ros2_domain)}
+            bridge_env = {k: v for k, v in bridge_env.items() if not k.startswith("LEAFGRASP_MOTION_")}
+            specs.append(ChildSpec(f"g{index}-ros2_bridge", (python, *service_command("ros2_bridge")), bridge_env,
+                                   health_url=f"{base}:{ros2_bridge_port(index)}/healthz", start_timeout_s=60.0))
     specs.append(ChildSpec("trainer", (python, *service_command("trainer")), trainer_env(layout),
                            health_url=f"{base}:{TRAINER_PORT}/healthz", start_timeout_s=120.0))
     return specs
