@@ -52,10 +52,11 @@ class GantryMirror:
         self.images = images
         self._scenes: OrderedDict[str, tuple[np.ndarray, StereoCalibration]] = OrderedDict()
 
-    def translate(self, topic: str, payload: bytes, *, received_s: float | None = None) -> list[RosMessage]:
-        """The ROS 2 messages of one LeafGrasp sample on per-gantry `topic` (a `Topic` value);
+    def translate(self, topic: str, payload: bytes, *, received_ns: int | None = None) -> list[RosMessage]:
+        """The ROS 2 messages of one LeafGrasp sample on per-gantry `topic` (a `Topic` value), stamped
+        with their capture time where the message has one, else `received_ns` (ns since the epoch);
         BadInput for a payload that does not decode."""
-        now = time.time() if received_s is None else received_s
+        now = time.time_ns() if received_ns is None else received_ns
         if topic == Topic.PERCEPTION_FRAME:
             return self._frame(payload)
         if topic == Topic.PERCEPTION_SCENE:
@@ -81,7 +82,7 @@ class GantryMirror:
                                  translate.image_bgr(left, stamp, self.frames.camera), stamp))
         return out
 
-    def _scene(self, payload: bytes, now: float) -> list[RosMessage]:
+    def _scene(self, payload: bytes, now: int) -> list[RosMessage]:
         scene = decode_scene(payload)
         self._scenes[scene.info.scene_id] = (scene.depth_m, scene.info.calibration)
         while len(self._scenes) > _SCENES_KEPT:
@@ -92,7 +93,7 @@ class GantryMirror:
         return [self._out(self.topics.depth, Types.IMAGE,
                           translate.depth_image(scene.depth_m, stamp, self.frames.camera), stamp)]
 
-    def _plan(self, payload: bytes, now: float) -> list[RosMessage]:
+    def _plan(self, payload: bytes, now: int) -> list[RosMessage]:
         plan, _ = decode(payload, GraspPlan)
         stamp = translate.stamp_of(now)
         depth, calibration = self._scenes.get(plan.scene, (None, None))

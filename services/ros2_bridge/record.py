@@ -112,12 +112,12 @@ class McapRecorder:
         messages: list[RosMessage] = []
         try:
             if topic in _WIRE:
-                stamp = stamp_of(received_ns / 1e9)
+                stamp = stamp_of(received_ns)
                 wire_topic = getattr(GantryTopics(gantry), _WIRE[Topic(topic)])
                 cdr = serialize(wire_message(key, read_schema(payload), payload, stamp), Types.WIRE_MESSAGE)
                 messages.append(RosMessage(wire_topic, Types.WIRE_MESSAGE, cdr, received_ns))
             if topic in MIRRORED:
-                messages += mirror.translate(topic, payload, received_s=received_ns / 1e9)
+                messages += mirror.translate(topic, payload, received_ns=received_ns)
         except (LeafGraspError, ValueError) as exc:
             self.summary.errors += 1
             log.warning("sample on %s not recorded: %s", key, exc)

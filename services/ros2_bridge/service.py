@@ -104,16 +104,16 @@ class Ros2BridgeService:
 
     def _handler(self, topic: Topic) -> Callable[[bytes], Awaitable[None]]:
         async def handle(payload: bytes) -> None:
-            received_s = time.time()
+            received_ns = time.time_ns()
             loop = asyncio.get_running_loop()
-            await loop.run_in_executor(self._pool, self._translate_and_put, topic, payload, received_s)
+            await loop.run_in_executor(self._pool, self._translate_and_put, topic, payload, received_ns)
 
         return handle
 
-    def _translate_and_put(self, topic: Topic, payload: bytes, received_s: float) -> None:
+    def _translate_and_put(self, topic: Topic, payload: bytes, received_ns: int) -> None:
         # Worker thread: decode, translate, serialise and hand the bytes to Zenoh.
         try:
-            messages: list[RosMessage] = self.mirror.translate(topic, payload, received_s=received_s)
+            messages: list[RosMessage] = self.mirror.translate(topic, payload, received_ns=received_ns)
         except Exception:
             self.translate_errors += 1
             log.exception("could not translate a sample of %s", topic)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 import numpy as np
@@ -68,10 +68,13 @@ class Frames:
         return f"{self.gantry_id}/camera"
 
 
-def stamp_of(t: datetime | float) -> Any:
-    """builtin_interfaces/Time of an aware datetime or of seconds since the epoch."""
-    seconds = t.timestamp() if isinstance(t, datetime) else float(t)
-    ns = round(seconds * 1e9)
+_EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
+
+
+def stamp_of(t: datetime | int) -> Any:
+    """builtin_interfaces/Time of an aware datetime or of integer nanoseconds since the epoch (exact:
+    a float of epoch seconds carries only ~0.25 µs)."""
+    ns = (t - _EPOCH) // timedelta(microseconds=1) * 1000 if isinstance(t, datetime) else int(t)
     return _t("builtin_interfaces/msg/Time")(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
