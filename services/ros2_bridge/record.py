@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
 
+import zenoh
 from mcap.writer import CompressionType, Writer
 
 from services.ros2_bridge.mirror import MIRRORED, GantryMirror, RosMessage
@@ -35,7 +36,7 @@ from shared.zenoh_io.keys import ROOT, Topic
 from shared.zenoh_io.pubsub import AsyncSubscriber
 from shared.zenoh_io.session import client_config, close_session, open_session_async
 
-__all__ = ["McapRecorder", "RecordSummary", "record"]
+__all__ = ["McapRecorder", "RecordSummary", "Recording", "record"]
 
 log = logging.getLogger(__name__)
 
@@ -134,15 +135,78 @@ def _keys(gantry: str | None) -> Iterable[str]:
         yield f"{ROOT}/{gantry or '*'}/{topic}"
 
 
+class Recording:
+    """A recording in progress: `start` opens the session, the file and the subscriptions; `summary`
+    counts what was written so far; `stop` drains what arrived, closes the file and returns the summary."""
+
+    def __init__(self, endpoint: str, out: Path, *, gantry: str | None = None,
+                 calibration: MotionCalibration | None = None) -> None:
+        self.endpoint, self.out, self.gantry = endpoint, out, gantry
+        self._calibration = calibration
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="leafgrasp-record")
+        self._session: zenoh.Session | None = None
+        self._subs: list[AsyncSubscriber] = []
+        self._tasks: list[asyncio.Task[None]] = []
+        self._recorder: McapRecorder | None = None
+        self._output: BinaryIO | None = None
+        self._started = 0.0
+
+    @property
+    def summary(self) -> RecordSummary:
+        if self._recorder is None:
+            raise RuntimeError("the recording has not started")
+        return self._recorder.summary
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        self._session = await open_session_async(client_config(self.endpoint, connect_timeout_ms=5000), attempts=2)
+        # The file is opened, written and closed on the writer thread (translation and compression too).
+        self._output = await loop.run_in_executor(self._pool, lambda: self.out.open("wb"))
+        output = self._output
+        self._recorder = await loop.run_in_executor(
+            self._pool, lambda: McapRecorder(output, self.out, self._calibration))
+        self._started = time.monotonic()
+        self._subs = [AsyncSubscriber(self._session, key, maxsize=256) for key in _keys(self.gantry)]
+        self._tasks = [asyncio.create_task(self._follow(sub), name=f"record {sub.key_expr}") for sub in self._subs]
+
+    async def _follow(self, sub: AsyncSubscriber) -> None:
+        loop = asyncio.get_running_loop()
+        recorder = self._recorder
+        assert recorder is not None
+        async for sample in sub:
+            received_ns = time.time_ns()
+            key, payload = str(sample.key_expr), sample.payload.to_bytes()
+            del sample  # do not pin the sender's shared-memory buffer
+            await loop.run_in_executor(self._pool, recorder.add_sample, key, payload, received_ns)
+
+    async def stop(self) -> RecordSummary:
+        loop = asyncio.get_running_loop()
+        for sub in self._subs:
+            sub.close()  # the followers write what they already hold, then end
+        try:
+            await asyncio.gather(*self._tasks)
+        finally:
+            recorder, output = self._recorder, self._output
+            if recorder is not None:
+                await loop.run_in_executor(self._pool, recorder.finish)
+            if output is not None:
+                await loop.run_in_executor(self._pool, output.close)
+            self._pool.shutdown(wait=True)
+            await close_session(self._session)
+            self._session = None
+        summary = self.summary
+        summary.duration_s = time.monotonic() - self._started
+        log.info("recorded %s (ROS 2 %s types)", self.out, ROS_DISTRO)
+        return summary
+
+
 async def record(endpoint: str, out: Path, *, duration_s: float | None = None, gantry: str | None = None,
-                 until: asyncio.Event | None = None, ready: asyncio.Event | None = None,
-                 calibration: MotionCalibration | None = None) -> RecordSummary:
+                 until: asyncio.Event | None = None, calibration: MotionCalibration | None = None) -> RecordSummary:
     """Record every gantry's (or `gantry`'s) traffic until `duration_s` passed, `until` is set, or
-    SIGINT/SIGTERM; `ready` is set once the subscriptions are declared."""
+    SIGINT/SIGTERM."""
     if duration_s is not None and duration_s <= 0:
         raise BadInput("--duration must be positive")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    session = await open_session_async(client_config(endpoint, connect_timeout_ms=5000), attempts=2)
     stop = until or asyncio.Event()
     loop = asyncio.get_running_loop()
     signals = []
@@ -150,40 +214,13 @@ async def record(endpoint: str, out: Path, *, duration_s: float | None = None, g
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
             signals.append(sig)
-    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="leafgrasp-record")
-    subs: list[AsyncSubscriber] = []
-    started = time.monotonic()
-    # Translating and compressing run on the writer thread; the file opens and closes there too.
-    output = await loop.run_in_executor(pool, lambda: out.open("wb"))
-    recorder = await loop.run_in_executor(pool, lambda: McapRecorder(output, out, calibration))
+    recording = Recording(endpoint, out, gantry=gantry, calibration=calibration)
+    await recording.start()
     try:
-        subs = [AsyncSubscriber(session, key, maxsize=256) for key in _keys(gantry)]
-        if ready is not None:
-            ready.set()
-
-        async def follow(sub: AsyncSubscriber) -> None:
-            async for sample in sub:
-                received_ns = time.time_ns()
-                key, payload = str(sample.key_expr), sample.payload.to_bytes()
-                del sample  # do not pin the sender's shared-memory buffer
-                await loop.run_in_executor(pool, recorder.add_sample, key, payload, received_ns)
-
-        async with asyncio.TaskGroup() as group:
-            tasks = [group.create_task(follow(sub), name=f"record {sub.key_expr}") for sub in subs]
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(stop.wait(), duration_s)
-            for sub in subs:
-                sub.close()  # the followers finish what they hold, then end
-            del tasks
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(stop.wait(), duration_s)
     finally:
-        for sub in subs:
-            sub.close()
+        summary = await recording.stop()
         for sig in signals:
             loop.remove_signal_handler(sig)
-        summary = await loop.run_in_executor(pool, recorder.finish)
-        await loop.run_in_executor(pool, output.close)
-        pool.shutdown(wait=True)
-        await close_session(session)
-    summary.duration_s = time.monotonic() - started
-    log.info("recorded %s (ROS 2 %s types)", out, ROS_DISTRO)
     return summary
