@@ -18,6 +18,7 @@ import asyncio
 import json
 import platform
 import re
+import socket
 import statistics
 import sys
 import threading
@@ -95,6 +96,11 @@ async def _job(client: httpx.AsyncClient, motion: str, plants: list[str], label:
         await asyncio.sleep(0.25)
 
 
+def _port_taken(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        return sock.connect_ex(("127.0.0.1", port)) == 0
+
+
 def _bridge_spec(layout: StackLayout) -> Any:
     return next(s for s in stack_specs(layout) if s.name == "g1-ros2_bridge")
 
@@ -104,8 +110,13 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    layout = StackLayout(root=(out / "stack").resolve())
-    bridged = StackLayout(root=layout.root, ros2_domain=args.domain)
+    # A loaded machine renders the sim's pair slowly: give the camera time rather than fault cycles.
+    extra = {"LEAFGRASP_PERCEPTION_GRAB_TIMEOUT_S": str(args.grab_timeout_s)}
+    layout = StackLayout(root=(out / "stack").resolve(), extra_env=extra)
+    bridged = StackLayout(root=layout.root, ros2_domain=args.domain, extra_env=extra)
+    busy = [p for p in (7447, 8101, 8102, 8103, 8104, 8105, 8106) if _port_taken(p)]
+    if busy:
+        raise RuntimeError(f"ports {busy} are in use: another stack runs here; the benchmark needs the defaults")
     ensure_keys(layout)
     stack = Supervisor(stack_specs(layout))
     ports = gantry_ports(1)
@@ -205,6 +216,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--domain", type=int, default=42)
     parser.add_argument("--out", type=Path, default=Path("runs/ros2"))
+    parser.add_argument("--grab-timeout-s", type=float, default=30.0)
     args = parser.parse_args(argv)
     result = asyncio.run(run(args))
     (args.out / "ros2_bench.json").write_text(json.dumps(result, indent=1))
