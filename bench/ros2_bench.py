@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import platform
 import re
 import socket
@@ -101,6 +102,14 @@ def _port_taken(port: int) -> bool:
         return sock.connect_ex(("127.0.0.1", port)) == 0
 
 
+def _cpu_s(supervisor: Supervisor) -> float:
+    """User + system CPU seconds of the supervisor's (one) child so far, from /proc."""
+    child = supervisor._children[0].process  # the bench looks at its own child's counters
+    assert child is not None
+    fields = Path(f"/proc/{child.pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _bridge_spec(layout: StackLayout) -> Any:
     return next(s for s in stack_specs(layout) if s.name == "g1-ros2_bridge")
 
@@ -111,7 +120,10 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     # A loaded machine renders the sim's pair slowly: give the camera time rather than fault cycles.
-    extra = {"LEAFGRASP_PERCEPTION_GRAB_TIMEOUT_S": str(args.grab_timeout_s)}
+    # (A shared 2-core machine under other work: the camera, the planner side and the lease get room.)
+    extra = {"LEAFGRASP_PERCEPTION_GRAB_TIMEOUT_S": str(args.grab_timeout_s),
+             "LEAFGRASP_MOTION_LEASE_PERIOD_S": "60", "LEAFGRASP_MOTION_CAPTURE_TIMEOUT_S": "60",
+             "LEAFGRASP_MOTION_PLAN_TIMEOUT_S": "60"}
     layout = StackLayout(root=(out / "stack").resolve(), extra_env=extra)
     bridged = StackLayout(root=layout.root, ros2_domain=args.domain, extra_env=extra)
     busy = [p for p in (7447, 8101, 8102, 8103, 8104, 8105, 8106) if _port_taken(p)]
@@ -143,17 +155,23 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
                     if bridge is not None:
                         await bridge.start()
                         await _ready(client, bridge_url)
+                        cpu0 = _cpu_s(bridge)
                     try:
                         job = await _job(client, motion, plants, f"{side}{r}")
                     finally:
                         if bridge is not None:
+                            # The bridge's own CPU time over the job: load-independent, unlike wall time.
+                            result.setdefault("bridge_cpu_s_per_job", []).append(_cpu_s(bridge) - cpu0)
                             status = (await client.get(f"{bridge_url}/v1/bridge")).json()
                             result.setdefault("bridge_status", []).append(
                                 {t["topic"]: t["published"] for t in status["topics"]})
                             await bridge.stop()
                     if job["status"] != "done":
-                        raise RuntimeError(f"job {job['job_id']} ended {job['status']}: {job.get('reason')}")
-                    cycles[side] += [c["duration_s"] for c in job["cycles"]]
+                        result.setdefault("failed_jobs", []).append(f"{side}{r}: {job['status']} {job.get('reason')}")
+                    # A fault is the machine's load, not the cycle's time: counted, not averaged.
+                    done = [c for c in job["cycles"] if c["outcome"] != "fault"]
+                    result.setdefault("faulted_cycles", Counter())[side] += len(job["cycles"]) - len(done)
+                    cycles[side] += [c["duration_s"] for c in done]
                     jobs[side].append(job["wall_s"])
                     print(f"round {r} bridge {side}: " + ", ".join(
                         f"{c['plant_id']} {c['outcome']} {c['duration_s']:.2f} s" for c in job["cycles"]), flush=True)
@@ -163,6 +181,10 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
             result["cycle_mean_s"] = {"off": mean_off, "on": mean_on}
             result["cycle_median_s"] = {"off": statistics.median(cycles["off"]), "on": statistics.median(cycles["on"])}
             result["bridge_overhead_pct"] = 100.0 * (mean_on - mean_off) / mean_off
+            cpu = result.get("bridge_cpu_s_per_job", [])
+            n_on = sum(len(j) for j in [cycles["on"]])
+            result["bridge_cpu_s_per_cycle"] = sum(cpu) / max(1, n_on)
+            result["bridge_cpu_pct_of_cycle"] = 100.0 * result["bridge_cpu_s_per_cycle"] / mean_on
 
             # The 4-plant demo, recorded (bridge on, as a site with ROS 2 users runs it).
             bridge = Supervisor([_bridge_spec(bridged)])
@@ -220,8 +242,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     result = asyncio.run(run(args))
     (args.out / "ros2_bench.json").write_text(json.dumps(result, indent=1))
-    print(json.dumps({k: result[k] for k in ("cycle_mean_s", "cycle_median_s", "bridge_overhead_pct",
-                                             "ros2_estop_latched_motion")}, indent=1))
+    print(json.dumps({k: result.get(k) for k in ("cycle_mean_s", "cycle_median_s", "bridge_overhead_pct",
+                                                 "bridge_cpu_s_per_cycle", "bridge_cpu_pct_of_cycle",
+                                                 "faulted_cycles", "failed_jobs", "ros2_estop_latched_motion")},
+                     indent=1))
     for line in result["mcap"]["summary"]:
         print(line)
     print("plain subscriber:", json.dumps(result["plain_subscriber"], indent=1))

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import re
 import struct
+from collections.abc import Collection
 from dataclasses import dataclass
 from typing import Any, Literal, TypeVar
 
@@ -280,8 +281,13 @@ def _decode_array(entry: _ArrayEntry, body: memoryview) -> np.ndarray:
     return img.reshape(entry.shape)
 
 
-def decode(data: bytes | bytearray | memoryview, model: type[T]) -> tuple[T, dict[str, np.ndarray]]:
-    """Parse a wire message as `model`; BadInput for a wrong schema or any malformed input."""
+def decode(
+    data: bytes | bytearray | memoryview, model: type[T], *, only: Collection[str] | None = None
+) -> tuple[T, dict[str, np.ndarray]]:
+    """Parse a wire message as `model`; BadInput for a wrong schema or any malformed input.
+
+    `only`: decode just these arrays (a reader that needs one image of a pair skips the other's
+    PNG decode, ~40 ms at 1440×1080); the others are left out of the result."""
     expected = schema_of(model)
     raw, body = _split(data)
     header = _parse_header(raw)
@@ -293,6 +299,8 @@ def decode(data: bytes | bytearray | memoryview, model: type[T]) -> tuple[T, dic
         raise BadInput(f"{model.__name__} in wire header is invalid: {exc}") from exc
     arrays: dict[str, np.ndarray] = {}
     for entry in header.arrays:
+        if only is not None and entry.name not in only:
+            continue
         if entry.name in arrays:
             raise BadInput(f"array name {entry.name!r} appears twice")
         try:

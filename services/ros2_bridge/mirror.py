@@ -72,7 +72,7 @@ class GantryMirror:
         return RosMessage(topic, ros_type, serialize(message, ros_type), _ns(stamp))
 
     def _frame(self, payload: bytes) -> list[RosMessage]:
-        info, arrays = decode(payload, StereoFrameInfo)
+        info, arrays = decode(payload, StereoFrameInfo, only=("left_bgr",) if self.images else ())
         stamp = translate.stamp_of(info.captured_at)
         out = [self._out(self.topics.camera_info, Types.CAMERA_INFO,
                          translate.camera_info(info.calibration, stamp, self.frames.camera), stamp)]

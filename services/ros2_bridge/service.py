@@ -69,6 +69,7 @@ class Ros2BridgeService:
         self._publishers: dict[str, RosPublisher] = {}
         self.estops_forwarded = 0
         self.translate_errors = 0
+        self._stopping = False
         self._published = Counter("leafgrasp_ros2_messages_total", "ROS 2 messages published, by topic",
                                   ["topic"], registry=registry)
         self._estops = Counter("leafgrasp_ros2_estops_total", "ROS 2 e-stops forwarded to motion", registry=registry)
@@ -77,11 +78,14 @@ class Ros2BridgeService:
         self.node.start()
 
     async def stop(self) -> None:
-        await self.node.stop()
+        # Translations in flight finish first; then the tokens go while the session is still open
+        # (ROS tools see the node leave at once), then the session.
+        self._stopping = True
+        await asyncio.to_thread(self._pool.shutdown, wait=True)
         if self.participant is not None:
             self.participant.close()
             self.participant = None
-        self._pool.shutdown(wait=True)
+        await self.node.stop()
 
     def readiness(self) -> dict[str, bool]:
         return {"zenoh": self.node.ready, "ros2": self.participant is not None}
@@ -104,6 +108,8 @@ class Ros2BridgeService:
 
     def _handler(self, topic: Topic) -> Callable[[bytes], Awaitable[None]]:
         async def handle(payload: bytes) -> None:
+            if self._stopping:
+                return
             received_ns = time.time_ns()
             loop = asyncio.get_running_loop()
             await loop.run_in_executor(self._pool, self._translate_and_put, topic, payload, received_ns)
@@ -122,7 +128,11 @@ class Ros2BridgeService:
             publisher = self._publishers.get(message.topic)
             if publisher is None:
                 continue
-            publisher.put(message.cdr)
+            try:
+                publisher.put(message.cdr)
+            except zenoh.ZError as exc:  # the session is closing under us: nothing left to tell
+                log.warning("could not publish on %s: %s", message.topic, exc)
+                return
             self._published.labels(message.topic).inc()
 
     async def _on_ros_estop(self, payload: bytes) -> None:

@@ -24,7 +24,7 @@ from services.ros2_bridge.record import Recording
 from services.ros2_bridge.ros_types import Types, msgdef
 from services.ros2_bridge.topics import GantryTopics
 from services.sim.scenes import GeneratedScene
-from services.site.replay import compare_plans, read_recording, replay_offline
+from services.site.replay import compare_plans, read_recording, replay_live, replay_offline
 from shared.messages import MotionState
 from shared.plan import GraspPlan
 from shared.scene_wire import encode_scene
@@ -39,24 +39,27 @@ from tests.support.wait import async_wait_for
 
 pytestmark = pytest.mark.anyio
 
-GANTRY = "rec1"
+GANTRY, REPLAY = "rec1", "replay1"
 
 
 @pytest.fixture
 async def site(tmp_path: Path) -> AsyncIterator[tuple[RouterProcess, zenoh.Session]]:
+    """A router, the live gantry's grasp service and a second one (gantry `REPLAY`) for replays."""
     router = RouterProcess(free_port())
     router.start()
     _private, public = generate_keypair(tmp_path / "keys")
-    grasp = ServiceProcess("services.grasp", {
-        "LEAFGRASP_GANTRY_ID": GANTRY, "LEAFGRASP_ZENOH_CONNECT": router.endpoint, "LEAFGRASP_THREADS": "1",
-        "LEAFGRASP_DATA_DIR": str(tmp_path / "data"), "LEAFGRASP_GRASP_HTTP_PORT": str(port := free_port()),
-        "LEAFGRASP_GRASP_PUBLIC_KEY": str(public)}, port)
+    grasps = [ServiceProcess("services.grasp", {
+        "LEAFGRASP_GANTRY_ID": gantry, "LEAFGRASP_ZENOH_CONNECT": router.endpoint, "LEAFGRASP_THREADS": "1",
+        "LEAFGRASP_DATA_DIR": str(tmp_path / gantry), "LEAFGRASP_GRASP_HTTP_PORT": str(port := free_port()),
+        "LEAFGRASP_GRASP_PUBLIC_KEY": str(public)}, port) for gantry in (GANTRY, REPLAY)]
     session = open_session(client_config(router.endpoint, connect_timeout_ms=10_000), attempts=2)
     try:
-        grasp.wait_ready(time.monotonic() + 90)
+        for grasp in grasps:
+            grasp.wait_ready(time.monotonic() + 90)
         yield router, session
     finally:
-        grasp.stop(tmp_path)
+        for grasp in grasps:
+            grasp.stop(tmp_path)
         session.close()
         router.kill()
 
@@ -135,6 +138,10 @@ async def test_recorded_scenes_replay_to_the_live_plans(
     assert [r.differences for r in results] == [[], []]
     assert all(r.recorded == live[r.scene_id] for r in results)
     assert leafgrasp(["replay", str(out), "--json", str(tmp_path / "replay.json")]) == 0
+    # … and so does a grasp service that never saw them, fed over Zenoh.
+    served = await replay_live(recorded, router.endpoint, REPLAY)
+    assert [r.differences for r in served] == [[], []]
+    assert all(r.replayed.plan_id != r.recorded.plan_id for r in served)  # planned again, not the live answer
 
     # The comparison is not blind: a different decision is reported.
     changed = live[scenes[0].info.scene_id].model_copy(update={"leaf_id": 99, "decided_by": "other"})

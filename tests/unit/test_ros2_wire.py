@@ -294,3 +294,14 @@ def test_empty_is_what_a_ros_node_sends_for_an_estop() -> None:
     cdr = serialize(typestore().types[Types.EMPTY](), Types.EMPTY)
     assert cdr[:5] == b"\x00\x01\x00\x00\x00"  # header + the placeholder uint8
     decoder(Types.EMPTY)(cdr)
+
+
+def test_wire_decode_can_skip_arrays() -> None:
+    from shared.wire import decode
+
+    left = np.full((48, 64, 3), 7, np.uint8)
+    payload = encode(StereoFrameInfo(frame_id="f", captured_at=AT, calibration=CAL),
+                     images={"left_bgr": EncodedImage(left), "right_bgr": EncodedImage(left)})
+    _, arrays = decode(payload, StereoFrameInfo, only=("left_bgr",))
+    assert list(arrays) == ["left_bgr"] and (arrays["left_bgr"] == 7).all()
+    assert decode(payload, StereoFrameInfo, only=())[1] == {}
