@@ -37,8 +37,6 @@ from tests.integration.conftest import RouterProcess, free_port
 from tests.integration.test_perception_grasp_services import ServiceProcess
 from tests.support.wait import async_wait_for
 
-pytestmark = pytest.mark.anyio
-
 GANTRY, REPLAY = "rec1", "replay1"
 
 
@@ -64,6 +62,7 @@ async def site(tmp_path: Path) -> AsyncIterator[tuple[RouterProcess, zenoh.Sessi
         router.kill()
 
 
+@pytest.mark.anyio
 async def test_recorded_scenes_replay_to_the_live_plans(
         site: tuple[RouterProcess, zenoh.Session], small_scenes: list[GeneratedScene], tmp_path: Path) -> None:
     router, session = site
@@ -146,3 +145,16 @@ async def test_recorded_scenes_replay_to_the_live_plans(
     # The comparison is not blind: a different decision is reported.
     changed = live[scenes[0].info.scene_id].model_copy(update={"leaf_id": 99, "decided_by": "other"})
     assert len(compare_plans(live[scenes[0].info.scene_id], changed)) == 2
+
+
+def test_the_record_command_writes_a_readable_file(zenoh_router: str, tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """`leafgrasp record --duration` on a quiet site: a valid (empty) ros2 MCAP and a summary line."""
+    out = tmp_path / "quiet.mcap"
+    assert leafgrasp(["record", "--out", str(out), "--duration", "0.5", "--connect", zenoh_router]) == 0
+    assert "0 messages on 0 channels" in capsys.readouterr().out
+    with out.open("rb") as f:
+        reader = make_reader(f)
+        assert reader.get_header().profile == "ros2"
+        assert list(reader.iter_messages()) == []
+    assert leafgrasp(["record", "--out", str(out), "--duration", "-1", "--connect", zenoh_router]) == 2
