@@ -102,12 +102,15 @@ def _port_taken(port: int) -> bool:
         return sock.connect_ex(("127.0.0.1", port)) == 0
 
 
-def _cpu_s(supervisor: Supervisor) -> float:
-    """User + system CPU seconds of the supervisor's (one) child so far, from /proc."""
-    child = supervisor._children[0].process  # the bench looks at its own child's counters
-    assert child is not None
-    fields = Path(f"/proc/{child.pid}/stat").read_text().rsplit(")", 1)[1].split()
+def _pid_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process `pid` so far, from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_s(supervisor: Supervisor) -> float:
+    """CPU seconds of every child of `supervisor` so far (the bench reads its own children's counters)."""
+    return sum(_pid_cpu_s(c.process.pid) for c in supervisor._children if c.process is not None)
 
 
 def _bridge_spec(layout: StackLayout) -> Any:
@@ -156,6 +159,9 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
                         await bridge.start()
                         await _ready(client, bridge_url)
                         cpu0 = _cpu_s(bridge)
+                    # Every process of the site plus this one (the plain subscriber), over the job:
+                    # what the bridge costs the whole site, whatever else the machine is doing.
+                    site0 = _cpu_s(stack) + _pid_cpu_s(os.getpid())
                     try:
                         job = await _job(client, motion, plants, f"{side}{r}")
                     finally:
@@ -166,6 +172,9 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
                             result.setdefault("bridge_status", []).append(
                                 {t["topic"]: t["published"] for t in status["topics"]})
                             await bridge.stop()
+                    site_cpu = _cpu_s(stack) + _pid_cpu_s(os.getpid()) - site0
+                    result.setdefault("site_cpu_s_per_cycle", {"off": [], "on": []})[side].append(
+                        site_cpu / max(1, len(job["cycles"])))
                     if job["status"] != "done":
                         result.setdefault("failed_jobs", []).append(f"{side}{r}: {job['status']} {job.get('reason')}")
                     # A fault is the machine's load, not the cycle's time: counted, not averaged.
@@ -185,6 +194,10 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
             n_on = sum(len(j) for j in [cycles["on"]])
             result["bridge_cpu_s_per_cycle"] = sum(cpu) / max(1, n_on)
             result["bridge_cpu_pct_of_cycle"] = 100.0 * result["bridge_cpu_s_per_cycle"] / mean_on
+            site = result["site_cpu_s_per_cycle"]
+            extra_cpu = statistics.fmean(site["on"]) + result["bridge_cpu_s_per_cycle"] - statistics.fmean(site["off"])
+            result["added_cpu_s_per_cycle"] = extra_cpu
+            result["added_cpu_pct_of_cycle"] = 100.0 * extra_cpu / mean_off
 
             # The 4-plant demo, recorded (bridge on, as a site with ROS 2 users runs it).
             bridge = Supervisor([_bridge_spec(bridged)])
@@ -244,6 +257,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     (args.out / "ros2_bench.json").write_text(json.dumps(result, indent=1))
     print(json.dumps({k: result.get(k) for k in ("cycle_mean_s", "cycle_median_s", "bridge_overhead_pct",
                                                  "bridge_cpu_s_per_cycle", "bridge_cpu_pct_of_cycle",
+                                                 "site_cpu_s_per_cycle", "added_cpu_s_per_cycle",
+                                                 "added_cpu_pct_of_cycle",
                                                  "faulted_cycles", "failed_jobs", "ros2_estop_latched_motion")},
                      indent=1))
     for line in result["mcap"]["summary"]:
