@@ -44,6 +44,8 @@ __all__ = ["main"]
 
 _KEY = re.compile(r"^(?P<domain>\d+)/(?P<topic>.+)/(?P<type>\w+::msg::dds_::\w+_)/(?P<hash>RIHS01_[0-9a-f]{64})$")
 _TERMINAL = {"done", "failed", "cancelled"}
+# The trainer retrains whenever enough samples arrived, whatever the bridge does: not a cycle's cost.
+_NOT_CYCLE = ("trainer",)
 
 
 class PlainWatcher:
@@ -108,9 +110,11 @@ def _pid_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _cpu_s(supervisor: Supervisor) -> float:
-    """CPU seconds of every child of `supervisor` so far (the bench reads its own children's counters)."""
-    return sum(_pid_cpu_s(c.process.pid) for c in supervisor._children if c.process is not None)
+def _cpu_s(supervisor: Supervisor, *, leave_out: tuple[str, ...] = ()) -> float:
+    """CPU seconds of the children of `supervisor` so far, but those named in `leave_out` (the bench
+    reads its own children's counters)."""
+    return sum(_pid_cpu_s(c.process.pid) for c in supervisor._children
+               if c.process is not None and c.spec.name not in leave_out)
 
 
 def _bridge_spec(layout: StackLayout) -> Any:
@@ -126,7 +130,7 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
     # (A shared 2-core machine under other work: the camera, the planner side and the lease get room.)
     extra = {"LEAFGRASP_PERCEPTION_GRAB_TIMEOUT_S": str(args.grab_timeout_s),
              "LEAFGRASP_MOTION_LEASE_PERIOD_S": "60", "LEAFGRASP_MOTION_CAPTURE_TIMEOUT_S": "60",
-             "LEAFGRASP_MOTION_PLAN_TIMEOUT_S": "60"}
+             "LEAFGRASP_MOTION_PLAN_TIMEOUT_S": "60", "LEAFGRASP_MOTION_GRIPPER_REPLY_TIMEOUT_S": "0.5"}
     layout = StackLayout(root=(out / "stack").resolve(), extra_env=extra)
     bridged = StackLayout(root=layout.root, ros2_domain=args.domain, extra_env=extra)
     busy = [p for p in (7447, 8101, 8102, 8103, 8104, 8105, 8106) if _port_taken(p)]
@@ -161,7 +165,7 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
                         cpu0 = _cpu_s(bridge)
                     # Every process of the site plus this one (the plain subscriber), over the job:
                     # what the bridge costs the whole site, whatever else the machine is doing.
-                    site0 = _cpu_s(stack) + _pid_cpu_s(os.getpid())
+                    site0 = _cpu_s(stack, leave_out=_NOT_CYCLE) + _pid_cpu_s(os.getpid())
                     try:
                         job = await _job(client, motion, plants, f"{side}{r}")
                     finally:
@@ -172,9 +176,11 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
                             result.setdefault("bridge_status", []).append(
                                 {t["topic"]: t["published"] for t in status["topics"]})
                             await bridge.stop()
-                    site_cpu = _cpu_s(stack) + _pid_cpu_s(os.getpid()) - site0
-                    result.setdefault("site_cpu_s_per_cycle", {"off": [], "on": []})[side].append(
-                        site_cpu / max(1, len(job["cycles"])))
+                    site_cpu = _cpu_s(stack, leave_out=_NOT_CYCLE) + _pid_cpu_s(os.getpid()) - site0
+                    if job["status"] == "done" and all(c["outcome"] != "fault" for c in job["cycles"]):
+                        # Only whole jobs: a job stopped by a fault spends its CPU on fewer cycles.
+                        result.setdefault("site_cpu_s_per_cycle", {"off": [], "on": []})[side].append(
+                            site_cpu / len(job["cycles"]))
                     if job["status"] != "done":
                         result.setdefault("failed_jobs", []).append(f"{side}{r}: {job['status']} {job.get('reason')}")
                     # A fault is the machine's load, not the cycle's time: counted, not averaged.
