@@ -23,11 +23,14 @@ __all__ = [
     "GraspOutcome",
     "MotionState",
     "EstopRequest",
+    "EstopDeviceStatus",
+    "EstopReport",
     "SampleRecord",
     "SampleBatch",
     "SampleAck",
     "ModelRelease",
     "ModelStatus",
+    "ServiceEndpoint",
 ]
 
 
@@ -111,6 +114,31 @@ class EstopRequest(BaseModel):
     source: str = "zenoh"
 
 
+class EstopDeviceStatus(BaseModel):
+    device: str
+    ok: bool
+    action: str
+    elapsed_ms: float
+    error: str | None = None
+
+
+class EstopReport(BaseModel):
+    """Published by motion on `…/motion/estop/result` after every e-stop, whatever its source:
+    the latch is set (`estopped`) and what each device did."""
+
+    SCHEMA: ClassVar[str] = "leafgrasp.estop_report/1"
+
+    gantry_id: str
+    reason: str
+    source: str
+    estopped: bool
+    devices: list[EstopDeviceStatus] = Field(default_factory=list)
+    errors: list[str] = Field(default_factory=list)
+    total_ms: float
+    job_id: str | None = None
+    at: datetime
+
+
 class SampleRecord(BaseModel):
     """One logged grasp candidate (its 9×32×32 patch travels as wire array `patches[i]`)."""
 
@@ -181,3 +209,14 @@ class ModelStatus(BaseModel):
     previous_version: str | None = None
     last_rejected: str | None = None
     last_rejection_reason: str | None = None
+
+
+class ServiceEndpoint(BaseModel):
+    """Reply of `…/<service>/http`: where a service's HTTP API is, so that a site-wide client (the
+    ops service) finds every gantry's APIs from liveliness alone, with no list of ports to keep."""
+
+    SCHEMA: ClassVar[str] = "leafgrasp.service_endpoint/1"
+
+    service: str
+    gantry_id: str | None
+    http_url: str

@@ -14,10 +14,11 @@ from pathlib import Path
 from services.site.supervisor import ChildSpec
 
 __all__ = ["GantryPorts", "StackLayout", "gantry_ports", "ros2_bridge_port", "stack_specs", "service_command",
-           "TRAINER_PORT", "ROUTER_PORT", "SERVICES"]
+           "TRAINER_PORT", "ROUTER_PORT", "SERVICES", "OPS_PORT"]
 
 ROUTER_PORT = 7447
 TRAINER_PORT = 8104
+OPS_PORT = 8100
 # Per-gantry services, in start order; the trainer and the router are site-wide.
 SERVICES = ("sim", "perception", "grasp", "motion")
 
@@ -30,15 +31,15 @@ class GantryPorts:
     sim: int
 
 
-def gantry_ports(index: int) -> GantryPorts:
+def gantry_ports(index: int, port_offset: int = 0) -> GantryPorts:
     """Gantry 1 uses the CONTRACTS.md defaults (8101–8105); gantry k adds 10·(k−1)."""
-    offset = 10 * (index - 1)
+    offset = 10 * (index - 1) + port_offset
     return GantryPorts(8101 + offset, 8102 + offset, 8103 + offset, 8105 + offset)
 
 
-def ros2_bridge_port(index: int) -> int:
-    """The ROS 2 bridge of gantry k (`leafgrasp up --ros2-domain D`): 8106 + 10·(k−1)."""
-    return 8106 + 10 * (index - 1)
+def ros2_bridge_port(index: int, port_offset: int = 0) -> int:
+    """The ROS 2 bridge of gantry k (`leafgrasp up --ros2-domain D`): 8106 + 10·(k−1) (+ the layout's offset)."""
+    return 8106 + 10 * (index - 1) + port_offset
 
 
 @dataclass(frozen=True)
@@ -47,7 +48,21 @@ class StackLayout:
     gantries: int = 1
     host: str = "127.0.0.1"
     extra_env: dict[str, str] = field(default_factory=dict)
+    # Added to every port (router, services): a second stack on one machine (tests beside a running site).
+    port_offset: int = 0
     ros2_domain: int | None = None  # a ROS 2 bridge beside each gantry, in this ROS 2 domain
+
+    @property
+    def router_port(self) -> int:
+        return ROUTER_PORT + self.port_offset
+
+    @property
+    def trainer_port(self) -> int:
+        return TRAINER_PORT + self.port_offset
+
+    @property
+    def ops_port(self) -> int:
+        return OPS_PORT + self.port_offset
 
     @property
     def keys_dir(self) -> Path:
@@ -74,11 +89,11 @@ def service_command(service: str) -> tuple[str, ...]:
 
 def _gantry_env(layout: StackLayout, index: int) -> dict[str, dict[str, str]]:
     gid = f"g{index}"
-    ports = gantry_ports(index)
+    ports = gantry_ports(index, layout.port_offset)
     data = layout.gantry_dir(gid)
     common = {
         "LEAFGRASP_GANTRY_ID": gid,
-        "LEAFGRASP_ZENOH_CONNECT": f"tcp/{layout.host}:{ROUTER_PORT}",
+        "LEAFGRASP_ZENOH_CONNECT": f"tcp/{layout.host}:{layout.router_port}",
         "LEAFGRASP_ENVIRONMENT": "development",
         "LEAFGRASP_THREADS": "1",
         "LEAFGRASP_DATA_DIR": str(data),
@@ -101,35 +116,50 @@ def _gantry_env(layout: StackLayout, index: int) -> dict[str, dict[str, str]]:
 
 def trainer_env(layout: StackLayout) -> dict[str, str]:
     return {
-        "LEAFGRASP_ZENOH_CONNECT": f"tcp/{layout.host}:{ROUTER_PORT}",
+        "LEAFGRASP_ZENOH_CONNECT": f"tcp/{layout.host}:{layout.router_port}",
         "LEAFGRASP_ENVIRONMENT": "development",
         "LEAFGRASP_THREADS": "1",
         "LEAFGRASP_DATA_DIR": str(layout.root / "trainer"),
-        "LEAFGRASP_TRAINER_HTTP_PORT": str(TRAINER_PORT),
+        "LEAFGRASP_TRAINER_HTTP_PORT": str(layout.trainer_port),
         "LEAFGRASP_TRAINER_DATA_DIR": str(layout.root / "trainer"),
         "LEAFGRASP_TRAINER_PRIVATE_KEY_PATH": str(layout.private_key),
         **layout.extra_env,
     }
 
 
+def ops_env(layout: StackLayout) -> dict[str, str]:
+    return {
+        "LEAFGRASP_ZENOH_CONNECT": f"tcp/{layout.host}:{layout.router_port}",
+        "LEAFGRASP_ENVIRONMENT": "development",
+        "LEAFGRASP_THREADS": "1",
+        "LEAFGRASP_DATA_DIR": str(layout.root / "ops"),
+        "LEAFGRASP_OPS_HTTP_PORT": str(layout.ops_port),
+        **layout.extra_env,
+    }
+
+
 def stack_specs(layout: StackLayout, python: str = sys.executable) -> list[ChildSpec]:
-    """Router, then per gantry sim → perception → grasp → motion, then the trainer."""
+    """Router, then per gantry sim → perception → grasp → motion, then the trainer and the ops
+    API/dashboard (which finds the gantries by itself)."""
     base = f"http://{layout.host}"
-    specs = [ChildSpec("router", (python, *service_command("router"), "--listen", f"tcp/{layout.host}:{ROUTER_PORT}"),
-                       {}, tcp_port=ROUTER_PORT)]
+    specs = [ChildSpec("router", (python, *service_command("router"), "--listen", f"tcp/{layout.host}:{layout.router_port}"),
+                       {}, tcp_port=layout.router_port)]
     for index in range(1, layout.gantries + 1):
         envs = _gantry_env(layout, index)
-        ports = gantry_ports(index)
+        ports = gantry_ports(index, layout.port_offset)
         for service in SERVICES:
             port = getattr(ports, service)
             specs.append(ChildSpec(f"g{index}-{service}", (python, *service_command(service)), envs[service],
                                    health_url=f"{base}:{port}/healthz", start_timeout_s=90.0))
         if layout.ros2_domain is not None:
-            bridge_env = {**envs["motion"], "LEAFGRASP_ROS2_BRIDGE_HTTP_PORT": str(ros2_bridge_port(index)),
+            bridge_port = ros2_bridge_port(index, layout.port_offset)
+            bridge_env = {**envs["motion"], "LEAFGRASP_ROS2_BRIDGE_HTTP_PORT": str(bridge_port),
                           "LEAFGRASP_ROS2_BRIDGE_DOMAIN": str(layout.ros2_domain)}
             bridge_env = {k: v for k, v in bridge_env.items() if not k.startswith("LEAFGRASP_MOTION_")}
             specs.append(ChildSpec(f"g{index}-ros2_bridge", (python, *service_command("ros2_bridge")), bridge_env,
-                                   health_url=f"{base}:{ros2_bridge_port(index)}/healthz", start_timeout_s=60.0))
+                                   health_url=f"{base}:{bridge_port}/healthz", start_timeout_s=60.0))
     specs.append(ChildSpec("trainer", (python, *service_command("trainer")), trainer_env(layout),
-                           health_url=f"{base}:{TRAINER_PORT}/healthz", start_timeout_s=120.0))
+                           health_url=f"{base}:{layout.trainer_port}/healthz", start_timeout_s=120.0))
+    specs.append(ChildSpec("ops", (python, *service_command("ops")), ops_env(layout),
+                           health_url=f"{base}:{layout.ops_port}/healthz", start_timeout_s=60.0))
     return specs

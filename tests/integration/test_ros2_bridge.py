@@ -140,7 +140,13 @@ def test_a_ros_node_sees_the_gantry(bridge: tuple[zenoh.Session, ServiceProcess,
     for topic, payload in messages:
         session.put(key_for(GANTRY, topic), payload)
     wanted = {t.strip("/") for t in expected}
-    wait_for(lambda: wanted <= set(seen.topics()), timeout_s=10, what="a sample on every ROS 2 topic")
+
+    def all_arrived() -> bool:  # a sample on every topic, and both states
+        found = seen.topics()
+        joints = found.get(topics.joints.strip("/"))
+        return wanted <= set(found) and joints is not None and len(seen.samples[joints]) >= 2
+
+    wait_for(all_arrived, timeout_s=10, what="a sample on every ROS 2 topic and both joint states")
 
     for topic, key in seen.topics().items():
         m = _KEY.match(key)
