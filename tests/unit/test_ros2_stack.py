@@ -41,3 +41,10 @@ def test_the_flags_parse() -> None:
 @pytest.mark.parametrize("argv", [["up", "--ros2-domain", "300"], ["replay", "/nonexistent.mcap"]])
 def test_bad_arguments_exit_2(argv: list[str]) -> None:
     assert leafgrasp(argv) == 2
+
+
+def test_the_bridge_port_follows_the_layout_offset(tmp_path: Path) -> None:
+    specs = stack_specs(StackLayout(root=tmp_path, ros2_domain=0, port_offset=1000))
+    bridge = next(s for s in specs if s.name == "g1-ros2_bridge")
+    assert bridge.env["LEAFGRASP_ROS2_BRIDGE_HTTP_PORT"] == "9106" == str(ros2_bridge_port(1, 1000))
+    assert bridge.env["LEAFGRASP_ZENOH_CONNECT"].endswith(":8447")
