@@ -13,8 +13,8 @@ from pathlib import Path
 
 from services.site.supervisor import ChildSpec
 
-__all__ = ["GantryPorts", "StackLayout", "gantry_ports", "stack_specs", "service_command", "TRAINER_PORT",
-           "ROUTER_PORT", "SERVICES", "OPS_PORT"]
+__all__ = ["GantryPorts", "StackLayout", "gantry_ports", "ros2_bridge_port", "stack_specs", "service_command",
+           "TRAINER_PORT", "ROUTER_PORT", "SERVICES", "OPS_PORT"]
 
 ROUTER_PORT = 7447
 TRAINER_PORT = 8104
@@ -37,6 +37,11 @@ def gantry_ports(index: int, port_offset: int = 0) -> GantryPorts:
     return GantryPorts(8101 + offset, 8102 + offset, 8103 + offset, 8105 + offset)
 
 
+def ros2_bridge_port(index: int, port_offset: int = 0) -> int:
+    """The ROS 2 bridge of gantry k (`leafgrasp up --ros2-domain D`): 8106 + 10·(k−1) (+ the layout's offset)."""
+    return 8106 + 10 * (index - 1) + port_offset
+
+
 @dataclass(frozen=True)
 class StackLayout:
     root: Path  # runtime folder: data of every service, keys, logs
@@ -45,6 +50,7 @@ class StackLayout:
     extra_env: dict[str, str] = field(default_factory=dict)
     # Added to every port (router, services): a second stack on one machine (tests beside a running site).
     port_offset: int = 0
+    ros2_domain: int | None = None  # a ROS 2 bridge beside each gantry, in this ROS 2 domain
 
     @property
     def router_port(self) -> int:
@@ -149,6 +155,13 @@ def stack_specs(layout: StackLayout, python: str = sys.executable) -> list[Child
             port = getattr(ports, service)
             specs.append(ChildSpec(f"g{index}-{service}", (python, *service_command(service)), envs[service],
                                    health_url=f"{base}:{port}/healthz", start_timeout_s=90.0))
+        if layout.ros2_domain is not None:
+            bridge_port = ros2_bridge_port(index, layout.port_offset)
+            bridge_env = {**envs["motion"], "LEAFGRASP_ROS2_BRIDGE_HTTP_PORT": str(bridge_port),
+                          "LEAFGRASP_ROS2_BRIDGE_DOMAIN": str(layout.ros2_domain)}
+            bridge_env = {k: v for k, v in bridge_env.items() if not k.startswith("LEAFGRASP_MOTION_")}
+            specs.append(ChildSpec(f"g{index}-ros2_bridge", (python, *service_command("ros2_bridge")), bridge_env,
+                                   health_url=f"{base}:{bridge_port}/healthz", start_timeout_s=60.0))
     specs.append(ChildSpec("trainer", (python, *service_command("trainer")), trainer_env(layout),
                            health_url=f"{base}:{layout.trainer_port}/healthz", start_timeout_s=120.0))
     specs.append(ChildSpec("ops", (python, *service_command("ops")), ops_env(layout),
