@@ -129,6 +129,10 @@ class SampleRecord(BaseModel):
     created_at: datetime
     # Older grasp services send no version: their patches were score maps version 1.
     maps_version: int = Field(1, ge=1, description="score maps version of the patch (shared.patch_spec)")
+    # Issue 11 (sample log schema 3; older services send none of these):
+    validated: bool | None = Field(None, description="passed pre-grasp validation (None: not checked)")
+    propensity: float | None = Field(None, description="probability the plan's policy had of executing it")
+    reason: str | None = Field(None, description="the outcome's reason (the physics' rule in simulation)")
 
 
 class SampleBatch(BaseModel):

@@ -49,6 +49,7 @@ class Candidate(BaseModel):
     weight: float = 0.0
     score: float
     rejected: str | None = Field(None, description="why pre-grasp validation refused it")
+    validated: bool | None = Field(None, description="passed every pre-grasp check (None: not checked)")
 
 
 class GraspPlan(BaseModel):
@@ -68,6 +69,9 @@ class GraspPlan(BaseModel):
     candidates: list[Candidate] = Field(default_factory=list)
     mode: str = "hybrid"
     decided_by: str | None = Field(None, description="hybrid | geometric | neural | static | geometric_fallback")
+    choice: str | None = Field(None, description="greedy | exploit | explore: how the executed candidate was "
+                               "picked among the validated top-k (services/grasp/exploration.py)")
+    propensity: float | None = Field(None, description="probability the executed candidate had of being chosen")
     model_version: str | None = None
     vertical: str | None = Field(None, description=(
         "where the descent direction came from: pose (the gantry's reported camera pose), ground_plane "

@@ -6,6 +6,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from services.grasp.exploration import ExplorationConfig
 from shared.errors import BadInput
 
 __all__ = ["LeafWeights", "GraspWeights", "GraspConfig", "ABLATIONS", "updated_config"]
@@ -78,6 +79,11 @@ class GraspConfig(BaseModel):
     cnn_confidence_gain: float = Field(0.6, ge=0)
     fallback_confidence: float = Field(0.4, ge=0, le=1, description="all C below this → geometric decides")
     static_cnn_weight: float = Field(0.3, ge=0, le=1, description="static mode: S = (1-w)·S_CV + w·S_ML")
+    # Which validated candidate a plan executes beyond the greedy one, and how often (issue 11).
+    exploration: ExplorationConfig = ExplorationConfig()
+    cnn_leaf_veto: float = Field(0.0, ge=0, le=1, description=(
+        "hybrid: a leaf whose best validated candidate has S_ML below this is passed over for the next "
+        "ranked leaf (kept as the fallback); 0 turns the veto off"))
     gripper_clearance_radius_m: float = Field(0.015, gt=0, description="corridor radius above the point")
     corridor_margin_m: float = Field(0.005, ge=0, description="something this much above the point blocks it")
     corridor_max_blocked_mm2: float = Field(14.0, ge=0, description=(

@@ -6,6 +6,7 @@ import logging
 import time
 import uuid
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -14,6 +15,7 @@ from services.grasp.cnn import GraspCNN
 from services.grasp.config import GraspConfig
 from services.grasp.corridor import VerticalEstimate, estimate_vertical
 from services.grasp.decision import decide
+from services.grasp.exploration import Explorer
 from services.grasp.kalman import PointFilter
 from services.grasp.leaf_selection import eligible, graspable_area_mm2, pareto_front, score_leaves
 from services.grasp.score_maps import ScoreMaps, compute_score_maps
@@ -36,19 +38,29 @@ class PlanResult:
     leaf_id: int | None = None
     chosen_index: int | None = None
     maps: ScoreMaps | None = None
+    # Candidates that passed validation, in the fusion's order (the first is the greedy choice); all
+    # of the planning leaf's with `validate_all`, else as many as exploration needs.
+    valid_indices: list[int] = field(default_factory=list)
+    propensity: float = 1.0  # of the executed candidate (services/grasp/exploration.py)
+    action_probs: dict[int, float] = field(default_factory=dict)  # candidate index -> P(executed)
+    choice: str = "greedy"
 
 
 class GraspPlanner:
-    def __init__(self, config: GraspConfig | None = None, cnn: GraspCNN | None = None) -> None:
+    def __init__(self, config: GraspConfig | None = None, cnn: GraspCNN | None = None,
+                 explorer: Explorer | None = None) -> None:
         self.config = config or GraspConfig()
         self.cnn = cnn
+        self.explorer = explorer or Explorer(self.config.exploration)
         self._filter = PointFilter(self.config.kalman_process_noise_m, self.config.kalman_measurement_noise_m)
 
     def with_config(self, config: GraspConfig) -> GraspPlanner:
         return GraspPlanner(config, self.cnn)
 
-    def plan(self, scene: LeafScene, *, smooth_key: str | None = None) -> PlanResult:
-        """Plan a grasp; `smooth_key` (a plant id) turns on temporal smoothing across calls."""
+    def plan(self, scene: LeafScene, *, smooth_key: str | None = None, validate_all: bool = False) -> PlanResult:
+        """Plan a grasp; `smooth_key` (a plant id) turns on temporal smoothing across calls;
+        `validate_all` checks every candidate of the planning leaf (for offline evaluation: the
+        executed choice is the same)."""
         t0 = time.perf_counter()
         cfg = self.config
         plan = GraspPlan(scene=scene.info.scene_id, plan_id=uuid.uuid4().hex[:16], cycle_id=scene.info.cycle_id,
@@ -56,7 +68,7 @@ class GraspPlanner:
                          model_version=self.cnn.version if self.cnn else None)
         result = PlanResult(plan)
         try:
-            self._plan_into(scene, result, smooth_key)
+            self._plan_into(scene, result, smooth_key, validate_all)
         finally:
             plan.timing_ms = {**scene.info.timing_ms, "grasp": (time.perf_counter() - t0) * 1000}
             plan.timing_ms["total"] = plan.timing_ms.get("total", 0.0) + plan.timing_ms["grasp"]
@@ -64,7 +76,7 @@ class GraspPlanner:
                     plan.reason or plan.decided_by)
         return result
 
-    def _plan_into(self, scene: LeafScene, result: PlanResult, smooth_key: str | None) -> None:
+    def _plan_into(self, scene: LeafScene, result: PlanResult, smooth_key: str | None, validate_all: bool) -> None:
         cfg, plan = self.config, result.plan
         calib = scene.info.calibration
         vertical = self._vertical(scene)
@@ -97,6 +109,7 @@ class GraspPlanner:
                                    distance=s.distance, visibility=s.visibility) for s in ranked]
         plan.pareto_front = pareto_front(ranked)
         reasons: list[str] = []
+        fallback: tuple[Any, ...] | None = None
         for leaf_score in ranked[: cfg.leaves_to_try]:
             leaf = leaf_score.leaf
             maps = compute_score_maps(scene.depth_m, scene.labels, scene.stem_mask, leaf.id, leaf.bbox_px, calib,
@@ -123,47 +136,88 @@ class GraspPlanner:
                                confidence=None if decision.confidences is None else float(decision.confidences[i]),
                                weight=float(decision.weights[i]), score=float(decision.scores[i]))
                      for i, p in enumerate(pixels)]
+            # Validate in the fusion's order until exploration has its top-k (1 when it is off).
+            wanted = len(order) if validate_all else self.explorer.wanted
+            valid: list[int] = []
             for i in order:
+                if len(valid) >= wanted:
+                    break
                 u, v = int(pixels[i, 0]), int(pixels[i, 1])
                 point = self._point(scene, u, v)
                 edge_mm = float(maps.edge_mm[v - maps.y0, u - maps.x0])
                 need_mm = cfg.min_point_edge_mm + extra_mm
                 if edge_mm < need_mm:
                     cands[i].rejected = f"{edge_mm:.1f} mm from the leaf's outline, needs {need_mm:g} mm"
+                    cands[i].validated = False
                     continue
                 cos_tilt = float(maps.maps["approach_normal"][v - maps.y0, u - maps.x0])
                 tilt_deg = float(np.degrees(np.arccos(min(1.0, max(0.0, cos_tilt)))))
                 if tilt_deg > cfg.max_point_tilt_deg:
                     cands[i].rejected = f"lamina {tilt_deg:.0f}° from the vertical, at most {cfg.max_point_tilt_deg:g}°"
+                    cands[i].validated = False
                     continue
                 why = validate_point((u, v), point, leaf.id, scene.depth_m, scene.labels, scene.stem_mask, calib, cfg,
                                      down_cam=approach, extra_margin_mm=extra_mm)
                 if why:
                     cands[i].rejected = why
+                    cands[i].validated = False
                     continue
-                raw = point.copy()
-                if smooth_key is not None:
-                    point = self._filter.update(smooth_key, point)
-                plan.status, plan.leaf_id, plan.decided_by = "ok", leaf.id, decision.decided_by
-                plan.grasp = Grasp(
-                    pixel=(float(u), float(v)),
-                    point_m=(float(point[0]), float(point[1]), float(point[2])),
-                    approach=(float(approach[0]), float(approach[1]), float(approach[2])),
-                    score=float(decision.scores[i]),
-                    scores=GraspScores(geometric=float(s_cv[i]), cnn=None if s_ml is None else float(s_ml[i]),
-                                       cnn_confidence=None if decision.confidences is None
-                                       else float(decision.confidences[i]),
-                                       cnn_weight=float(decision.weights[i])),
-                    leaf_axis_rad=leaf.axis_angle_rad,
-                    point_raw_m=(float(raw[0]), float(raw[1]), float(raw[2])) if smooth_key is not None else None,
-                )
-                plan.candidates = cands
-                result.patches, result.pixels, result.leaf_id, result.chosen_index = patches, pixels, leaf.id, int(i)
-                result.maps = maps
+                cands[i].validated = True
+                valid.append(int(i))
+            if valid:
+                # The learned leaf veto (issue 11): a calibrated S_ML this low on the leaf's best
+                # validated point says the leaf itself fails (a rachis under a finger, a double
+                # leaf); the next ranked leaf is tried, and this one kept as the fallback.
+                veto = cfg.cnn_leaf_veto
+                if (veto > 0 and s_ml is not None and cfg.mode == "hybrid" and float(s_ml[valid[0]]) < veto):
+                    reasons.append(f"leaf {leaf.id}: CNN predicts failure (S_ML {float(s_ml[valid[0]]):.2f} < {veto:g})")
+                    if fallback is None:
+                        fallback = (leaf, maps, pixels, patches, s_cv, s_ml, decision, cands, valid)
+                    continue
+                self._commit(scene, result, smooth_key, approach, leaf, maps, pixels, patches, s_cv, s_ml, decision,
+                             cands, valid)
+                if reasons:  # leaves vetoed or refused before this one: say so
+                    plan.reason = "; ".join(reasons)
                 return
             reasons.append(f"leaf {leaf.id}: every candidate failed validation ({cands[int(order[0])].rejected})")
             plan.candidates = cands
+        if fallback is not None:
+            self._commit(scene, result, smooth_key, approach, *fallback)
+            result.plan.reason = "; ".join(reasons)
+            return
         plan.reason = "; ".join(reasons)
+
+    def _commit(self, scene: LeafScene, result: PlanResult, smooth_key: str | None, approach: np.ndarray,
+                leaf: Any, maps: ScoreMaps, pixels: np.ndarray, patches: np.ndarray, s_cv: np.ndarray,
+                s_ml: np.ndarray | None, decision: Any, cands: list[Candidate], valid: list[int]) -> None:
+        """Execute one of the leaf's validated candidates (exploration picks which) into the plan."""
+        plan = result.plan
+        choice = self.explorer.choose(len(valid[: self.explorer.wanted]))
+        i = valid[choice.position]
+        u, v = int(pixels[i, 0]), int(pixels[i, 1])
+        point = self._point(scene, u, v)
+        raw = point.copy()
+        if smooth_key is not None:
+            point = self._filter.update(smooth_key, point)
+        plan.status, plan.leaf_id, plan.decided_by = "ok", leaf.id, decision.decided_by
+        plan.grasp = Grasp(
+            pixel=(float(u), float(v)),
+            point_m=(float(point[0]), float(point[1]), float(point[2])),
+            approach=(float(approach[0]), float(approach[1]), float(approach[2])),
+            score=float(decision.scores[i]),
+            scores=GraspScores(geometric=float(s_cv[i]), cnn=None if s_ml is None else float(s_ml[i]),
+                               cnn_confidence=None if decision.confidences is None
+                               else float(decision.confidences[i]),
+                               cnn_weight=float(decision.weights[i])),
+            leaf_axis_rad=leaf.axis_angle_rad,
+            point_raw_m=(float(raw[0]), float(raw[1]), float(raw[2])) if smooth_key is not None else None,
+        )
+        plan.candidates = cands
+        plan.choice, plan.propensity = choice.policy, choice.propensity
+        result.patches, result.pixels, result.leaf_id, result.chosen_index = patches, pixels, leaf.id, int(i)
+        result.maps = maps
+        result.valid_indices, result.propensity, result.choice = valid, choice.propensity, choice.policy
+        result.action_probs = {valid[k]: p for k, p in enumerate(choice.probabilities)}
 
     def _vertical(self, scene: LeafScene) -> VerticalEstimate:
         """The gantry's vertical in the camera frame: from the pose when the camera reports one."""

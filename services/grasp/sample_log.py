@@ -51,7 +51,11 @@ _PATCH_BYTES = int(np.prod(PATCH_SHAPE)) * 4
 # Outcome → label of the chosen candidate; outcomes not listed give no label.
 LABELS: dict[str, int] = {"held": 1, "empty": 0}
 # 2: candidates and samples record the score maps version of their patch (1 before the column).
-_SCHEMA_VERSION = 2
+# 3: candidates and samples record whether validation passed them and the probability the plan's
+#    policy had of executing them (exploration, issue 11); samples the outcome's reason.
+_SCHEMA_VERSION = 3
+_V3_COLUMNS = {"candidates": ("validated INTEGER", "propensity REAL"),
+               "samples": ("validated INTEGER", "propensity REAL", "reason TEXT")}
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -76,7 +80,9 @@ CREATE TABLE IF NOT EXISTS candidates (
     valid_depth_fraction REAL NOT NULL,
     created_at REAL NOT NULL,
     patch BLOB NOT NULL,
-    maps_version INTEGER NOT NULL DEFAULT 1
+    maps_version INTEGER NOT NULL DEFAULT 1,
+    validated INTEGER,
+    propensity REAL
 );
 CREATE INDEX IF NOT EXISTS candidates_plan ON candidates(plan_id);
 CREATE INDEX IF NOT EXISTS candidates_created ON candidates(created_at);
@@ -95,7 +101,10 @@ CREATE TABLE IF NOT EXISTS samples (
     label INTEGER,
     labelled_at REAL NOT NULL,
     patch BLOB NOT NULL,
-    maps_version INTEGER NOT NULL DEFAULT 1
+    maps_version INTEGER NOT NULL DEFAULT 1,
+    validated INTEGER,
+    propensity REAL,
+    reason TEXT
 );
 CREATE TABLE IF NOT EXISTS outcomes (
     plan_id TEXT PRIMARY KEY,
@@ -110,7 +119,7 @@ CREATE INDEX IF NOT EXISTS outcomes_received ON outcomes(received_at);
 
 _SAMPLE_COLUMNS = (
     "cursor, sample_id, plan_id, scene_id, candidate_index, chosen, geometric, cnn, "
-    "valid_depth_fraction, created_at, outcome, label, patch, maps_version"
+    "valid_depth_fraction, created_at, outcome, label, patch, maps_version, validated, propensity, reason"
 )
 
 
@@ -130,6 +139,8 @@ class LoggedCandidate:
     geometric: float
     cnn: float | None
     valid_depth_fraction: float
+    validated: bool | None = None
+    propensity: float | None = None  # P(this candidate is executed) under the plan's policy
 
 
 @dataclass(frozen=True, slots=True)
@@ -189,10 +200,15 @@ class SampleLog:
                 self._db.execute("INSERT INTO meta(key, value) VALUES ('schema_version', ?)", (str(_SCHEMA_VERSION),))
                 self._db.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('acked_cursor', '0')")
                 self._db.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('gantry_id', ?)", (self.gantry_id,))
-            elif int(row[0]) == 1:
-                # Schema 1 logs hold version-1 patches: the column's default says so.
-                for table in ("candidates", "samples"):
-                    self._db.execute(f"ALTER TABLE {table} ADD COLUMN maps_version INTEGER NOT NULL DEFAULT 1")
+            elif int(row[0]) in (1, 2):
+                # Schema 1 logs hold version-1 patches: the column's default says so. Rows logged
+                # before schema 3 know neither validation nor propensity: NULL says so.
+                wanted = {table: ["maps_version INTEGER NOT NULL DEFAULT 1", *cols] for table, cols in _V3_COLUMNS.items()}
+                for table, columns in wanted.items():
+                    have = {r[1] for r in self._db.execute(f"PRAGMA table_info({table})").fetchall()}
+                    for column in columns:
+                        if column.split()[0] not in have:
+                            self._db.execute(f"ALTER TABLE {table} ADD COLUMN {column}")
                 self._db.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(_SCHEMA_VERSION),))
                 log.warning("%s: sample log migrated to schema %d", self.path, _SCHEMA_VERSION)
             elif int(row[0]) != _SCHEMA_VERSION:
@@ -264,6 +280,8 @@ class SampleLog:
                 now,
                 patches[k].tobytes(),
                 SCORE_MAPS_VERSION,
+                None if c.validated is None else int(c.validated),
+                c.propensity,
             )
             for k, c in enumerate(cands)
         ]
@@ -277,12 +295,13 @@ class SampleLog:
                 return 0  # logged before
             db.executemany(
                 "INSERT OR IGNORE INTO candidates(sample_id, plan_id, scene_id, candidate_index, chosen, geometric,"
-                " cnn, valid_depth_fraction, created_at, patch, maps_version) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                " cnn, valid_depth_fraction, created_at, patch, maps_version, validated, propensity)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 rows,
             )
-            early = db.execute("SELECT outcome FROM outcomes WHERE plan_id = ?", (plan.plan_id,)).fetchone()
+            early = db.execute("SELECT outcome, reason FROM outcomes WHERE plan_id = ?", (plan.plan_id,)).fetchone()
             if early is not None:
-                self._join(db, plan.plan_id, early[0])
+                self._join(db, plan.plan_id, early[0], early[1])
         return len(rows)
 
     def record_outcome(self, outcome: GraspOutcome) -> int:
@@ -309,9 +328,9 @@ class SampleLog:
                 (outcome.plan_id, outcome.outcome_id, outcome.cycle_id, outcome.outcome, outcome.reason,
                  self._clock()),
             )
-            return self._join(db, outcome.plan_id, outcome.outcome)
+            return self._join(db, outcome.plan_id, outcome.outcome, outcome.reason)
 
-    def _join(self, db: sqlite3.Connection, plan_id: str, outcome: OutcomeKind | str) -> int:
+    def _join(self, db: sqlite3.Connection, plan_id: str, outcome: OutcomeKind | str, reason: str | None = None) -> int:
         label = LABELS.get(outcome)
         if label is None:
             return 0  # fault / no_target: the candidates stay unlabelled until they expire
@@ -319,11 +338,13 @@ class SampleLog:
         # Candidate order inside a plan keeps cursors deterministic.
         moved = db.execute(
             "INSERT OR IGNORE INTO samples(sample_id, plan_id, scene_id, candidate_index, chosen, geometric, cnn,"
-            " valid_depth_fraction, created_at, outcome, label, labelled_at, patch, maps_version)"
+            " valid_depth_fraction, created_at, outcome, label, labelled_at, patch, maps_version, validated,"
+            " propensity, reason)"
             " SELECT sample_id, plan_id, scene_id, candidate_index, chosen, geometric, cnn, valid_depth_fraction,"
-            " created_at, ?, CASE WHEN chosen = 1 THEN ? ELSE NULL END, ?, patch, maps_version"
+            " created_at, ?, CASE WHEN chosen = 1 THEN ? ELSE NULL END, ?, patch, maps_version, validated,"
+            " propensity, ?"
             " FROM candidates WHERE plan_id = ? ORDER BY candidate_index",
-            (outcome, label, now, plan_id),
+            (outcome, label, now, reason, plan_id),
         ).rowcount
         db.execute("DELETE FROM candidates WHERE plan_id = ?", (plan_id,))
         if moved:
@@ -405,7 +426,7 @@ class SampleLog:
         patches = np.empty((len(rows), *PATCH_SHAPE), np.float32)
         for k, row in enumerate(rows):
             (cursor, sid, plan_id, scene_id, index, chosen, geometric, cnn, valid, created, outcome, label,
-             blob, maps_version) = row
+             blob, maps_version, validated, propensity, reason) = row
             if len(blob) != _PATCH_BYTES:
                 raise BadInput(f"sample {sid} has a patch of {len(blob)} bytes, not {_PATCH_BYTES}")
             patches[k] = np.frombuffer(blob, np.float32).reshape(PATCH_SHAPE)
@@ -425,6 +446,9 @@ class SampleLog:
                     valid_depth_fraction=valid,
                     created_at=datetime.fromtimestamp(created, UTC),
                     maps_version=maps_version,
+                    validated=None if validated is None else bool(validated),
+                    propensity=propensity,
+                    reason=reason,
                 )
             )
         if more:

@@ -312,8 +312,10 @@ class GraspService:
         if result is not None and result.patches.shape[0] == len(plan.candidates) == len(fractions):
             patches = result.patches
             chosen = result.chosen_index
+            probs = result.action_probs
             cands = [
-                LoggedCandidate(i, c.geometric, c.cnn, float(fractions[i])) for i, c in enumerate(plan.candidates)
+                LoggedCandidate(i, c.geometric, c.cnn, float(fractions[i]), c.validated, probs.get(i, 0.0))
+                for i, c in enumerate(plan.candidates)
             ]
         loop = asyncio.get_running_loop()
         n = await loop.run_in_executor(self._log_pool, sample_log.record_plan, plan, patches, cands, chosen)

@@ -12,6 +12,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
@@ -60,6 +61,12 @@ class TrainConfig(BaseModel):
     val_fraction: float = Field(default=0.2, gt=0, lt=1)
     augment_copies: int = Field(default=3, ge=0)
     augment: AugmentConfig = AugmentConfig()
+    # Issue 11: outcomes are the target, teacher labels a prior. A teacher sample's loss counts this
+    # much of an outcome sample's (1.0: the two alike, as before outcomes existed).
+    teacher_weight: float = Field(default=1.0, ge=0)
+    # "balanced": pos_weight = (weighted negatives) / (weighted positives) of the training side, so
+    # each class carries half the loss whatever the success rate; "fixed": `pos_weight` as given.
+    pos_weight_mode: Literal["fixed", "balanced"] = "fixed"
 
 
 @dataclass(frozen=True)
@@ -88,6 +95,17 @@ def _tensors(ds: PatchDataset) -> tuple[torch.Tensor, torch.Tensor]:
     return x, torch.from_numpy(ds.labels.astype(np.float32)).view(-1, 1)
 
 
+def sample_weights(ds: PatchDataset, config: TrainConfig) -> tuple[torch.Tensor, float]:
+    """Per-sample loss weights (teacher samples count `teacher_weight`) and the positive class weight."""
+    w = np.where(ds.sources == "teacher", config.teacher_weight, 1.0).astype(np.float32)
+    pos_weight = config.pos_weight
+    if config.pos_weight_mode == "balanced":
+        pos = float(w[ds.labels == 1].sum())
+        neg = float(w[ds.labels == 0].sum())
+        pos_weight = neg / pos if pos > 0 and neg > 0 else 1.0
+    return torch.from_numpy(w).view(-1, 1), pos_weight
+
+
 def evaluate(model: nn.Module, ds: PatchDataset, pos_weight: float = 2.0) -> EvalStats:
     """Loss (same weighted BCE as training) and accuracies at threshold 0.5, in eval mode."""
     if not len(ds):
@@ -96,8 +114,9 @@ def evaluate(model: nn.Module, ds: PatchDataset, pos_weight: float = 2.0) -> Eva
     return _evaluate(model, x, y, pos_weight)
 
 
-def _evaluate(model: nn.Module, x: torch.Tensor, y: torch.Tensor, pos_weight: float) -> EvalStats:
-    criterion = nn.BCEWithLogitsLoss(pos_weight=torch.tensor([pos_weight]), reduction="sum")
+def _evaluate(model: nn.Module, x: torch.Tensor, y: torch.Tensor, pos_weight: float,
+              weights: torch.Tensor | None = None) -> EvalStats:
+    criterion = nn.BCEWithLogitsLoss(pos_weight=torch.tensor([pos_weight]), reduction="none")
     was_training = model.training
     model.eval()
     total = 0.0
@@ -105,7 +124,10 @@ def _evaluate(model: nn.Module, x: torch.Tensor, y: torch.Tensor, pos_weight: fl
     with torch.inference_mode():
         for i in range(0, len(x), _EVAL_BATCH):
             logits = model(x[i : i + _EVAL_BATCH])
-            total += float(criterion(logits, y[i : i + _EVAL_BATCH]))
+            per = criterion(logits, y[i : i + _EVAL_BATCH])
+            if weights is not None:
+                per = per * weights[i : i + _EVAL_BATCH]
+            total += float(per.sum())
             preds.append((logits > 0).flatten())  # logit > 0 <=> probability > 0.5
     model.train(was_training)
     pred = torch.cat(preds).numpy()
@@ -145,7 +167,9 @@ def fit(
         model = with_memory_format(model, torch.channels_last)
         result = _fit_loop(model, train_set, val_set, config, started)
         model, epochs_run, best_epoch, train_hist, val_hist, stopped_early, samples_seen = result
-        stats = evaluate(model, val_set, config.pos_weight)
+        val_w, val_pw = sample_weights(val_set, config)
+        x_val, y_val = _tensors(val_set)
+        stats = _evaluate(model, x_val, y_val, val_pw, val_w)
     finally:
         torch.set_num_threads(previous_threads)
     # Hand back a plain (contiguous) model: exporters and callers need no layout knowledge.
@@ -197,7 +221,9 @@ def _fit_loop(
 ) -> tuple[GraspPointCNN, int, int, list[float], list[float], bool, int]:
     x, y = _tensors(train_set)
     x_val, y_val = _tensors(val_set)
-    criterion = nn.BCEWithLogitsLoss(pos_weight=torch.tensor([config.pos_weight]))
+    w, pos_weight = sample_weights(train_set, config)
+    w_val, val_pos_weight = sample_weights(val_set, config)
+    criterion = nn.BCEWithLogitsLoss(pos_weight=torch.tensor([pos_weight]), reduction="none")
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     rng = np.random.default_rng(config.seed)
     n = len(train_set)
@@ -220,14 +246,14 @@ def _fit_loop(
         count = 0
         for idx in batches:
             optimiser.zero_grad(set_to_none=True)
-            loss = criterion(model(x[idx]), y[idx])
+            loss = (criterion(model(x[idx]), y[idx]) * w[idx]).mean()
             loss.backward()
             optimiser.step()
             total += loss.item() * len(idx)
             count += len(idx)
         samples_seen += count
         train_hist.append(total / count)
-        val_loss = _evaluate(model, x_val, y_val, config.pos_weight).loss
+        val_loss = _evaluate(model, x_val, y_val, val_pos_weight, w_val).loss
         val_hist.append(val_loss)
         log.debug("epoch %d: train loss %.4f, val loss %.4f", epoch, train_hist[-1], val_loss)
         if val_loss < best_loss:  # restore the lowest loss seen, however small the gain
