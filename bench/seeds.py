@@ -10,13 +10,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["TRAINING_SEEDS", "TEST_SEEDS", "VALIDATION_SEEDS", "STACK_SEEDS", "BenchSet", "BENCH_SETS",
-           "RESERVED_SEEDS"]
+__all__ = ["TRAINING_SEEDS", "TEST_SEEDS", "VALIDATION_SEEDS", "STACK_SEEDS", "LEARNING_FLEET_SEEDS",
+           "LEARNING_HELDOUT_SEEDS", "LEARNING_GATE_SEEDS", "BenchSet", "BENCH_SETS", "RESERVED_SEEDS"]
 
 TRAINING_SEEDS = range(1000, 2000)  # the CNN's teacher data; the trainer's frozen validation 1900–1939 is inside
 TEST_SEEDS = range(9001, 9011)  # unit and integration tests
 VALIDATION_SEEDS = range(20000, 30000)  # planner tuning: every value chosen on these, never on a benchmark set
 STACK_SEEDS = range(60000, 61000)  # bench/stack_bench.py
+# bench/learning_bench.py (issue 11): the fresh plants the simulated fleet samples round after
+# round, the held-out plants every served model is judged on, and the gate's frozen simulated set.
+LEARNING_FLEET_SEEDS = range(30000, 31000)
+LEARNING_HELDOUT_SEEDS = range(31000, 32000)
+LEARNING_GATE_SEEDS = range(32000, 32200)
 
 
 @dataclass(frozen=True)
@@ -44,4 +49,5 @@ BENCH_SETS: dict[str, BenchSet] = {s.name: s for s in (
 )}
 
 RESERVED_SEEDS: dict[str, range] = {"training": TRAINING_SEEDS, "test": TEST_SEEDS, "validation": VALIDATION_SEEDS,
-                                    "stack": STACK_SEEDS}
+                                    "stack": STACK_SEEDS, "learning_fleet": LEARNING_FLEET_SEEDS,
+                                    "learning_heldout": LEARNING_HELDOUT_SEEDS, "learning_gate": LEARNING_GATE_SEEDS}

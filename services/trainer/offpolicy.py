@@ -31,12 +31,13 @@ from pydantic import BaseModel
 __all__ = [
     "Calibration",
     "LoggedPlan",
+    "PASS",
     "OffPolicyEstimate",
     "Policy",
     "SequentialWatch",
     "WatchVerdict",
     "calibration",
-    "greedy_policy",
+    "fusion_policy",
     "off_policy_compare",
     "off_policy_estimate",
 ]
@@ -79,27 +80,41 @@ class LoggedPlan:
 
     plan_id: str
     plant: str  # hold-outs and splits are per plant (scene), never per candidate
-    patches: npt.NDArray[np.float32]  # [K, 9, 32, 32] of the validated candidates
-    geometric: npt.NDArray[np.float32]  # [K] S_CV (normalised on the leaf)
-    executed: int  # position in the K
+    patches: npt.NDArray[np.float32]  # [K, 9, 32, 32]: every candidate of the executed leaf
+    geometric: npt.NDArray[np.float32]  # [K] S_CV
+    valid: npt.NDArray[np.bool_]  # [K] passed validation (a target policy may choose only these)
+    executed: int  # index in the K
     propensity: float
     reward: int  # 1 sampled, 0 otherwise
     reason: str | None = None
     extra: dict[str, object] = field(default_factory=dict)
 
 
-# A policy maps a logged plan to the position it would execute (deterministic).
+# A policy maps a logged plan to the candidate index it would execute (deterministic), or PASS
+# when it would not execute this leaf at all (a leaf veto sends the gantry to another leaf).
+PASS = -1
 Policy = Callable[[LoggedPlan], int]
 
 
-def greedy_policy(scores_of: Callable[[LoggedPlan], npt.NDArray[np.float32] | None],
+def fusion_policy(scores_of: Callable[[LoggedPlan], npt.NDArray[np.float32] | None],
                   decide_fn: Callable[[npt.NDArray[np.float32], npt.NDArray[np.float32] | None],
-                                      npt.NDArray[np.float32]]) -> Policy:
-    """The policy that executes the best candidate by `decide_fn(S_CV, S_ML)` (the planner's fusion)."""
+                                      npt.NDArray[np.float32]],
+                  veto: float = 0.0) -> Policy:
+    """The planner's greedy rule on a logged leaf: the best validated candidate by `decide_fn(S_CV,
+    S_ML)` (the fusion), or PASS when its S_ML is below `veto` (the leaf veto)."""
     def policy(plan: LoggedPlan) -> int:
-        final = decide_fn(plan.geometric, scores_of(plan))
-        return int(np.argmax(final))
+        s_ml = scores_of(plan)
+        final = np.asarray(decide_fn(plan.geometric, s_ml), np.float64)
+        final = np.where(plan.valid, final, -np.inf)
+        best = int(np.argmax(final))
+        if veto > 0 and s_ml is not None and float(s_ml[best]) < veto:
+            return PASS
+        return best
     return policy
+
+
+# q(plan, action) -> expected success of taking `action` (a candidate index or PASS) on the plan.
+RewardModel = Callable[[LoggedPlan, int], float]
 
 
 class OffPolicyEstimate(BaseModel):
@@ -112,8 +127,7 @@ class OffPolicyEstimate(BaseModel):
     logged_success: float | None = None
 
 
-def _terms(plans: Sequence[LoggedPlan], policy: Policy,
-           reward_model: Callable[[LoggedPlan], npt.NDArray[np.float64]] | None) -> tuple[np.ndarray, ...]:
+def _terms(plans: Sequence[LoggedPlan], policy: Policy, reward_model: RewardModel | None) -> tuple[np.ndarray, ...]:
     w = np.zeros(len(plans))
     r = np.zeros(len(plans))
     dr = np.zeros(len(plans))
@@ -123,8 +137,7 @@ def _terms(plans: Sequence[LoggedPlan], policy: Policy,
         w[k] = match / max(p.propensity, 1e-6)
         r[k] = p.reward
         if reward_model is not None:
-            q = reward_model(p)
-            dr[k] = q[a] + w[k] * (p.reward - q[p.executed])
+            dr[k] = reward_model(p, a) + w[k] * (p.reward - reward_model(p, p.executed))
     return w, r, dr
 
 
@@ -146,7 +159,7 @@ def _snips(w: np.ndarray, r: np.ndarray, idx: np.ndarray) -> float:
 
 
 def off_policy_estimate(plans: Sequence[LoggedPlan], policy: Policy, *,
-                        reward_model: Callable[[LoggedPlan], npt.NDArray[np.float64]] | None = None,
+                        reward_model: RewardModel | None = None,
                         resamples: int = 1000, seed: int = 0) -> OffPolicyEstimate:
     """SNIPS and DR estimates of `policy`'s success rate on `plans`, 95 % bootstrap intervals."""
     n = len(plans)
@@ -173,7 +186,7 @@ class PolicyComparison(BaseModel):
 
 
 def off_policy_compare(plans: Sequence[LoggedPlan], challenger: Policy, champion: Policy,
-                       reward_model: Callable[[LoggedPlan], npt.NDArray[np.float64]], *,
+                       reward_model: RewardModel, *,
                        resamples: int = 1000, seed: int = 0) -> PolicyComparison:
     """Paired DR and SNIPS differences (challenger − champion) with 95 % bootstrap intervals."""
     n = len(plans)

@@ -38,6 +38,7 @@ from shared.model_manifest import (
 __all__ = [
     "ALIASES",
     "ALIASES_FILENAME",
+    "DECISIONS_FILENAME",
     "EVALUATION_FILENAME",
     "MODEL_NAME",
     "Alias",
@@ -51,6 +52,7 @@ log = logging.getLogger(__name__)
 MODEL_NAME = "graspcnn"
 ALIASES_FILENAME = "aliases.json"
 EVALUATION_FILENAME = "evaluation.json"
+DECISIONS_FILENAME = "decisions.jsonl"
 Alias = Literal["champion", "challenger"]
 ALIASES: tuple[str, ...] = ("champion", "challenger")
 _STAGING_PREFIX = ".staging-"
@@ -288,6 +290,30 @@ class ModelRegistry:
                 current.model_copy(update={"champion": previous, "champion_history": history})
             )
             return previous
+
+
+    # ------------------------------------------------------------------ decisions (issue 11)
+
+    @property
+    def decisions_path(self) -> Path:
+        return self.model_root / DECISIONS_FILENAME
+
+    def record_decision(self, kind: str, version: int | None, **numbers: Any) -> dict[str, Any]:
+        """Append one gate / release / rollback decision with the numbers it was taken on
+        (`graspcnn/decisions.jsonl`, one JSON object a line, fsynced: an audit trail, never rewritten)."""
+        entry = {"at": utc_now().isoformat(), "kind": kind, "version": version, **numbers}
+        line = json.dumps(entry, separators=(",", ":"), default=str) + "\n"
+        with self._lock, open(self.decisions_path, "a", encoding="utf-8") as fh:
+            fh.write(line)
+            fh.flush()
+            os.fsync(fh.fileno())
+        return entry
+
+    def decisions(self) -> list[dict[str, Any]]:
+        path = self.decisions_path
+        if not path.exists():
+            return []
+        return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
 
 
 def _make_writable(path: Path) -> None:
