@@ -52,6 +52,7 @@ from services.trainer.offpolicy import (
     calibration,
     fusion_policy,
     off_policy_compare,
+    release_gate,
 )
 from services.trainer.registry import ModelRegistry
 from shared.messages import GraspOutcome
@@ -419,17 +420,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
         ope = off_policy_compare(hold, trainer.policy(challenger, greedy_cfg), trainer.policy(champion, greedy_cfg),
                                  q, resamples=1000, seed=r)
-        frozen_diff = sum(frozen_c) - sum(frozen_k)
-        reasons = []
-        passed = True
-        if frozen_diff < 0:
-            passed = False
-            reasons.append(f"frozen set: {sum(frozen_c)} vs champion {sum(frozen_k)} of {len(gate_worlds)}")
-        if ope.dr_diff_ci is not None and ope.dr_diff_ci[1] < 0:
-            passed = False
-            reasons.append(f"off-policy DR difference {ope.dr_diff:.3f}, 95 % CI {ope.dr_diff_ci} below 0")
-        if not reasons:
-            reasons.append("no worse on the frozen set and off-policy")
+        passed, reasons = release_gate(frozen_c, frozen_k, ope)
         calib_c = calibration([float(trainer.scores(challenger, p)[p.executed]) for p in hold],
                               [p.reward for p in hold])
         numbers = {"frozen_challenger": sum(frozen_c), "frozen_champion": sum(frozen_k), "frozen_n": len(gate_worlds),

@@ -40,6 +40,7 @@ __all__ = [
     "fusion_policy",
     "off_policy_compare",
     "off_policy_estimate",
+    "release_gate",
 ]
 
 
@@ -249,3 +250,26 @@ class SequentialWatch:
         if self.seen >= self.min_outcomes and llr <= self.lower:
             return "keep"
         return "continue"
+
+
+def release_gate(frozen_challenger: Sequence[bool], frozen_champion: Sequence[bool],
+                 comparison: PolicyComparison | None, *, frozen_tolerance: int = 0) -> tuple[bool, list[str]]:
+    """Release a challenger only if it is no worse than the champion (a) on the frozen simulated set,
+    plant for plant, judged by the grasp physics (at most `frozen_tolerance` fewer successes), and
+    (b) off-policy on held-out logged plants: the 95 % interval of the DR difference must reach 0.
+    Returns (passed, reasons with the numbers)."""
+    if len(frozen_challenger) != len(frozen_champion):
+        raise ValueError("both models must be judged on the same frozen plants")
+    reasons: list[str] = []
+    passed = True
+    c, k = int(sum(frozen_challenger)), int(sum(frozen_champion))
+    if c < k - frozen_tolerance:
+        passed = False
+        reasons.append(f"frozen set: {c} vs champion {k} of {len(frozen_champion)}")
+    if comparison is not None and comparison.dr_diff_ci is not None and comparison.dr_diff_ci[1] < 0:
+        passed = False
+        reasons.append(f"off-policy DR difference {comparison.dr_diff:.3f}, 95 % CI "
+                       f"[{comparison.dr_diff_ci[0]:.3f}, {comparison.dr_diff_ci[1]:.3f}] below 0")
+    if passed:
+        reasons.append(f"no worse on the frozen set ({c} vs {k} of {len(frozen_champion)}) and off-policy")
+    return passed, reasons
