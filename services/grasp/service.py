@@ -37,6 +37,7 @@ from prometheus_client import CollectorRegistry
 from services.grasp.candidates import valid_depth_fractions
 from services.grasp.cnn import GraspCNN
 from services.grasp.config import GraspConfig, updated_config
+from services.grasp.exploration import ExplorationConfig, Explorer
 from services.grasp.metrics import GraspMetrics
 from services.grasp.model_slot import ModelInfo, ModelSlot, ReleaseRejected
 from services.grasp.planner import GraspPlanner, PlanResult
@@ -79,7 +80,12 @@ class GraspService:
             public_key_path=settings.public_key, num_threads=settings.threads, workdir=settings.model_workdir
         )
         self.sample_log: SampleLog | None = None
-        config = GraspConfig(mode=settings.mode)
+        exploration = ExplorationConfig(policy=settings.explore_policy, epsilon=settings.explore_epsilon,
+                                        top_k=settings.explore_top_k, budget_share=settings.explore_budget_share,
+                                        budget_window=settings.explore_budget_window)
+        config = GraspConfig(mode=settings.mode, exploration=exploration)
+        # One explorer for the service's life: its budget counts this gantry's plans, not one plan's.
+        self._explorer = Explorer(exploration)
         self._config_state: tuple[GraspConfig, int, datetime] = (config, 1, utc_now())
         self.node = ZenohNode(
             service=SERVICE_NAME, gantry_id=self.gantry_id, endpoint=settings.zenoh_connect, declare=self._declare, log=log
@@ -245,7 +251,7 @@ class GraspService:
         self, scene: LeafScene, config: GraspConfig, cnn: GraspCNN | None
     ) -> tuple[PlanResult, np.ndarray, float]:
         t0 = time.perf_counter()
-        result = GraspPlanner(config, cnn).plan(scene)
+        result = GraspPlanner(config, cnn, self._explorer).plan(scene)
         elapsed = time.perf_counter() - t0
         fractions = valid_depth_fractions(scene, result.pixels, config.patch_footprint_m)
         return result, fractions, elapsed

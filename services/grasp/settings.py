@@ -34,7 +34,11 @@ class GraspSettings(ServiceSettings):
     - ``SAMPLES_MAX_LIMIT``: the most samples one ``…/grasp/samples`` reply carries (default 256);
     - ``PLAN_REQUEST_WAIT_S``: how long a plan request waits for its cycle's scene (default 2 s);
     - ``FETCH_LATEST_RELEASE``: ask ``leafgrasp/site/models/graspcnn/latest`` at start-up (default true);
-    - ``LATEST_RELEASE_TIMEOUT_S``: how long that query waits (default 3 s).
+    - ``LATEST_RELEASE_TIMEOUT_S``: how long that query waits (default 3 s);
+    - ``EXPLORE_POLICY``: ``off`` (default) or ``epsilon``: whether this site's plans sometimes execute
+      a non-greedy candidate among the validated top ``EXPLORE_TOP_K`` (default 3), with probability
+      ``EXPLORE_EPSILON`` (default 0.1), at most ``EXPLORE_BUDGET_SHARE`` (default 0.1) of the last
+      ``EXPLORE_BUDGET_WINDOW`` (default 200) plans (services/grasp/exploration.py).
     """
 
     model_config = SettingsConfigDict(env_prefix="LEAFGRASP_GRASP_", extra="ignore", validate_default=True)
@@ -51,6 +55,11 @@ class GraspSettings(ServiceSettings):
     plan_request_wait_s: float = Field(default=2.0, ge=0, le=60)
     fetch_latest_release: bool = True
     latest_release_timeout_s: float = Field(default=3.0, gt=0, le=60)
+    explore_policy: Literal["off", "epsilon"] = "off"
+    explore_epsilon: float = Field(default=0.1, ge=0, le=1)
+    explore_top_k: int = Field(default=3, ge=1, le=20)
+    explore_budget_share: float = Field(default=0.1, ge=0, le=1)
+    explore_budget_window: int = Field(default=200, ge=1)
 
     @property
     def sample_db_path(self) -> Path:

@@ -10,6 +10,7 @@ optional `evaluation.json` beside the manifest records the evaluation gate's num
 
 from __future__ import annotations
 
+import builtins
 import contextlib
 import json
 import logging
@@ -309,7 +310,7 @@ class ModelRegistry:
             os.fsync(fh.fileno())
         return entry
 
-    def decisions(self) -> list[dict[str, Any]]:
+    def decisions(self) -> builtins.list[dict[str, Any]]:
         path = self.decisions_path
         if not path.exists():
             return []
