@@ -399,11 +399,15 @@ class JobManager:
             self._update(job_id, gate=decision)
             if not decision.passed:
                 log.info("training job %s rejected by the gate: %s", job_id, "; ".join(decision.reasons))
+                self.registry.record_decision("reject", None, job_id=job_id, candidate=manifest.version,
+                                              champion=champion, reasons=decision.reasons, deltas=decision.deltas)
                 return {"state": "rejected"}
 
             self._phase(job_id, "registering")
             version = self.registry.commit(staging, number)
         self.registry.set_challenger(version)
+        self.registry.record_decision("pass", version, job_id=job_id, champion=champion, reasons=decision.reasons,
+                                      deltas=decision.deltas)
         self._update(job_id, version=version)
 
         self._phase(job_id, "releasing")
