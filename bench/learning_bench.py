@@ -81,10 +81,30 @@ class World:
     physics: PhysicsTruth
 
 
-def make_world(seed: int, perception: Any, calibration_: Any) -> World:
-    from services.sim.scenes import generate_scene
+def make_world(seed: int, perception: Any, calibration_: Any, cache: Path | None = None) -> World:
+    """Render, perceive and sample the world's surfaces for the physics; with `cache`, a world made
+    before (same seed, level, scale) is read back instead (a local pickle the bench itself wrote)."""
+    import pickle
 
     level = _level(seed)
+    path = None if cache is None else cache / f"{seed}_{level}_{calibration_.width}.pkl"
+    if path is not None and path.exists():
+        with open(path, "rb") as fh:
+            world: World = pickle.load(fh)
+        return world
+    world = _make_world(seed, level, perception, calibration_)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        with open(tmp, "wb") as fh:
+            pickle.dump(world, fh, protocol=pickle.HIGHEST_PROTOCOL)
+        tmp.replace(path)
+    return world
+
+
+def _make_world(seed: int, level: str, perception: Any, calibration_: Any) -> World:
+    from services.sim.scenes import generate_scene
+
     generated = generate_scene(seed, level, calibration_)
     scene = perception.perceive(generated.pair.left_bgr, generated.pair.right_bgr, generated.calibration,
                                 scene_id=generated.name, camera_pose=generated.camera_pose)
@@ -332,9 +352,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     gate_seeds = list(range(LEARNING_GATE_SEEDS.start, LEARNING_GATE_SEEDS.start + args.gate))
     heldout = []
     for s in heldout_seeds:
-        heldout.append(make_world(s, perception, calib))
+        heldout.append(make_world(s, perception, calib, args.cache))
     progress(f"{len(heldout)} held-out plants perceived")
-    gate_worlds = [make_world(s, perception, calib) for s in gate_seeds]
+    gate_worlds = [make_world(s, perception, calib, args.cache) for s in gate_seeds]
     progress(f"{len(gate_worlds)} gate plants perceived")
     geo_heldout = _evaluate(heldout, None, GraspConfig(mode="geometric"))
 
@@ -364,7 +384,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         geo_live: list[bool] = []
         rolled_back = None
         for k in range(args.plants):
-            world = make_world(fleet_seed, perception, calib)
+            world = make_world(fleet_seed, perception, calib, args.cache)
             g = gantries[k % len(gantries)]
             rec = g.cycle(world)
             live.append(rec)
@@ -591,10 +611,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--budget", type=float, default=0.25)
     parser.add_argument("--teacher-weight", type=float, default=0.2)
     parser.add_argument("--epochs", type=int, default=40)
-    parser.add_argument("--train-budget-s", type=float, default=60.0)
+    parser.add_argument("--train-budget-s", type=float, default=90.0)
     parser.add_argument("--watch-worse-by", type=float, default=0.15)
     parser.add_argument("--watch-window", type=int, default=80)
-    parser.add_argument("--threads", type=int, default=2)
+    # One thread: on the shared 2 cores two torch threads ran training ~10x slower (PLATFORM.md).
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--cache", type=Path, default=None,
+                        help="folder to keep rendered+perceived worlds in (a rerun reads them back)")
     parser.add_argument("--out", type=Path, default=Path("bench/results/learning.json"))
     args = parser.parse_args(argv)
     if min(args.rounds, args.plants, args.gantries, args.heldout, args.gate) < 1:
