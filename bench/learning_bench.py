@@ -553,6 +553,32 @@ def _png(report: dict[str, Any], path: Path) -> None:
     cv2.imwrite(str(path), img)
 
 
+def _reliability_png(report: dict[str, Any], path: Path) -> None:
+    """Reliability diagram of the final model's S_ML on held-out logged executions (bar = plans)."""
+    import cv2
+
+    cal = report.get("final_calibration")
+    if not cal or not cal.get("bins"):
+        return
+    size, pad = 420, 60
+    img = np.full((size + 2 * pad, size + 2 * pad, 3), 255, np.uint8)
+
+    def px(x: float, y: float) -> tuple[int, int]:
+        return int(pad + x * size), int(pad + (1 - y) * size)
+
+    cv2.rectangle(img, px(0, 0), px(1, 1), (0, 0, 0), 1)
+    cv2.line(img, px(0, 0), px(1, 1), (180, 180, 180), 1)
+    top = max(b["count"] for b in cal["bins"])
+    for b in cal["bins"]:
+        cv2.rectangle(img, px(b["lo"], 0), px(b["hi"], 0.25 * b["count"] / top), (230, 210, 190), -1)
+        cv2.circle(img, px(b["mean_score"], b["success_rate"]), 5, (200, 80, 0), -1)
+    cv2.putText(img, f"Brier {cal['brier']:.3f}  ECE {cal['ece']:.3f}  n={cal['samples']}", (pad, pad - 20),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    cv2.putText(img, "mean S_ML in bin", (pad + 140, size + pad + 40), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    cv2.putText(img, "sampled share", (5, pad - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    cv2.imwrite(str(path), img)
+
+
 def _f0(value: float | None) -> str:
     return "" if value is None else f"{value:.0f}"
 
@@ -619,18 +645,29 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--cache", type=Path, default=None,
                         help="folder to keep rendered+perceived worlds in (a rerun reads them back)")
     parser.add_argument("--out", type=Path, default=Path("bench/results/learning.json"))
+    parser.add_argument("--replot", action="store_true", help="only redraw the .md and PNGs from --out's JSON")
     args = parser.parse_args(argv)
+    if args.replot:
+        report = json.loads(args.out.read_text(encoding="utf-8"))
+        _write_outputs(report, args.out, json_too=False)
+        return 0
     if min(args.rounds, args.plants, args.gantries, args.heldout, args.gate) < 1:
         print("learning_bench: every count must be at least 1", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.WARNING)
     report = run(args)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=1, default=str), encoding="utf-8")
-    args.out.with_suffix(".md").write_text(render_markdown(report), encoding="utf-8")
-    _png(report, args.out.with_name(args.out.stem + "_curve.png"))
+    _write_outputs(report, args.out)
     print(render_markdown(report))
     return 0
+
+
+def _write_outputs(report: dict[str, Any], out: Path, *, json_too: bool = True) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if json_too:
+        out.write_text(json.dumps(report, indent=1, default=str), encoding="utf-8")
+    out.with_suffix(".md").write_text(render_markdown(report), encoding="utf-8")
+    _png(report, out.with_name(out.stem + "_curve.png"))
+    _reliability_png(report, out.with_name(out.stem + "_reliability.png"))
 
 
 if __name__ == "__main__":

@@ -234,3 +234,29 @@ def test_release_gate_refuses_a_challenger_worse_on_the_frozen_set_or_off_policy
     bad_ope = PolicyComparison(plans=50, differing=10, dr_diff=-0.1, dr_diff_ci=(-0.2, -0.01))
     refused, reasons = release_gate([True], [True], bad_ope)
     assert not refused and "off-policy" in reasons[0]
+
+
+@pytest.mark.slow  # renders ~22 scenes and trains once
+def test_learning_bench_runs_the_whole_loop_and_records_every_decision(tmp_path):
+    import argparse
+
+    from bench.learning_bench import _write_outputs, render_markdown, run
+
+    args = argparse.Namespace(rounds=1, plants=20, gantries=2, heldout=2, gate=2, veto=0.5, epsilon=0.5, budget=1.0,
+                              teacher_weight=0.2, epochs=2, train_budget_s=30.0, watch_worse_by=0.15,
+                              watch_window=80, threads=1, cache=None, out=tmp_path / "l.json")
+    report = run(args)
+    (r,) = report["rounds"]
+    assert r["plants"] == 20 and r["explored"] >= 1
+    # Both gantries served the shipped default through a signed release before learning.
+    assert set(r["models_served"]) == {report["round0_heldout"]["model"]}
+    kinds = [d["kind"] for d in report["decisions"]]
+    assert kinds[0] == "release" and kinds[-1] in ("release", "reject")
+    gate = r["gate"]
+    assert gate["frozen_n"] == 2 and "ope" in gate and gate["train"]["outcome_samples"] > 0
+    if gate["passed"]:
+        assert r["served_after"] == report["decisions"][-1]["served"][0] != report["round0_heldout"]["model"]
+    else:
+        assert r["served_after"] == report["round0_heldout"]["model"]
+    _write_outputs(report, args.out)
+    assert "| 1 |" in render_markdown(report) and (tmp_path / "l_curve.png").stat().st_size > 1000
