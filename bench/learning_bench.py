@@ -537,7 +537,7 @@ def _png(report: dict[str, Any], path: Path) -> None:
                [r["fleet_success_ci"] for r in done], (0, 150, 0), xs[1:])]
     for k, (name, ys, cis, colour, sx) in enumerate(series):
         pts = [px(x + 0.04 * (k - 1), y) for x, y in zip(sx, ys, strict=True)]
-        for (x, _), ci in zip(sx, cis, strict=True):
+        for x, ci in zip(sx, cis, strict=True):
             if ci:
                 cv2.line(img, px(x + 0.04 * (k - 1), ci[0]), px(x + 0.04 * (k - 1), ci[1]), colour, 1)
         for a, b in zip(pts, pts[1:], strict=False):
