@@ -236,18 +236,19 @@ def test_release_gate_refuses_a_challenger_worse_on_the_frozen_set_or_off_policy
     assert not refused and "off-policy" in reasons[0]
 
 
-@pytest.mark.slow  # renders ~22 scenes and trains once
+@pytest.mark.slow  # renders ~36 scenes and trains once (~4 min on the shared cores)
 def test_learning_bench_runs_the_whole_loop_and_records_every_decision(tmp_path):
     import argparse
 
     from bench.learning_bench import _write_outputs, render_markdown, run
 
-    args = argparse.Namespace(rounds=1, plants=20, gantries=2, heldout=2, gate=2, veto=0.5, epsilon=0.5, budget=1.0,
+    args = argparse.Namespace(rounds=1, plants=32, gantries=2, heldout=2, gate=2, veto=0.5, epsilon=0.5, budget=1.0,
                               teacher_weight=0.2, epochs=2, train_budget_s=30.0, watch_worse_by=0.15,
                               watch_window=80, threads=1, cache=None, out=tmp_path / "l.json")
     report = run(args)
     (r,) = report["rounds"]
-    assert r["plants"] == 20 and r["explored"] >= 1
+    assert "skipped" not in r, "too few training plans: raise plants"
+    assert r["plants"] == 32 and r["explored"] >= 1
     # Both gantries served the shipped default through a signed release before learning.
     assert set(r["models_served"]) == {report["round0_heldout"]["model"]}
     kinds = [d["kind"] for d in report["decisions"]]
