@@ -13,6 +13,7 @@ output is one configuration: its success rate per set and its failures by the ph
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from collections import Counter
@@ -46,6 +47,9 @@ _OVERRIDES: dict[str, dict[str, Any]] = {
     "radius_19": {"gripper_clearance_radius_m": 0.019},
     "radius_19_own_8": {"gripper_clearance_radius_m": 0.019, "corridor_own_margin_m": 0.008},
     "slot_double_check": {"corridor_slot_below_m": 0.006},
+    "own_plane_4": {"corridor_own_plane_margin_m": 0.004},
+    "own_plane_6": {"corridor_own_plane_margin_m": 0.006},
+    "own_plane_8": {"corridor_own_plane_margin_m": 0.008},
     "no_vertical_estimate": {"estimate_vertical": False},
     "more_leaves": {"leaves_to_try": 8},
     "no_area_rank": {"graspable_area_ref_mm2": 0.0},
@@ -70,11 +74,11 @@ class _Perceived:
     scene: Any  # LeafScene
 
 
-def _perceive_all(n: int, sets: list[str]) -> list[_Perceived]:
-    from services.perception.pipeline import Perception
+def _perceive_all(n: int, sets: list[str], perception_overrides: dict[str, Any]) -> list[_Perceived]:
+    from services.perception.pipeline import Perception, PerceptionConfig
     from services.sim.scenes import generate_scene
 
-    perception = Perception()
+    perception = Perception(PerceptionConfig.model_validate(perception_overrides))
     out = []
     for set_name, level, pose_reported, first in VALIDATION_SETS:
         if set_name not in sets:
@@ -125,6 +129,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--n", type=int, default=24, help="scenes per validation set")
     parser.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, of {', '.join(VARIANTS)}")
     parser.add_argument("--sets", default=",".join(BENCH_SETS), help="comma-separated validation twins of these sets")
+    parser.add_argument("--perception", default="{}", metavar="JSON",
+                        help='perception config overrides for every variant, e.g. \'{"depth": {"min_depth_m": 0.2}}\'')
     args = parser.parse_args(argv)
     names = [v.strip() for v in args.variants.split(",") if v.strip()]
     sets = [s.strip() for s in args.sets.split(",") if s.strip()]
@@ -132,8 +138,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if unknown or args.n < 1:
         print(f"bench.validation: unknown variant(s)/set(s) {unknown} or --n < 1", file=sys.stderr)
         return 2
+    try:
+        perception_overrides = json.loads(args.perception)
+    except json.JSONDecodeError as exc:
+        print(f"bench.validation: --perception is not JSON: {exc}", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
-    scenes = _perceive_all(args.n, sets)
+    scenes = _perceive_all(args.n, sets, perception_overrides)
     print(f"| variant | {' | '.join(sets)} | failures by rule | grasp ms |")
     print(f"|---|{'---|' * len(sets)}---|---|")
     for name in names:

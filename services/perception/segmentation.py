@@ -37,7 +37,11 @@ class SegmentationConfig(BaseModel):
     backend: str = Field("classical", pattern="^(classical|yolo_onnx)$")
     scale: float = Field(0.4, gt=0, le=1.0, description="classical backend works at this image scale")
     exg_threshold: float = Field(0.1, description="excess-green chromaticity (2g−r−b) above which a pixel is vegetation")
-    min_brightness: float = Field(45.0, description="R+G+B below this is too dark to judge colour")
+    # Dark-green and shaded leaves reach R+G+B of 50–70; after the blur below their excess green is
+    # still clear there (chosen on perception-tuning scenes 25000–25005 of the wide levels).
+    min_brightness: float = Field(25.0, description="R+G+B below this is too dark to judge colour")
+    colour_blur_sigma_px: float = Field(1.0, ge=0, description="Gaussian blur at working scale before the colour test: "
+                                        "sensor noise on dark leaves flips single pixels")
     stem_width_m: float = Field(0.007, gt=0, description="structures thinner than this are stems/petioles")
     depth_jump_rel: float = Field(0.012, gt=0, description="relative depth step between neighbours that separates leaves")
     seed_fraction: float = Field(0.15, ge=0, lt=1, description="a seed's inscribed radius is at least this share of its blob's largest")
@@ -47,6 +51,14 @@ class SegmentationConfig(BaseModel):
     merge_max_normal_deg: float = Field(25.0, gt=0, description="normal angle above which two blobs are two leaves")
     min_seed_radius_m: float = Field(0.004, gt=0, description="smallest inscribed radius of a leaf seed")
     min_leaf_area_cm2: float = Field(0.6, ge=0)
+    # Texture, veins and highlights split one leaf into touching pieces that the seed merge keeps
+    # apart (their colours differ); a long, step-free shared boundary joins them (chosen with the
+    # colour values above; 0.15 and 0.35 each lost recall there).
+    merge_boundary_share: float = Field(0.25, ge=0, description="two touching instances whose shared boundary is "
+                                        "at least this share of the smaller one's perimeter and has no depth step "
+                                        "are one leaf (0: off)")
+    merge_max_step_share: float = Field(0.15, ge=0, le=1, description="...at most this share of that boundary "
+                                        "may be a depth step")
     yolo_model_path: Path | None = None
     yolo_confidence: float = Field(0.35, ge=0, le=1)
     yolo_iou: float = Field(0.5, ge=0, le=1)
@@ -102,6 +114,57 @@ def _fill_nearest(depth: np.ndarray) -> np.ndarray:
     return values[nearest - 1]
 
 
+def _merge_fragments(labels: np.ndarray, jump: np.ndarray, min_boundary_share: float,
+                     max_step_share: float) -> np.ndarray:
+    """Join instances that touch along a long, step-free boundary: pieces of one leaf that texture,
+    veins or highlights split, not two leaves (those meet at a depth step or at a short neck).
+
+    A shared boundary is counted over horizontal and vertical neighbours, adjacent or across the
+    watershed's one-pixel line (half the sum: a boundary without a line is seen by both); an
+    instance's perimeter is its pixels next to any other label or background.
+    """
+    lab = labels.astype(np.int64)
+    n = int(lab.max()) + 1
+    if n <= 2:
+        return labels
+    pairs = []
+    steps = []
+    for a, b, st in ((lab[:, :-2], lab[:, 2:], jump[:, 1:-1]), (lab[:-2, :], lab[2:, :], jump[1:-1, :]),
+                     (lab[:, :-1], lab[:, 1:], jump[:, 1:]), (lab[:-1, :], lab[1:, :], jump[1:, :])):
+        m = (a > 0) & (b > 0) & (a != b)
+        lo, hi = np.minimum(a[m], b[m]), np.maximum(a[m], b[m])
+        pairs.append(lo * n + hi)
+        steps.append(st[m])
+    key = np.concatenate(pairs)
+    if key.size == 0:
+        return labels
+    step = np.concatenate(steps).astype(np.float64)
+    uniq, inv = np.unique(key, return_inverse=True)
+    length = np.bincount(inv).astype(np.float64)
+    step_share = np.bincount(inv, weights=step) / length
+    edge = (lab > 0) & (cv2.morphologyEx(lab.astype(np.float32), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0)
+    perimeter = np.bincount(lab[edge], minlength=n).astype(np.float64)
+    parent = np.arange(n)
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = int(parent[i])
+        return i
+
+    lo, hi = uniq // n, uniq % n
+    share = 0.5 * length / np.maximum(np.minimum(perimeter[lo], perimeter[hi]), 1.0)
+    for k in np.argsort(-share):
+        if share[k] < min_boundary_share:
+            break
+        if step_share[k] <= max_step_share:
+            ra, rb = find(int(lo[k])), find(int(hi[k]))
+            if ra != rb:
+                parent[rb] = ra
+    roots = np.array([find(i) for i in range(n)])
+    return roots[labels]
+
+
 def _upscale_labels(labels: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     if (labels.shape[1], labels.shape[0]) == size:
         return labels
@@ -127,7 +190,8 @@ class ClassicalSegmenter(Segmenter):
         small = cv2.resize(left_bgr, size, interpolation=cv2.INTER_AREA) if cfg.scale != 1 else left_bgr
         depth = cv2.resize(depth_m, size, interpolation=cv2.INTER_NEAREST) if cfg.scale != 1 else depth_m
         fx = fx_px * cfg.scale
-        veg: np.ndarray = excess_green_mask(small, cfg.exg_threshold, cfg.min_brightness).astype(np.uint8)
+        colour = cv2.GaussianBlur(small, (0, 0), cfg.colour_blur_sigma_px) if cfg.colour_blur_sigma_px > 0 else small
+        veg: np.ndarray = excess_green_mask(colour, cfg.exg_threshold, cfg.min_brightness).astype(np.uint8)
         veg = cv2.morphologyEx(veg, cv2.MORPH_OPEN, _disk(1))
         empty = Segmentation(np.zeros((h, w), np.uint16), np.zeros((h, w), bool), {})
         if int(veg.sum()) < 20:
@@ -174,6 +238,8 @@ class ClassicalSegmenter(Segmenter):
         cv2.watershed(flood, markers)
         markers[(markers == n_seeds + 1) | (markers < 0)] = 0
         markers[~leafy] = 0
+        if cfg.merge_boundary_share > 0:
+            markers = _merge_fragments(markers, jump, cfg.merge_boundary_share, cfg.merge_max_step_share)
         labels, count = self._finalise(markers, depth, fx, cfg.min_leaf_area_cm2)
         labels = labels.astype(np.uint16)
         full = _upscale_labels(labels, (w, h))
