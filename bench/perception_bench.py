@@ -25,7 +25,7 @@ import numpy as np
 from bench.middlebury import DATA_DIR, StereoSample, disparity_errors, load_aloe, load_jadeplant_q, plain_sgbm
 from services.perception.depth import DepthConfig, SgbmDepth
 from services.perception.pipeline import Perception
-from services.sim.plant import DIFFICULTIES, generate_world
+from services.sim.plant import ALL_DIFFICULTIES, generate_world
 from services.sim.render import render_pair
 from services.sim.scenes import DEFAULT_CALIBRATION, difficulty_for
 
@@ -181,8 +181,9 @@ def machine_info() -> dict[str, Any]:
     }
 
 
-def run_benchmark(n: int, seed: int, *, middlebury: bool = True,
+def run_benchmark(n: int, seed: int, *, middlebury: bool = True, difficulty: str | None = None,
                   log: Callable[[str], None] = lambda s: print(s, file=sys.stderr)) -> dict[str, Any]:
+    """`difficulty` None: easy, medium, hard in turn; else every scene at that generator level."""
     cv2.setNumThreads(2)
     machine = machine_info()
     perception = Perception()
@@ -191,15 +192,17 @@ def run_benchmark(n: int, seed: int, *, middlebury: bool = True,
     perception.perceive(warm.left_bgr, warm.right_bgr, DEFAULT_CALIBRATION)
     results: list[SceneResult] = []
     for i in range(n):
-        result = evaluate_scene(seed + i, difficulty_for(i), perception)
+        result = evaluate_scene(seed + i, difficulty or difficulty_for(i), perception)
         results.append(result)
         log(f"scene {result.seed} {result.difficulty:6s}: recall {result.recalled}/{result.gt_leaves}, "
             f"total {result.timing_ms['total']:.0f} ms, render {result.render_s:.2f} s")
     report: dict[str, Any] = {
-        "command": f"python -m bench.perception_bench --n {n} --seed {seed}",
+        "command": f"python -m bench.perception_bench --n {n} --seed {seed}"
+                   + (f" --difficulty {difficulty}" if difficulty else ""),
         "machine": machine,
         "config": {
-            "scenes": n, "seeds": [seed, seed + n - 1], "difficulty": "mixed: easy, medium, hard in turn",
+            "scenes": n, "seeds": [seed, seed + n - 1],
+            "difficulty": difficulty or "mixed: easy, medium, hard in turn",
             "resolution": [DEFAULT_CALIBRATION.width, DEFAULT_CALIBRATION.height],
             "min_visible_px": MIN_VISIBLE_PX, "iou_match": IOU_MATCH, "depth_tolerance_m": DEPTH_TOLERANCE_M,
             "depth_backend": perception.depth.name, "segmentation_backend": perception.segmenter.name,
@@ -207,7 +210,7 @@ def run_benchmark(n: int, seed: int, *, middlebury: bool = True,
         },
         "overall": summarise(results),
         "by_difficulty": {d: summarise([r for r in results if r.difficulty == d])
-                          for d in DIFFICULTIES if any(r.difficulty == d for r in results)},
+                          for d in ALL_DIFFICULTIES if any(r.difficulty == d for r in results)},
         "timing_ms": {stage: _median_p90([r.timing_ms[stage] for r in results]) for stage in TIMED_STAGES},
         "generation_s": {"render": _median_p90([r.render_s for r in results]),
                          "world": _median_p90([r.world_s for r in results])},
@@ -286,10 +289,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=20000, help="first seed; keep clear of tuning and test seeds")
     parser.add_argument("--out", type=Path, default=Path("bench/results/perception.json"))
     parser.add_argument("--no-middlebury", action="store_true")
+    parser.add_argument("--difficulty", choices=ALL_DIFFICULTIES, default=None,
+                        help="every scene at this generator level (default: easy, medium, hard in turn)")
     args = parser.parse_args(argv)
     if args.n < 1:
         parser.error("--n must be at least 1")
-    report = run_benchmark(args.n, args.seed, middlebury=not args.no_middlebury)
+    report = run_benchmark(args.n, args.seed, middlebury=not args.no_middlebury, difficulty=args.difficulty)
     report["command"] += f" --out {args.out}"
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1))
