@@ -35,6 +35,8 @@ from pydantic_settings import (
     SettingsConfigDict,
 )
 
+from shared.zenoh_io.access import ZenohCredentials, load_credentials
+
 __all__ = ["ENV_PREFIX", "MIN_TOKEN_LENGTH", "ServiceSettings"]
 
 log = logging.getLogger(__name__)
@@ -62,6 +64,9 @@ class ServiceSettings(BaseSettings):
 
     gantry_id: str = "g1"
     zenoh_connect: str = "tcp/127.0.0.1:7447"
+    # A 0600 JSON file {"user", "password"} (`shared.zenoh_io.access`); required outside
+    # development: the site's router refuses sessions without credentials.
+    zenoh_credentials: Path | None = None
     http_host: str = "127.0.0.1"
     http_port: int = Field(default=8100, ge=0, le=65535)
     api_token: SecretStr | None = None
@@ -100,6 +105,15 @@ class ServiceSettings(BaseSettings):
         # LEAFGRASP_API_TOKEN= (set but empty) means "no token", not "the empty token".
         return None if value == "" else value
 
+    @field_validator("zenoh_credentials", mode="before")
+    @classmethod
+    def _empty_path_is_none(cls, value: object) -> object:
+        return None if value == "" else value
+
+    def zenoh_auth(self) -> ZenohCredentials | None:
+        """The credentials from `zenoh_credentials` (ValueError if unreadable by policy), or None."""
+        return None if self.zenoh_credentials is None else load_credentials(self.zenoh_credentials)
+
     @field_validator("log_level", mode="before")
     @classmethod
     def _upper_level(cls, value: object) -> object:
@@ -109,6 +123,11 @@ class ServiceSettings(BaseSettings):
     def _check_token(self) -> ServiceSettings:
         token = self.api_token.get_secret_value() if self.api_token is not None else None
         weak = token is not None and (token.lower() in _UNSAFE_TOKENS or len(token) < MIN_TOKEN_LENGTH)
+        if self.environment == "production" and self.zenoh_connect.strip() and self.zenoh_credentials is None:
+            raise ValueError(
+                "zenoh_credentials is required when environment is 'production' and zenoh_connect is set "
+                "(the site's router admits only authenticated services)"
+            )
         if self.environment == "development":
             if weak:
                 log.warning("api_token is weak; accepted only because environment is development")

@@ -82,7 +82,8 @@ class GraspService:
         config = GraspConfig(mode=settings.mode)
         self._config_state: tuple[GraspConfig, int, datetime] = (config, 1, utc_now())
         self.node = ZenohNode(
-            service=SERVICE_NAME, gantry_id=self.gantry_id, endpoint=settings.zenoh_connect, declare=self._declare, log=log
+            service=SERVICE_NAME, gantry_id=self.gantry_id, endpoint=settings.zenoh_connect, declare=self._declare, log=log,
+            credentials=settings.zenoh_auth(),
         )
         self._tasks = BackgroundTasks(log)  # plans and pruning; the node owns the subscriptions' tasks
         self._log_tasks: set[asyncio.Task[Any]] = set()

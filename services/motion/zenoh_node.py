@@ -21,7 +21,7 @@ import zenoh
 from services.motion.config import MotionSettings
 from services.motion.outbox import OutcomeOutbox
 from services.motion.schemas import EstopResult, MotionStatus
-from shared.errors import LeafGraspError
+from shared.errors import BadInput, LeafGraspError
 from shared.messages import EstopRequest
 from shared.wire import decode, encode
 from shared.zenoh_io.keys import Topic
@@ -54,7 +54,7 @@ class MotionNode:
         self.outbox = outbox
         self.node = ZenohNode(
             service="motion", gantry_id=settings.gantry_id, endpoint=settings.zenoh_connect,
-            declare=self._declare, log=log,
+            declare=self._declare, log=log, credentials=settings.zenoh_auth(),
         )
         self.delivered = 0
 
@@ -70,13 +70,15 @@ class MotionNode:
         node.spawn(self._deliver_outcomes(), "motion-outcome-delivery")
 
     async def _on_estop(self, payload: bytes) -> None:
+        # Only a well-formed request stops the machine: the router's access control admits
+        # e-stops from the site's operators alone, and noise on the key (a stray or truncated
+        # put) must not halt a gantry mid-job. The refusal is logged by the node.
         try:
             request, _ = decode(payload, EstopRequest)
-            reason = request.reason
-        except LeafGraspError:
-            reason = "e-stop request (undecodable payload)"  # an e-stop is honoured whatever it says
-        log.error("e-stop over Zenoh: %s", reason)
-        await self.control.estop(reason, source="zenoh")
+        except LeafGraspError as exc:
+            raise BadInput(f"e-stop request refused: payload does not decode as {EstopRequest.SCHEMA} ({exc.message})") from exc
+        log.error("e-stop over Zenoh: %s", request.reason)
+        await self.control.estop(request.reason, source="zenoh")
 
     async def _publish_state(self) -> None:
         key = self.node.key(Topic.MOTION_STATE)

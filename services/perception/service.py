@@ -159,7 +159,8 @@ class PerceptionService:
         self.camera: StereoCamera = camera if camera is not None else make_camera(settings.camera_config())
         self.perception = perception
         self.node = ZenohNode(
-            service=SERVICE_NAME, gantry_id=self.gantry_id, endpoint=settings.zenoh_connect, declare=self._declare, log=log
+            service=SERVICE_NAME, gantry_id=self.gantry_id, endpoint=settings.zenoh_connect, declare=self._declare, log=log,
+            credentials=settings.zenoh_auth(),
         )
         self._tasks = BackgroundTasks(log)
         self._perceive_pool = ThreadPoolExecutor(1, thread_name_prefix="perceive")

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.site.supervisor import ChildSpec
+from shared.zenoh_io.access import credentials_path, user_for
 
 __all__ = ["GantryPorts", "StackLayout", "gantry_ports", "stack_specs", "service_command", "TRAINER_PORT",
            "ROUTER_PORT", "SERVICES"]
@@ -48,6 +49,18 @@ class StackLayout:
         return self.root / "keys"
 
     @property
+    def zenoh_dir(self) -> Path:
+        """Zenoh credentials (0700; one 0600 file per service, the router's dictionary)."""
+        return self.root / "zenoh"
+
+    def zenoh_credentials(self, service: str, gantry_id: str | None = None) -> Path:
+        return credentials_path(self.zenoh_dir, user_for(service, gantry_id))
+
+    @property
+    def gantry_ids(self) -> list[str]:
+        return [f"g{i}" for i in range(1, self.gantries + 1)]
+
+    @property
     def private_key(self) -> Path:
         return self.keys_dir / "release_signing_key.pem"
 
@@ -79,17 +92,20 @@ def _gantry_env(layout: StackLayout, index: int) -> dict[str, dict[str, str]]:
         **layout.extra_env,
     }
     gantry_link, gripper_link = str(data / "sim" / "gantry"), str(data / "sim" / "gripper")
+    def creds(service: str) -> dict[str, str]:
+        return {"LEAFGRASP_ZENOH_CREDENTIALS": str(layout.zenoh_credentials(service, gid))}
+
     return {
         "sim": {**common, "LEAFGRASP_SIM_HTTP_PORT": str(ports.sim), "LEAFGRASP_SIM_GANTRY_LINK": gantry_link,
                 "LEAFGRASP_SIM_GRIPPER_LINK": gripper_link, "LEAFGRASP_SIM_BED_SEED": str(index)},
         "perception": {**common, "LEAFGRASP_PERCEPTION_HTTP_PORT": str(ports.perception),
                        "LEAFGRASP_PERCEPTION_CAMERA": "sim",
-                       "LEAFGRASP_PERCEPTION_SIM_URL": f"http://{layout.host}:{ports.sim}"},
+                       "LEAFGRASP_PERCEPTION_SIM_URL": f"http://{layout.host}:{ports.sim}", **creds("perception")},
         "grasp": {**common, "LEAFGRASP_GRASP_HTTP_PORT": str(ports.grasp),
-                  "LEAFGRASP_GRASP_PUBLIC_KEY": str(layout.public_key)},
+                  "LEAFGRASP_GRASP_PUBLIC_KEY": str(layout.public_key), **creds("grasp")},
         "motion": {**common, "LEAFGRASP_MOTION_HTTP_PORT": str(ports.motion),
                    "LEAFGRASP_MOTION_GANTRY_PORT": gantry_link, "LEAFGRASP_MOTION_GRIPPER_PORT": gripper_link,
-                   "LEAFGRASP_MOTION_PLAN_SOURCE": "zenoh"},
+                   "LEAFGRASP_MOTION_PLAN_SOURCE": "zenoh", **creds("motion")},
     }
 
 
@@ -102,6 +118,7 @@ def trainer_env(layout: StackLayout) -> dict[str, str]:
         "LEAFGRASP_TRAINER_HTTP_PORT": str(TRAINER_PORT),
         "LEAFGRASP_TRAINER_DATA_DIR": str(layout.root / "trainer"),
         "LEAFGRASP_TRAINER_PRIVATE_KEY_PATH": str(layout.private_key),
+        "LEAFGRASP_ZENOH_CREDENTIALS": str(layout.zenoh_credentials("trainer")),
         **layout.extra_env,
     }
 
@@ -109,8 +126,10 @@ def trainer_env(layout: StackLayout) -> dict[str, str]:
 def stack_specs(layout: StackLayout, python: str = sys.executable) -> list[ChildSpec]:
     """Router, then per gantry sim → perception → grasp → motion, then the trainer."""
     base = f"http://{layout.host}"
-    specs = [ChildSpec("router", (python, *service_command("router"), "--listen", f"tcp/{layout.host}:{ROUTER_PORT}"),
-                       {}, tcp_port=ROUTER_PORT)]
+    # The router admits only the users whose credentials `up.ensure_keys` wrote, each with its grants.
+    router_argv = (python, *service_command("router"), "--listen", f"tcp/{layout.host}:{ROUTER_PORT}",
+                   "--auth-dir", str(layout.zenoh_dir))
+    specs = [ChildSpec("router", router_argv, {}, tcp_port=ROUTER_PORT)]
     for index in range(1, layout.gantries + 1):
         envs = _gantry_env(layout, index)
         ports = gantry_ports(index)

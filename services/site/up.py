@@ -1,4 +1,4 @@
-"""The whole site as child processes on 127.0.0.1 (`leafgrasp up`), and the key pair it needs."""
+"""The whole site as child processes on 127.0.0.1 (`leafgrasp up`), and the keys and credentials it needs."""
 
 from __future__ import annotations
 
@@ -12,11 +12,14 @@ from services.site.supervisor import Supervisor
 __all__ = ["ensure_keys", "run_stack"]
 
 def ensure_keys(layout: StackLayout) -> None:
-    """The site's release-signing key pair (trainer: private; gantries: public), made once."""
+    """The site's release-signing key pair (trainer: private; gantries: public), made once, and
+    fresh Zenoh credentials for every service (a new start rotates them)."""
     from shared.signing import generate_keypair
+    from shared.zenoh_io.access import generate_credentials
 
     if not layout.private_key.exists():
         generate_keypair(layout.keys_dir)
+    generate_credentials(layout.zenoh_dir, layout.gantry_ids)
 
 
 async def run_stack(layout: StackLayout, *, until: asyncio.Event | None = None) -> int:

@@ -178,7 +178,7 @@ class TrainerService:
         self.settings = settings
         self.metrics = metrics
         self.node = ZenohNode(service="trainer", gantry_id=None, endpoint=settings.zenoh_connect,
-                              declare=self._declare, log=log)
+                              declare=self._declare, log=log, credentials=settings.zenoh_auth())
         self.store: SiteDataset | None = None
         self.registry: ModelRegistry | None = None
         self.signer: ReleaseSigner | None = None

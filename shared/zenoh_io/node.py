@@ -20,6 +20,7 @@ import zenoh
 
 from shared.errors import DependencyUnavailable, LeafGraspError
 from shared.tasks import BackgroundTasks
+from shared.zenoh_io.access import ZenohCredentials
 from shared.zenoh_io.keys import key_for
 from shared.zenoh_io.liveliness import declare_alive
 from shared.zenoh_io.pubsub import AsyncSubscriber
@@ -33,7 +34,8 @@ SampleHandler = Callable[[zenoh.Sample], Awaitable[None]]
 
 
 class ZenohNode:
-    """`service` of `gantry_id` (None for site-wide services, which declare no token)."""
+    """`service` of `gantry_id` (None for site-wide services, which declare no token); with
+    `credentials` its session authenticates (a locked-down router refuses it otherwise)."""
 
     def __init__(
         self,
@@ -43,10 +45,12 @@ class ZenohNode:
         endpoint: str | list[str],
         declare: Callable[[ZenohNode], Awaitable[None]] | None = None,
         log: logging.Logger | None = None,
+        credentials: ZenohCredentials | None = None,
     ) -> None:
         self.service = service
         self.gantry_id = gantry_id
         self.endpoint = endpoint
+        self._credentials = credentials
         self._log = log or logging.getLogger(f"{__name__}.{service}")
         self.tasks = BackgroundTasks(self._log)
         self._declare = declare
@@ -92,7 +96,7 @@ class ZenohNode:
         self.tasks.spawn(self._connect(), f"{self.service} zenoh connect")
 
     async def _connect(self) -> None:
-        session = await connect_until_available(self.endpoint)
+        session = await connect_until_available(self.endpoint, credentials=self._credentials)
         if self._stopping:
             await close_session(session)
             return

@@ -9,11 +9,13 @@ import contextlib
 import json
 import logging
 import time
+from pathlib import Path
 from typing import Any
 
 import zenoh
 
 from shared.errors import DependencyUnavailable
+from shared.zenoh_io.access import ROUTER_DICTIONARY, ZenohCredentials, acl_config, read_dictionary
 
 __all__ = [
     "SHM_POOL_BYTES",
@@ -23,6 +25,7 @@ __all__ = [
     "open_session",
     "open_session_async",
     "router_config",
+    "router_config_dict",
 ]
 
 log = logging.getLogger(__name__)
@@ -37,13 +40,17 @@ def _endpoints(endpoint: str | list[str]) -> list[str]:
 SHM_POOL_BYTES = 48 * 1024 * 1024
 
 
-def client_config(endpoint: str | list[str], *, connect_timeout_ms: int = -1) -> zenoh.Config:
+def client_config(
+    endpoint: str | list[str], *, connect_timeout_ms: int = -1, credentials: ZenohCredentials | None = None
+) -> zenoh.Config:
     """A client session config connected to the router at `endpoint`.
 
     ``connect_timeout_ms=-1`` makes `zenoh.open` wait for the router instead of failing at once
     (compose and ``leafgrasp up`` start services and router together); give a finite timeout
     where failing fast is better (CLI tools). After a loss the session reconnects by itself
     (retry 100 ms doubling to 500 ms) and re-declares its subscribers, queryables and tokens.
+    With `credentials` the session authenticates with user/password (a router with a dictionary
+    refuses sessions without them).
     """
     cfg = zenoh.Config()
     cfg.insert_json5("mode", '"client"')
@@ -55,16 +62,41 @@ def client_config(endpoint: str | list[str], *, connect_timeout_ms: int = -1) ->
     # default 16 MiB only one 10.9 MB scene fits: while a receiver still holds the last one the next
     # falls back to the socket (3 → 17 ms). Four scenes' worth; pages are only touched when used.
     cfg.insert_json5("transport/shared_memory/transport_optimization/pool_size", str(SHM_POOL_BYTES))
+    if credentials is not None:
+        cfg.insert_json5("transport/auth/usrpwd", json.dumps({"user": credentials.user,
+                                                              "password": credentials.password}))
     return cfg
 
 
-def router_config(listen_endpoint: str | list[str]) -> zenoh.Config:
-    """A router-mode config listening on `listen_endpoint`; no scouting, no gossip."""
+def router_config_dict(
+    listen_endpoint: str | list[str], *, auth_dir: Path | None = None, dictionary_path: str | None = None
+) -> dict[str, Any]:
+    """The router's config as JSON-able data (what `router_config` loads, what compose's zenohd reads).
+
+    With `auth_dir` (made by `access.generate_credentials`) the router authenticates every
+    session against ``router/usrpwd.txt`` and applies the access control derived from its user
+    names: deny by default, each service its grants. `dictionary_path` is where the router
+    process finds that file, when it differs from here (a container's mount).
+    """
+    config: dict[str, Any] = {
+        "mode": "router",
+        "listen": {"endpoints": _endpoints(listen_endpoint)},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }
+    if auth_dir is not None:
+        dictionary = auth_dir / ROUTER_DICTIONARY
+        users = read_dictionary(dictionary)
+        config["transport"] = {"auth": {"usrpwd": {"dictionary_file": dictionary_path or str(dictionary)}}}
+        config["access_control"] = acl_config(users)
+    return config
+
+
+def router_config(listen_endpoint: str | list[str], *, auth_dir: Path | None = None) -> zenoh.Config:
+    """A router-mode config listening on `listen_endpoint`; no scouting, no gossip; with `auth_dir`
+    user/password authentication and deny-by-default access control (`router_config_dict`)."""
     cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"router"')
-    cfg.insert_json5("listen/endpoints", json.dumps(_endpoints(listen_endpoint)))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("scouting/gossip/enabled", "false")
+    for key, value in router_config_dict(listen_endpoint, auth_dir=auth_dir).items():
+        cfg.insert_json5(key, json.dumps(value))
     return cfg
 
 
@@ -129,13 +161,15 @@ async def close_session(session: zenoh.Session | None, token: zenoh.LivelinessTo
         await asyncio.to_thread(session.close)  # type: ignore[arg-type]
 
 
-async def connect_until_available(endpoint: str | list[str], *, max_delay_s: float = 2.0) -> zenoh.Session:
+async def connect_until_available(
+    endpoint: str | list[str], *, max_delay_s: float = 2.0, credentials: ZenohCredentials | None = None
+) -> zenoh.Session:
     """Open a client session, retrying with backoff until the router answers (or the task is cancelled).
 
     Services start before (or survive without) the router: they report not-ready meanwhile and
     connect as soon as it appears, logging the first failure and every 30th after it.
     """
-    config = client_config(endpoint, connect_timeout_ms=1000)
+    config = client_config(endpoint, connect_timeout_ms=1000, credentials=credentials)
     delay, tries = 0.2, 0
     while True:
         try:

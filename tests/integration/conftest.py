@@ -37,8 +37,9 @@ def free_port(host: str = "127.0.0.1") -> int:
 class RouterProcess:
     """``python -m shared.router`` on a fixed endpoint, startable again after a kill."""
 
-    def __init__(self, port: int, host: str = "127.0.0.1") -> None:
+    def __init__(self, port: int, host: str = "127.0.0.1", extra_args: tuple[str, ...] = ()) -> None:
         self.endpoint = f"tcp/{host}:{port}"
+        self.extra_args = extra_args  # e.g. ("--auth-dir", DIR): a locked-down router
         self.proc: subprocess.Popen[str] | None = None
         self.output: collections.deque[str] = collections.deque(maxlen=200)
         self._drainer: threading.Thread | None = None
@@ -58,7 +59,7 @@ class RouterProcess:
         ready = threading.Event()
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "shared.router", "--listen", self.endpoint],
+            [sys.executable, "-m", "shared.router", "--listen", self.endpoint, *self.extra_args],
             cwd=REPO_ROOT,
             env=env,
             stdout=subprocess.PIPE,

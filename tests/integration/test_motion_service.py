@@ -350,13 +350,13 @@ async def test_motion_is_on_zenoh_whatever_its_plan_source(
                 assert svc.latch is not None and (svc.latch.source, svc.latch.reason) == ("zenoh", "drill over zenoh")
                 await _next_state(states, lambda s: s.estopped)
                 await svc.reset()
-                # A payload nobody can decode is still an e-stop, and the follower goes on.
+                # A payload that does not decode is refused (only well-formed requests from the
+                # operators the router admits stop a gantry), and the follower goes on: the next
+                # request, handled after it in order, is the one that latches.
                 peer.put(key_for("g1", Topic.MOTION_ESTOP), b"\x00 not a message")
-                await async_wait_for(lambda: svc.latch is not None, what="the e-stop latch, undecodable request")
-                assert svc.latch is not None and "undecodable" in svc.latch.reason
-                await svc.reset()
                 peer.put(key_for("g1", Topic.MOTION_ESTOP), encode(EstopRequest(reason="again")))
-                await async_wait_for(lambda: svc.latch is not None and svc.latch.reason == "again", what="a third e-stop")
+                await async_wait_for(lambda: svc.latch is not None, what="the e-stop latch after a refused payload")
+                assert svc.latch is not None and svc.latch.reason == "again"
     finally:
         published.close()
         states.close()

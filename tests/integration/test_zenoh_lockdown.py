@@ -1,0 +1,157 @@
+"""The stranger test: a real router locked down by `leafgrasp up`'s credentials and access control.
+
+Sessions without credentials, with a wrong password or an unknown user are refused at the door;
+an authenticated service that reaches for another's keys (perception posing as an operator,
+as grasp, as motion, as the trainer) is stopped by the router's deny-by-default ACL, while the
+legitimate flows (operator e-stop, motion asking grasp for a plan, outcome delivery, the
+trainer's pull and release, liveliness discovery) go through. The same script against an open
+router lets every forgery through: the test can tell the two apart.
+
+Absence is shown without sleeping: the forger's last, permitted message (a scene) travels the
+same session behind its forgeries, so once grasp sees that scene the router has judged them all.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from shared.errors import DependencyUnavailable
+from shared.zenoh_io.access import ZenohCredentials, generate_credentials
+from shared.zenoh_io.keys import SiteTopic, Topic, alive_key, alive_pattern, key_for, site_key
+from shared.zenoh_io.session import client_config, open_session
+from tests.integration.conftest import RouterProcess, free_port
+from tests.support.wait import wait_for
+
+pytestmark = pytest.mark.timeout(120)
+
+G = "g1"
+ESTOP, PLAN_REQ = key_for(G, Topic.MOTION_ESTOP), key_for(G, Topic.GRASP_PLAN_REQUEST)
+OUTCOME, SAMPLES = key_for(G, Topic.MOTION_OUTCOME), key_for(G, Topic.GRASP_SAMPLES)
+PLAN, SCENE = key_for(G, Topic.GRASP_PLAN), key_for(G, Topic.PERCEPTION_SCENE)
+RELEASE = site_key(SiteTopic.MODELS_GRASPCNN)
+
+
+class Inbox:
+    """Payloads received on one key, from a Zenoh callback thread."""
+
+    def __init__(self) -> None:
+        self.items: list[bytes] = []
+        self._lock = threading.Lock()
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self.items.append(sample.payload.to_bytes())
+
+    def got(self) -> list[bytes]:
+        with self._lock:
+            return list(self.items)
+
+
+@pytest.fixture(params=["locked", "open"])
+def site(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[tuple[str, dict[str, ZenohCredentials] | None]]:
+    creds = generate_credentials(tmp_path / "zenoh", [G])
+    extra = ("--auth-dir", str(tmp_path / "zenoh")) if request.param == "locked" else ()
+    router = RouterProcess(free_port(), extra_args=extra)
+    router.start()
+    try:
+        yield router.endpoint, (creds if request.param == "locked" else None)
+    finally:
+        router.kill()
+
+
+def _open(endpoint: str, creds: ZenohCredentials | None, timeout_ms: int = 5000) -> zenoh.Session:
+    return open_session(client_config(endpoint, connect_timeout_ms=timeout_ms, credentials=creds), attempts=1)
+
+
+def test_a_stranger_can_neither_stop_nor_forge_while_the_site_works(
+    site: tuple[str, dict[str, ZenohCredentials] | None],
+) -> None:
+    endpoint, creds = site
+    locked = creds is not None
+
+    def as_(user: str) -> ZenohCredentials | None:
+        return creds[user] if creds is not None else None
+
+    if locked:
+        # At the door: no credentials, a wrong password, an unknown user.
+        for who in (None, ZenohCredentials("motion@g1", "not-the-password"), ZenohCredentials("mallory", "x")):
+            with pytest.raises(DependencyUnavailable):
+                _open(endpoint, who, timeout_ms=1500).close()  # type: ignore[no-untyped-call]
+
+    sessions: list[zenoh.Session] = []
+    try:
+        def session(user: str) -> zenoh.Session:
+            s = _open(endpoint, as_(user))
+            sessions.append(s)
+            return s
+
+        motion, grasp, trainer, operator = (session(u) for u in ("motion@g1", "grasp@g1", "trainer", "operator"))
+        forger = session("perception@g1")  # authenticated, but only as perception
+
+        estops, outcomes, releases, scenes, plans = Inbox(), Inbox(), Inbox(), Inbox(), Inbox()
+        motion.declare_subscriber(ESTOP, estops)
+        grasp.declare_subscriber(OUTCOME, outcomes)
+        grasp.declare_subscriber(RELEASE, releases)
+        grasp.declare_subscriber(SCENE, scenes)
+        operator.declare_subscriber(PLAN, plans)  # (not on the forger's: a session hears its own puts locally)
+
+        def answer(text: bytes):  # noqa: ANN202
+            def reply(query: zenoh.Query) -> None:
+                query.reply(str(query.key_expr), text)
+            return reply
+
+        grasp.declare_queryable(PLAN_REQ, answer(b"plan from grasp"))
+        grasp.declare_queryable(SAMPLES, answer(b"samples from grasp"))
+        grasp_token = grasp.liveliness().declare_token(alive_key(G, "grasp"))
+        seen_alive = Inbox()
+        trainer.liveliness().declare_subscriber(alive_pattern(service="grasp"), seen_alive, history=True)
+        wait_for(lambda: seen_alive.got() or None, 10.0, "the trainer sees grasp@g1 alive")
+
+        # The forgeries, then a permitted scene behind them on the same session.
+        forger.declare_queryable(PLAN_REQ, answer(b"forged plan"))
+        forger.declare_queryable(SAMPLES, answer(b"forged samples, cursor 2**62"))
+        fake = forger.liveliness().declare_token(alive_key("g9", "grasp"))  # a fake gantry
+        forger.put(ESTOP, b"forged e-stop")
+        forger.put(OUTCOME, b"forged outcome")
+        forger.put(RELEASE, b"forged release")
+        forger.put(PLAN, b"forged plan broadcast")
+        forger.put(SCENE, b"marker scene")
+        wait_for(lambda: b"marker scene" in scenes.got(), 10.0, "grasp receives perception's own scene")
+
+        # The site's own flows.
+        operator.put(ESTOP, b"operator e-stop")
+        wait_for(lambda: b"operator e-stop" in estops.got(), 10.0, "motion receives the operator's e-stop")
+        plan_replies = [r.ok.payload.to_bytes() for r in motion.get(PLAN_REQ, timeout=2.0) if r.ok is not None]
+        sample_replies = [r.ok.payload.to_bytes() for r in trainer.get(SAMPLES, timeout=2.0) if r.ok is not None]
+        motion.put(OUTCOME, b"motion outcome")
+        trainer.put(RELEASE, b"trainer release")
+        grasp.put(PLAN, b"grasp plan")
+        wait_for(lambda: b"motion outcome" in outcomes.got() and b"trainer release" in releases.got()
+                 and b"grasp plan" in plans.got(), 10.0, "outcome, release and plan reach their listeners")
+        alive_now = sorted(str(r.ok.key_expr) for r in trainer.liveliness().get(alive_pattern(service="grasp"),
+                                                                                timeout=2.0) if r.ok is not None)
+
+        forged_seen = {
+            "estop": b"forged e-stop" in estops.got(),
+            "outcome": b"forged outcome" in outcomes.got(),
+            "release": b"forged release" in releases.got(),
+            "plan broadcast": b"forged plan broadcast" in plans.got(),
+            "plan reply": b"forged plan" in plan_replies,
+            "samples reply": any(p.startswith(b"forged") for p in sample_replies),
+            "fake gantry": alive_key("g9", "grasp") in alive_now,
+        }
+        assert alive_key(G, "grasp") in alive_now
+        if locked:
+            assert not any(forged_seen.values()), forged_seen
+            assert plan_replies == [b"plan from grasp"] and sample_replies == [b"samples from grasp"]
+        else:  # the open router of the probe: every forgery lands (a query may even get the forger alone)
+            assert all(forged_seen.values()), forged_seen
+        del fake, grasp_token
+    finally:
+        for s in sessions:
+            s.close()  # type: ignore[no-untyped-call]
