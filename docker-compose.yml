@@ -9,6 +9,15 @@
 #
 # Set LEAFGRASP_API_TOKEN (16+ characters) in the environment or an .env file: the services bind
 # 0.0.0.0 inside the compose network and refuse to start without a token outside development.
+#
+# Zenoh is locked down: `provision` runs first and writes fresh per-service credentials (0600,
+# one folder per user: each container mounts its own folder only), the router's config (user/
+# password dictionary, deny-by-default access control derived from shared/zenoh_io/keys.py) and,
+# once, the release key pair: the private key into the trainer's volume, the public key alone
+# into the gantries' volume. The router's port is published on the host's loopback only; set
+# LEAFGRASP_ZENOH_PUBLISH=0.0.0.0 (or one interface's address) when gantry computers connect
+# from elsewhere. The router image's version is the clients' eclipse-zenoh version
+# (tests/unit/test_compose.py checks it).
 
 x-service-env: &service-env
   LEAFGRASP_GANTRY_ID: g1
@@ -25,10 +34,23 @@ x-healthcheck: &healthcheck
   start_period: 20s
 
 services:
+  provision:
+    build: {context: ., dockerfile: docker/Dockerfile}
+    command: ["leafgrasp", "provision", "--zenoh-dir", "/zenoh", "--gantries", "g1",
+              "--private-key-dir", "/trainer-keys", "--public-key-dir", "/public-keys",
+              "--router-listen", "tcp/0.0.0.0:7447", "--router-config", "/zenoh/router/router.json5",
+              "--router-dictionary-path", "/zenoh/usrpwd.txt"]
+    volumes: ["zenoh-auth:/zenoh", "trainer-keys:/trainer-keys", "public-keys:/public-keys"]
+    restart: "no"
+
   router:
-    image: eclipse/zenoh:1.1.0
-    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
-    ports: ["7447:7447"]
+    image: eclipse/zenoh:1.10.2
+    command: ["-c", "/zenoh/router.json5"]
+    volumes:
+      - {type: volume, source: zenoh-auth, target: /zenoh, read_only: true, volume: {subpath: router}}
+    ports: ["${LEAFGRASP_ZENOH_PUBLISH:-127.0.0.1}:7447:7447"]
+    depends_on:
+      provision: {condition: service_completed_successfully}
     restart: unless-stopped
 
   sim:
@@ -55,7 +77,10 @@ services:
       LEAFGRASP_PERCEPTION_HTTP_PORT: "8101"
       LEAFGRASP_PERCEPTION_CAMERA: sim
       LEAFGRASP_PERCEPTION_SIM_URL: http://sim:8105
-    volumes: ["gantry-data:/data"]
+      LEAFGRASP_ZENOH_CREDENTIALS: /run/zenoh/zenoh.json
+    volumes:
+      - gantry-data:/data
+      - {type: volume, source: zenoh-auth, target: /run/zenoh, read_only: true, volume: {subpath: perception@g1}}
     depends_on:
       router: {condition: service_started}
       sim: {condition: service_healthy}
@@ -71,7 +96,11 @@ services:
       LEAFGRASP_GRASP_HTTP_HOST: 0.0.0.0
       LEAFGRASP_GRASP_HTTP_PORT: "8102"
       LEAFGRASP_GRASP_PUBLIC_KEY: /keys/release_signing_key.pub.pem
-    volumes: ["gantry-data:/data", "site-keys:/keys:ro"]
+      LEAFGRASP_ZENOH_CREDENTIALS: /run/zenoh/zenoh.json
+    volumes:
+      - gantry-data:/data
+      - public-keys:/keys:ro
+      - {type: volume, source: zenoh-auth, target: /run/zenoh, read_only: true, volume: {subpath: grasp@g1}}
     depends_on:
       router: {condition: service_started}
       perception: {condition: service_healthy}
@@ -89,7 +118,11 @@ services:
       LEAFGRASP_MOTION_GANTRY_PORT: /data/g1/sim/gantry
       LEAFGRASP_MOTION_GRIPPER_PORT: /data/g1/sim/gripper
       LEAFGRASP_MOTION_PLAN_SOURCE: zenoh
-    volumes: ["gantry-data:/data", "/dev/pts:/dev/pts"]
+      LEAFGRASP_ZENOH_CREDENTIALS: /run/zenoh/zenoh.json
+    volumes:
+      - gantry-data:/data
+      - /dev/pts:/dev/pts
+      - {type: volume, source: zenoh-auth, target: /run/zenoh, read_only: true, volume: {subpath: motion@g1}}
     depends_on:
       router: {condition: service_started}
       sim: {condition: service_healthy}
@@ -111,7 +144,11 @@ services:
       LEAFGRASP_TRAINER_HTTP_PORT: "8104"
       LEAFGRASP_TRAINER_DATA_DIR: /data/trainer
       LEAFGRASP_TRAINER_PRIVATE_KEY_PATH: /keys/release_signing_key.pem
-    volumes: ["trainer-data:/data", "site-keys:/keys"]
+      LEAFGRASP_ZENOH_CREDENTIALS: /run/zenoh/zenoh.json
+    volumes:
+      - trainer-data:/data
+      - trainer-keys:/keys:ro
+      - {type: volume, source: zenoh-auth, target: /run/zenoh, read_only: true, volume: {subpath: trainer}}
     depends_on:
       router: {condition: service_started}
     healthcheck: {<<: *healthcheck, test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8104/readyz')"]}
@@ -121,4 +158,6 @@ services:
 volumes:
   gantry-data: {}
   trainer-data: {}
-  site-keys: {}
+  zenoh-auth: {}      # written by provision: one folder per Zenoh user, the router's own
+  trainer-keys: {}    # the release signing key pair: mounted by the trainer only
+  public-keys: {}     # the release public key alone: mounted by the gantries

@@ -111,8 +111,19 @@ class ServiceSettings(BaseSettings):
         return None if value == "" else value
 
     def zenoh_auth(self) -> ZenohCredentials | None:
-        """The credentials from `zenoh_credentials` (ValueError if unreadable by policy), or None."""
-        return None if self.zenoh_credentials is None else load_credentials(self.zenoh_credentials)
+        """The credentials a service's Zenoh session presents (called by the services that use Zenoh).
+
+        None in development without a file; outside development a missing file is a ValueError
+        (the site's router admits only authenticated sessions), and so is one readable by others.
+        """
+        if self.zenoh_credentials is None:
+            if self.environment != "development" and self.zenoh_connect.strip():
+                raise ValueError(
+                    f"zenoh_credentials is required when environment is {self.environment!r} "
+                    "(LEAFGRASP_ZENOH_CREDENTIALS: the service's 0600 credentials file)"
+                )
+            return None
+        return load_credentials(self.zenoh_credentials)
 
     @field_validator("log_level", mode="before")
     @classmethod
@@ -123,11 +134,6 @@ class ServiceSettings(BaseSettings):
     def _check_token(self) -> ServiceSettings:
         token = self.api_token.get_secret_value() if self.api_token is not None else None
         weak = token is not None and (token.lower() in _UNSAFE_TOKENS or len(token) < MIN_TOKEN_LENGTH)
-        if self.environment == "production" and self.zenoh_connect.strip() and self.zenoh_credentials is None:
-            raise ValueError(
-                "zenoh_credentials is required when environment is 'production' and zenoh_connect is set "
-                "(the site's router admits only authenticated services)"
-            )
         if self.environment == "development":
             if weak:
                 log.warning("api_token is weak; accepted only because environment is development")

@@ -35,6 +35,17 @@ def cmd_up(args: argparse.Namespace) -> int:
     return asyncio.run(run_stack(layout))
 
 
+def cmd_provision(args: argparse.Namespace) -> int:
+    from services.site.up import provision_site
+
+    provision_site(zenoh_dir=args.zenoh_dir, gantry_ids=args.gantries, private_key_dir=args.private_key_dir,
+                   public_key_dir=args.public_key_dir, router_listen=args.router_listen,
+                   router_config=args.router_config, router_dictionary_path=args.router_dictionary_path)
+    print(f"provisioned: zenoh credentials for {', '.join(args.gantries)} and the site, router config "
+          f"{args.router_config}, release public key in {args.public_key_dir}", flush=True)
+    return 0
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     from shared.router import run_router
 
@@ -61,6 +72,15 @@ def register_stack(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
     p.add_argument("--gantries", type=int, default=1)
     p.add_argument("--root", type=Path, default=Path("runs/stack"), help="runtime folder (data, keys)")
     p.set_defaults(func=cmd_up)
+    p = sub.add_parser("provision", help="credentials, router config and release keys for a container deployment")
+    p.add_argument("--zenoh-dir", type=Path, required=True, help="where each service's Zenoh credentials go")
+    p.add_argument("--gantries", nargs="+", default=["g1"], help="gantry ids")
+    p.add_argument("--private-key-dir", type=Path, required=True, help="the trainer's key folder")
+    p.add_argument("--public-key-dir", type=Path, required=True, help="the gantries' key folder (public key only)")
+    p.add_argument("--router-listen", default="tcp/0.0.0.0:7447")
+    p.add_argument("--router-config", type=Path, required=True, help="router config to write (zenohd -c FILE)")
+    p.add_argument("--router-dictionary-path", help="router/usrpwd.txt as the router's container sees it")
+    p.set_defaults(func=cmd_provision)
     p = sub.add_parser("router", help="a Zenoh router (zenoh-python in router mode)")
     p.add_argument("--listen", default="tcp/127.0.0.1:7447")
     p.set_defaults(func=cmd_router)

@@ -5,11 +5,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import signal
+from pathlib import Path
 
 from services.site.stack import StackLayout, stack_specs
 from services.site.supervisor import Supervisor
 
-__all__ = ["ensure_keys", "run_stack"]
+__all__ = ["ensure_keys", "provision_site", "run_stack"]
 
 def ensure_keys(layout: StackLayout) -> None:
     """The site's release-signing key pair (trainer: private; gantries: public), made once, and
@@ -41,3 +42,36 @@ async def run_stack(layout: StackLayout, *, until: asyncio.Event | None = None) 
             with contextlib.suppress(Exception):
                 loop.remove_signal_handler(sig)
     return 0
+
+
+def provision_site(
+    *,
+    zenoh_dir: Path,
+    gantry_ids: list[str],
+    private_key_dir: Path,
+    public_key_dir: Path,
+    router_listen: str,
+    router_config: Path,
+    router_dictionary_path: str | None = None,
+) -> None:
+    """What a container deployment provisions before anything starts (compose's `provision`):
+    fresh Zenoh credentials and the router's config, and the release key pair made once, with
+    the private key where only the trainer mounts it and the public key where the gantries do."""
+    import json
+    import shutil
+
+    from shared.signing import PUBLIC_KEY_PEM_FILENAME, generate_keypair
+    from shared.zenoh_io.access import generate_credentials
+    from shared.zenoh_io.session import router_config_dict
+
+    generate_credentials(zenoh_dir, gantry_ids)
+    config = router_config_dict(router_listen, auth_dir=zenoh_dir, dictionary_path=router_dictionary_path)
+    router_config.write_text(json.dumps(config, indent=2))
+    if not (private_key_dir / "release_signing_key.pem").exists():
+        generate_keypair(private_key_dir)
+    public_key_dir.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(private_key_dir / PUBLIC_KEY_PEM_FILENAME, public_key_dir / PUBLIC_KEY_PEM_FILENAME)
+    # The public half is all a gantry may hold: leave no private key beside it.
+    for stray in public_key_dir.glob("*.pem"):
+        if stray.name != PUBLIC_KEY_PEM_FILENAME:
+            stray.unlink()

@@ -9,12 +9,13 @@ it), so a service can do exactly what the table says and nothing else. Users are
 listen) for the site; the router derives every rule from the user names in its dictionary, so a
 new gantry needs new credentials only.
 
-`generate_credentials` writes one 0600 JSON file per user and the router's dictionary into a
-0700 directory; `load_credentials` reads a service's file.
+`generate_credentials` writes one 0600 JSON file per user (each in its own 0700 folder) and the
+router's dictionary; `load_credentials` reads a service's file.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import secrets
@@ -37,6 +38,7 @@ from shared.zenoh_io.keys import (
 __all__ = [
     "GANTRY_SERVICES",
     "OPERATOR",
+    "CREDENTIALS_FILENAME",
     "ROUTER_DICTIONARY",
     "SITE_SERVICES",
     "TRAINER",
@@ -49,6 +51,7 @@ __all__ = [
     "grants_for",
     "load_credentials",
     "parse_user",
+    "permits",
     "read_dictionary",
     "user_for",
 ]
@@ -154,6 +157,18 @@ def grants_for(service: str, gantry_id: str | None = None) -> list[Grant]:
     return _gantry_grants(service, gantry_id)
 
 
+@functools.lru_cache(maxsize=1024)
+def permits(service: str, gantry_id: str | None, role: Role, key_expr: str) -> bool:
+    """Whether `service`'s grants cover `role` on `key_expr` (a key or a pattern inside a grant's).
+
+    `ZenohNode` asks before each declaration, so code that reaches for a key the table does not
+    grant fails at once, by name, instead of being silently dropped by the router."""
+    import zenoh  # here: the table itself needs no Zenoh
+
+    wanted = zenoh.KeyExpr(key_expr)
+    return any(g.role == role and zenoh.KeyExpr(g.key_expr).includes(wanted) for g in grants_for(service, gantry_id))
+
+
 def user_for(service: str, gantry_id: str | None = None) -> str:
     """The Zenoh user name of a service: ``grasp@g1``; ``trainer``, ``operator`` for the site."""
     if gantry_id is None:
@@ -211,8 +226,12 @@ class ZenohCredentials:
         return f"ZenohCredentials(user={self.user!r})"
 
 
+CREDENTIALS_FILENAME: Final = "zenoh.json"
+
+
 def credentials_path(directory: Path, user: str) -> Path:
-    return directory / f"{user}.json"
+    """``<directory>/<user>/zenoh.json``: one folder per user, so that a container mounts its own only."""
+    return directory / user / CREDENTIALS_FILENAME
 
 
 def _write_private(path: Path, text: str) -> None:
@@ -231,7 +250,7 @@ def _write_private(path: Path, text: str) -> None:
 def generate_credentials(directory: Path, gantry_ids: Sequence[str]) -> dict[str, ZenohCredentials]:
     """Fresh passwords for every service of `gantry_ids`, the trainer and the operator.
 
-    Writes ``<directory>/<user>.json`` per user and the router's ``router/usrpwd.txt``, all 0600
+    Writes ``<directory>/<user>/zenoh.json`` per user and the router's ``router/usrpwd.txt``, all 0600
     in 0700 directories; returns the credentials by user. Called at each stack start, so a
     restart rotates every password.
     """

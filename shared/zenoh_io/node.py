@@ -20,7 +20,7 @@ import zenoh
 
 from shared.errors import DependencyUnavailable, LeafGraspError
 from shared.tasks import BackgroundTasks
-from shared.zenoh_io.access import ZenohCredentials
+from shared.zenoh_io.access import Role, ZenohCredentials, permits
 from shared.zenoh_io.keys import key_for
 from shared.zenoh_io.liveliness import declare_alive
 from shared.zenoh_io.pubsub import AsyncSubscriber
@@ -122,6 +122,14 @@ class ZenohNode:
 
     # ---- declarations (from `declare`, or later while connected) ------------------------------
 
+    def _check_grant(self, role: Role, key_expr: str) -> None:
+        # The router's ACL is built from the same table: a declaration outside it would be dropped
+        # silently there, so it is refused here, loudly, even against an open router.
+        if self._credentials is not None and not permits(self.service, self.gantry_id, role, key_expr):
+            raise ValueError(
+                f"{self.service} has no Zenoh grant to {role} {key_expr}: add it to shared/zenoh_io/access.py"
+            )
+
     def _require_session(self) -> zenoh.Session:
         if self._session is None:
             raise DependencyUnavailable(f"the {self.service} node is not connected to zenoh")
@@ -135,6 +143,7 @@ class ZenohNode:
         """Follow `key_expr`, calling `handler(payload)` for each sample, one at a time. A handler's
         LeafGraspError is logged as a refused message, anything else with its traceback: one bad
         message never stops the stream."""
+        self._check_grant(Role.SUBSCRIBE, key_expr)
         sub = AsyncSubscriber(self._require_session(), key_expr, maxsize=maxsize)
         self._subscribers.append(sub)
         self.spawn(self._follow_payloads(sub, handler), name)
@@ -151,6 +160,7 @@ class ZenohNode:
         history: bool = False,
     ) -> AsyncSubscriber:
         """Like `subscribe`, but `handler` gets the whole sample (kind, key): liveliness, wildcards."""
+        self._check_grant(Role.WATCH if liveliness else Role.SUBSCRIBE, key_expr)
         sub = AsyncSubscriber(
             self._require_session(), key_expr, maxsize=maxsize, liveliness=liveliness, history=history
         )
@@ -160,6 +170,7 @@ class ZenohNode:
 
     def serve(self, key_expr: str, handler: QueryHandler, *, complete: bool = False) -> AsyncQueryable:
         """Answer queries on `key_expr` with an async `handler` (see `AsyncQueryable`)."""
+        self._check_grant(Role.SERVE, key_expr)
         queryable = declare_queryable(self._require_session(), key_expr, handler, complete=complete)
         self._queryables.append(queryable)
         return queryable
@@ -170,6 +181,7 @@ class ZenohNode:
         session = self._session
         if session is None:
             return False
+        self._check_grant(Role.PUBLISH, key_expr)
         session.put(key_expr, payload, **kwargs)
         return True
 

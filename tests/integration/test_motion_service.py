@@ -304,7 +304,7 @@ async def test_motion_is_on_zenoh_whatever_its_plan_source(
 ) -> None:
     """With Zenoh configured and an in-process plan source, motion still declares itself alive,
     publishes its state, delivers every outcome to grasp's queryable (retrying a refusal) and
-    latches on an e-stop request over Zenoh, even one it cannot decode."""
+    latches on an e-stop request over Zenoh (refusing one it cannot decode)."""
     peer = zenoh_session()
     stored: list[GraspOutcome] = []
     refusals = 0

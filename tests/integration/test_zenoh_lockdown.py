@@ -155,3 +155,44 @@ def test_a_stranger_can_neither_stop_nor_forge_while_the_site_works(
     finally:
         for s in sessions:
             s.close()  # type: ignore[no-untyped-call]
+
+
+@pytest.mark.anyio
+async def test_the_real_motion_service_latches_only_on_the_operators_e_stop(tmp_path: Path) -> None:
+    """Motion, as it runs in the stack (its own credentials file), on the locked router: a forged
+    e-stop from another service's session never latches it; the operator's does."""
+    from services.sim.app import SimTwin
+    from shared.messages import EstopRequest
+    from shared.wire import encode
+    from tests.support.wait import async_wait_for
+    from tests.unit.test_motion_jobs import motion_service, sim_settings
+
+    zdir = tmp_path / "zenoh"
+    creds = generate_credentials(zdir, [G])
+    router = RouterProcess(free_port(), extra_args=("--auth-dir", str(zdir)))
+    router.start()
+    sessions: list[zenoh.Session] = []
+    try:
+        forger, observer, operator = (_open(router.endpoint, creds[u]) for u in ("perception@g1", "grasp@g1", "operator"))
+        sessions += [forger, observer, operator]
+        scenes = Inbox()
+        observer.declare_subscriber(SCENE, scenes)
+        with SimTwin(sim_settings(tmp_path)) as twin:
+            twin.world.warm()
+            async with motion_service(tmp_path, None, zenoh_connect=router.endpoint,
+                                      zenoh_credentials=str(zdir / "motion@g1" / "zenoh.json")) as svc:
+                assert svc.zenoh is not None
+                await async_wait_for(lambda: svc.zenoh is not None and svc.zenoh.node.ready, 15.0, "motion on zenoh")
+                alive = [str(r.ok.key_expr) for r in operator.liveliness().get(alive_pattern(G, "motion"), timeout=2.0)
+                         if r.ok is not None]
+                assert alive == [alive_key(G, "motion")]
+                forger.put(ESTOP, encode(EstopRequest(reason="forged by perception")))
+                forger.put(SCENE, b"marker scene")
+                await async_wait_for(lambda: b"marker scene" in scenes.got(), 10.0, "the forger's marker scene")
+                operator.put(ESTOP, encode(EstopRequest(reason="operator drill")))
+                await async_wait_for(lambda: svc.latch is not None, 10.0, "the operator's e-stop latches motion")
+                assert svc.latch is not None and svc.latch.reason == "operator drill"
+    finally:
+        for s in sessions:
+            s.close()  # type: ignore[no-untyped-call]
+        router.kill()

@@ -1,0 +1,120 @@
+"""The Zenoh grants table, the ACL built from it, credentials files and the stack's use of them."""
+
+from __future__ import annotations
+
+import os
+import stat
+from pathlib import Path
+
+import pytest
+
+from services.site.stack import StackLayout, stack_specs
+from shared.settings import ServiceSettings
+from shared.zenoh_io.access import (
+    GANTRY_SERVICES,
+    ROUTER_DICTIONARY,
+    Role,
+    acl_config,
+    credentials_path,
+    generate_credentials,
+    grants_for,
+    load_credentials,
+    parse_user,
+    permits,
+    read_dictionary,
+    user_for,
+)
+from shared.zenoh_io.keys import SiteTopic, Topic, key_for, site_key
+
+PRODUCERS, CONSUMERS = {Role.PUBLISH, Role.SERVE}, {Role.SUBSCRIBE, Role.QUERY}
+EVERYONE = [(s, "g1") for s in GANTRY_SERVICES] + [("trainer", None), ("operator", None)]
+
+
+@pytest.mark.parametrize("key", [key_for("g1", t) for t in Topic] + [site_key(t) for t in SiteTopic])
+def test_every_key_has_exactly_one_producing_service_and_a_consumer(key: str) -> None:
+    producers = [s for s, g in EVERYONE for r in PRODUCERS if permits(s, g, r, key)]
+    consumers = [s for s, g in EVERYONE for r in CONSUMERS if permits(s, g, r, key)]
+    assert len(producers) == 1, (key, producers)  # e.g. grasp/plan_request: grasp, no one else
+    assert consumers, key
+
+
+def test_the_sensitive_keys_belong_to_one_service_each() -> None:
+    def who(role: Role, key: str) -> list[str]:
+        return [s for s, g in EVERYONE if permits(s, g, role, key)]
+
+    assert who(Role.PUBLISH, key_for("g1", Topic.MOTION_ESTOP)) == ["operator"]
+    assert who(Role.SERVE, key_for("g1", Topic.GRASP_PLAN_REQUEST)) == ["grasp"]
+    assert who(Role.SERVE, key_for("g1", Topic.GRASP_SAMPLES)) == ["grasp"]
+    assert who(Role.PUBLISH, key_for("g1", Topic.MOTION_OUTCOME)) == ["motion"]
+    assert who(Role.PUBLISH, site_key(SiteTopic.MODELS_GRASPCNN)) == ["trainer"]
+    assert who(Role.TOKEN, "leafgrasp/g1/alive/grasp") == ["grasp"]
+    # A gantry's services reach their own gantry only.
+    assert not permits("grasp", "g1", Role.SERVE, key_for("g2", Topic.GRASP_PLAN_REQUEST))
+
+
+def test_the_acl_denies_by_default_and_names_each_user() -> None:
+    users = [user_for(s, g) for s, g in EVERYONE]
+    acl = acl_config(users)
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    assert sorted(s["id"] for s in acl["subjects"]) == sorted(users)
+    rules = {r["id"]: r for r in acl["rules"]}
+    assert all(r["permission"] == "allow" for r in rules.values())
+    for policy in acl["policies"]:
+        (user,) = policy["subjects"]
+        service, gantry = parse_user(user)
+        granted = {g.key_expr for g in grants_for(service, gantry)}
+        used = {k for rid in policy["rules"] for k in rules[rid]["key_exprs"]}
+        assert used == granted, user
+    # The operator may e-stop; nobody else may put there.
+    estop = key_for("g1", Topic.MOTION_ESTOP)
+    putters = {p["subjects"][0] for p in acl["policies"]
+               for rid in p["rules"] if "put" in rules[rid]["messages"] and rules[rid]["flows"] == ["ingress"]
+               and any(k in (estop, "leafgrasp/*/motion/estop") for k in rules[rid]["key_exprs"])}
+    assert putters == {"operator"}
+
+
+@pytest.mark.parametrize("user", ["mallory", "grasp", "grasp@", "grasp@site", "sim@g1", "grasp@g/1", "trainer@g1"])
+def test_user_names_outside_the_scheme_are_refused(user: str) -> None:
+    with pytest.raises(ValueError):
+        parse_user(user)
+
+
+def test_credentials_files_are_private_and_rotate(tmp_path: Path) -> None:
+    first = generate_credentials(tmp_path / "z", ["g1", "g2"])
+    assert set(first) == {f"{s}@{g}" for s in GANTRY_SERVICES for g in ("g1", "g2")} | {"trainer", "operator"}
+    assert stat.S_IMODE((tmp_path / "z").stat().st_mode) == 0o700
+    for user, creds in first.items():
+        path = credentials_path(tmp_path / "z", user)
+        assert stat.S_IMODE(path.stat().st_mode) == 0o600
+        assert load_credentials(path) == creds and creds.password not in repr(creds)
+    assert read_dictionary(tmp_path / "z" / ROUTER_DICTIONARY) == {u: c.password for u, c in first.items()}
+    second = generate_credentials(tmp_path / "z", ["g1", "g2"])
+    assert all(second[u].password != first[u].password for u in first)
+    os.chmod(credentials_path(tmp_path / "z", "trainer"), 0o644)
+    with pytest.raises(ValueError, match="readable by group or others"):
+        load_credentials(credentials_path(tmp_path / "z", "trainer"))
+
+
+def test_every_zenoh_session_of_the_stack_authenticates(tmp_path: Path) -> None:
+    layout = StackLayout(tmp_path, gantries=2)
+    specs = {s.name: s for s in stack_specs(layout)}
+    router = specs.pop("router").argv
+    assert router[router.index("--auth-dir") + 1] == str(layout.zenoh_dir)
+    assert router[router.index("--listen") + 1].startswith("tcp/127.0.0.1:")
+    for name, spec in specs.items():
+        if name.endswith("-sim"):
+            assert "LEAFGRASP_ZENOH_CREDENTIALS" not in spec.env  # the sim is not on Zenoh
+            continue
+        gantry, _, service = name.partition("-")
+        user = user_for("trainer") if name == "trainer" else user_for(service, gantry)
+        assert spec.env["LEAFGRASP_ZENOH_CREDENTIALS"] == str(credentials_path(layout.zenoh_dir, user)), name
+
+
+def test_outside_development_a_service_needs_zenoh_credentials(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="zenoh_credentials is required"):
+        ServiceSettings(environment="production").zenoh_auth()
+    assert ServiceSettings(environment="production", zenoh_connect="").zenoh_auth() is None
+    assert ServiceSettings().zenoh_auth() is None  # development: an open router is fine
+    creds = generate_credentials(tmp_path, ["g1"])
+    s = ServiceSettings(environment="production", zenoh_credentials=credentials_path(tmp_path, "grasp@g1"))
+    assert s.zenoh_auth() == creds["grasp@g1"]
