@@ -191,13 +191,13 @@ class Observer:
     def _on_release(self, sample: Any) -> None:
         from shared.messages import ModelRelease
         from shared.model_manifest import ModelManifest, sha256_bytes
-        from shared.signing import verify_manifest
+        from shared.signing import verify_release
         from shared.wire import decode
 
         at = time.monotonic()
         try:
             release, arrays = decode(sample.payload.to_bytes(), ModelRelease)
-            verify_manifest(self.public_key, release.manifest_json, release.signature_hex)
+            verify_release(self.public_key, release)
             manifest = ModelManifest.model_validate_json(release.manifest_json)
             if sha256_bytes(arrays["model"].tobytes()) != manifest.sha256:
                 raise ValueError("sha256 mismatch")

@@ -152,16 +152,21 @@ class SampleAck(BaseModel):
 
 
 class ModelRelease(BaseModel):
-    """`leafgrasp/site/models/graspcnn`: manifest + signature; the ONNX bytes travel as array `model`.
+    """`leafgrasp/site/models/graspcnn`: a signed envelope; the ONNX bytes travel as array `model`.
 
-    The Ed25519 signature covers `manifest_json` exactly as sent (UTF-8); the manifest carries the
-    model file's sha256, so a valid signature plus a matching hash authenticates the file.
+    The Ed25519 signature covers the envelope (`shared.signing.release_envelope`): the manifest
+    exactly as sent, the weights' sha256 and the release `sequence`, which the trainer raises
+    with every release. A gantry serves only a sequence above the highest it has seen, so an old
+    signed release offered again is refused; a rollback is a new release (higher sequence)
+    pointing at older weights.
     """
 
-    SCHEMA: ClassVar[str] = "leafgrasp.model_release/1"
+    SCHEMA: ClassVar[str] = "leafgrasp.model_release/2"
 
     version: str
+    sequence: int = Field(ge=1)
     manifest_json: str
+    weights_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
     signature_hex: str
     key_id: str
     released_at: datetime

@@ -1,9 +1,11 @@
 """Ed25519 signing of model releases: the trainer holds the site's private key, gantries the public one.
 
-The signature is Ed25519 over the UTF-8 bytes of `ModelRelease.manifest_json` exactly as sent,
-carried as lowercase hex (`signature_hex`); the manifest holds the ONNX file's sha256, so a valid
-signature plus a matching hash authenticates the file (DESIGN.md "Storage"). Both sides use this
-one module: the trainer signs (`ReleaseSigner`, `build_release`), grasp verifies.
+A release's signature is Ed25519 over its envelope (`release_envelope`): canonical JSON of the
+model version, the release sequence, the sha256 of `manifest_json` exactly as sent and the
+weights' sha256, carried as lowercase hex (`signature_hex`). A valid signature plus matching
+hashes authenticates manifest and file, and the signed sequence lets a gantry refuse an old
+release offered again (DESIGN.md "Storage"). Both sides use this one module: the trainer signs
+(`ReleaseSigner`, `build_release`, `sign_release`), grasp verifies (`verify_release`).
 
 Key files (`generate_keypair`):
 - private key: PKCS#8 PEM, unencrypted, mode 0600 (``release_signing_key.pem``);
@@ -18,6 +20,7 @@ release so that a gantry holding several public keys (key rotation) can pick the
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import os
 import tempfile
@@ -44,8 +47,11 @@ __all__ = [
     "load_private_key",
     "load_public_key",
     "public_key_bytes",
+    "release_envelope",
     "sign_manifest",
+    "sign_release",
     "verify_manifest",
+    "verify_release",
 ]
 
 log = logging.getLogger(__name__)
@@ -202,31 +208,97 @@ def verify_manifest(
         raise SignatureInvalid(f"release signature does not verify with key {key_id(key)}") from None
 
 
-def build_release(
-    model_dir: Path, private_key_path: Path | Ed25519PrivateKey, *, released_at: datetime | None = None
-) -> tuple[ModelRelease, bytes]:
-    """A signed ModelRelease of an exported model folder, plus its ONNX bytes (wire array `model`).
+ENVELOPE_SCHEMA = "leafgrasp.release_envelope/1"
 
-    Checks that the folder's manifest is valid and names the file's sha256 before signing:
-    signing a manifest that does not match its file would only make every gantry reject it.
+
+def release_envelope(*, version: str, sequence: int, manifest_json: str, weights_sha256: str, key_id: str) -> bytes:
+    """The bytes a release signature covers: canonical JSON (sorted keys, no spaces)."""
+    return json.dumps(
+        {
+            "schema": ENVELOPE_SCHEMA,
+            "version": version,
+            "sequence": int(sequence),
+            "manifest_sha256": hashlib.sha256(manifest_json.encode("utf-8")).hexdigest(),
+            "weights_sha256": weights_sha256,
+            "key_id": key_id,
+        },
+        sort_keys=True,
+        separators=(",", ":"),
+    ).encode("utf-8")
+
+
+def sign_release(
+    private_key: Path | Ed25519PrivateKey,
+    manifest_json: str,
+    model_bytes: bytes,
+    *,
+    sequence: int,
+    released_at: datetime | None = None,
+) -> ModelRelease:
+    """A signed ModelRelease of `manifest_json` + `model_bytes` at `sequence` (≥ 1).
+
+    Checks that the manifest is valid and names the bytes' sha256 before signing: signing a
+    manifest that does not match its file would only make every gantry reject it.
     """
-    model_dir = Path(model_dir)
-    manifest_json = (model_dir / MANIFEST_FILENAME).read_text(encoding="utf-8")
     try:
         manifest = ModelManifest.model_validate_json(manifest_json)
     except ValueError as exc:
-        raise BadInput(f"{model_dir / MANIFEST_FILENAME} is not a valid manifest: {exc}") from exc
-    model_bytes = (model_dir / MODEL_FILENAME).read_bytes()
-    if sha256_bytes(model_bytes) != manifest.sha256:
-        raise BadInput(f"{model_dir / MODEL_FILENAME} does not match the sha256 in its manifest")
-    key = private_key_path if isinstance(private_key_path, Ed25519PrivateKey) else load_private_key(private_key_path)
-    release = ModelRelease(
+        raise BadInput(f"not a valid manifest: {exc}") from exc
+    weights = sha256_bytes(model_bytes)
+    if weights != manifest.sha256:
+        raise BadInput(f"{manifest.version}: the model file does not match the sha256 in its manifest")
+    key = private_key if isinstance(private_key, Ed25519PrivateKey) else load_private_key(private_key)
+    kid = key_id(key)
+    envelope = release_envelope(version=manifest.version, sequence=sequence, manifest_json=manifest_json,
+                                weights_sha256=weights, key_id=kid)
+    return ModelRelease(
         version=manifest.version,
+        sequence=sequence,
         manifest_json=manifest_json,
-        signature_hex=sign_manifest(key, manifest_json),
-        key_id=key_id(key),
+        weights_sha256=weights,
+        signature_hex=key.sign(envelope).hex(),
+        key_id=kid,
         released_at=released_at or utc_now(),
     )
+
+
+def verify_release(public_key: Ed25519PublicKey | bytes | str | Path, release: ModelRelease) -> None:
+    """Return if `release`'s signature covers its envelope (version, sequence, manifest, weights
+    hash, key id) under `public_key`; SignatureInvalid otherwise. The caller still checks the
+    bytes against `weights_sha256` and the manifest."""
+    key = load_public_key(public_key)
+    try:
+        signature = bytes.fromhex(release.signature_hex)
+    except (ValueError, TypeError):
+        raise SignatureInvalid("release signature is not hex") from None
+    if len(signature) != _SIGNATURE_BYTES:
+        raise SignatureInvalid(f"signature has {len(signature)} bytes, Ed25519 has {_SIGNATURE_BYTES}")
+    envelope = release_envelope(version=release.version, sequence=release.sequence,
+                                manifest_json=release.manifest_json, weights_sha256=release.weights_sha256,
+                                key_id=release.key_id)
+    try:
+        key.verify(signature, envelope)
+    except InvalidSignature:
+        raise SignatureInvalid(f"release signature does not verify with key {key_id(key)}") from None
+
+
+def build_release(
+    model_dir: Path,
+    private_key_path: Path | Ed25519PrivateKey,
+    *,
+    sequence: int,
+    released_at: datetime | None = None,
+) -> tuple[ModelRelease, bytes]:
+    """A signed ModelRelease of an exported model folder at `sequence`, plus its ONNX bytes
+    (wire array `model`)."""
+    model_dir = Path(model_dir)
+    manifest_json = (model_dir / MANIFEST_FILENAME).read_text(encoding="utf-8")
+    model_bytes = (model_dir / MODEL_FILENAME).read_bytes()
+    try:
+        release = sign_release(private_key_path, manifest_json, model_bytes, sequence=sequence,
+                               released_at=released_at)
+    except BadInput as exc:
+        raise BadInput(f"{model_dir}: {exc.message}") from exc
     return release, model_bytes
 
 
@@ -260,3 +332,8 @@ class ReleaseSigner:
 
     def sign(self, manifest_json: str) -> str:
         return sign_manifest(self._key, manifest_json)
+
+    def sign_release(
+        self, manifest_json: str, model_bytes: bytes, *, sequence: int, released_at: datetime | None = None
+    ) -> ModelRelease:
+        return sign_release(self._key, manifest_json, model_bytes, sequence=sequence, released_at=released_at)

@@ -22,6 +22,12 @@ class GraspMetrics:
         self.releases = Counter(
             "leafgrasp_model_releases_total", "Model releases offered, by result", ["result"], registry=registry
         )
+        self.releases_rejected = Counter(
+            "leafgrasp_model_releases_rejected_total",
+            "Model releases refused, by reason (replayed: a sequence at or below the highest seen)",
+            ["reason"],
+            registry=registry,
+        )
         self.scenes = Counter("leafgrasp_scenes_received_total", "LeafScenes received", registry=registry)
         self.scenes_rejected = Counter(
             "leafgrasp_scenes_rejected_total", "LeafScenes that could not be decoded", registry=registry

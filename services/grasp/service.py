@@ -76,7 +76,8 @@ class GraspService:
         self.gantry_id = settings.gantry_id
         self.metrics = GraspMetrics(registry)
         self.slot = ModelSlot(
-            public_key_path=settings.public_key, num_threads=settings.threads, workdir=settings.model_workdir
+            public_key_path=settings.public_key, num_threads=settings.threads, workdir=settings.model_workdir,
+            state_dir=settings.model_state_dir,
         )
         self.sample_log: SampleLog | None = None
         config = GraspConfig(mode=settings.mode)
@@ -119,6 +120,8 @@ class GraspService:
         except ModelError as exc:
             # Not fatal: geometric planning works, and a release may still arrive; readyz says so.
             log.error("model folder %s not served: %s", s.model_dir, exc.message)
+        # The release served before a restart, and the highest sequence seen, win over the folder.
+        await loop.run_in_executor(self._model_pool, self.slot.restore)
         self._model_changed()
         self.node.start()
         self._tasks.spawn(self._prune_forever(), "grasp sample-log prune")
@@ -431,8 +434,9 @@ class GraspService:
         before = self.slot.version
         try:
             await loop.run_in_executor(self._model_pool, self.slot.offer_payload, payload)
-        except ReleaseRejected:
+        except ReleaseRejected as exc:
             self.metrics.releases.labels("rejected").inc()
+            self.metrics.releases_rejected.labels(exc.reason).inc()
         else:
             self.metrics.releases.labels("accepted" if self.slot.version != before else "unchanged").inc()
         self._model_changed()

@@ -57,6 +57,11 @@ class GraspSettings(ServiceSettings):
         return self.sample_db if self.sample_db is not None else self.data_dir / "grasp" / "samples.sqlite3"
 
     @property
+    def model_state_dir(self) -> Path:
+        """The served release and the highest release sequence seen, restored at start."""
+        return self.data_dir / "grasp" / "model"
+
+    @property
     def model_workdir(self) -> Path:
         """Where releases are unpacked for loading (emptied right after)."""
         return self.data_dir / "grasp" / "incoming"

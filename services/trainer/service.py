@@ -10,11 +10,14 @@ the queryable is how a gantry catches up). The HTTP layer (`app.py`) calls the m
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -28,6 +31,7 @@ from services.trainer.registry import ModelRegistry
 from services.trainer.settings import TrainerSettings
 from services.trainer.site_dataset import SiteDataset, StoreResult
 from shared.errors import DependencyUnavailable, ModelError, NotFound
+from shared.files import write_json_atomic
 from shared.messages import ModelRelease
 from shared.model_manifest import DataSnapshot, ModelManifest, TrainReport, sha256_bytes
 from shared.signing import ReleaseSigner
@@ -44,6 +48,7 @@ __all__ = [
     "ModelPublic",
     "ModelsPublic",
     "ReleasePublic",
+    "ReleaseSequence",
     "TrainerMetrics",
     "TrainerService",
     "encode_release",
@@ -112,6 +117,7 @@ class ReleasePublic(BaseModel):
     key_id: str
     released_at: datetime
     champion: int
+    sequence: int = Field(description="the release's sequence: gantries serve only higher ones than they hold")
 
 
 class TrainerMetrics:
@@ -152,23 +158,49 @@ class _Release:
     payload: bytes
     released_at: datetime
     key_id: str
+    sequence: int
 
 
 def encode_release(
-    manifest_json: str, model_bytes: bytes, signer: ReleaseSigner, released_at: datetime | None = None
+    manifest_json: str,
+    model_bytes: bytes,
+    signer: ReleaseSigner,
+    released_at: datetime | None = None,
+    *,
+    sequence: int,
 ) -> tuple[ModelRelease, bytes]:
-    """The signed `ModelRelease` of a registry version and its wire bytes (array ``model``)."""
+    """The signed `ModelRelease` of a registry version at `sequence` and its wire bytes (array ``model``)."""
     manifest = ModelManifest.model_validate_json(manifest_json)
     if sha256_bytes(model_bytes) != manifest.sha256:
         raise ModelError(f"{manifest.version}: model bytes do not match the manifest's sha256")
-    release = ModelRelease(
-        version=manifest.version,
-        manifest_json=manifest_json,
-        signature_hex=signer.sign(manifest_json),
-        key_id=signer.key_id,
-        released_at=released_at or datetime.now(UTC),
-    )
+    release = signer.sign_release(manifest_json, model_bytes, sequence=sequence,
+                                  released_at=released_at or datetime.now(UTC))
     return release, encode(release, arrays={"model": np.frombuffer(model_bytes, dtype=np.uint8)})
+
+
+class ReleaseSequence:
+    """The site's release counter, persisted (atomic file) before a release carrying it leaves.
+
+    Every release, a rollback included, takes the next number; gantries serve only numbers above
+    the highest they have seen. The next number is also at least the wall clock in milliseconds,
+    so that a trainer whose data folder was lost (counter reset) still releases above what the
+    gantries hold instead of being refused by all of them.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.last = 0
+        if path.exists():
+            try:
+                self.last = int(json.loads(path.read_text())["sequence"])
+            except (ValueError, KeyError, TypeError) as exc:
+                raise ModelError(f"{path}: release sequence file is unreadable ({exc}); refusing to guess") from exc
+
+    def next(self) -> int:
+        value = max(self.last + 1, time.time_ns() // 1_000_000)
+        write_json_atomic(self.path, {"sequence": value}, sync_dir=True)
+        self.last = value
+        return value
 
 
 class TrainerService:
@@ -182,6 +214,7 @@ class TrainerService:
         self.store: SiteDataset | None = None
         self.registry: ModelRegistry | None = None
         self.signer: ReleaseSigner | None = None
+        self.sequence: ReleaseSequence | None = None
         self.puller: SamplePuller | None = None
         self.jobs: JobManager | None = None
         self._current: _Release | None = None
@@ -210,6 +243,7 @@ class TrainerService:
             ReleaseSigner.from_file, s.private_key_file, create=s.may_generate_key
         )
         log.info("release signing key %s (%s)", self.signer.key_id, s.private_key_file)
+        self.sequence = await asyncio.to_thread(ReleaseSequence, s.data_dir / "release_sequence.json")
         champion = self.registry.resolve("champion")
         self._current = await asyncio.to_thread(self._build_release, champion)
         self._set_model_info(self._current)
@@ -318,11 +352,14 @@ class TrainerService:
 
     def _build_release(self, version: int) -> _Release:
         registry, signer = self._need()
+        if self.sequence is None:
+            raise DependencyUnavailable("the trainer is not started")
         now = datetime.now(UTC)
         release, payload = encode_release(
-            registry.manifest_json(version), registry.model_bytes(version), signer, now
+            registry.manifest_json(version), registry.model_bytes(version), signer, now,
+            sequence=self.sequence.next(),
         )
-        return _Release(version, release.manifest(), payload, now, signer.key_id)
+        return _Release(version, release.manifest(), payload, now, signer.key_id, release.sequence)
 
     def _put(self, release: _Release) -> None:
         try:
@@ -334,8 +371,9 @@ class TrainerService:
             ) from exc
         self.metrics.releases.inc()
         log.info(
-            "released %s (registry version %d, %d bytes, key %s)",
+            "released %s (sequence %d, registry version %d, %d bytes, key %s)",
             release.manifest.version,
+            release.sequence,
             release.version,
             len(release.payload),
             release.key_id,
@@ -370,6 +408,7 @@ class TrainerService:
             key_id=release.key_id,
             released_at=release.released_at,
             champion=release.version,
+            sequence=release.sequence,
         )
 
     async def deploy(self, version: int) -> ReleasePublic:

@@ -152,14 +152,14 @@ class Stack:
     work: Path
 
 
-def make_release(folder: Path, version: str, private_key: Path) -> tuple[ModelRelease, bytes]:
+def make_release(folder: Path, version: str, private_key: Path, *, sequence: int) -> tuple[ModelRelease, bytes]:
     """The shipped model under another version, signed with the test site's key."""
     folder.mkdir(parents=True, exist_ok=True)
     shutil.copy(DEFAULT_MODEL_DIR / MODEL_FILENAME, folder / MODEL_FILENAME)
     raw = json.loads((DEFAULT_MODEL_DIR / MANIFEST_FILENAME).read_text())
     raw.update(version=version, parent=DEFAULT_VERSION)
     (folder / MANIFEST_FILENAME).write_text(json.dumps(raw, indent=1))
-    return build_release(folder, private_key)
+    return build_release(folder, private_key, sequence=sequence)
 
 
 def release_payload(release: ModelRelease, model: bytes) -> bytes:
@@ -173,7 +173,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory, small_scenes: list[Generated
     for g in small_scenes[:2]:
         write_scene_folder(g, scene_dir)
     private_key, public_key = generate_keypair(work / "keys")
-    latest = release_payload(*make_release(work / "latest", LATEST_VERSION, private_key))
+    latest = release_payload(*make_release(work / "latest", LATEST_VERSION, private_key, sequence=1))
 
     router = RouterProcess(free_port())
     router.start()
@@ -546,7 +546,7 @@ async def test_model_releases_over_zenoh_rejection_and_rollback(stack: Stack) ->
         model = (await http.get("/v1/model")).json()
         # The late-joiner query at start-up found the release served on …/latest.
         assert model["version"] == LATEST_VERSION and model["previous_version"] == DEFAULT_VERSION
-        release, onnx_bytes = make_release(stack.work / "next", "graspcnn-next-itest", stack.private_key)
+        release, onnx_bytes = make_release(stack.work / "next", "graspcnn-next-itest", stack.private_key, sequence=2)
         async with AsyncSubscriber(s, key(Topic.GRASP_MODEL), maxsize=16) as statuses:
             s.put(site_key(SiteTopic.MODELS_GRASPCNN), release_payload(release, onnx_bytes))
             status = await until_status(statuses, lambda st_: st_.version == "graspcnn-next-itest")

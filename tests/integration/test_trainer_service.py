@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hashlib
+import json
 import re
 import time
 import urllib.parse
@@ -189,11 +190,17 @@ class Releases:
 
 
 def verify_release(payload: bytes, public_key_path: Path) -> tuple[ModelRelease, ModelManifest]:
-    """What a gantry checks, using only cryptography: signature over manifest_json, then sha256."""
+    """What a gantry checks, using only cryptography: the signature over the envelope (version,
+    sequence, manifest hash, weights hash, key id), then sha256."""
     release, arrays = decode(payload, ModelRelease)
     public = serialization.load_pem_public_key(public_key_path.read_bytes())
     assert isinstance(public, Ed25519PublicKey)
-    public.verify(bytes.fromhex(release.signature_hex), release.manifest_json.encode("utf-8"))
+    envelope = json.dumps({"schema": "leafgrasp.release_envelope/1", "version": release.version,
+                           "sequence": release.sequence, "key_id": release.key_id,
+                           "manifest_sha256": hashlib.sha256(release.manifest_json.encode()).hexdigest(),
+                           "weights_sha256": release.weights_sha256}, sort_keys=True, separators=(",", ":"))
+    public.verify(bytes.fromhex(release.signature_hex), envelope.encode("utf-8"))
+    assert release.weights_sha256 == hashlib.sha256(arrays["model"].tobytes()).hexdigest()
     manifest = ModelManifest.model_validate_json(release.manifest_json)
     model = arrays["model"]
     assert model.dtype == np.uint8 and model.ndim == 1

@@ -80,21 +80,24 @@ def releases(tmp_path_factory: pytest.TempPathFactory, keys: tuple[Path, Path]) 
     root = tmp_path_factory.mktemp("releases")
     private = keys[0]
     out = {
-        "good": build_release(write_model(root / "good", "graspcnn-good", tiny_graph()), private),
-        "good2": build_release(write_model(root / "good2", "graspcnn-good2", tiny_graph(gain=2.0)), private),
+        # Sequences in the order the hot-swap test offers them (a lower one after a higher is a replay).
+        "good": build_release(write_model(root / "good", "graspcnn-good", tiny_graph()), private, sequence=1),
+        "good2": build_release(write_model(root / "good2", "graspcnn-good2", tiny_graph(gain=2.0)), private,
+                               sequence=3),
         # The shipped model's graph under a new version: a swap of a real-sized model.
         "real": build_release(
             write_model(root / "real", "graspcnn-real", (DEFAULT_MODEL_DIR / MODEL_FILENAME).read_bytes(),
                         canary=json.loads((DEFAULT_MODEL_DIR / MANIFEST_FILENAME).read_text())["canary_scores"]),
-            private,
+            private, sequence=2,
         ),
         "eight": build_release(write_model(root / "eight", "graspcnn-eight", tiny_graph(channels=8), canary=None),
-                               private),
+                               private, sequence=4),
         "drift": build_release(
-            write_model(root / "drift", "graspcnn-drift", tiny_graph(), canary=[0.5] * 8), private
+            write_model(root / "drift", "graspcnn-drift", tiny_graph(), canary=[0.5] * 8), private, sequence=5
         ),
         "range": build_release(
-            write_model(root / "range", "graspcnn-range", tiny_graph(sigmoid=False, bias=3.0), canary=None), private
+            write_model(root / "range", "graspcnn-range", tiny_graph(sigmoid=False, bias=3.0), canary=None), private,
+            sequence=6,
         ),
     }
     return out
@@ -153,7 +156,9 @@ def tampered(release: ModelRelease, **changes: Any) -> ModelRelease:
         ("good", lambda r, m, k: (tampered(r, signature_hex="00" * 64), m), "bad_signature"),
         ("good", lambda r, m, k: (tampered(r, key_id="0123456789abcdef"), m), "unknown_key"),
         ("good", lambda r, m, k: (r, m[:-1] + bytes([m[-1] ^ 1])), "sha256_mismatch"),
-        ("good", lambda r, m, k: (tampered(r, version="graspcnn-other"), m), "version_mismatch"),
+        # The version is in the signed envelope: changing it breaks the signature.
+        ("good", lambda r, m, k: (tampered(r, version="graspcnn-other"), m), "bad_signature"),
+        ("good", lambda r, m, k: (tampered(r, sequence=r.sequence + 100), m), "bad_signature"),
         ("eight", lambda r, m, k: (r, m), "bad_model"),
         ("drift", lambda r, m, k: (r, m), "canary_failed"),
         ("range", lambda r, m, k: (r, m), "canary_failed"),
@@ -182,7 +187,7 @@ def test_wrong_input_shape_names_the_shape(slot: ModelSlot, releases: Any) -> No
 def test_release_signed_by_another_site_is_refused(slot: ModelSlot, releases: Any, tmp_path: Path) -> None:
     other_private, _ = generate_keypair(tmp_path / "other")
     folder = write_model(tmp_path / "m", "graspcnn-foreign", tiny_graph())
-    release, model = build_release(folder, other_private)
+    release, model = build_release(folder, other_private, sequence=1)
     with pytest.raises(ReleaseRejected) as err:
         slot.offer(release, model)
     assert err.value.reason == "unknown_key"
@@ -231,6 +236,91 @@ def test_rollback_swaps_back_and_forth(slot: ModelSlot, releases: Any) -> None:
     assert slot.rollback().version == "graspcnn-good"
     assert slot.previous_version == "graspcnn-good2"
     assert slot.rollback().version == "graspcnn-good2"  # a second rollback undoes the first
+
+
+# ------------------------------------------------------------------------------------------
+# The replay test: sequences, rollback releases, persistence across restarts
+
+
+def persistent_slot(keys: tuple[Path, Path], state: Path, tmp_path: Path) -> ModelSlot:
+    """A slot as the grasp service builds it at start: folder model, then what it persisted."""
+    s = ModelSlot(public_key_path=keys[1], num_threads=1, workdir=tmp_path / "incoming", state_dir=state)
+    s.load_directory(DEFAULT_MODEL_DIR)
+    s.restore()
+    return s
+
+
+def test_replayed_and_older_releases_are_refused_and_counted(
+    keys: tuple[Path, Path], releases: Any, tmp_path: Path
+) -> None:
+    state = tmp_path / "state"
+    slot = persistent_slot(keys, state, tmp_path)
+    slot.offer(*releases["good"])  # sequence 1
+    slot.offer(*releases["good2"])  # sequence 3
+    # The downgrade the probe found: the older signed release offered again.
+    with pytest.raises(ReleaseRejected) as err:
+        slot.offer(*releases["good"])
+    assert err.value.reason == "replayed" and "sequence 1 is not above 3" in str(err.value)
+    # A release with a sequence between (signed, never served here) is older too.
+    with pytest.raises(ReleaseRejected) as err:
+        slot.offer(*releases["real"])  # sequence 2
+    assert err.value.reason == "replayed"
+    # A forged sequence on a genuine release breaks its signature: no way to dress a replay up.
+    old, model = releases["good"]
+    with pytest.raises(ReleaseRejected) as err:
+        slot.offer(tampered(old, sequence=99), model)
+    assert err.value.reason == "bad_signature"
+    assert slot.version == "graspcnn-good2"
+    info = slot.info()
+    assert (info.sequence, info.highest_sequence, info.replays_rejected, info.rejected_total) == (3, 3, 2, 3)
+    # The same release again (published, then answered on …/latest) is not a replay.
+    assert slot.offer(*releases["good2"]) is slot.current and slot.info().replays_rejected == 2
+
+
+def test_a_rollback_is_a_new_release_pointing_at_older_weights(
+    keys: tuple[Path, Path], releases: Any, tmp_path: Path
+) -> None:
+    slot = persistent_slot(keys, tmp_path / "state", tmp_path)
+    slot.offer(*releases["good"])
+    slot.offer(*releases["good2"])
+    # The trainer rolls back: the champion before, signed again with the next sequence.
+    folder = tmp_path / "rollback"
+    folder.mkdir()
+    (folder / MODEL_FILENAME).write_bytes(releases["good"][1])
+    (folder / MANIFEST_FILENAME).write_text(releases["good"][0].manifest_json)
+    again = build_release(folder, keys[0], sequence=4)
+    assert slot.offer(*again).version == "graspcnn-good" and slot.info().sequence == 4
+
+
+def test_the_served_release_and_the_highest_sequence_survive_a_restart(
+    keys: tuple[Path, Path], releases: Any, tmp_path: Path
+) -> None:
+    state = tmp_path / "state"
+    first = persistent_slot(keys, state, tmp_path)
+    first.offer(*releases["good"])
+    first.offer(*releases["good2"])
+    assert sorted(p.name for p in state.iterdir()) == ["highest_sequence.json", "model.onnx", "release.json"]
+
+    restarted = persistent_slot(keys, state, tmp_path)
+    assert restarted.version == "graspcnn-good2" and restarted.current is not None
+    assert restarted.current.source == "release" and restarted.previous_version == DEFAULT_VERSION
+    assert restarted.info().highest_sequence == 3
+    with pytest.raises(ReleaseRejected) as err:  # the restart forgot nothing
+        restarted.offer(*releases["good"])
+    assert err.value.reason == "replayed"
+
+    # A local rollback to the folder model persists too; the highest sequence stays.
+    restarted.rollback()
+    again = persistent_slot(keys, state, tmp_path)
+    assert again.version == DEFAULT_VERSION and again.info().highest_sequence == 3
+
+    # Weights altered on disk: the restored release no longer verifies, the folder model serves.
+    first_again = persistent_slot(keys, tmp_path / "state2", tmp_path)
+    first_again.offer(*releases["good2"])
+    model = tmp_path / "state2" / MODEL_FILENAME
+    model.write_bytes(model.read_bytes()[:-1] + b"\x00")
+    tampered_restart = persistent_slot(keys, tmp_path / "state2", tmp_path)
+    assert tampered_restart.version == DEFAULT_VERSION and tampered_restart.info().highest_sequence == 3
 
 
 # ------------------------------------------------------------------------------------------

@@ -13,7 +13,7 @@ from cryptography.hazmat.primitives.asymmetric.ec import SECP256R1, generate_pri
 
 from services.grasp.settings import DEFAULT_MODEL_DIR
 from shared.errors import BadInput, Conflict, ModelError
-from shared.model_manifest import MANIFEST_FILENAME, MODEL_FILENAME
+from shared.model_manifest import MANIFEST_FILENAME, MODEL_FILENAME, sha256_bytes
 from shared.signing import (
     SignatureInvalid,
     build_release,
@@ -23,6 +23,7 @@ from shared.signing import (
     load_public_key,
     sign_manifest,
     verify_manifest,
+    verify_release,
 )
 
 MANIFEST = '{"version": "graspcnn-x", "sha256": "' + "0" * 64 + '"}\n'
@@ -113,12 +114,21 @@ def test_wrong_key_files_are_refused_with_their_name(keys: tuple[Path, Path], tm
 
 def test_build_release_signs_a_model_folder(keys: tuple[Path, Path], tmp_path: Path) -> None:
     private, public = keys
-    release, model = build_release(DEFAULT_MODEL_DIR, private)
+    release, model = build_release(DEFAULT_MODEL_DIR, private, sequence=7)
     assert model == (DEFAULT_MODEL_DIR / MODEL_FILENAME).read_bytes()
     assert release.manifest_json == (DEFAULT_MODEL_DIR / MANIFEST_FILENAME).read_text()
     assert release.version == release.manifest().version
     assert release.key_id == key_id(public)
-    verify_manifest(public, release.manifest_json, release.signature_hex)
+    assert release.sequence == 7 and release.weights_sha256 == sha256_bytes(model)
+    verify_release(public, release)
+    # The signature covers the envelope, not the manifest alone: a replayed release cannot be
+    # dressed up with a fresh sequence, nor pointed at other weights.
+    with pytest.raises(SignatureInvalid):
+        verify_manifest(public, release.manifest_json, release.signature_hex)
+    for change in ({"sequence": 8}, {"weights_sha256": "0" * 64}, {"version": "graspcnn-other"},
+                   {"manifest_json": release.manifest_json + " "}):
+        with pytest.raises(SignatureInvalid):
+            verify_release(public, release.model_copy(update=change))
 
     broken = tmp_path / "broken"
     shutil.copytree(DEFAULT_MODEL_DIR, broken)
@@ -126,7 +136,7 @@ def test_build_release_signs_a_model_folder(keys: tuple[Path, Path], tmp_path: P
     raw["sha256"] = "f" * 64
     (broken / MANIFEST_FILENAME).write_text(json.dumps(raw))
     with pytest.raises(BadInput, match="does not match the sha256"):
-        build_release(broken, private)
+        build_release(broken, private, sequence=1)
 
 
 def test_public_key_as_raw_bytes_or_hex(keys: tuple[Path, Path], tmp_path: Path) -> None:
