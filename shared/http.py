@@ -30,8 +30,10 @@ from typing import Annotated, Any, Literal, Protocol
 import httpx
 import uvicorn
 from fastapi import APIRouter, Depends, FastAPI, Request
+from fastapi.dependencies.models import Dependant
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from fastapi.routing import APIRoute
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from prometheus_client import (
     CONTENT_TYPE_LATEST,
@@ -43,12 +45,15 @@ from prometheus_client import (
 )
 from pydantic import BaseModel, SecretStr
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from shared.errors import LeafGraspError, Unauthorized
 
 __all__ = [
+    "DEFAULT_MAX_BODY_BYTES",
     "ERROR_RESPONSES",
+    "RequestGuard",
     "ErrorBody",
     "ErrorDetail",
     "HealthStatus",
@@ -98,12 +103,17 @@ class ReadinessStatus(BaseModel):
     checks: dict[str, bool]
 
 
-# Pass as ``FastAPI(responses=ERROR_RESPONSES)`` to document the error shape on every route.
+# Pass as ``FastAPI(responses=ERROR_RESPONSES)`` to document the error shape on every route:
+# every status the shared edge itself can answer, whatever the route.
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    400: {"model": ErrorBody, "description": "The body could not be parsed (malformed JSON or multipart)"},
     401: {"model": ErrorBody, "description": "Missing or wrong bearer token"},
+    413: {"model": ErrorBody, "description": "The body is larger than this service accepts"},
     422: {"model": ErrorBody, "description": "The request is malformed"},
     500: {"model": ErrorBody, "description": "The service failed"},
 }
+
+DEFAULT_MAX_BODY_BYTES = 1024 * 1024  # JSON commands; an upload route's app raises it
 
 
 def error_response(
@@ -196,6 +206,130 @@ class _UnexpectedErrors:
             await response(scope, receive, send)
 
 
+class RequestGuard:
+    """Auth before the body, and a body limit before parsing: a pure ASGI middleware.
+
+    For a route whose dependencies include `require_token`'s check, the bearer token is checked
+    from the headers before a byte of the body is read (an unauthenticated 64 MiB upload is
+    answered 401 at once, never spooled). Then a body larger than `max_body_bytes` is refused
+    with 413: at once when Content-Length says so (the server holds a client to its
+    Content-Length), else counted while it streams in and refused before the app sees it.
+    The routes are read from `app` on the first request (they are added after the middleware).
+    """
+
+    def __init__(self, app: ASGIApp, *, routes_of: FastAPI, max_body_bytes: int = DEFAULT_MAX_BODY_BYTES) -> None:
+        if max_body_bytes < 1:
+            raise ValueError(f"max_body_bytes must be positive, got {max_body_bytes}")
+        self.app = app
+        self.max_body_bytes = max_body_bytes
+        self._routes_of = routes_of
+        self._guarded: list[tuple[APIRoute, bytes]] | None = None
+
+    def _token_routes(self) -> list[tuple[APIRoute, bytes]]:
+        if self._guarded is None:
+            found: list[tuple[APIRoute, bytes]] = []
+            for route in self._routes_of.routes:
+                if isinstance(route, APIRoute):
+                    expected = _expected_token(route.dependant)
+                    if expected is not None:
+                        found.append((route, expected))
+            self._guarded = found
+        return self._guarded
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = {k.lower(): v for k, v in scope.get("headers", [])}
+        for route, expected in self._token_routes():
+            match, _ = route.matches(scope)
+            if match == Match.FULL:
+                refusal = _token_refusal(headers.get(b"authorization"), expected)
+                if refusal is not None:
+                    log.info("%s %s -> 401 before the body: %s", scope.get("method"), scope.get("path"),
+                             refusal.message)
+                    await _on_leafgrasp_error_asgi(refusal, scope, receive, send)
+                    return
+                break
+        length = headers.get(b"content-length")
+        if length is not None:
+            try:
+                declared = int(length)
+            except ValueError:
+                await error_response(400, "bad_content_length", "Content-Length is not a number")(scope, receive, send)
+                return
+            if declared > self.max_body_bytes:
+                await self._too_large(scope, receive, send, f"{declared} bytes declared")
+                return
+            await self.app(scope, receive, send)
+            return
+        if scope.get("method") in ("GET", "HEAD", "OPTIONS", "DELETE") and b"transfer-encoding" not in headers:
+            await self.app(scope, receive, send)
+            return
+        # A streamed body of unknown length: read it here, up to the limit, then replay it.
+        chunks: list[bytes] = []
+        total = 0
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":
+                return  # the client went away
+            chunk = message.get("body", b"")
+            total += len(chunk)
+            if total > self.max_body_bytes:
+                await self._too_large(scope, receive, send, f"more than {self.max_body_bytes} bytes streamed")
+                return
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        body = b"".join(chunks)
+        replayed = False
+
+        async def replay() -> Message:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
+
+    async def _too_large(self, scope: Scope, receive: Receive, send: Send, what: str) -> None:
+        log.info("%s %s -> 413: %s", scope.get("method"), scope.get("path"), what)
+        response = error_response(
+            413, "payload_too_large", f"the body is too large ({what}); this service accepts at most "
+            f"{self.max_body_bytes} bytes", headers={"Connection": "close"},
+        )
+        await response(scope, receive, send)
+
+
+def _expected_token(dependant: Dependant) -> bytes | None:
+    for dep in dependant.dependencies:
+        expected = getattr(dep.call, "leafgrasp_token", None)
+        if isinstance(expected, bytes):
+            return expected
+        inner = _expected_token(dep)
+        if inner is not None:
+            return inner
+    return None
+
+
+def _token_refusal(header: bytes | None, expected: bytes) -> Unauthorized | None:
+    if header is None:
+        return Unauthorized("this route needs an 'Authorization: Bearer <token>' header")
+    scheme, _, credentials = header.partition(b" ")
+    if scheme.lower() != b"bearer" or not credentials.strip():
+        return Unauthorized("this route needs an 'Authorization: Bearer <token>' header")
+    # Constant time: the comparison must not tell how much of a guess was right.
+    if not hmac.compare_digest(credentials.strip(), expected):
+        return _InvalidToken("the bearer token is not valid")
+    return None
+
+
+async def _on_leafgrasp_error_asgi(exc: Unauthorized, scope: Scope, receive: Receive, send: Send) -> None:
+    headers = {"WWW-Authenticate": _REALM + (', error="invalid_token"' if isinstance(exc, _InvalidToken) else "")}
+    await error_response(exc.http_status, exc.code, exc.message, headers=headers)(scope, receive, send)
+
+
 def install_error_handlers(app: FastAPI) -> None:
     """Map every error to the contract's error body (call once, in the app factory)."""
     app.add_exception_handler(LeafGraspError, _on_leafgrasp_error)
@@ -283,6 +417,9 @@ def require_token(token: SecretStr | str | None) -> Callable[..., Awaitable[None
         if not hmac.compare_digest(credentials.credentials.encode("utf-8"), expected):
             raise _InvalidToken("the bearer token is not valid")
 
+    # `RequestGuard` finds the routes that need the token by this mark and checks it before the
+    # body is read; the dependency stays, so the route is guarded without the middleware too.
+    check_bearer_token.leafgrasp_token = expected  # type: ignore[attr-defined]
     return check_bearer_token
 
 
@@ -364,9 +501,11 @@ def json_response(model: BaseModel) -> Response:
 
 
 def service_app(*, title: str, summary: str, service: ServiceLifecycle, threads: int,
-                registry: CollectorRegistry, start: Callable[[], Awaitable[None]] | None = None) -> FastAPI:
+                registry: CollectorRegistry, start: Callable[[], Awaitable[None]] | None = None,
+                max_body_bytes: int = DEFAULT_MAX_BODY_BYTES) -> FastAPI:
     """A service's FastAPI app with the house conventions: thread budget and start/stop in the
-    lifespan, typed errors, /healthz /readyz /metrics; the caller adds its /v1 routes.
+    lifespan, typed errors, /healthz /readyz /metrics, the token checked before the body and a
+    body limit (`max_body_bytes`) before parsing (`RequestGuard`); the caller adds its /v1 routes.
 
     `start`: awaited instead of ``service.start()`` where starting takes options (motion waiting
     for its devices)."""
@@ -384,5 +523,7 @@ def service_app(*, title: str, summary: str, service: ServiceLifecycle, threads:
     app = FastAPI(title=title, version="1", summary=summary, lifespan=lifespan, responses=ERROR_RESPONSES)
     app.state.service = service
     install_error_handlers(app)
+    # Added last: outermost of the app's own middleware, before anything reads the body.
+    app.add_middleware(RequestGuard, routes_of=app, max_body_bytes=max_body_bytes)
     app.include_router(health_router(service.readiness, registry))
     return app
