@@ -36,6 +36,9 @@ __all__ = ["JobQueue"]
 
 log = logging.getLogger(__name__)
 
+# A bed has tens of plants and one job runs at a time: more waiting than this is a client loop.
+MAX_QUEUED_JOBS = 64
+
 _WORKER_STOP_S = 15.0
 
 
@@ -75,7 +78,9 @@ class JobQueue:
         self._latch_reason = latch_reason
         self._make_lease = make_lease
         self.store: JobStore | None = None
-        self._queue: asyncio.Queue[str | None] = asyncio.Queue()
+        # Bounded like everything fed by the network: `submit` refuses beyond MAX_QUEUED_JOBS,
+        # and the one extra slot is the stop sentinel.
+        self._queue: asyncio.Queue[str | None] = asyncio.Queue(MAX_QUEUED_JOBS + 1)
         self._queued: list[str] = []
         self._cancel: dict[str, asyncio.Event] = {}
         self._job_id: str | None = None
@@ -102,7 +107,7 @@ class JobQueue:
         self._stopping = True
         self.abort("the motion service is shutting down")
         await self.fail_queued("the motion service shut down before the job started")
-        await self._queue.put(None)
+        self._enqueue(None)  # the stop sentinel: never waits, stale ids make room
         if self._worker is not None:
             try:
                 await asyncio.wait_for(asyncio.shield(self._worker), _WORKER_STOP_S)
@@ -165,16 +170,36 @@ class JobQueue:
             if not plants:
                 raise BadInput("a job needs at least one plant", code="unknown_plant")
             self._admit()
+            if len(self._queued) >= MAX_QUEUED_JOBS:
+                raise Conflict(
+                    f"{len(self._queued)} jobs are already queued (at most {MAX_QUEUED_JOBS}); "
+                    "wait for some to finish or cancel them",
+                    code="job_queue_full",
+                )
             job = JobRecord(
                 job_id=uuid.uuid4().hex, status="queued", plants=list(plants), created_at=datetime.now(UTC)
             )
             await asyncio.to_thread(store.insert, job, idempotency_key=idempotency_key, body_hash=body_hash)
             self._queued.append(job.job_id)
             self._cancel[job.job_id] = asyncio.Event()
-        await self._queue.put(job.job_id)
+        self._enqueue(job.job_id)
         log.info("job %s queued: %s", job.job_id, ", ".join(plants))
         self.events.publish("job", {"job_id": job.job_id, "status": job.status, "plants": job.plants})
         return job, True
+
+    def _enqueue(self, job_id: str | None) -> None:
+        try:
+            self._queue.put_nowait(job_id)
+        except asyncio.QueueFull:
+            # Only ids of jobs cancelled while queued (the worker skips them) can fill it beyond
+            # the queued count: drop those, keep the order of the rest.
+            waiting = []
+            while not self._queue.empty():
+                waiting.append(self._queue.get_nowait())
+            for item in waiting:
+                if item is None or item in self._queued:
+                    self._queue.put_nowait(item)
+            self._queue.put_nowait(job_id)
 
     async def get(self, job_id: str) -> JobRecord:
         job = await asyncio.to_thread(self._store().get, job_id)

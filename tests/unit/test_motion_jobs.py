@@ -332,3 +332,25 @@ def test_jobs_left_unfinished_by_a_crash_are_failed_at_start(tmp_path: Path) -> 
     with pytest.raises(Conflict):
         again.insert(running, idempotency_key="k")
     again.close()
+
+
+async def test_the_job_queue_is_bounded_and_cancelled_jobs_leave_room(twin: SimTwin, tmp_path: Path) -> None:
+    """At most MAX_QUEUED_JOBS wait; beyond that a submit is refused with a machine code, and
+    jobs cancelled while queued never leave the (bounded) wake-up queue blocked."""
+    from services.motion.job_queue import MAX_QUEUED_JOBS
+    from shared.errors import Conflict
+
+    source = HangingPlans()  # the first job runs and hangs: every later one waits in the queue
+    async with motion_service(tmp_path, source) as svc:
+        first, _ = await svc.jobs.submit(["A01"])
+        await async_wait_for(lambda: source.calls, 10.0, "the first job to ask for a plan")
+        waiting = [(await svc.jobs.submit(["A02"]))[0] for _ in range(MAX_QUEUED_JOBS)]
+        with pytest.raises(Conflict) as err:
+            await svc.jobs.submit(["A02"])
+        assert err.value.code == "job_queue_full"
+        for _round in range(2):  # cancel all, queue all again: stale ids must make room, not block
+            for job in waiting:
+                await svc.jobs.cancel(job.job_id)
+            waiting = [(await asyncio.wait_for(svc.jobs.submit(["A02"]), 5.0))[0] for _ in range(MAX_QUEUED_JOBS)]
+        assert svc.jobs._queue.qsize() <= MAX_QUEUED_JOBS + 1  # noqa: SLF001 - the bound itself
+        await svc.jobs.cancel(first.job_id)
