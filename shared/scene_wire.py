@@ -14,7 +14,7 @@ from shared.errors import BadInput
 from shared.scene import LeafScene, SceneInfo
 from shared.wire import decode, encode
 
-__all__ = ["encode_scene", "decode_scene", "encode_scene_header"]
+__all__ = ["MAX_SCENE_PIXELS", "encode_scene", "decode_scene", "encode_scene_header"]
 
 _MAPS: dict[str, type[np.generic]] = {"depth_m": np.float32, "labels": np.uint16, "stem_mask": np.bool_}
 
@@ -29,10 +29,18 @@ def encode_scene_header(scene: LeafScene) -> bytes:
     return encode(scene.info)
 
 
-def decode_scene(payload: bytes | bytearray | memoryview) -> LeafScene:
-    """A LeafScene from its wire bytes; BadInput unless its maps match the calibration."""
-    info, arrays = decode(payload, SceneInfo)
+# A scene's maps are at the camera's resolution: 16 Mpx is a 4K×4K sensor. Raw maps are views
+# on the message (no allocation); the cap bounds what planning then allocates per pixel.
+MAX_SCENE_PIXELS = 16 * 1024 * 1024
+
+
+def decode_scene(payload: bytes | bytearray | memoryview, *, max_pixels: int = MAX_SCENE_PIXELS) -> LeafScene:
+    """A LeafScene from its wire bytes; BadInput unless its maps match the calibration, or when
+    the calibration's size is over `max_pixels` (the left image, when sent, is capped with it)."""
+    info, arrays = decode(payload, SceneInfo, max_image_pixels=max_pixels)
     h, w = info.calibration.height, info.calibration.width
+    if h * w > max_pixels:
+        raise BadInput(f"scene {info.scene_id}: {w}×{h} maps are more than the {max_pixels} pixels a scene may have")
     for name, dtype in _MAPS.items():
         arr = arrays.get(name)
         if arr is None:

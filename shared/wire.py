@@ -14,6 +14,11 @@ body, and every raw array in it, starts on a 64-byte boundary. No base64, no pic
 Every message model declares ``SCHEMA: ClassVar[str] = "leafgrasp.<name>/<version>"``; `decode`
 refuses any other schema. Decoded raw arrays are zero-copy, read-only views on the input bytes
 (writable when the input is a ``bytearray``): ``.copy()`` one before changing it.
+
+Images are the one place where a few bytes can become many: `decode` caps each image's pixels
+(`MAX_IMAGE_PIXELS`) and the bytes all of a message's images may decode to (`MAX_DECODED_BYTES`,
+counted at the worst the format allows per pixel), and checks a PNG's IHDR and a JPEG's frame
+header against the declared shape, all before OpenCV allocates anything.
 """
 
 from __future__ import annotations
@@ -33,6 +38,8 @@ from shared.errors import BadInput
 
 __all__ = [
     "MAGIC",
+    "MAX_DECODED_BYTES",
+    "MAX_IMAGE_PIXELS",
     "EncodedImage",
     "decode",
     "encode",
@@ -46,6 +53,13 @@ _ALIGN = 64
 # A header is a few KB at most (per-leaf properties); anything bigger is garbage or an attack.
 _MAX_HEADER_BYTES = 16 * 1024 * 1024
 _SCHEMA_RE = re.compile(r"^leafgrasp\.[a-z][a-z0-9_.\-]*/[1-9][0-9]*$")
+# A 1440×1080 stereo pair is 1.6 Mpx per image and 9.3 MB decoded: these leave room for 4K
+# cameras and refuse a 97 KB PNG that would become 100 MB.
+MAX_IMAGE_PIXELS = 16 * 1024 * 1024
+MAX_DECODED_BYTES = 64 * 1024 * 1024
+# Worst case bytes per pixel OpenCV allocates, whatever the header claims: 16-bit RGBA PNG,
+# 4-channel (CMYK) JPEG.
+_WORST_BYTES_PER_PIXEL = {"png": 8, "jpeg": 4}
 # Plain numeric dtypes only: object, structured and datetime dtypes cannot be read back safely.
 _KINDS = frozenset("biufc")
 
@@ -243,6 +257,59 @@ def _png_size_matches(chunk: memoryview, shape: tuple[int, ...]) -> bool:
     return (height, width) == (shape[0], shape[1])
 
 
+_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # not DHT, JPG, DAC
+
+
+def _jpeg_size_matches(chunk: memoryview, shape: tuple[int, ...]) -> bool:
+    """Whether a JPEG's frame header (SOFn: height, width) agrees with the declared shape."""
+    data = bytes(chunk[: min(chunk.nbytes, 1 << 20)])  # the frame header comes before the scan
+    if len(shape) < 2 or not data.startswith(b"\xff\xd8"):
+        return False
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            return False
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # no length field
+            i += 2
+            continue
+        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+        if marker in _SOF_MARKERS:
+            if i + 9 > len(data):
+                return False
+            height, width = struct.unpack(">HH", data[i + 5 : i + 9])
+            return (height, width) == (shape[0], shape[1])
+        if marker == 0xDA or length < 2:  # start of scan before any frame header
+            return False
+        i += 2 + length
+    return False
+
+
+def _check_budget(entries: list[_ArrayEntry], max_image_pixels: int, max_decoded_bytes: int) -> None:
+    """Refuse a message whose images could decode beyond the caps, before decoding any."""
+    total = 0
+    for entry in entries:
+        if entry.encoding == "raw":
+            continue  # a view on the message's own bytes: it allocates nothing
+        if len(entry.shape) not in (2, 3):
+            raise BadInput(f"image {entry.name!r}: shape {entry.shape} is not (height, width[, channels])")
+        pixels = entry.shape[0] * entry.shape[1]
+        if pixels > max_image_pixels:
+            raise BadInput(
+                f"image {entry.name!r}: {entry.shape[1]}×{entry.shape[0]} is {pixels} pixels, "
+                f"more than the {max_image_pixels} a wire image may have"
+            )
+        total += pixels * _WORST_BYTES_PER_PIXEL[entry.encoding]
+        if total > max_decoded_bytes:
+            raise BadInput(
+                f"the message's images could decode to {total} bytes or more, "
+                f"more than the {max_decoded_bytes} a wire message may carry"
+            )
+
+
 def _decode_array(entry: _ArrayEntry, body: memoryview) -> np.ndarray:
     name = entry.name
     try:
@@ -269,6 +336,8 @@ def _decode_array(entry: _ArrayEntry, body: memoryview) -> np.ndarray:
     if entry.encoding == "png" and not _png_size_matches(chunk, entry.shape):
         # Checked before decoding: a forged IHDR could make OpenCV allocate gigabytes.
         raise BadInput(f"image {name!r}: PNG size does not match the header's shape {entry.shape}")
+    if entry.encoding == "jpeg" and not _jpeg_size_matches(chunk, entry.shape):
+        raise BadInput(f"image {name!r}: JPEG size does not match the header's shape {entry.shape}")
     try:
         img = cv2.imdecode(np.frombuffer(chunk, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     except cv2.error as exc:
@@ -280,8 +349,15 @@ def _decode_array(entry: _ArrayEntry, body: memoryview) -> np.ndarray:
     return img.reshape(entry.shape)
 
 
-def decode(data: bytes | bytearray | memoryview, model: type[T]) -> tuple[T, dict[str, np.ndarray]]:
-    """Parse a wire message as `model`; BadInput for a wrong schema or any malformed input."""
+def decode(
+    data: bytes | bytearray | memoryview,
+    model: type[T],
+    *,
+    max_image_pixels: int = MAX_IMAGE_PIXELS,
+    max_decoded_bytes: int = MAX_DECODED_BYTES,
+) -> tuple[T, dict[str, np.ndarray]]:
+    """Parse a wire message as `model`; BadInput for a wrong schema, any malformed input, or
+    images over the caps (pixels per image, decoded bytes per message)."""
     expected = schema_of(model)
     raw, body = _split(data)
     header = _parse_header(raw)
@@ -291,6 +367,7 @@ def decode(data: bytes | bytearray | memoryview, model: type[T]) -> tuple[T, dic
         message = model.model_validate(header.model)
     except pydantic.ValidationError as exc:
         raise BadInput(f"{model.__name__} in wire header is invalid: {exc}") from exc
+    _check_budget(header.arrays, max_image_pixels, max_decoded_bytes)
     arrays: dict[str, np.ndarray] = {}
     for entry in header.arrays:
         if entry.name in arrays:

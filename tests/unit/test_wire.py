@@ -375,3 +375,76 @@ def test_forged_png_size_is_refused_before_decoding() -> None:
     data[ihdr : ihdr + 8] = struct.pack(">II", 60000, 60000)  # would be a 7 GB image
     with pytest.raises(BadInput, match="PNG size"):
         decode(bytes(data), Frame)
+
+
+# ------------------------------------------------------------------------------------------
+# Decompression bombs: caps on pixels per image and decoded bytes per message
+
+
+def _png_of_zeros(width: int, height: int) -> bytes:
+    """A grey 8-bit PNG of zeros, written without ever holding the decoded image."""
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    packer = zlib.compressobj(9)
+    row = bytes(width + 1)  # filter byte 0 + the row
+    idat = b"".join(packer.compress(row) for _ in range(height)) + packer.flush()
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
+
+
+def _image_message(name: str, png: bytes, shape: list[int], dtype: str = "|u1", encoding: str = "png") -> bytes:
+    entry = {"name": name, "dtype": dtype, "shape": shape, "offset": 0, "nbytes": len(png), "encoding": encoding}
+    return _message_bytes(Frame(frame_id="bomb"), [entry], png)
+
+
+def test_the_probes_97_kb_png_that_decodes_to_100_mb_is_refused_before_decoding() -> None:
+    bomb = _image_message("left", _png_of_zeros(10_000, 10_000), [10_000, 10_000])
+    assert len(bomb) < 150_000  # ~97 KB on the wire, 100 MB decoded
+    t0 = time.perf_counter()
+    with pytest.raises(BadInput, match="100000000 pixels"):
+        decode(bomb, Frame)
+    assert time.perf_counter() - t0 < 0.5  # refused from the header, not after decoding
+    # The same image under caps raised for it decodes: the cap is what refused it.
+    _, arrays = decode(bomb, Frame, max_image_pixels=10**8, max_decoded_bytes=10**9)
+    assert arrays["left"].shape == (10_000, 10_000)
+
+
+def test_the_decoded_bytes_of_all_images_of_a_message_are_capped() -> None:
+    small = encode(Frame(frame_id="ok"), images={"a": EncodedImage(np.zeros((600, 800, 3), np.uint8))})
+    decode(small, Frame)  # 0.5 Mpx: fine
+    png = _png_of_zeros(3000, 3000)  # 9 Mpx each: under the pixel cap, 72 MB at 8 bytes/px worst case
+    entry = {"dtype": "|u1", "shape": [3000, 3000], "nbytes": len(png), "encoding": "png"}
+    entries = [{**entry, "name": "a", "offset": 0}, {**entry, "name": "b", "offset": 0}]
+    two = _message_bytes(Frame(frame_id="two"), entries, png)
+    with pytest.raises(BadInput, match="could decode to"):
+        decode(two, Frame)
+    decode(two, Frame, max_decoded_bytes=2 * 3000 * 3000 * 8)  # the budget, not the data, refused it
+
+
+def test_a_jpeg_whose_frame_header_disagrees_with_the_declared_shape_is_refused() -> None:
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", np.zeros((480, 640, 3), np.uint8))
+    assert ok
+    jpeg = buf.tobytes()
+    decode(_image_message("a", jpeg, [480, 640, 3], encoding="jpeg"), Frame)  # true shape
+    with pytest.raises(BadInput, match="JPEG size does not match"):
+        decode(_image_message("a", jpeg, [48, 64, 3], encoding="jpeg"), Frame)
+    with pytest.raises(BadInput, match="JPEG size does not match"):
+        decode(_image_message("a", b"\xff\xd8" + b"\x00" * 100, [48, 64, 3], encoding="jpeg"), Frame)
+
+
+def test_a_scene_larger_than_its_cap_is_refused(small_scenes: Any) -> None:
+    from services.perception.pipeline import Perception
+    from shared.scene_wire import decode_scene, encode_scene
+
+    g = small_scenes[0]
+    scene = Perception().perceive(g.pair.left_bgr, g.pair.right_bgr, g.calibration, scene_id=g.name)
+    payload = encode_scene(scene)
+    h, w = scene.info.calibration.height, scene.info.calibration.width
+    assert decode_scene(payload).info.scene_id == g.name
+    with pytest.raises(BadInput, match="more than the"):
+        decode_scene(payload, max_pixels=h * w - 1)
