@@ -21,6 +21,7 @@ import contextlib
 import hmac
 import inspect
 import logging
+import re
 import socket
 import threading
 from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
@@ -30,10 +31,8 @@ from typing import Annotated, Any, Literal, Protocol
 import httpx
 import uvicorn
 from fastapi import APIRouter, Depends, FastAPI, Request
-from fastapi.dependencies.models import Dependant
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
-from fastapi.routing import APIRoute
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from prometheus_client import (
     CONTENT_TYPE_LATEST,
@@ -45,7 +44,7 @@ from prometheus_client import (
 )
 from pydantic import BaseModel, SecretStr
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.routing import Match
+from starlette.routing import compile_path
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from shared.errors import LeafGraspError, Unauthorized
@@ -209,48 +208,59 @@ class _UnexpectedErrors:
 class RequestGuard:
     """Auth before the body, and a body limit before parsing: a pure ASGI middleware.
 
-    For a route whose dependencies include `require_token`'s check, the bearer token is checked
-    from the headers before a byte of the body is read (an unauthenticated 64 MiB upload is
-    answered 401 at once, never spooled). Then a body larger than `max_body_bytes` is refused
-    with 413: at once when Content-Length says so (the server holds a client to its
-    Content-Length), else counted while it streams in and refused before the app sees it.
-    The routes are read from `app` on the first request (they are added after the middleware).
+    For an operation whose OpenAPI requires the bearer token (the routes with `require_token`'s
+    dependency), the token is checked from the headers before a byte of the body is read: an
+    unauthenticated 64 MiB upload is answered 401 at once, never spooled. Then a body larger
+    than `max_body_bytes` is refused with 413: at once when Content-Length says so (the server
+    holds a client to its Content-Length), else counted while it streams in and refused before
+    the app sees it. The secured operations are read from the app's own OpenAPI on the first
+    request (routes are added after the middleware); the route dependencies stay, so a route is
+    guarded without the middleware too.
     """
 
-    def __init__(self, app: ASGIApp, *, routes_of: FastAPI, max_body_bytes: int = DEFAULT_MAX_BODY_BYTES) -> None:
+    def __init__(
+        self,
+        app: ASGIApp,
+        *,
+        routes_of: FastAPI,
+        token: SecretStr | str | None,
+        max_body_bytes: int = DEFAULT_MAX_BODY_BYTES,
+    ) -> None:
         if max_body_bytes < 1:
             raise ValueError(f"max_body_bytes must be positive, got {max_body_bytes}")
         self.app = app
         self.max_body_bytes = max_body_bytes
+        secret = token.get_secret_value() if isinstance(token, SecretStr) else token
+        self._expected = secret.encode("utf-8") if secret else None
         self._routes_of = routes_of
-        self._guarded: list[tuple[APIRoute, bytes]] | None = None
+        self._secured: list[tuple[str, re.Pattern[str]]] | None = None
 
-    def _token_routes(self) -> list[tuple[APIRoute, bytes]]:
-        if self._guarded is None:
-            found: list[tuple[APIRoute, bytes]] = []
-            for route in self._routes_of.routes:
-                if isinstance(route, APIRoute):
-                    expected = _expected_token(route.dependant)
-                    if expected is not None:
-                        found.append((route, expected))
-            self._guarded = found
-        return self._guarded
+    def _secured_operations(self) -> list[tuple[str, re.Pattern[str]]]:
+        if self._secured is None:
+            found: list[tuple[str, re.Pattern[str]]] = []
+            for path, operations in self._routes_of.openapi().get("paths", {}).items():
+                regex, _, _ = compile_path(path)
+                for method, operation in operations.items():
+                    if isinstance(operation, dict) and any("HTTPBearer" in req for req in operation.get("security", [])):
+                        found.append((method.upper(), regex))
+            self._secured = found
+        return self._secured
+
+    def _needs_token(self, scope: Scope) -> bool:
+        method, path = scope.get("method", ""), scope.get("path", "")
+        return any(m == method and regex.match(path) for m, regex in self._secured_operations())
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
         headers = {k.lower(): v for k, v in scope.get("headers", [])}
-        for route, expected in self._token_routes():
-            match, _ = route.matches(scope)
-            if match == Match.FULL:
-                refusal = _token_refusal(headers.get(b"authorization"), expected)
-                if refusal is not None:
-                    log.info("%s %s -> 401 before the body: %s", scope.get("method"), scope.get("path"),
-                             refusal.message)
-                    await _on_leafgrasp_error_asgi(refusal, scope, receive, send)
-                    return
-                break
+        if self._expected is not None and self._needs_token(scope):
+            refusal = _token_refusal(headers.get(b"authorization"), self._expected)
+            if refusal is not None:
+                log.info("%s %s -> 401 before the body: %s", scope.get("method"), scope.get("path"), refusal.message)
+                await _on_leafgrasp_error_asgi(refusal, scope, receive, send)
+                return
         length = headers.get(b"content-length")
         if length is not None:
             try:
@@ -263,8 +273,8 @@ class RequestGuard:
                 return
             await self.app(scope, receive, send)
             return
-        if scope.get("method") in ("GET", "HEAD", "OPTIONS", "DELETE") and b"transfer-encoding" not in headers:
-            await self.app(scope, receive, send)
+        if b"transfer-encoding" not in headers:
+            await self.app(scope, receive, send)  # no body at all
             return
         # A streamed body of unknown length: read it here, up to the limit, then replay it.
         chunks: list[bytes] = []
@@ -300,17 +310,6 @@ class RequestGuard:
             f"{self.max_body_bytes} bytes", headers={"Connection": "close"},
         )
         await response(scope, receive, send)
-
-
-def _expected_token(dependant: Dependant) -> bytes | None:
-    for dep in dependant.dependencies:
-        expected = getattr(dep.call, "leafgrasp_token", None)
-        if isinstance(expected, bytes):
-            return expected
-        inner = _expected_token(dep)
-        if inner is not None:
-            return inner
-    return None
 
 
 def _token_refusal(header: bytes | None, expected: bytes) -> Unauthorized | None:
@@ -417,9 +416,6 @@ def require_token(token: SecretStr | str | None) -> Callable[..., Awaitable[None
         if not hmac.compare_digest(credentials.credentials.encode("utf-8"), expected):
             raise _InvalidToken("the bearer token is not valid")
 
-    # `RequestGuard` finds the routes that need the token by this mark and checks it before the
-    # body is read; the dependency stays, so the route is guarded without the middleware too.
-    check_bearer_token.leafgrasp_token = expected  # type: ignore[attr-defined]
     return check_bearer_token
 
 
@@ -502,10 +498,12 @@ def json_response(model: BaseModel) -> Response:
 
 def service_app(*, title: str, summary: str, service: ServiceLifecycle, threads: int,
                 registry: CollectorRegistry, start: Callable[[], Awaitable[None]] | None = None,
+                api_token: SecretStr | str | None = None,
                 max_body_bytes: int = DEFAULT_MAX_BODY_BYTES) -> FastAPI:
     """A service's FastAPI app with the house conventions: thread budget and start/stop in the
-    lifespan, typed errors, /healthz /readyz /metrics, the token checked before the body and a
-    body limit (`max_body_bytes`) before parsing (`RequestGuard`); the caller adds its /v1 routes.
+    lifespan, typed errors, /healthz /readyz /metrics, `api_token` (the one its `require_token`
+    routes use) checked before the body and a body limit (`max_body_bytes`) before parsing
+    (`RequestGuard`); the caller adds its /v1 routes.
 
     `start`: awaited instead of ``service.start()`` where starting takes options (motion waiting
     for its devices)."""
@@ -524,6 +522,8 @@ def service_app(*, title: str, summary: str, service: ServiceLifecycle, threads:
     app.state.service = service
     install_error_handlers(app)
     # Added last: outermost of the app's own middleware, before anything reads the body.
-    app.add_middleware(RequestGuard, routes_of=app, max_body_bytes=max_body_bytes)
+    # A SecretStr even when given a str: the middleware's repr must not print the token.
+    token = SecretStr(api_token) if isinstance(api_token, str) else api_token
+    app.add_middleware(RequestGuard, routes_of=app, token=token, max_body_bytes=max_body_bytes)
     app.include_router(health_router(service.readiness, registry))
     return app

@@ -42,7 +42,7 @@ def create_app(settings: GraspSettings | None = None) -> FastAPI:
 
     app = service_app(title="LeafGrasp grasp service",
                       summary="Leaf choice, grasp point, GraspPointCNN, sample log and model slot of one gantry",
-                      service=service, threads=settings.threads, registry=registry)
+                      service=service, threads=settings.threads, registry=registry, api_token=settings.api_token)
     auth = [Depends(require_token(settings.api_token))]
 
     @app.get("/v1/plans/latest", response_model=GraspPlan, responses=_NOT_FOUND, tags=["plans"])

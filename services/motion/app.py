@@ -63,6 +63,7 @@ def create_app(
         service=svc,
         threads=cfg.threads,
         registry=svc.registry,
+        api_token=cfg.api_token,
         start=functools.partial(svc.start, wait_connected_s=wait_connected_s),
     )
     auth = [Depends(require_token(cfg.api_token))]

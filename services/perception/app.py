@@ -56,7 +56,7 @@ def create_app(
 
     app = service_app(title="LeafGrasp perception service",
                       summary="Stereo camera, depth, leaf instances and per-leaf 3D models of one gantry",
-                      service=service, threads=settings.threads, registry=registry,
+                      service=service, threads=settings.threads, registry=registry, api_token=settings.api_token,
                       # Two images at their cap plus the calibration and multipart framing.
                       max_body_bytes=2 * settings.max_upload_bytes + 1024 * 1024)
     auth = [Depends(require_token(settings.api_token))]

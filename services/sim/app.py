@@ -341,6 +341,7 @@ def create_app(settings: SimSettings | None = None, *, twin: SimTwin | None = No
         service=_TwinLifecycle(lambda: twin or SimTwin(cfg, registry=registry)),
         threads=cfg.threads,
         registry=registry,
+        api_token=cfg.api_token,
     )
     auth = [Depends(require_token(cfg.api_token))]
     router = APIRouter(prefix="/v1")

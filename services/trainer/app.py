@@ -73,7 +73,7 @@ def create_app(settings: TrainerSettings | None = None) -> FastAPI:
         summary="Site dataset, GraspPointCNN training, evaluation gate, model registry and releases.",
         service=service,
         threads=settings.threads,
-        registry=metrics_registry,
+        registry=metrics_registry, api_token=settings.api_token,
     )
     app.state.settings = settings
     auth = [Depends(require_token(settings.api_token))]

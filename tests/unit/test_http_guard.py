@@ -51,7 +51,7 @@ class Echo(BaseModel):
 def _app() -> tuple[object, _Service]:
     service = _Service()
     app = service_app(title="guard", summary="guard test", service=service, threads=1, registry=new_registry(),
-                      max_body_bytes=LIMIT)
+                      api_token=TOKEN, max_body_bytes=LIMIT)
     auth = [Depends(require_token(TOKEN))]
 
     @app.post("/v1/upload", dependencies=auth)
