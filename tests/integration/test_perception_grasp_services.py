@@ -557,14 +557,23 @@ async def test_model_releases_over_zenoh_rejection_and_rollback(stack: Stack) ->
             status = await until_status(statuses, lambda st_: st_.last_rejected == "graspcnn-forged")
             assert status.version == "graspcnn-next-itest"
             assert status.last_rejection_reason is not None and status.last_rejection_reason.startswith("bad_signature")
+            # The replay test over Zenoh: the older signed release (sequence 1) offered again.
+            old, old_bytes = make_release(stack.work / "latest-again", LATEST_VERSION, stack.private_key, sequence=1)
+            s.put(site_key(SiteTopic.MODELS_GRASPCNN), release_payload(old, old_bytes))
+            status = await until_status(statuses, lambda st_: st_.last_rejected == LATEST_VERSION)
+            assert status.version == "graspcnn-next-itest"
+            assert status.last_rejection_reason is not None and status.last_rejection_reason.startswith("replayed")
         model = (await http.get("/v1/model")).json()
-        assert model["version"] == "graspcnn-next-itest" and model["last_rejected"] == "graspcnn-forged"
+        assert model["version"] == "graspcnn-next-itest" and model["last_rejected"] == LATEST_VERSION
+        assert (model["sequence"], model["highest_sequence"], model["replays_rejected"]) == (2, 2, 1)
         assert_error_shape(await http.post("/v1/model/rollback"), 401)
         r = await http.post("/v1/model/rollback", headers=AUTH)
         assert r.status_code == 200 and r.json()["version"] == LATEST_VERSION
         metrics = (await http.get("/metrics")).text
         assert f'leafgrasp_model_info{{version="{LATEST_VERSION}"}} 1.0' in metrics
         assert 'leafgrasp_model_releases_total{result="rejected"}' in metrics
+        assert 'leafgrasp_model_releases_rejected_total{reason="replayed"} 1.0' in metrics
+        assert 'leafgrasp_model_releases_rejected_total{reason="bad_signature"} 1.0' in metrics
 
 
 async def until_status(sub: AsyncSubscriber, match: Callable[[ModelStatus], bool]) -> ModelStatus:
