@@ -46,7 +46,7 @@ async def _ready(client: httpx.AsyncClient, ports: list[int]) -> None:
             await asyncio.sleep(0.5)
 
 
-async def _zenoh_overhead(n: int, gap_s: float) -> dict[str, Any]:
+async def _zenoh_overhead(n: int, gap_s: float, credentials: Path) -> dict[str, Any]:
     """Publish perceived scenes to the running g1 grasp service; time until its plan arrives."""
     from services.grasp.commands import load_planner
     from services.perception.pipeline import Perception
@@ -55,6 +55,7 @@ async def _zenoh_overhead(n: int, gap_s: float) -> dict[str, Any]:
     from shared.scene_wire import encode_scene
     from shared.threads import apply_thread_budget
     from shared.wire import decode
+    from shared.zenoh_io.access import load_credentials
     from shared.zenoh_io.keys import Topic, key_for
     from shared.zenoh_io.pubsub import AsyncSubscriber
     from shared.zenoh_io.session import client_config, open_session_async
@@ -72,7 +73,9 @@ async def _zenoh_overhead(n: int, gap_s: float) -> dict[str, Any]:
         planner.plan(scene)
         local.append((time.perf_counter() - t0) * 1000)
     totals = [s.info.timing_ms["total"] for s in scenes]
-    session = await open_session_async(client_config("tcp/127.0.0.1:7447"))
+    # The locked-down router admits this bench as gantry 1's perception (it stands in for it:
+    # publishes scenes, follows plans), with the credentials the stack generated.
+    session = await open_session_async(client_config("tcp/127.0.0.1:7447", credentials=load_credentials(credentials)))
     plans = AsyncSubscriber(session, key_for("g1", Topic.GRASP_PLAN), maxsize=64)
     over_zenoh: list[float] = []
     in_service: list[float] = []  # the service's own planning time (timing_ms.grasp of its plan)
@@ -135,7 +138,8 @@ async def _cycles_per_minute(gantries: int, plants: int, root: Path, zenoh_n: in
                         await asyncio.sleep(0.5)
                 wall_s = time.perf_counter() - t0
                 # After the job: flooding grasp with scenes must not disturb the cycles measured.
-                zenoh = await _zenoh_overhead(zenoh_n, zenoh_gap_s) if zenoh_n else None
+                zenoh = (await _zenoh_overhead(zenoh_n, zenoh_gap_s, layout.zenoh_credentials("perception", "g1"))
+                         if zenoh_n else None)
         finally:
             await supervisor.stop()
     cycles = [c for job in results for c in job["cycles"]]
