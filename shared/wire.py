@@ -17,8 +17,9 @@ refuses any other schema. Decoded raw arrays are zero-copy, read-only views on t
 
 Images are the one place where a few bytes can become many: `decode` caps each image's pixels
 (`MAX_IMAGE_PIXELS`) and the bytes all of a message's images may decode to (`MAX_DECODED_BYTES`,
-counted at the worst the format allows per pixel), and checks a PNG's IHDR and a JPEG's frame
-header against the declared shape, all before OpenCV allocates anything.
+counted per pixel from the image's own header: PNG colour type and depth, JPEG components), and
+checks a PNG's IHDR and a JPEG's frame header against the declared shape, all before OpenCV
+allocates anything.
 """
 
 from __future__ import annotations
@@ -57,8 +58,8 @@ _SCHEMA_RE = re.compile(r"^leafgrasp\.[a-z][a-z0-9_.\-]*/[1-9][0-9]*$")
 # cameras and refuse a 97 KB PNG that would become 100 MB.
 MAX_IMAGE_PIXELS = 16 * 1024 * 1024
 MAX_DECODED_BYTES = 64 * 1024 * 1024
-# Worst case bytes per pixel OpenCV allocates, whatever the header claims: 16-bit RGBA PNG,
-# 4-channel (CMYK) JPEG.
+# Bytes per pixel OpenCV may allocate when an image's own header cannot be read: 16-bit RGBA
+# PNG, 4-channel (CMYK) JPEG.
 _WORST_BYTES_PER_PIXEL = {"png": 8, "jpeg": 4}
 # Plain numeric dtypes only: object, structured and datetime dtypes cannot be read back safely.
 _KINDS = frozenset("biufc")
@@ -260,15 +261,15 @@ def _png_size_matches(chunk: memoryview, shape: tuple[int, ...]) -> bool:
 _SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # not DHT, JPG, DAC
 
 
-def _jpeg_size_matches(chunk: memoryview, shape: tuple[int, ...]) -> bool:
-    """Whether a JPEG's frame header (SOFn: height, width) agrees with the declared shape."""
+def _jpeg_frame(chunk: memoryview) -> tuple[int, int, int] | None:
+    """(height, width, components) from a JPEG's frame header (SOFn), or None if there is none."""
     data = bytes(chunk[: min(chunk.nbytes, 1 << 20)])  # the frame header comes before the scan
-    if len(shape) < 2 or not data.startswith(b"\xff\xd8"):
-        return False
+    if not data.startswith(b"\xff\xd8"):
+        return None
     i = 2
     while i + 4 <= len(data):
         if data[i] != 0xFF:
-            return False
+            return None
         marker = data[i + 1]
         if marker == 0xFF:  # fill byte
             i += 1
@@ -278,17 +279,43 @@ def _jpeg_size_matches(chunk: memoryview, shape: tuple[int, ...]) -> bool:
             continue
         (length,) = struct.unpack(">H", data[i + 2 : i + 4])
         if marker in _SOF_MARKERS:
-            if i + 9 > len(data):
-                return False
+            if i + 10 > len(data):
+                return None
             height, width = struct.unpack(">HH", data[i + 5 : i + 9])
-            return (height, width) == (shape[0], shape[1])
+            return height, width, data[i + 9]
         if marker == 0xDA or length < 2:  # start of scan before any frame header
-            return False
+            return None
         i += 2 + length
-    return False
+    return None
 
 
-def _check_budget(entries: list[_ArrayEntry], max_image_pixels: int, max_decoded_bytes: int) -> None:
+def _jpeg_size_matches(chunk: memoryview, shape: tuple[int, ...]) -> bool:
+    """Whether a JPEG's frame header (SOFn: height, width) agrees with the declared shape."""
+    frame = _jpeg_frame(chunk)
+    return len(shape) >= 2 and frame is not None and frame[:2] == (shape[0], shape[1])
+
+
+def _bytes_per_pixel(entry: _ArrayEntry, chunk: memoryview) -> int:
+    """What OpenCV will allocate per pixel for this image, from its own header where it has one
+    (PNG IHDR colour type and bit depth; JPEG frame components), else the format's worst case."""
+    data = bytes(chunk[:26]) if entry.encoding == "png" else b""
+    if entry.encoding == "png" and len(data) >= 26 and data.startswith(_PNG_SIGNATURE):
+        depth, colour = data[24], data[25]
+        channels = {0: 1, 2: 3, 3: 4, 4: 4, 6: 4}.get(colour, 4)  # palette and grey+alpha may widen
+        return channels * (2 if depth == 16 else 1)
+    if entry.encoding == "jpeg":
+        components = _jpeg_components(chunk)
+        if components is not None:
+            return max(1, min(components, 4))
+    return _WORST_BYTES_PER_PIXEL[entry.encoding]
+
+
+def _jpeg_components(chunk: memoryview) -> int | None:
+    frame = _jpeg_frame(chunk)
+    return frame[2] if frame is not None else None
+
+
+def _check_budget(entries: list[_ArrayEntry], body: memoryview, max_image_pixels: int, max_decoded_bytes: int) -> None:
     """Refuse a message whose images could decode beyond the caps, before decoding any."""
     total = 0
     for entry in entries:
@@ -302,7 +329,8 @@ def _check_budget(entries: list[_ArrayEntry], max_image_pixels: int, max_decoded
                 f"image {entry.name!r}: {entry.shape[1]}×{entry.shape[0]} is {pixels} pixels, "
                 f"more than the {max_image_pixels} a wire image may have"
             )
-        total += pixels * _WORST_BYTES_PER_PIXEL[entry.encoding]
+        chunk = body[entry.offset : entry.offset + entry.nbytes] if entry.offset <= body.nbytes else body[0:0]
+        total += pixels * _bytes_per_pixel(entry, chunk)
         if total > max_decoded_bytes:
             raise BadInput(
                 f"the message's images could decode to {total} bytes or more, "
@@ -367,7 +395,7 @@ def decode(
         message = model.model_validate(header.model)
     except pydantic.ValidationError as exc:
         raise BadInput(f"{model.__name__} in wire header is invalid: {exc}") from exc
-    _check_budget(header.arrays, max_image_pixels, max_decoded_bytes)
+    _check_budget(header.arrays, body, max_image_pixels, max_decoded_bytes)
     arrays: dict[str, np.ndarray] = {}
     for entry in header.arrays:
         if entry.name in arrays:

@@ -415,13 +415,14 @@ def test_the_probes_97_kb_png_that_decodes_to_100_mb_is_refused_before_decoding(
 def test_the_decoded_bytes_of_all_images_of_a_message_are_capped() -> None:
     small = encode(Frame(frame_id="ok"), images={"a": EncodedImage(np.zeros((600, 800, 3), np.uint8))})
     decode(small, Frame)  # 0.5 Mpx: fine
-    png = _png_of_zeros(3000, 3000)  # 9 Mpx each: under the pixel cap, 72 MB at 8 bytes/px worst case
-    entry = {"dtype": "|u1", "shape": [3000, 3000], "nbytes": len(png), "encoding": "png"}
+    png = _png_of_zeros(6000, 6000)  # 36 Mpx grey, 1 byte/px (its IHDR says so)
+    entry = {"dtype": "|u1", "shape": [6000, 6000], "nbytes": len(png), "encoding": "png"}
     entries = [{**entry, "name": "a", "offset": 0}, {**entry, "name": "b", "offset": 0}]
     two = _message_bytes(Frame(frame_id="two"), entries, png)
-    with pytest.raises(BadInput, match="could decode to"):
-        decode(two, Frame)
-    decode(two, Frame, max_decoded_bytes=2 * 3000 * 3000 * 8)  # the budget, not the data, refused it
+    caps = {"max_image_pixels": 6000 * 6000}
+    with pytest.raises(BadInput, match="could decode to 72000000 bytes"):
+        decode(two, Frame, **caps)  # 2 × 36 MB > 64 MiB
+    decode(two, Frame, **caps, max_decoded_bytes=72_000_000)  # the budget, not the data, refused it
 
 
 def test_a_jpeg_whose_frame_header_disagrees_with_the_declared_shape_is_refused() -> None:
