@@ -126,8 +126,15 @@ def test_a_stranger_can_neither_stop_nor_forge_while_the_site_works(
         # The site's own flows.
         operator.put(ESTOP, b"operator e-stop")
         wait_for(lambda: b"operator e-stop" in estops.got(), 10.0, "motion receives the operator's e-stop")
-        plan_replies = [r.ok.payload.to_bytes() for r in motion.get(PLAN_REQ, timeout=2.0) if r.ok is not None]
-        sample_replies = [r.ok.payload.to_bytes() for r in trainer.get(SAMPLES, timeout=2.0) if r.ok is not None]
+        # Target ALL, no consolidation: every queryable the router lets the query reach answers, and
+        # every answer is kept (motion's own query takes the best-matching one, which on an open
+        # router may be the forger's; replies on one key would otherwise be merged into one).
+        def everyone(session: zenoh.Session, key: str) -> list[bytes]:
+            replies = session.get(key, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
+                                  timeout=2.0)
+            return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
+
+        plan_replies, sample_replies = everyone(motion, PLAN_REQ), everyone(trainer, SAMPLES)
         motion.put(OUTCOME, b"motion outcome")
         trainer.put(RELEASE, b"trainer release")
         grasp.put(PLAN, b"grasp plan")
@@ -149,7 +156,7 @@ def test_a_stranger_can_neither_stop_nor_forge_while_the_site_works(
         if locked:
             assert not any(forged_seen.values()), forged_seen
             assert plan_replies == [b"plan from grasp"] and sample_replies == [b"samples from grasp"]
-        else:  # the open router of the probe: every forgery lands (a query may even get the forger alone)
+        else:  # the open router of the probe: every forgery lands
             assert all(forged_seen.values()), forged_seen
         del fake, grasp_token
     finally:
