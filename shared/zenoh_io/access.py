@@ -115,8 +115,11 @@ def _gantry_grants(service: str, gantry_id: str) -> list[Grant]:
         ],
         "motion": [
             Grant(S, k(Topic.MOTION_ESTOP)),
+            Grant(P, k(Topic.MOTION_ESTOP_RESULT)),
             Grant(P, k(Topic.MOTION_STATE)),
             Grant(P, k(Topic.MOTION_OUTCOME)),
+            # Before declaring anything: is another motion service alive under this gantry id?
+            Grant(Role.WATCH, alive_key(gantry_id, "motion")),
             Grant(Q, k(Topic.PERCEPTION_CAPTURE)),
             Grant(Q, k(Topic.GRASP_PLAN_REQUEST)),
             Grant(Q, k(Topic.GRASP_OUTCOME)),
@@ -139,8 +142,8 @@ def _site_grants(service: str) -> list[Grant]:
             Grant(P, every_gantry(Topic.GRASP_SAMPLES_ACK)),
         ]
     if service == OPERATOR:
-        listens = (Topic.MOTION_STATE, Topic.MOTION_OUTCOME, Topic.GRASP_PLAN, Topic.GRASP_MODEL,
-                   Topic.PERCEPTION_SCENE, Topic.PERCEPTION_FRAME)
+        listens = (Topic.MOTION_STATE, Topic.MOTION_OUTCOME, Topic.MOTION_ESTOP_RESULT, Topic.GRASP_PLAN,
+                   Topic.GRASP_MODEL, Topic.PERCEPTION_SCENE, Topic.PERCEPTION_FRAME)
         return [
             Grant(P, every_gantry(Topic.MOTION_ESTOP)),
             *(Grant(S, every_gantry(t)) for t in listens),

@@ -13,6 +13,10 @@ same session behind its forgeries, so once grasp sees that scene the router has 
 
 from __future__ import annotations
 
+import asyncio
+import os
+import subprocess
+import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -24,7 +28,7 @@ from shared.errors import DependencyUnavailable
 from shared.zenoh_io.access import ZenohCredentials, generate_credentials
 from shared.zenoh_io.keys import SiteTopic, Topic, alive_key, alive_pattern, key_for, site_key
 from shared.zenoh_io.session import client_config, open_session
-from tests.integration.conftest import RouterProcess, free_port
+from tests.integration.conftest import REPO_ROOT, RouterProcess, free_port
 from tests.support.wait import wait_for
 
 pytestmark = pytest.mark.timeout(120)
@@ -167,7 +171,8 @@ def test_a_stranger_can_neither_stop_nor_forge_while_the_site_works(
 @pytest.mark.anyio
 async def test_the_real_motion_service_latches_only_on_the_operators_e_stop(tmp_path: Path) -> None:
     """Motion, as it runs in the stack (its own credentials file), on the locked router: a forged
-    e-stop from another service's session never latches it; the operator's does."""
+    e-stop from another service's session never latches it; the operator's does; its duplicate
+    gantry id check still sees a motion service already alive."""
     from services.sim.app import SimTwin
     from shared.messages import EstopRequest
     from shared.wire import encode
@@ -199,6 +204,24 @@ async def test_the_real_motion_service_latches_only_on_the_operators_e_stop(tmp_
                 operator.put(ESTOP, encode(EstopRequest(reason="operator drill")))
                 await async_wait_for(lambda: svc.latch is not None, 10.0, "the operator's e-stop latches motion")
                 assert svc.latch is not None and svc.latch.reason == "operator drill"
+                # The duplicate-gantry check (a liveliness query) is granted too: a second motion
+                # service under g1, same credentials, sees the first and exits 2.
+                proc = await asyncio.create_subprocess_exec(
+                    sys.executable, "-m", "services.motion", cwd=REPO_ROOT,
+                    env={**os.environ, "LEAFGRASP_GANTRY_ID": G, "LEAFGRASP_ZENOH_CONNECT": router.endpoint,
+                         "LEAFGRASP_ZENOH_CREDENTIALS": str(zdir / "motion@g1" / "zenoh.json"),
+                         "LEAFGRASP_DATA_DIR": str(tmp_path / "second"), "LEAFGRASP_MOTION_PLAN_SOURCE": "none",
+                         "LEAFGRASP_MOTION_HTTP_PORT": str(free_port())},
+                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                )
+                try:
+                    _, err = await asyncio.wait_for(proc.communicate(), 60.0)
+                finally:
+                    if proc.returncode is None:
+                        proc.kill()
+                        await proc.wait()
+                assert proc.returncode == 2, err.decode()[-2000:]
+                assert "another motion service is already alive as gantry 'g1'" in err.decode()
     finally:
         for s in sessions:
             s.close()  # type: ignore[no-untyped-call]
