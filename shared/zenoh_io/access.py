@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from shared.zenoh_io.keys import (
+    ROOT,
     SiteTopic,
     Topic,
     alive_key,
@@ -38,6 +39,7 @@ from shared.zenoh_io.keys import (
 __all__ = [
     "GANTRY_SERVICES",
     "OPERATOR",
+    "OPS",
     "CREDENTIALS_FILENAME",
     "ROUTER_DICTIONARY",
     "SITE_SERVICES",
@@ -59,7 +61,14 @@ __all__ = [
 GANTRY_SERVICES: Final = ("perception", "grasp", "motion")
 TRAINER: Final = "trainer"
 OPERATOR: Final = "operator"  # the site's tools: e-stop any gantry, listen to state and results
-SITE_SERVICES: Final = (TRAINER, OPERATOR)
+OPS: Final = "ops"  # the site's ops service (main's wt/ops): the operator's grants plus discovery of HTTP addresses
+SITE_SERVICES: Final = (TRAINER, OPERATOR, OPS)
+
+
+def _http_key(gantry_id: str | None, service: str) -> str:
+    # Where a service answers with its HTTP address; main spells it `keys.http_key` (wt/ops):
+    # after merging, use that function here.
+    return key_for(gantry_id, f"{service}/http") if gantry_id is not None else site_key(f"{service}/http")
 ROUTER_DICTIONARY: Final = "router/usrpwd.txt"
 
 
@@ -127,7 +136,8 @@ def _gantry_grants(service: str, gantry_id: str) -> list[Grant]:
     }
     if service not in table:
         raise ValueError(f"no Zenoh grants for gantry service {service!r} (known: {', '.join(table)})")
-    return [*table[service], Grant(Role.TOKEN, alive_key(gantry_id, service))]
+    return [*table[service], Grant(Role.TOKEN, alive_key(gantry_id, service)),
+            Grant(Role.SERVE, _http_key(gantry_id, service))]
 
 
 def _site_grants(service: str) -> list[Grant]:
@@ -140,16 +150,20 @@ def _site_grants(service: str) -> list[Grant]:
             Grant(S, every_gantry(Topic.GRASP_MODEL)),
             Grant(Q, every_gantry(Topic.GRASP_SAMPLES)),
             Grant(P, every_gantry(Topic.GRASP_SAMPLES_ACK)),
+            Grant(V, _http_key(None, TRAINER)),
         ]
-    if service == OPERATOR:
+    if service in (OPERATOR, OPS):
         listens = (Topic.MOTION_STATE, Topic.MOTION_OUTCOME, Topic.MOTION_ESTOP_RESULT, Topic.GRASP_PLAN,
                    Topic.GRASP_MODEL, Topic.PERCEPTION_SCENE, Topic.PERCEPTION_FRAME)
-        return [
+        grants = [
             Grant(P, every_gantry(Topic.MOTION_ESTOP)),
             *(Grant(S, every_gantry(t)) for t in listens),
             Grant(S, site_key(SiteTopic.MODELS_GRASPCNN)),
             Grant(W, alive_pattern()),
         ]
+        if service == OPS:  # finds every service's HTTP address, answers with its own
+            grants += [Grant(Q, f"{ROOT}/*/*/http"), Grant(V, _http_key(None, OPS))]
+        return grants
     raise ValueError(f"no Zenoh grants for site service {service!r} (known: {', '.join(SITE_SERVICES)})")
 
 

@@ -27,7 +27,7 @@ from shared.zenoh_io.access import (
 from shared.zenoh_io.keys import SiteTopic, Topic, key_for, site_key
 
 PRODUCERS, CONSUMERS = {Role.PUBLISH, Role.SERVE}, {Role.SUBSCRIBE, Role.QUERY}
-EVERYONE = [(s, "g1") for s in GANTRY_SERVICES] + [("trainer", None), ("operator", None)]
+EVERYONE = [(s, "g1") for s in GANTRY_SERVICES] + [("trainer", None), ("operator", None)]  # ops: the operator's grants
 
 
 @pytest.mark.parametrize("key", [key_for("g1", t) for t in Topic] + [site_key(t) for t in SiteTopic])
@@ -81,7 +81,7 @@ def test_user_names_outside_the_scheme_are_refused(user: str) -> None:
 
 def test_credentials_files_are_private_and_rotate(tmp_path: Path) -> None:
     first = generate_credentials(tmp_path / "z", ["g1", "g2"])
-    assert set(first) == {f"{s}@{g}" for s in GANTRY_SERVICES for g in ("g1", "g2")} | {"trainer", "operator"}
+    assert set(first) == {f"{s}@{g}" for s in GANTRY_SERVICES for g in ("g1", "g2")} | {"trainer", "operator", "ops"}
     assert stat.S_IMODE((tmp_path / "z").stat().st_mode) == 0o700
     for user, creds in first.items():
         path = credentials_path(tmp_path / "z", user)
