@@ -9,6 +9,15 @@
 #
 # Set LEAFGRASP_API_TOKEN (16+ characters) in the environment or an .env file: the services bind
 # 0.0.0.0 inside the compose network and refuse to start without a token outside development.
+#
+# Zenoh is locked down: `provision` runs first and writes fresh per-service credentials (0600,
+# one folder per user: each container mounts its own folder only), the router's config (user/
+# password dictionary, deny-by-default access control derived from shared/zenoh_io/keys.py) and,
+# once, the release key pair: the private key into the trainer's volume, the public key alone
+# into the gantries' volume. The router's port is published on the host's loopback only; set
+# LEAFGRASP_ZENOH_PUBLISH=0.0.0.0 (or one interface's address) when gantry computers connect
+# from elsewhere. The router image's version is the clients' eclipse-zenoh version
+# (tests/unit/test_compose.py checks it).
 
 x-service-env: &service-env
   LEAFGRASP_GANTRY_ID: g1
@@ -25,10 +34,23 @@ x-healthcheck: &healthcheck
   start_period: 20s
 
 services:
+  provision:
+    build: {context: ., dockerfile: docker/Dockerfile}
+    command: ["leafgrasp", "provision", "--zenoh-dir", "/zenoh", "--gantries", "g1",
+              "--private-key-dir", "/trainer-keys", "--public-key-dir", "/public-keys",
+              "--router-listen", "tcp/0.0.0.0:7447", "--router-config", "/zenoh/router/router.json5",
+              "--router-dictionary-path", "/zenoh/usrpwd.txt"]
+    volumes: ["zenoh-auth:/zenoh", "trainer-keys:/trainer-keys", "public-keys:/public-keys"]
+    restart: "no"
+
   router:
-    image: eclipse/zenoh:1.1.0
-    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
-    ports: ["7447:7447"]
+    image: eclipse/zenoh:1.10.2
+    command: ["-c", "/zenoh/router.json5"]
+    volumes:
+      - {type: volume, source: zenoh-auth, target: /zenoh, read_only: true, volume: {subpath: router}}
+    ports: ["${LEAFGRASP_ZENOH_PUBLISH:-127.0.0.1}:7447:7447"]
+    depends_on:
+      provision: {condition: service_completed_successfully}
     restart: unless-stopped
 
   sim:
@@ -57,7 +79,10 @@ services:
       LEAFGRASP_PERCEPTION_HTTP_PORT: "8101"
       LEAFGRASP_PERCEPTION_CAMERA: sim
       LEAFGRASP_PERCEPTION_SIM_URL: http://sim:8105
-    volumes: ["gantry-data:/data"]
+      LEAFGRASP_ZENOH_CREDENTIALS: /run/zenoh/zenoh.json
+    volumes:
+      - gantry-data:/data
+      - {type: volume, source: zenoh-auth, target: /run/zenoh, read_only: true, volume: {subpath: perception@g1}}
     depends_on:
       router: {condition: service_started}
       sim: {condition: service_healthy}
@@ -74,7 +99,11 @@ services:
       LEAFGRASP_GRASP_HTTP_ADVERTISE_URL: http://grasp:8102
       LEAFGRASP_GRASP_HTTP_PORT: "8102"
       LEAFGRASP_GRASP_PUBLIC_KEY: /keys/release_signing_key.pub.pem
-    volumes: ["gantry-data:/data", "site-keys:/keys:ro"]
+      LEAFGRASP_ZENOH_CREDENTIALS: /run/zenoh/zenoh.json
+    volumes:
+      - gantry-data:/data
+      - public-keys:/keys:ro
+      - {type: volume, source: zenoh-auth, target: /run/zenoh, read_only: true, volume: {subpath: grasp@g1}}
     depends_on:
       router: {condition: service_started}
       perception: {condition: service_healthy}
@@ -93,7 +122,11 @@ services:
       LEAFGRASP_MOTION_GANTRY_PORT: /data/g1/sim/gantry
       LEAFGRASP_MOTION_GRIPPER_PORT: /data/g1/sim/gripper
       LEAFGRASP_MOTION_PLAN_SOURCE: zenoh
-    volumes: ["gantry-data:/data", "/dev/pts:/dev/pts"]
+      LEAFGRASP_ZENOH_CREDENTIALS: /run/zenoh/zenoh.json
+    volumes:
+      - gantry-data:/data
+      - /dev/pts:/dev/pts
+      - {type: volume, source: zenoh-auth, target: /run/zenoh, read_only: true, volume: {subpath: motion@g1}}
     depends_on:
       router: {condition: service_started}
       sim: {condition: service_healthy}
@@ -119,7 +152,11 @@ services:
       # The site dataset and the trainers' leadership on PostgreSQL: a second trainer with the
       # same URL (and the same registry and key volumes) stands by and takes over within seconds.
       LEAFGRASP_TRAINER_DATABASE_URL: postgresql+psycopg://leafgrasp:${LEAFGRASP_POSTGRES_PASSWORD:?set LEAFGRASP_POSTGRES_PASSWORD}@postgres:5432/leafgrasp
-    volumes: ["trainer-data:/data", "site-keys:/keys"]
+      LEAFGRASP_ZENOH_CREDENTIALS: /run/zenoh/zenoh.json
+    volumes:
+      - trainer-data:/data
+      - trainer-keys:/keys:ro
+      - {type: volume, source: zenoh-auth, target: /run/zenoh, read_only: true, volume: {subpath: trainer}}
     depends_on:
       router: {condition: service_started}
       postgres: {condition: service_healthy}
@@ -151,6 +188,9 @@ services:
       LEAFGRASP_OPS_HTTP_HOST: 0.0.0.0
       LEAFGRASP_OPS_HTTP_ADVERTISE_URL: http://ops:8100
       LEAFGRASP_OPS_HTTP_PORT: "8100"
+      LEAFGRASP_ZENOH_CREDENTIALS: /run/zenoh/zenoh.json
+    volumes:
+      - {type: volume, source: zenoh-auth, target: /run/zenoh, read_only: true, volume: {subpath: ops}}
     depends_on:
       router: {condition: service_started}
     healthcheck: {<<: *healthcheck, test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8100/readyz')"]}
@@ -160,5 +200,7 @@ services:
 volumes:
   gantry-data: {}
   trainer-data: {}
-  site-keys: {}
   postgres-data: {}
+  zenoh-auth: {}      # written by provision: one folder per Zenoh user, the router's own
+  trainer-keys: {}    # the release signing key pair: mounted by the trainer only
+  public-keys: {}     # the release public key alone: mounted by the gantries

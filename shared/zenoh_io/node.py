@@ -22,6 +22,7 @@ from shared.errors import DependencyUnavailable, LeafGraspError
 from shared.messages import ServiceEndpoint
 from shared.tasks import BackgroundTasks
 from shared.wire import encode
+from shared.zenoh_io.access import Role, ZenohCredentials, permits
 from shared.zenoh_io.keys import http_key, key_for
 from shared.zenoh_io.liveliness import declare_alive
 from shared.zenoh_io.pubsub import AsyncSubscriber
@@ -35,7 +36,8 @@ SampleHandler = Callable[[zenoh.Sample], Awaitable[None]]
 
 
 class ZenohNode:
-    """`service` of `gantry_id` (None for site-wide services, which declare no token)."""
+    """`service` of `gantry_id` (None for site-wide services, which declare no token); with
+    `credentials` its session authenticates (a locked-down router refuses it otherwise)."""
 
     def __init__(
         self,
@@ -46,11 +48,13 @@ class ZenohNode:
         declare: Callable[[ZenohNode], Awaitable[None]] | None = None,
         log: logging.Logger | None = None,
         http_url: str | None = None,
+        credentials: ZenohCredentials | None = None,
     ) -> None:
         self.service = service
         self.http_url = http_url
         self.gantry_id = gantry_id
         self.endpoint = endpoint
+        self._credentials = credentials
         self._log = log or logging.getLogger(f"{__name__}.{service}")
         self.tasks = BackgroundTasks(self._log)
         self._declare = declare
@@ -96,7 +100,7 @@ class ZenohNode:
         self.tasks.spawn(self._connect(), f"{self.service} zenoh connect")
 
     async def _connect(self) -> None:
-        session = await connect_until_available(self.endpoint)
+        session = await connect_until_available(self.endpoint, credentials=self._credentials)
         if self._stopping:
             await close_session(session)
             return
@@ -130,6 +134,14 @@ class ZenohNode:
 
     # ---- declarations (from `declare`, or later while connected) ------------------------------
 
+    def _check_grant(self, role: Role, key_expr: str) -> None:
+        # The router's ACL is built from the same table: a declaration outside it would be dropped
+        # silently there, so it is refused here, loudly, even against an open router.
+        if self._credentials is not None and not permits(self.service, self.gantry_id, role, key_expr):
+            raise ValueError(
+                f"{self.service} has no Zenoh grant to {role} {key_expr}: add it to shared/zenoh_io/access.py"
+            )
+
     def _require_session(self) -> zenoh.Session:
         if self._session is None:
             raise DependencyUnavailable(f"the {self.service} node is not connected to zenoh")
@@ -143,6 +155,7 @@ class ZenohNode:
         """Follow `key_expr`, calling `handler(payload)` for each sample, one at a time. A handler's
         LeafGraspError is logged as a refused message, anything else with its traceback: one bad
         message never stops the stream."""
+        self._check_grant(Role.SUBSCRIBE, key_expr)
         sub = AsyncSubscriber(self._require_session(), key_expr, maxsize=maxsize)
         self._subscribers.append(sub)
         self.spawn(self._follow_payloads(sub, handler), name)
@@ -159,6 +172,7 @@ class ZenohNode:
         history: bool = False,
     ) -> AsyncSubscriber:
         """Like `subscribe`, but `handler` gets the whole sample (kind, key): liveliness, wildcards."""
+        self._check_grant(Role.WATCH if liveliness else Role.SUBSCRIBE, key_expr)
         sub = AsyncSubscriber(
             self._require_session(), key_expr, maxsize=maxsize, liveliness=liveliness, history=history
         )
@@ -168,6 +182,7 @@ class ZenohNode:
 
     def serve(self, key_expr: str, handler: QueryHandler, *, complete: bool = False) -> AsyncQueryable:
         """Answer queries on `key_expr` with an async `handler` (see `AsyncQueryable`)."""
+        self._check_grant(Role.SERVE, key_expr)
         queryable = declare_queryable(self._require_session(), key_expr, handler, complete=complete)
         self._queryables.append(queryable)
         return queryable
@@ -178,6 +193,7 @@ class ZenohNode:
         session = self._session
         if session is None:
             return False
+        self._check_grant(Role.PUBLISH, key_expr)
         session.put(key_expr, payload, **kwargs)
         return True
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import AsyncIterator
+from pathlib import Path
 
 import httpx
 import pytest
@@ -14,6 +15,7 @@ from services.ops.app import STATIC_DIR, create_app
 from services.ops.config import OpsSettings
 from services.ops.relay import parse_sse
 from shared.http import running_server
+from shared.zenoh_io.access import credentials_path, generate_credentials
 
 pytestmark = pytest.mark.anyio
 
@@ -26,9 +28,12 @@ def anyio_backend() -> str:
 
 
 @pytest.fixture
-async def ops() -> AsyncIterator[tuple[httpx.AsyncClient, object]]:
+async def ops(tmp_path: Path) -> AsyncIterator[tuple[httpx.AsyncClient, object]]:
     # No router at this endpoint: the node keeps trying in the background, the API answers.
-    settings = OpsSettings(http_port=0, zenoh_connect="tcp/127.0.0.1:9", api_token=TOKEN, environment="test")
+    # Outside development a Zenoh session needs its credentials (the ops user's, as the stack writes them).
+    generate_credentials(tmp_path / "zenoh", [])
+    settings = OpsSettings(http_port=0, zenoh_connect="tcp/127.0.0.1:9", api_token=TOKEN, environment="test",
+                           zenoh_credentials=credentials_path(tmp_path / "zenoh", "ops"))
     app = create_app(settings)
     async with running_server(app) as url, httpx.AsyncClient(base_url=url, timeout=10.0) as client:
         yield client, app.state.service
@@ -132,3 +137,21 @@ async def test_parse_sse_reads_what_motion_writes() -> None:
     assert [(e.id, e.type) for e in events] == [(7, "cycle"), (8, "job")]
     assert events[0].data == {"plant_id": "A01"} and events[1].data == {"x": 1}
 
+
+
+async def test_the_ops_edge_checks_the_token_before_the_body_and_limits_bodies(ops) -> None:  # noqa: ANN001
+    """service_app's RequestGuard, as on every service: an oversized job request without the
+    token is a 401 (never read), with the token a 413; the e-stops need no token but keep the limit."""
+    from shared.http import DEFAULT_MAX_BODY_BYTES
+
+    client, _ = ops
+    big = b"{" + b" " * (DEFAULT_MAX_BODY_BYTES + 1) + b"}"
+    json_type = {"Content-Type": "application/json"}
+    unauth = await client.post("/v1/gantries/g1/jobs", content=big, headers=json_type)
+    assert unauth.status_code == 401 and unauth.json()["error"]["code"] == "unauthorized"
+    authed = await client.post("/v1/gantries/g1/jobs", content=big,
+                               headers={**json_type, "Authorization": f"Bearer {TOKEN}"})
+    assert authed.status_code == 413, authed.text
+    estop = await client.post("/v1/gantries/g1/estop", content=big, headers=json_type)
+    assert estop.status_code == 413, estop.text
+    assert (await client.post("/v1/gantries/g1/estop", json={"reason": "drill"})).status_code != 401
