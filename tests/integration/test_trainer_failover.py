@@ -102,7 +102,7 @@ async def test_standby_takes_over_without_losing_or_repeating(
     wait = async_wait_for
     trainers = [Trainer(n, tmp_path, shared, zenoh_router_proc.endpoint, database) for n in ("a", "b")]
     try:
-        async with httpx.AsyncClient(timeout=5.0) as client, FakeGantry(session, "g1", SAMPLES, seed=3) as gantry:
+        async with httpx.AsyncClient(timeout=5.0) as client:
             for t in trainers:
                 await wait(lambda t=t: t.get(client, "/healthz"), 120, f"trainer {t.name} up", interval_s=0.2,
                            retry_on=(httpx.HTTPError,))
@@ -115,37 +115,44 @@ async def test_standby_takes_over_without_losing_or_repeating(
             standby = next(t for t in trainers if t is not leader)
             assert (await standby.get(client, "/v1/leadership"))["role"] == "standby"
             champion = (await leader.get(client, "/v1/models"))["champion"]
+            before, _ = decode((await get_one(session, LATEST_KEY, timeout_s=5.0)).payload, ModelRelease)
+            # The gantry appears once both trainers are up and their roles settled: the leader
+            # pulls from then on, and is killed part-way.
+            async with FakeGantry(session, "g1", SAMPLES, seed=3) as gantry:
 
-            # Kill the leader part-way through the pull (pages of 8, one every 0.3 s).
-            async def part_pulled() -> bool:
-                view = await leader.get(client, "/v1/gantries")
-                return 0 < view["total_samples"] < SAMPLES // 2
-            await wait(part_pulled, 60, "the leader to pull part of the samples", interval_s=0.05,
-                       retry_on=(httpx.HTTPError,))
-            leader.kill()
-            killed_at = time.monotonic()
+                # Kill the leader part-way through the pull (pages of 8, one every 0.3 s).
+                async def part_pulled() -> bool:
+                    view = await leader.get(client, "/v1/gantries")
+                    return 0 < view["total_samples"] < SAMPLES // 2
+                await wait(part_pulled, 60, "the leader to pull part of the samples", interval_s=0.05,
+                           retry_on=(httpx.HTTPError,))
+                leader.kill()
+                killed_at = time.monotonic()
 
-            async def standby_leads() -> bool:
-                return (await standby.get(client, "/v1/leadership"))["role"] == "leader"
-            await wait(standby_leads, TAKEOVER_LIMIT_S + 5, "the standby to take over", interval_s=0.05,
-                       retry_on=(httpx.HTTPError,))
-            takeover_s = time.monotonic() - killed_at
-            print(f"takeover after the leader's SIGKILL: {takeover_s:.2f} s")
-            assert takeover_s <= TAKEOVER_LIMIT_S, takeover_s
+                async def standby_leads() -> bool:
+                    return (await standby.get(client, "/v1/leadership"))["role"] == "leader"
+                await wait(standby_leads, TAKEOVER_LIMIT_S + 5, "the standby to take over", interval_s=0.05,
+                           retry_on=(httpx.HTTPError,))
+                takeover_s = time.monotonic() - killed_at
+                print(f"takeover after the leader's SIGKILL: {takeover_s:.2f} s")
+                assert takeover_s <= TAKEOVER_LIMIT_S, takeover_s
 
-            async def all_pulled() -> bool:
-                return (await standby.get(client, "/v1/gantries"))["total_samples"] >= SAMPLES
-            await wait(all_pulled, 120, "the new leader to pull the rest", interval_s=0.2,
-                       retry_on=(httpx.HTTPError,))
-            assert gantry.acked == gantry.last_cursor
+                async def all_pulled() -> bool:
+                    return (await standby.get(client, "/v1/gantries"))["total_samples"] >= SAMPLES
+                await wait(all_pulled, 120, "the new leader to pull the rest", interval_s=0.2,
+                           retry_on=(httpx.HTTPError,))
+                assert gantry.acked == gantry.last_cursor
 
-            # A late gantry asking for the latest release gets the champion, from the new leader.
-            reply = await get_one(session, LATEST_KEY, timeout_s=5.0)
-            release, _ = decode(reply.payload, ModelRelease)
-            models = await standby.get(client, "/v1/models")
-            assert models["champion"] == champion
-            expected = next(m["model_version"] for m in models["models"] if m["version"] == champion)
-            assert release.version == expected
+                # A late gantry asking for the latest release gets the champion, from the new leader.
+                reply = await get_one(session, LATEST_KEY, timeout_s=5.0)
+                release, _ = decode(reply.payload, ModelRelease)
+                models = await standby.get(client, "/v1/models")
+                assert models["champion"] == champion
+                expected = next(m["model_version"] for m in models["models"] if m["version"] == champion)
+                assert release.version == expected
+                # Signed again by the new leader with a higher sequence: the gantries that hold the dead
+                # leader's release do not refuse it as replayed.
+                assert release.sequence > before.sequence, (release.sequence, before.sequence)
 
         engine = sa.create_engine(database)
         try:
