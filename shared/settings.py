@@ -35,6 +35,8 @@ from pydantic_settings import (
     SettingsConfigDict,
 )
 
+from shared.zenoh_io.access import ZenohCredentials, load_credentials
+
 __all__ = ["ENV_PREFIX", "MIN_TOKEN_LENGTH", "ServiceSettings"]
 
 log = logging.getLogger(__name__)
@@ -62,6 +64,9 @@ class ServiceSettings(BaseSettings):
 
     gantry_id: str = "g1"
     zenoh_connect: str = "tcp/127.0.0.1:7447"
+    # A 0600 JSON file {"user", "password"} (`shared.zenoh_io.access`); required outside
+    # development: the site's router refuses sessions without credentials.
+    zenoh_credentials: Path | None = None
     http_host: str = "127.0.0.1"
     http_port: int = Field(default=8100, ge=0, le=65535)
     # What other machines should call (compose: http://motion:8103); derived from host/port if unset.
@@ -110,6 +115,26 @@ class ServiceSettings(BaseSettings):
     def _empty_token_is_none(cls, value: object) -> object:
         # LEAFGRASP_API_TOKEN= (set but empty) means "no token", not "the empty token".
         return None if value == "" else value
+
+    @field_validator("zenoh_credentials", mode="before")
+    @classmethod
+    def _empty_path_is_none(cls, value: object) -> object:
+        return None if value == "" else value
+
+    def zenoh_auth(self) -> ZenohCredentials | None:
+        """The credentials a service's Zenoh session presents (called by the services that use Zenoh).
+
+        None in development without a file; outside development a missing file is a ValueError
+        (the site's router admits only authenticated sessions), and so is one readable by others.
+        """
+        if self.zenoh_credentials is None:
+            if self.environment != "development" and self.zenoh_connect.strip():
+                raise ValueError(
+                    f"zenoh_credentials is required when environment is {self.environment!r} "
+                    "(LEAFGRASP_ZENOH_CREDENTIALS: the service's 0600 credentials file)"
+                )
+            return None
+        return load_credentials(self.zenoh_credentials)
 
     @field_validator("log_level", mode="before")
     @classmethod

@@ -24,7 +24,7 @@ import zenoh
 from services.motion.config import MotionSettings
 from services.motion.outbox import OutcomeOutbox
 from services.motion.schemas import EstopResult, MotionStatus
-from shared.errors import DependencyUnavailable, LeafGraspError
+from shared.errors import BadInput, DependencyUnavailable, LeafGraspError
 from shared.messages import EstopDeviceStatus, EstopReport, EstopRequest
 from shared.wire import decode, encode
 from shared.zenoh_io.keys import Topic, alive_key
@@ -71,6 +71,7 @@ class MotionNode:
         self.node = ZenohNode(
             service="motion", gantry_id=settings.gantry_id, endpoint=settings.zenoh_connect,
             declare=self._declare, log=log, http_url=settings.advertised_http_url(),
+            credentials=settings.zenoh_auth(),
         )
         self.delivered = 0
         self.dead_lettered = 0
@@ -88,11 +89,17 @@ class MotionNode:
         node.spawn(self._deliver_outcomes(), "motion-outcome-delivery")
 
     async def _on_estop(self, payload: bytes) -> None:
+        # Only a well-formed request stops the machine: the router's access control admits
+        # e-stops from the site's operators alone, and noise on the key (a stray or truncated
+        # put) must not halt a gantry mid-job. The refusal is logged by the node, which goes on
+        # following the key.
         try:
             request, _ = decode(payload, EstopRequest)
-            reason = request.reason
-        except Exception:  # an e-stop is honoured whatever it says, however it is malformed
-            reason = "e-stop request (undecodable payload)"
+        except LeafGraspError as exc:
+            raise BadInput(
+                f"e-stop request refused: payload does not decode as {EstopRequest.SCHEMA} ({exc.message})"
+            ) from exc
+        reason = request.reason
         log.error("e-stop over Zenoh: %s", reason)
         try:
             result = await self.control.estop(reason, source="zenoh")

@@ -57,6 +57,7 @@ def create_app(settings: OpsSettings | None = None) -> FastAPI:
         service=svc,
         threads=cfg.threads,
         registry=new_registry(),
+        api_token=cfg.api_token,  # the token before the body (RequestGuard); the e-stops take none
     )
     auth = [Depends(require_token(cfg.api_token))]
     api = APIRouter(prefix="/v1", responses=_RESPONSES)

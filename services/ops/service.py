@@ -67,7 +67,8 @@ class OpsService:
                                         limits=httpx.Limits(max_connections=200, max_keepalive_connections=50))
         self.site = SiteView(self.settings, self.client)
         self.node = ZenohNode(service="ops", gantry_id=None, endpoint=self.settings.zenoh_connect,
-                              declare=self.site.declare, log=log, http_url=self.settings.advertised_http_url())
+                              declare=self.site.declare, log=log, http_url=self.settings.advertised_http_url(),
+                              credentials=self.settings.zenoh_auth())
         self.node.start()
 
     async def stop(self) -> None:

@@ -169,6 +169,7 @@ class PerceptionService:
         self.node = ZenohNode(
             service=SERVICE_NAME, gantry_id=self.gantry_id, endpoint=settings.zenoh_connect, declare=self._declare, log=log,
             http_url=settings.advertised_http_url(),
+            credentials=settings.zenoh_auth(),
         )
         self._tasks = BackgroundTasks(log)
         self._perceive_pool = ThreadPoolExecutor(1, thread_name_prefix="perceive")

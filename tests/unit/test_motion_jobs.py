@@ -396,3 +396,25 @@ async def test_no_planner_answering_for_two_plants_in_a_row_is_a_lost_dependency
     assert failed.reason.startswith("lost dependency: no planner answered for A01 and A02")
     assert [c.outcome for c in failed.cycles] == ["fault", "fault"]  # both on record, A03 never tried
     assert [p for _, p, _ in source.calls] == ["A01", "A01", "A02", "A02"]
+
+
+async def test_the_job_queue_is_bounded_and_cancelled_jobs_leave_room(twin: SimTwin, tmp_path: Path) -> None:
+    """At most MAX_QUEUED_JOBS wait; beyond that a submit is refused with a machine code, and
+    jobs cancelled while queued never leave the (bounded) wake-up queue blocked."""
+    from services.motion.job_queue import MAX_QUEUED_JOBS
+    from shared.errors import Conflict
+
+    source = HangingPlans()  # the first job runs and hangs: every later one waits in the queue
+    async with motion_service(tmp_path, source) as svc:
+        first, _ = await svc.jobs.submit(["A01"])
+        await async_wait_for(lambda: source.calls, 10.0, "the first job to ask for a plan")
+        waiting = [(await svc.jobs.submit(["A02"]))[0] for _ in range(MAX_QUEUED_JOBS)]
+        with pytest.raises(Conflict) as err:
+            await svc.jobs.submit(["A02"])
+        assert err.value.code == "job_queue_full"
+        for _round in range(2):  # cancel all, queue all again: stale ids must make room, not block
+            for job in waiting:
+                await svc.jobs.cancel(job.job_id)
+            waiting = [(await asyncio.wait_for(svc.jobs.submit(["A02"]), 5.0))[0] for _ in range(MAX_QUEUED_JOBS)]
+        assert svc.jobs._queue.qsize() <= MAX_QUEUED_JOBS + 1  # noqa: SLF001 - the bound itself
+        await svc.jobs.cancel(first.job_id)
