@@ -63,7 +63,7 @@ class Ros2BridgeService:
         self.registry = registry
         self.mirror = GantryMirror(settings.gantry_id, settings.motion_calibration(), images=settings.images)
         self.node = ZenohNode(service="ros2_bridge", gantry_id=settings.gantry_id, endpoint=settings.zenoh_connect,
-                              declare=self._declare, log=log)
+                              declare=self._declare, log=log, credentials=settings.zenoh_auth())
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ros2-bridge")
         self.participant: RosParticipant | None = None
         self._publishers: dict[str, RosPublisher] = {}

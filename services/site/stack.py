@@ -180,6 +180,7 @@ def stack_specs(layout: StackLayout, python: str = sys.executable) -> list[Child
             bridge_env = {**envs["motion"], "LEAFGRASP_ROS2_BRIDGE_HTTP_PORT": str(bridge_port),
                           "LEAFGRASP_ROS2_BRIDGE_DOMAIN": str(layout.ros2_domain)}
             bridge_env = {k: v for k, v in bridge_env.items() if not k.startswith("LEAFGRASP_MOTION_")}
+            bridge_env["LEAFGRASP_ZENOH_CREDENTIALS"] = str(layout.zenoh_credentials("ros2_bridge", f"g{index}"))
             specs.append(ChildSpec(f"g{index}-ros2_bridge", (python, *service_command("ros2_bridge")), bridge_env,
                                    health_url=f"{base}:{bridge_port}/healthz", start_timeout_s=60.0))
     specs.append(ChildSpec("trainer", (python, *service_command("trainer")), trainer_env(layout),

@@ -20,7 +20,7 @@ def ensure_keys(layout: StackLayout) -> None:
 
     if not layout.private_key.exists():
         generate_keypair(layout.keys_dir)
-    generate_credentials(layout.zenoh_dir, layout.gantry_ids)
+    generate_credentials(layout.zenoh_dir, layout.gantry_ids, ros2_bridges=layout.ros2_domain is not None)
 
 
 async def run_stack(layout: StackLayout, *, until: asyncio.Event | None = None) -> int:

@@ -41,6 +41,7 @@ __all__ = [
     "GANTRY_SERVICES",
     "OPERATOR",
     "OPS",
+    "ROS2_BRIDGE",
     "CREDENTIALS_FILENAME",
     "ROUTER_DICTIONARY",
     "SITE_SERVICES",
@@ -60,6 +61,10 @@ __all__ = [
 ]
 
 GANTRY_SERVICES: Final = ("perception", "grasp", "motion")
+# Started beside a gantry only by `leafgrasp up --ros2-domain` (services.ros2_bridge): its own user, so
+# that what it may do on the ROS 2 side never widens what it may do on LeafGrasp's keys.
+ROS2_BRIDGE: Final = "ros2_bridge"
+ROS2_DOMAIN_IDS: Final = range(233)  # ROS_DOMAIN_ID 0–232
 TRAINER: Final = "trainer"
 OPERATOR: Final = "operator"  # the site's tools: e-stop any gantry, listen to state and results
 OPS: Final = "ops"  # the site's ops service: the operator's grants plus discovery of HTTP addresses
@@ -129,10 +134,36 @@ def _gantry_grants(service: str, gantry_id: str) -> list[Grant]:
             Grant(Q, k(Topic.GRASP_OUTCOME)),
         ],
     }
+    table[ROS2_BRIDGE] = [*(Grant(S, k(t)) for t in (Topic.PERCEPTION_FRAME, Topic.PERCEPTION_SCENE,
+                                                        Topic.GRASP_PLAN, Topic.MOTION_STATE)),
+                          Grant(P, k(Topic.MOTION_ESTOP)), *_ros2_grants(gantry_id)]
     if service not in table:
         raise ValueError(f"no Zenoh grants for gantry service {service!r} (known: {', '.join(table)})")
     return [*table[service], Grant(Role.TOKEN, alive_key(gantry_id, service)),
             Grant(Role.SERVE, http_key(gantry_id, service))]
+
+
+def _ros2_grants(gantry_id: str) -> list[Grant]:
+    """The ROS 2 side of a gantry's bridge, in every domain id (rmw_zenoh's keys start with it, and a
+    key expression cannot say "a number"): its topics under the gantry's namespace and ``/tf``, the
+    e-stop it subscribes to, and its liveliness tokens. Nothing under ``leafgrasp/``."""
+    grants: list[Grant] = []
+    for domain in ROS2_DOMAIN_IDS:
+        grants += [Grant(Role.PUBLISH, f"{domain}/{gantry_id}/**"), Grant(Role.PUBLISH, f"{domain}/tf/**"),
+                   Grant(Role.SUBSCRIBE, f"{domain}/{gantry_id}/estop/**"),
+                   Grant(Role.TOKEN, f"@ros2_lv/{domain}/**")]
+    return grants
+
+
+def _ros2_tool_grants() -> list[Grant]:
+    """What a ROS 2 tool (`ros2 topic echo`, RViz, Foxglove on rmw_zenoh) connected with the operator's
+    credentials may do: receive every domain's topics, publish a gantry's e-stop, and take part in the
+    ROS graph (its own tokens, everyone's)."""
+    grants: list[Grant] = []
+    for domain in ROS2_DOMAIN_IDS:
+        grants += [Grant(Role.SUBSCRIBE, f"{domain}/**"), Grant(Role.PUBLISH, f"{domain}/*/estop/**"),
+                   Grant(Role.TOKEN, f"@ros2_lv/{domain}/**"), Grant(Role.WATCH, f"@ros2_lv/{domain}/**")]
+    return grants
 
 
 def _site_grants(service: str) -> list[Grant]:
@@ -156,6 +187,8 @@ def _site_grants(service: str) -> list[Grant]:
             Grant(S, site_key(SiteTopic.MODELS_GRASPCNN)),
             Grant(W, alive_pattern()),
         ]
+        if service == OPERATOR:  # ROS 2 tools (rmw_zenoh) connect as the operator: see, e-stop
+            grants += _ros2_tool_grants()
         if service == OPS:  # finds every service's HTTP address, answers with its own
             grants += [Grant(Q, f"{ROOT}/*/*/http"), Grant(V, http_key(None, OPS))]
         return grants
@@ -188,8 +221,8 @@ def user_for(service: str, gantry_id: str | None = None) -> str:
             raise ValueError(f"{service!r} is a gantry service: it needs a gantry id")
         return service
     key_for(gantry_id, "x")  # validates the id as a key chunk
-    if service not in GANTRY_SERVICES:
-        raise ValueError(f"{service!r} is not a gantry service ({', '.join(GANTRY_SERVICES)})")
+    if service not in (*GANTRY_SERVICES, ROS2_BRIDGE):
+        raise ValueError(f"{service!r} is not a gantry service ({', '.join((*GANTRY_SERVICES, ROS2_BRIDGE))})")
     return f"{service}@{gantry_id}"
 
 
@@ -259,8 +292,10 @@ def _write_private(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def generate_credentials(directory: Path, gantry_ids: Sequence[str]) -> dict[str, ZenohCredentials]:
-    """Fresh passwords for every service of `gantry_ids`, the trainer and the operator.
+def generate_credentials(directory: Path, gantry_ids: Sequence[str], *,
+                         ros2_bridges: bool = False) -> dict[str, ZenohCredentials]:
+    """Fresh passwords for every service of `gantry_ids` (and each gantry's ROS 2 bridge when
+    `ros2_bridges`), the trainer and the operator.
 
     Writes ``<directory>/<user>/zenoh.json`` per user and the router's ``router/usrpwd.txt``, all 0600
     in 0700 directories; returns the credentials by user. Called at each stack start, so a
@@ -268,7 +303,8 @@ def generate_credentials(directory: Path, gantry_ids: Sequence[str]) -> dict[str
     """
     directory.mkdir(mode=0o700, parents=True, exist_ok=True)
     os.chmod(directory, 0o700)
-    users = [user_for(s, g) for g in gantry_ids for s in GANTRY_SERVICES] + [user_for(s) for s in SITE_SERVICES]
+    services = (*GANTRY_SERVICES, ROS2_BRIDGE) if ros2_bridges else GANTRY_SERVICES
+    users = [user_for(s, g) for g in gantry_ids for s in services] + [user_for(s) for s in SITE_SERVICES]
     creds = {u: ZenohCredentials(u, secrets.token_urlsafe(24)) for u in users}
     for user, c in creds.items():
         _write_private(credentials_path(directory, user), json.dumps({"user": c.user, "password": c.password}))

@@ -157,3 +157,33 @@ def test_outside_development_a_service_needs_zenoh_credentials(tmp_path: Path) -
     creds = generate_credentials(tmp_path, ["g1"])
     s = ServiceSettings(environment="production", zenoh_credentials=credentials_path(tmp_path, "grasp@g1"))
     assert s.zenoh_auth() == creds["grasp@g1"]
+
+
+def test_the_ros2_bridge_publishes_on_the_ros_side_only_and_e_stops_like_the_operator(tmp_path: Path) -> None:
+    assert permits("ros2_bridge", "g1", Role.PUBLISH, "42/g1/camera/left/image_raw/sensor_msgs::msg::dds_::Image_/RIHS01_x")
+    assert permits("ros2_bridge", "g1", Role.PUBLISH, "0/tf/tf2_msgs::msg::dds_::TFMessage_/RIHS01_x")
+    assert permits("ros2_bridge", "g1", Role.SUBSCRIBE, "232/g1/estop/std_msgs::msg::dds_::Empty_/RIHS01_x")
+    assert permits("ros2_bridge", "g1", Role.TOKEN, "@ros2_lv/42/zid/0/0/NN/%/%g1/leafgrasp_bridge")
+    assert permits("ros2_bridge", "g1", Role.PUBLISH, key_for("g1", Topic.MOTION_ESTOP))
+    assert permits("ros2_bridge", "g1", Role.SUBSCRIBE, key_for("g1", Topic.GRASP_PLAN))
+    # Nothing of LeafGrasp's own beyond that, and no other gantry's ROS topics.
+    for topic in (Topic.GRASP_PLAN, Topic.MOTION_OUTCOME, Topic.PERCEPTION_SCENE):
+        assert not permits("ros2_bridge", "g1", Role.PUBLISH, key_for("g1", topic))
+    assert not permits("ros2_bridge", "g1", Role.SERVE, key_for("g1", Topic.GRASP_PLAN_REQUEST))
+    assert not permits("ros2_bridge", "g1", Role.PUBLISH, "42/g2/camera/left/image_raw/x/y")
+    assert not permits("ros2_bridge", "g1", Role.PUBLISH, "leafgrasp/g1/tf/x")
+    acl = acl_config(["ros2_bridge@g1", "motion@g1"])
+    assert {s["id"] for s in acl["subjects"]} == {"ros2_bridge@g1", "motion@g1"}
+    # `up --ros2-domain` gives each bridge its own credentials.
+    layout = StackLayout(tmp_path, gantries=1, ros2_domain=42)
+    bridge = next(s for s in stack_specs(layout) if s.name == "g1-ros2_bridge")
+    assert bridge.env["LEAFGRASP_ZENOH_CREDENTIALS"] == str(credentials_path(layout.zenoh_dir, "ros2_bridge@g1"))
+    creds = generate_credentials(layout.zenoh_dir, ["g1"], ros2_bridges=True)
+    assert "ros2_bridge@g1" in creds and "ros2_bridge@g1" in read_dictionary(layout.zenoh_dir / ROUTER_DICTIONARY)
+
+
+def test_ros2_tools_connect_as_the_operator_see_every_topic_and_may_e_stop() -> None:
+    assert permits("operator", None, Role.SUBSCRIBE, "42/g1/camera/left/image_raw/sensor_msgs::msg::dds_::Image_/RIHS01_x")
+    assert permits("operator", None, Role.PUBLISH, "42/g1/estop/std_msgs::msg::dds_::Empty_/RIHS01_x")
+    assert not permits("operator", None, Role.PUBLISH, "42/g1/grasp/pose/x/y")
+    assert not permits("ops", None, Role.SUBSCRIBE, "42/g1/camera/left/image_raw/x/y")
