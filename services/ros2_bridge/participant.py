@@ -43,12 +43,16 @@ class RosEndpoint:
 
 
 class RosPublisher(RosEndpoint):
-    """Puts CDR payloads on the topic's data key with rmw_zenoh's attachment."""
+    """Puts CDR payloads on the topic's data key with rmw_zenoh's attachment.
 
-    def __init__(self, endpoint: RosEndpoint, publisher: zenoh.Publisher) -> None:
+    Session puts, not a declared Zenoh publisher: behind the site's access-controlled router
+    (eclipse-zenoh 1.10.2) a declared publisher's samples never reached a permitted subscriber while
+    the same session's plain puts on the same key did; ROS nodes find the publisher by its token."""
+
+    def __init__(self, endpoint: RosEndpoint, session: zenoh.Session) -> None:
         super().__init__(endpoint.topic, endpoint.ros_type, endpoint.key, endpoint.token_key, endpoint.gid,
                          endpoint.token)
-        self._publisher = publisher
+        self._session = session
         self._lock = threading.Lock()
         self._next_seq = 1  # rmw_zenoh numbers a publisher's samples from 1
         self.published = 0
@@ -59,17 +63,13 @@ class RosPublisher(RosEndpoint):
         Zenoh takes to hand the bytes over (a worker thread for large messages)."""
         with self._lock:
             seq, self._next_seq = self._next_seq, self._next_seq + 1
-            self._publisher.put(cdr, attachment=rmw.attachment(seq, time.time_ns(), self.gid))
+            # rmw_zenoh's default QoS: reliable (the session's default), congestion control DROP.
+            self._session.put(self.key, cdr, attachment=rmw.attachment(seq, time.time_ns(), self.gid),
+                              congestion_control=zenoh.CongestionControl.DROP)
             self.published += 1
             self.published_bytes += len(cdr)
         return seq
 
-    def close(self) -> None:
-        super().close()
-        try:
-            self._publisher.undeclare()  # type: ignore[no-untyped-call]
-        except zenoh.ZError as exc:
-            log.debug("publisher %s: %s", self.key, exc)
 
 
 class RosParticipant:
@@ -100,11 +100,8 @@ class RosParticipant:
     def publisher(self, topic: str, ros_type: str) -> RosPublisher:
         """Declare a publisher (data key first, then its token: a node that sees the token finds data)."""
         endpoint = self._endpoint(rmw.PUBLISHER, topic, ros_type)
-        # rmw_zenoh: reliable QoS → reliable Zenoh publisher; congestion control DROP unless keep-all.
-        zpub = self.session.declare_publisher(endpoint.key, reliability=zenoh.Reliability.RELIABLE,
-                                              congestion_control=zenoh.CongestionControl.DROP)
         endpoint.token = self.session.liveliness().declare_token(endpoint.token_key)
-        pub = RosPublisher(endpoint, zpub)
+        pub = RosPublisher(endpoint, self.session)
         self.publishers[topic] = pub
         return pub
 
