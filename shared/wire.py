@@ -342,7 +342,7 @@ def _decode_array(entry: _ArrayEntry, body: memoryview) -> np.ndarray:
     name = entry.name
     try:
         dtype = np.dtype(entry.dtype)
-    except TypeError as exc:
+    except (TypeError, ValueError, SyntaxError) as exc:  # numpy parses some strings as Python ("01u1")
         raise BadInput(f"array {name!r}: unknown dtype {entry.dtype!r}") from exc
     if dtype.kind not in _KINDS or dtype.byteorder == ">" or dtype.str != entry.dtype:
         raise BadInput(f"array {name!r}: dtype {entry.dtype!r} is not allowed on the wire")

@@ -140,18 +140,24 @@ async def test_parse_sse_reads_what_motion_writes() -> None:
 
 
 async def test_the_ops_edge_checks_the_token_before_the_body_and_limits_bodies(ops) -> None:  # noqa: ANN001
-    """service_app's RequestGuard, as on every service: an oversized job request without the
-    token is a 401 (never read), with the token a 413; the e-stops need no token but keep the limit."""
+    """service_app's RequestGuard, as on every service: a job request declaring a body over the
+    limit is a 401 without the token (the body never read), a 413 with it; the e-stops need no
+    token but keep the limit. Raw sockets: the answer comes while the body is still unsent."""
     from shared.http import DEFAULT_MAX_BODY_BYTES
+    from tests.unit.test_http_guard import _raw_request
 
     client, _ = ops
-    big = b"{" + b" " * (DEFAULT_MAX_BODY_BYTES + 1) + b"}"
-    json_type = {"Content-Type": "application/json"}
-    unauth = await client.post("/v1/gantries/g1/jobs", content=big, headers=json_type)
-    assert unauth.status_code == 401 and unauth.json()["error"]["code"] == "unauthorized"
-    authed = await client.post("/v1/gantries/g1/jobs", content=big,
-                               headers={**json_type, "Authorization": f"Bearer {TOKEN}"})
-    assert authed.status_code == 413, authed.text
-    estop = await client.post("/v1/gantries/g1/estop", content=big, headers=json_type)
-    assert estop.status_code == 413, estop.text
+    base = str(client.base_url)
+
+    def head(path: str, extra: str = "") -> str:
+        return (f"POST {path} HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                f"Content-Length: {DEFAULT_MAX_BODY_BYTES + 1}\r\n{extra}")
+
+    status, data, _ = await asyncio.to_thread(_raw_request, base, head("/v1/gantries/g1/jobs"), b"{")
+    assert status == 401 and b'"unauthorized"' in data
+    status, data, _ = await asyncio.to_thread(
+        _raw_request, base, head("/v1/gantries/g1/jobs", f"Authorization: Bearer {TOKEN}\r\n"), b"{")
+    assert status == 413 and b"payload_too_large" in data
+    status, data, _ = await asyncio.to_thread(_raw_request, base, head("/v1/gantries/g1/estop"), b"{")
+    assert status == 413, data
     assert (await client.post("/v1/gantries/g1/estop", json={"reason": "drill"})).status_code != 401

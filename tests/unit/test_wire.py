@@ -449,3 +449,13 @@ def test_a_scene_larger_than_its_cap_is_refused(small_scenes: Any) -> None:
     assert decode_scene(payload).info.scene_id == g.name
     with pytest.raises(BadInput, match="more than the"):
         decode_scene(payload, max_pixels=h * w - 1)
+
+
+@pytest.mark.parametrize("dtype", ["01u1", "u1,", "(2)", "bogus"])
+def test_a_dtype_numpy_cannot_parse_is_bad_input(dtype: str) -> None:
+    """numpy hands some dtype strings to Python's parser (SyntaxError, ValueError): still BadInput."""
+    from shared.wire import _ArrayEntry, _decode_array
+
+    entry = _ArrayEntry(name="a", dtype=dtype, shape=(1,), offset=0, nbytes=1, encoding="raw")
+    with pytest.raises(BadInput):
+        _decode_array(entry, memoryview(b"\0"))
