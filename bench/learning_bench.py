@@ -176,6 +176,7 @@ class Trainer:
     teacher: list[Any] = field(default_factory=list)  # PatchDataset per plant (prior labels)
     decisions: list[dict[str, Any]] = field(default_factory=list)
     gate_cache: dict[str, list[bool]] = field(default_factory=dict)
+    release_sequence: int = 0  # each release, a rollback included, goes out with a higher one
     _scores: dict[tuple[str, str], np.ndarray] = field(default_factory=dict)
 
     def pull(self, gantries: Sequence[Gantry]) -> int:
@@ -287,7 +288,9 @@ class Trainer:
         from services.trainer.service import encode_release
 
         manifest_json = self.registry.manifest_json(version)
-        _, payload = encode_release(manifest_json, self.registry.model_bytes(version), self.signer)
+        self.release_sequence += 1
+        _, payload = encode_release(manifest_json, self.registry.model_bytes(version), self.signer,
+                                    sequence=self.release_sequence)
         return [g.slot.offer_payload(payload).version for g in gantries]
 
 

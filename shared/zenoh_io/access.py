@@ -143,27 +143,26 @@ def _gantry_grants(service: str, gantry_id: str) -> list[Grant]:
             Grant(Role.SERVE, http_key(gantry_id, service))]
 
 
+def _in_every_ros2_domain(*grants: tuple[Role, str]) -> list[Grant]:
+    """`grants` with ``{domain}`` in their key expressions, for every ROS 2 domain id (rmw_zenoh's keys
+    start with it, and a key expression cannot say "a number")."""
+    return [Grant(role, pattern.format(domain=d)) for d in ROS2_DOMAIN_IDS for role, pattern in grants]
+
+
 def _ros2_grants(gantry_id: str) -> list[Grant]:
-    """The ROS 2 side of a gantry's bridge, in every domain id (rmw_zenoh's keys start with it, and a
-    key expression cannot say "a number"): its topics under the gantry's namespace and ``/tf``, the
+    """The ROS 2 side of a gantry's bridge: its topics under the gantry's namespace and ``/tf``, the
     e-stop it subscribes to, and its liveliness tokens. Nothing under ``leafgrasp/``."""
-    grants: list[Grant] = []
-    for domain in ROS2_DOMAIN_IDS:
-        grants += [Grant(Role.PUBLISH, f"{domain}/{gantry_id}/**"), Grant(Role.PUBLISH, f"{domain}/tf/**"),
-                   Grant(Role.SUBSCRIBE, f"{domain}/{gantry_id}/estop/**"),
-                   Grant(Role.TOKEN, f"@ros2_lv/{domain}/**")]
-    return grants
+    return _in_every_ros2_domain((Role.PUBLISH, f"{{domain}}/{gantry_id}/**"), (Role.PUBLISH, "{domain}/tf/**"),
+                                 (Role.SUBSCRIBE, f"{{domain}}/{gantry_id}/estop/**"),
+                                 (Role.TOKEN, "@ros2_lv/{domain}/**"))
 
 
 def _ros2_tool_grants() -> list[Grant]:
     """What a ROS 2 tool (`ros2 topic echo`, RViz, Foxglove on rmw_zenoh) connected with the operator's
     credentials may do: receive every domain's topics, publish a gantry's e-stop, and take part in the
     ROS graph (its own tokens, everyone's)."""
-    grants: list[Grant] = []
-    for domain in ROS2_DOMAIN_IDS:
-        grants += [Grant(Role.SUBSCRIBE, f"{domain}/**"), Grant(Role.PUBLISH, f"{domain}/*/estop/**"),
-                   Grant(Role.TOKEN, f"@ros2_lv/{domain}/**"), Grant(Role.WATCH, f"@ros2_lv/{domain}/**")]
-    return grants
+    return _in_every_ros2_domain((Role.SUBSCRIBE, "{domain}/**"), (Role.PUBLISH, "{domain}/*/estop/**"),
+                                 (Role.TOKEN, "@ros2_lv/{domain}/**"), (Role.WATCH, "@ros2_lv/{domain}/**"))
 
 
 def _site_grants(service: str) -> list[Grant]:
