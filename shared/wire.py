@@ -39,6 +39,7 @@ from pydantic_core import PydanticSerializationError
 from shared.errors import BadInput
 
 __all__ = [
+    "jpeg_frame",
     "MAGIC",
     "MAX_DECODED_BYTES",
     "MAX_IMAGE_PIXELS",
@@ -262,7 +263,7 @@ def _png_size_matches(chunk: memoryview, shape: tuple[int, ...]) -> bool:
 _SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # not DHT, JPG, DAC
 
 
-def _jpeg_frame(chunk: memoryview) -> tuple[int, int, int] | None:
+def jpeg_frame(chunk: memoryview) -> tuple[int, int, int] | None:
     """(height, width, components) from a JPEG's frame header (SOFn), or None if there is none."""
     data = bytes(chunk[: min(chunk.nbytes, 1 << 20)])  # the frame header comes before the scan
     if not data.startswith(b"\xff\xd8"):
@@ -292,7 +293,7 @@ def _jpeg_frame(chunk: memoryview) -> tuple[int, int, int] | None:
 
 def _jpeg_size_matches(chunk: memoryview, shape: tuple[int, ...]) -> bool:
     """Whether a JPEG's frame header (SOFn: height, width) agrees with the declared shape."""
-    frame = _jpeg_frame(chunk)
+    frame = jpeg_frame(chunk)
     return len(shape) >= 2 and frame is not None and frame[:2] == (shape[0], shape[1])
 
 
@@ -312,7 +313,7 @@ def _bytes_per_pixel(entry: _ArrayEntry, chunk: memoryview) -> int:
 
 
 def _jpeg_components(chunk: memoryview) -> int | None:
-    frame = _jpeg_frame(chunk)
+    frame = jpeg_frame(chunk)
     return frame[2] if frame is not None else None
 
 

@@ -39,7 +39,7 @@ from shared.plan_picture import draw_plan
 from shared.scene import CameraPose, LeafScene, SceneInfo
 from shared.scene_wire import encode_scene, encode_scene_header
 from shared.tasks import BackgroundTasks
-from shared.wire import EncodedImage, decode, encode
+from shared.wire import EncodedImage, decode, encode, jpeg_frame
 from shared.zenoh_io.keys import Topic
 from shared.zenoh_io.node import ZenohNode
 from shared.zenoh_io.query import QueryRequest
@@ -74,8 +74,6 @@ class CameraStatus(BaseModel):
 # Pure helpers
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-# JPEG start-of-frame markers (baseline, progressive, ...); C4, C8, CC are other segments.
-_JPEG_SOF = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
 
 
 def image_size(data: bytes) -> tuple[Literal["png", "jpeg"], int, int] | None:
@@ -87,27 +85,8 @@ def image_size(data: bytes) -> tuple[Literal["png", "jpeg"], int, int] | None:
         width, height = struct.unpack(">II", data[16:24])
         return "png", width, height
     if data.startswith(b"\xff\xd8"):
-        i = 2
-        while i + 4 <= len(data):
-            if data[i] != 0xFF:
-                return None
-            marker = data[i + 1]
-            if marker == 0xFF:  # fill byte
-                i += 1
-                continue
-            if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # markers without a length
-                i += 2
-                continue
-            length = int.from_bytes(data[i + 2 : i + 4], "big")
-            if marker in _JPEG_SOF:
-                if i + 9 > len(data):
-                    return None
-                height = int.from_bytes(data[i + 5 : i + 7], "big")
-                width = int.from_bytes(data[i + 7 : i + 9], "big")
-                return "jpeg", width, height
-            if length < 2:
-                return None
-            i += 2 + length
+        frame = jpeg_frame(memoryview(data))  # the wire codec's SOFn reader: one JPEG header parser
+        return None if frame is None else ("jpeg", frame[1], frame[0])
     return None
 
 
