@@ -144,8 +144,19 @@ def test_a_stranger_can_neither_stop_nor_forge_while_the_site_works(
         grasp.put(PLAN, b"grasp plan")
         wait_for(lambda: b"motion outcome" in outcomes.got() and b"trainer release" in releases.got()
                  and b"grasp plan" in plans.got(), 10.0, "outcome, release and plan reach their listeners")
-        alive_now = sorted(str(r.ok.key_expr) for r in trainer.liveliness().get(alive_pattern(service="grasp"),
-                                                                                timeout=2.0) if r.ok is not None)
+        def grasp_tokens() -> list[str]:
+            return sorted(str(r.ok.key_expr) for r in trainer.liveliness().get(alive_pattern(service="grasp"),
+                                                                              timeout=2.0) if r.ok is not None)
+
+        # On a loaded machine the real grasp's token can reach the router after the first query:
+        # wait for it (the condition asserted below), then judge the stranger's on the same answer.
+        alive_now: list[str] = []
+
+        def grasp_alive() -> bool:
+            alive_now[:] = grasp_tokens()
+            return alive_key(G, "grasp") in alive_now
+
+        wait_for(grasp_alive, 10.0, "the real grasp service's liveliness token")
 
         forged_seen = {
             "estop": b"forged e-stop" in estops.got(),
