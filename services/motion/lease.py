@@ -1,8 +1,9 @@
 """Heartbeat lease: GRBL has no host watchdog, so motion holds itself when its planner goes quiet.
 
 The job runner renews the lease while it is alive and making progress; if a renewal is late by
-more than the period, the expiry callback runs once on the lease thread (by default: feed hold +
-jog cancel on the gantry, then a report). An expired lease stays expired: motion never resumes
+more than the period, the expiry callback runs once on the lease thread (by default: the gantry's
+own stop, as the e-stop sends it — feed hold + jog cancel, or a soft reset while homing, which grbl
+does not pause for — then a report). An expired lease stays expired: motion never resumes
 by itself. While the runner waits for a plan it widens the period to the plan source's measured
 budget (`stretched`), so a slow machine does not trip the lease but a silent planner still does.
 """
@@ -33,6 +34,7 @@ class LeaseExpiry:
     late_by_s: float
     renewals: int
     hold_errors: tuple[str, ...] = ()
+    hold_action: str = "not sent"  # what the expiry sent the gantry ("soft reset (homing)", ...)
 
 
 class HeartbeatLease:
@@ -138,16 +140,22 @@ class HeartbeatLease:
 def hold_motion_on_expiry(
     gantry: GantryController, report: Callable[[LeaseExpiry], None] | None = None
 ) -> Callable[[LeaseExpiry], None]:
-    """The standard expiry action: feed hold + jog cancel, then `report` (errors included)."""
+    """The standard expiry action: the gantry's e-stop path (`GantryController.stop`: feed hold +
+    jog cancel, escalated to a soft reset while homing, after which homing is required again),
+    then `report` (errors included). A feed hold alone would be ignored by grbl in its Home state
+    and the homing cycle would finish. Whatever the stop raises is reported, never propagated."""
 
     def on_expire(info: LeaseExpiry) -> None:
         errors: list[str] = []
-        for action in (gantry.feed_hold, gantry.jog_cancel):
-            try:
-                action()
-            except DeviceError as exc:
-                errors.append(f"{action.__name__}: {exc}")
-        final = LeaseExpiry(info.name, info.period_s, info.late_by_s, info.renewals, tuple(errors))
+        action = "not sent"
+        try:
+            action = gantry.stop()
+        except DeviceError as exc:
+            errors.append(f"stop: {exc.message}")
+        except Exception as exc:  # a pulled cable surfaces as termios.error: report it, as the e-stop does
+            errors.append(f"stop: {type(exc).__name__}: {exc}")
+        log.error("lease %s: gantry %s", info.name, action)
+        final = LeaseExpiry(info.name, info.period_s, info.late_by_s, info.renewals, tuple(errors), action)
         if report is not None:
             report(final)
 

@@ -518,7 +518,7 @@ class MotionService:
     def _lease_expired(self, info: LeaseExpiry) -> None:
         reason = (
             f"heartbeat lease expired: the planner side was quiet for more than {info.period_s:g} s "
-            f"({info.late_by_s:.2f} s late); motion held"
+            f"({info.late_by_s:.2f} s late); motion held ({info.hold_action})"
         )
         if info.hold_errors:
             reason += " (hold errors: " + "; ".join(info.hold_errors) + ")"

@@ -1,4 +1,4 @@
-"""Heartbeat lease: expiry holds motion (feed hold + jog cancel) and reports; never resumes."""
+"""Heartbeat lease: expiry holds motion (feed hold + jog cancel; a soft reset while homing) and reports; never resumes."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from services.motion.errors import LeaseExpired, MotionHeld
 from services.motion.grbl_driver import GrblConfig, GrblDriver
 from services.motion.lease import HeartbeatLease, LeaseExpiry, hold_motion_on_expiry
 from services.sim.grbl_emulator import GrblEmulator, GrblEmulatorConfig
-from shared.protocols.grbl import FEED_HOLD, JOG_CANCEL, MachineState
+from shared.protocols.grbl import FEED_HOLD, JOG_CANCEL, SOFT_RESET, MachineState
 from tests.support.wait import wait_for
 
 
@@ -92,3 +92,39 @@ def test_expiry_during_a_jog_cancels_it(homed_gantry: tuple[GrblEmulator, GrblDr
     wait_for(lambda: emu.state == MachineState.IDLE, what="jog cancelled")
     assert 0 < emu.position()["Y"] < 1400.0
     lease.release()
+
+
+def test_expiry_during_homing_soft_resets_and_requires_homing_again() -> None:
+    """grbl ignores a feed hold in its Home state: an expiry mid-homing takes the e-stop's path
+    (soft reset, ALARM:6), so the homing cycle really stops and the machine is left unhomed."""
+    emu = GrblEmulator(GrblEmulatorConfig(homing_duration_s=5.0)).start()
+    drv = GrblDriver(GrblConfig(port=emu.port, banner_wait_s=0.05, command_timeout_s=1.0))
+    drv.connect()
+    homing_error: list[BaseException] = []
+
+    def home() -> None:
+        try:
+            drv.home(timeout_s=10.0)
+        except BaseException as exc:  # noqa: BLE001 - handed to the test thread
+            homing_error.append(exc)
+
+    homer = threading.Thread(target=home, name="homing")
+    homer.start()
+    reports: list[LeaseExpiry] = []
+    reported = threading.Event()
+    try:
+        wait_for(lambda: emu.state == MachineState.HOME, what="homing")
+        lease = HeartbeatLease(0.1, hold_motion_on_expiry(drv, lambda i: (reports.append(i), reported.set())),
+                               name="job-homing").start()
+        assert reported.wait(2.0)
+        assert reports[0].hold_action == "soft reset (homing)" and reports[0].hold_errors == ()
+        wait_for(lambda: emu.state == MachineState.ALARM, what="alarm after the reset")
+        assert SOFT_RESET[0] in emu.snapshot_stats().realtime_at
+        assert 6 in emu.snapshot_stats().alarms_sent and not emu.homed  # homing aborted, not finished
+        homer.join(5.0)
+        assert homing_error, "homing must fail once the controller was reset"
+        lease.release()
+    finally:
+        homer.join(5.0)
+        drv.close()
+        emu.stop()
