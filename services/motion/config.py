@@ -105,6 +105,10 @@ class MotionSettings(ServiceSettings):
         10.0, gt=0, description="least wait of a plan source's planning step (Zenoh: grasp/plan_request); learned above it"
     )
     plan_timeout_max_s: float = Field(60.0, gt=0, description="ceiling of the learned planning wait")
+    delivery_timeout_s: float = Field(
+        5.0, gt=0, description="least wait for grasp to confirm one outcome (Zenoh: grasp/outcome); learned above it"
+    )
+    delivery_timeout_max_s: float = Field(60.0, gt=0, description="ceiling of the learned outcome-delivery wait")
     budget_headroom: float = Field(3.0, ge=1.0, le=20.0, description="a learned wait is headroom x p95 of recent ones")
     plan_attempts: int = Field(3, ge=1, le=10, description="tries per cycle for a failed capture or plan, with backoff")
     retry_backoff_s: float = Field(0.5, ge=0, description="wait before the second try; doubles for each one after")

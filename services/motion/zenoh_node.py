@@ -24,6 +24,7 @@ import zenoh
 from services.motion.config import MotionSettings
 from services.motion.outbox import OutcomeOutbox
 from services.motion.schemas import EstopResult, MotionStatus
+from shared.budget import LearnedBudget
 from shared.errors import BadInput, DependencyUnavailable, LeafGraspError
 from shared.messages import EstopDeviceStatus, EstopReport, EstopRequest
 from shared.wire import decode, encode
@@ -37,7 +38,6 @@ __all__ = ["DuplicateGantry", "MotionControl", "MotionNode"]
 log = logging.getLogger(__name__)
 
 STATE_PERIOD_S = 0.2
-_DELIVERY_TIMEOUT_S = 5.0
 _IDLE_RECHECK_S = 2.0
 _BACKOFF_INITIAL_S, _BACKOFF_MAX_S = 0.2, 5.0
 _DUPLICATE_CHECK_S = 1.0  # liveliness get round trip is ~1 ms here; a second is generous
@@ -75,6 +75,14 @@ class MotionNode:
         )
         self.delivered = 0
         self.dead_lettered = 0
+        # How long one outcome delivery may wait for grasp's confirmation (it answers after its
+        # SQLite commit): learned from the round trips seen here, as the capture and plan waits
+        # are; a timed-out delivery is only retried, so the floor just keeps retries sparse.
+        self.delivery_budget = LearnedBudget(
+            "outcome delivery", floor_s=settings.delivery_timeout_s, initial_s=settings.delivery_timeout_s,
+            headroom=settings.budget_headroom,
+            ceiling_s=max(settings.delivery_timeout_s, settings.delivery_timeout_max_s),
+        )
 
     def start(self) -> None:
         self.node.start()
@@ -204,17 +212,27 @@ class MotionNode:
                 log.warning("outcome delivery failed (%s); retrying in %.1f s", exc, _BACKOFF_MAX_S)
                 await asyncio.sleep(_BACKOFF_MAX_S)
 
-    @staticmethod
-    async def _deliver_one(session: zenoh.Session, key: str, body: bytes) -> tuple[str | None, bool]:
+    async def _deliver_one(self, session: zenoh.Session, key: str, body: bytes) -> tuple[str | None, bool]:
         """(None, False) once grasp confirmed; (error, refused) otherwise. `refused`: grasp
         rejected this outcome itself (a 4xx error reply), which counts towards the dead letter;
-        a timeout, the router away or grasp's own fault (5xx, its disk full) is only retried."""
+        a timeout, the router away or grasp's own fault (5xx, its disk full) is only retried.
+        The wait is `delivery_budget`'s; each confirmed round trip (and a full timed-out wait)
+        is learned."""
+        budget = self.delivery_budget
+        timeout_s = budget.timeout_s
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
         try:
-            await get_one(session, key, body, timeout_s=_DELIVERY_TIMEOUT_S)
+            await get_one(session, key, body, timeout_s=timeout_s)
         except (DependencyUnavailable, zenoh.ZError) as exc:
+            waited = loop.time() - t0
+            if waited >= 0.9 * timeout_s:  # a timeout, not the router away: the step is slower now
+                budget.observe(waited)
+                log.warning("outcome delivery timed out after %.2f s; now %s", waited, budget.describe())
             return str(exc), False
         except LeafGraspError as exc:
             return f"{exc.code}: {exc.message}", exc.http_status < 500
+        budget.observe(loop.time() - t0)
         return None, False
 
     @staticmethod
