@@ -352,6 +352,8 @@ class TrainerService:
             "zenoh": zenoh_ok,
             "registry": self._current is not None,
             "signing_key": self.signer is not None,
+            # A full disk under the site dataset: pulls fail (and are retried) until it takes writes.
+            "dataset_writable": self.store is not None and self.store.writable,
         }
 
     # ------------------------------------------------------------------ callbacks

@@ -134,6 +134,10 @@ class SiteDataset:
         self.url = url
         self._engine = self._make_engine(url, echo)
         self._lock = threading.Lock()  # serialises writers in this process (SQLite has one anyway)
+        # Set while the last page failed to commit (a full disk, a read-only file, the database
+        # away), cleared by the next commit: the trainer's readiness. Nothing is lost meanwhile:
+        # the cursor did not move, so the gantry keeps the page and it is pulled again.
+        self.last_write_error: str | None = None
         try:
             from services.trainer.schema import upgrade
 
@@ -164,6 +168,11 @@ class SiteDataset:
             return engine
         kwargs["pool_pre_ping"] = True
         return sa.create_engine(url, **kwargs)
+
+    @property
+    def writable(self) -> bool:
+        """False while pages fail to commit (see `last_write_error`)."""
+        return self.last_write_error is None
 
     @property
     def engine(self) -> Engine:
@@ -237,15 +246,26 @@ class SiteDataset:
                 "created_at": rec.created_at.astimezone(UTC) if rec.created_at.tzinfo else rec.created_at,
                 "stored_at": now,
             }
-        with self._lock, self._engine.begin() as conn:
-            existing = self._existing_ids(conn, list(rows))
-            new_rows = [row for sid, row in rows.items() if sid not in existing]
-            if new_rows:
-                conn.execute(samples.insert(), new_rows)
-            duplicates = len(existing) + in_page_dupes
-            cursor = self._advance_cursor(
-                conn, gantry_id, next_cursor, len(new_rows), duplicates, unlabelled, now
-            )
+        with self._lock:
+            try:
+                with self._engine.begin() as conn:
+                    existing = self._existing_ids(conn, list(rows))
+                    new_rows = [row for sid, row in rows.items() if sid not in existing]
+                    if new_rows:
+                        conn.execute(samples.insert(), new_rows)
+                    duplicates = len(existing) + in_page_dupes
+                    cursor = self._advance_cursor(
+                        conn, gantry_id, next_cursor, len(new_rows), duplicates, unlabelled, now
+                    )
+            except sa.exc.DBAPIError as exc:
+                if self.last_write_error is None:
+                    log.error("site dataset refused a page from %s (%s); it is pulled again later", gantry_id,
+                              exc.orig)
+                self.last_write_error = f"{type(exc.orig).__name__}: {exc.orig}"
+                raise
+            if self.last_write_error is not None:
+                log.warning("site dataset writable again (was: %s)", self.last_write_error)
+                self.last_write_error = None
         if duplicates:
             log.info("page from %s: %d duplicate sample(s) ignored", gantry_id, duplicates)
         if stale_maps:

@@ -199,3 +199,32 @@ def test_a_dataset_from_before_migrations_is_stamped_and_upgraded(dataset_url: s
         assert store.get_meta("labelled_at_last_train") == "3"  # its rows survived
     finally:
         store.close()
+
+
+def test_a_full_disk_fails_the_page_keeps_the_cursor_and_shows_until_a_commit(tmp_path: Path) -> None:
+    """SQLite may not grow the file (a full disk): the page is refused as a whole, the cursor
+    stays where it was (the gantry keeps the page), `writable` is false until a commit succeeds."""
+    (tmp_path / "site").mkdir()
+    store = SiteDataset(sqlite_url(tmp_path / "site" / "dataset.db"))
+    full = {"on": False}
+
+    @sa.event.listens_for(store.engine, "connect")
+    def _limit(dbapi_conn: Any, _record: Any) -> None:
+        if full["on"]:
+            pages = dbapi_conn.execute("PRAGMA page_count").fetchone()[0]
+            dbapi_conn.execute(f"PRAGMA max_page_count = {pages}")
+
+    try:
+        store.store_batch("g1", *page("g1", 0, 3), 3)
+        full["on"] = True
+        store.engine.dispose()  # new connections: the limit applies to them
+        with pytest.raises(sa.exc.OperationalError, match="full"):
+            store.store_batch("g1", *page("g1", 3, 40), 43)
+        assert not store.writable and "full" in (store.last_write_error or "")
+        assert store.cursor("g1") == 3 and store.count() == 3
+        full["on"] = False
+        store.engine.dispose()
+        result = store.store_batch("g1", *page("g1", 3, 40), 43)
+        assert result.inserted == 40 and store.writable and store.cursor("g1") == 43
+    finally:
+        store.close()
