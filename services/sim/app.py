@@ -24,7 +24,7 @@ from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, FastAPI, Query, Request
@@ -53,6 +53,8 @@ __all__ = [
     "WorldState",
     "ResetRequest",
     "ResetResult",
+    "UnplugRequest",
+    "UnplugResult",
     "SimTwin",
     "encode_view",
     "create_app",
@@ -109,6 +111,20 @@ class ResetRequest(BaseModel):
 class ResetResult(BaseModel):
     bed_seed: int
     attempts_cleared: int
+
+
+SerialDevice = Literal["gantry", "gripper"]
+MAX_UNPLUG_S = 120.0
+
+
+class UnplugRequest(BaseModel):
+    duration_s: float = Field(gt=0, le=MAX_UNPLUG_S, description="plugged back in after this many seconds")
+
+
+class UnplugResult(BaseModel):
+    device: SerialDevice
+    unplugged: bool = Field(description="the cable is out now")
+    replug_in_s: float = Field(description="seconds until it is plugged back in")
 
 
 class _SimMetrics:
@@ -175,6 +191,7 @@ class SimTwin:
         self._warmers: list[threading.Thread] = []
         self._reader_pool: ProcessPoolExecutor | None = None
         self._pending: tuple[str, Future[dict[str, str]], Callable[[Future[dict[str, str]]], None]] | None = None
+        self._replug_timers: dict[str, threading.Timer] = {}
 
     def start(self) -> SimTwin:
         if self._started:
@@ -207,6 +224,9 @@ class SimTwin:
         self._warmers = []
 
     def stop(self) -> None:
+        for timer in self._replug_timers.values():
+            timer.cancel()
+        self._replug_timers = {}
         self._join_warmers()
         pool, self._reader_pool = self._reader_pool, None
         if pool is not None:
@@ -240,6 +260,30 @@ class SimTwin:
             gantry_pty=pty(self.gantry.port),
             gripper_pty=pty(self.servo.port),
         )
+
+    def unplug(self, device: SerialDevice, duration_s: float) -> UnplugResult:
+        """Pull `device`'s cable now and plug it back in after `duration_s` (the fault drills of
+        the e2e fault matrix; the pty goes, then a fresh one under the same path). Unplugging a
+        device that is out already moves its replug time."""
+        emulator = self.gantry if device == "gantry" else self.servo
+        old = self._replug_timers.pop(device, None)
+        if old is not None:
+            old.cancel()
+        if emulator.plugged:
+            emulator.unplug()
+        timer = threading.Timer(duration_s, self._replug, args=(device,))
+        timer.daemon = True
+        self._replug_timers[device] = timer
+        timer.start()
+        log.warning("sim: %s unplugged for %.1f s", device, duration_s)
+        return UnplugResult(device=device, unplugged=True, replug_in_s=duration_s)
+
+    def _replug(self, device: SerialDevice) -> None:
+        emulator = self.gantry if device == "gantry" else self.servo
+        self._replug_timers.pop(device, None)
+        if self._started and not emulator.plugged:
+            emulator.replug()
+            log.warning("sim: %s plugged back in", device)
 
     def bed(self) -> BedView:
         return BedView(
@@ -447,6 +491,15 @@ def create_app(settings: SimSettings | None = None, *, twin: SimTwin | None = No
     @router.get("/devices", response_model=DevicePaths, summary="The emulators' serial ports")
     async def get_devices(sim: Twin) -> DevicePaths:
         return sim.devices()
+
+    @router.post(
+        "/devices/{device}/unplug",
+        response_model=UnplugResult,
+        dependencies=auth,
+        summary="Pull a serial cable for a while (fault drills)",
+    )
+    async def post_unplug(sim: Twin, device: SerialDevice, body: UnplugRequest) -> UnplugResult:
+        return await asyncio.to_thread(sim.unplug, device, body.duration_s)
 
     @router.get(
         "/camera/stereo",

@@ -46,7 +46,9 @@ pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 TOKEN = "conformance-token-0123456789"
 EXAMPLES = 12  # per operation and per auth mode: ~60 operations, a minute or two in all here
 # Operations whose success starts expensive work: called without the token only.
-NO_TOKEN_ONLY = {("trainer", "POST", "/v1/train"), ("sim", "POST", "/v1/reset")}
+# A fault drill that pulls a serial cable under the motion service being checked is one of them too.
+NO_TOKEN_ONLY = {("trainer", "POST", "/v1/train"), ("sim", "POST", "/v1/reset"),
+                 ("sim", "POST", "/v1/devices/{device}/unplug")}
 # An endless event stream has no response to validate (its 200 is covered by the motion tests).
 SKIPPED = {("motion", "GET", "/v1/events"), ("ops", "GET", "/v1/events")}
 # A full stereo render per call (~1 s): two examples are enough for a route without parameters.

@@ -343,3 +343,28 @@ async def test_estop_p99_with_the_gripper_unplugged_and_during_homing(tmp_path: 
     assert by_scenario["gripper unplugged, gantry moving"]["gripper_reported_failed"] == 40
     ready = report["readiness_with_gripper_unplugged"]
     assert ready["status_code"] == 503 and ready["checks"]["gripper_serial"] is False
+
+
+# ---- the sim's cable-pull drill (the e2e fault matrix's serial unplug) ------------------------
+
+
+async def test_the_sims_unplug_drill_pulls_the_cable_and_plugs_it_back_in(twin: SimTwin) -> None:
+    """`POST /v1/devices/{device}/unplug`: the port's path goes at once (a client's reads fail),
+    a fresh pty is behind the same path after `duration_s`; a second pull moves the replug time."""
+    import os
+
+    import httpx
+
+    from services.sim.app import create_app
+    from shared.http import running_server
+
+    async with running_server(create_app(twin.settings, twin=twin)) as url, httpx.AsyncClient(base_url=url) as client:
+        reply = await client.post("/v1/devices/gripper/unplug", json={"duration_s": 0.3})
+        assert reply.status_code == 200 and reply.json() == {"device": "gripper", "unplugged": True, "replug_in_s": 0.3}
+        assert not twin.servo.plugged and not os.path.exists(twin.servo.port)
+        await async_wait_for(lambda: twin.servo.plugged and os.path.exists(twin.servo.port), 5.0, what="gripper back")
+        assert (await client.post("/v1/devices/gantry/unplug", json={"duration_s": 30})).status_code == 200
+        assert (await client.post("/v1/devices/gantry/unplug", json={"duration_s": 0.2})).status_code == 200
+        await async_wait_for(lambda: twin.gantry.plugged, 5.0, what="the gantry back after the second, shorter pull")
+        assert (await client.post("/v1/devices/needle/unplug", json={"duration_s": 1})).status_code == 422
+        assert (await client.post("/v1/devices/gantry/unplug", json={"duration_s": 0})).status_code == 422
