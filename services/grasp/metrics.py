@@ -32,6 +32,11 @@ class GraspMetrics:
         self.scenes_rejected = Counter(
             "leafgrasp_scenes_rejected_total", "LeafScenes that could not be decoded", registry=registry
         )
+        self.plans_unrecorded = Counter(
+            "leafgrasp_plans_unrecorded_total",
+            "Plans refused because the sample log could not record their candidates (a full disk)",
+            registry=registry,
+        )
         self.samples_logged = Counter(
             "leafgrasp_samples_logged_total", "Candidates written to the sample log", registry=registry
         )

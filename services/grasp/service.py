@@ -288,6 +288,21 @@ class GraspService:
             log.exception("planning scene %s failed", info.scene_id)
             plan = self._error_plan(info, config, cnn, f"internal error: {type(exc).__name__}")
         self.metrics.plans.labels(plan.status).inc()
+        log_task = asyncio.create_task(self._log_plan(plan, result, fractions), name=f"log plan {plan.plan_id}")
+        self._log_tasks.add(log_task)
+        log_task.add_done_callback(self._log_done)
+        if plan.status == "ok" and self.sample_log is not None:
+            # A plan is served only once its candidates are in the sample log: a grasp motion
+            # executes from a plan that was never recorded (a full disk) can never be labelled.
+            # Refused, the cycle is retried or recorded `fault` at motion, and nothing moves.
+            try:
+                await asyncio.shield(log_task)
+            except (sqlite3.Error, OSError) as exc:
+                self.metrics.plans_unrecorded.inc()
+                raise DependencyUnavailable(
+                    f"plan {plan.plan_id} not served: the sample log cannot record its candidates ({exc}); "
+                    "a grasp from it could never be labelled"
+                ) from exc
         self._remember_plan(plan)
         self._publish(Topic.GRASP_PLAN, encode(plan))
         log.info(
@@ -299,9 +314,6 @@ class GraspService:
             plan.leaf_id,
             plan.reason or plan.error or plan.decided_by,
         )
-        log_task = asyncio.create_task(self._log_plan(plan, result, fractions), name=f"log plan {plan.plan_id}")
-        self._log_tasks.add(log_task)
-        log_task.add_done_callback(self._log_done)
         return plan
 
     @staticmethod
