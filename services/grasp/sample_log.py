@@ -274,6 +274,28 @@ class SampleLog:
         """False since a write failed (a full disk) until one succeeds: grasp's readiness."""
         return self.last_write_error is None
 
+    def probe(self) -> bool:
+        """While unwritable: can the file grow by a page again? A write that needs a new page,
+        rolled back (it leaves nothing behind); True, and `writable` again, when it went through.
+        (Reads and deletes succeed on a full disk: only growth tells.) Blocking."""
+        if self.last_write_error is None:
+            return True
+        with self._lock:
+            try:
+                self._db.execute("BEGIN IMMEDIATE")
+                try:
+                    self._db.execute("CREATE TABLE IF NOT EXISTS write_probe (b BLOB)")
+                    self._db.execute("INSERT INTO write_probe VALUES (zeroblob(16384))")
+                finally:
+                    if self._db.in_transaction:
+                        self._db.execute("ROLLBACK")
+            except sqlite3.Error as exc:
+                self.last_write_error = f"{type(exc).__name__}: {exc}"
+                return False
+            log.warning("%s: sample log writable again (was: %s)", self.path, self.last_write_error)
+            self.last_write_error = None
+            return True
+
     def close(self) -> None:
         with self._lock:
             self._db.close()

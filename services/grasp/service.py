@@ -69,6 +69,7 @@ _RECENT_SCENES = 4  # full-resolution scenes are ~15 MB each
 _RECENT_PLANS = 512
 _PLAN_CACHE = 32
 _DEFAULT_SAMPLE_LIMIT = 100
+_PROBE_PERIOD_S = 1.0  # how often an unwritable sample log is probed (readiness back within it)
 
 
 class GraspService:
@@ -138,6 +139,7 @@ class GraspService:
         self._model_changed()
         self.node.start()
         self._tasks.spawn(self._prune_forever(), "grasp sample-log prune")
+        self._tasks.spawn(self._probe_while_unwritable(), "grasp sample-log probe")
 
     async def stop(self) -> None:
         self._stopping = True
@@ -452,6 +454,19 @@ class GraspService:
         assert self.sample_log is not None
         loop = asyncio.get_running_loop()
         return await loop.run_in_executor(self._log_pool, self.sample_log.stats)
+
+    async def _probe_while_unwritable(self) -> None:
+        """Readiness comes back by itself once the disk takes writes again (not only at the next
+        plan or outcome): while the log is unwritable, probe it every second."""
+        loop = asyncio.get_running_loop()
+        while True:
+            await asyncio.sleep(_PROBE_PERIOD_S)
+            sample_log = self.sample_log
+            if sample_log is not None and not sample_log.writable:
+                try:
+                    await loop.run_in_executor(self._log_pool, sample_log.probe)
+                except Exception:
+                    log.exception("probing the sample log failed")
 
     async def _prune_forever(self) -> None:
         loop = asyncio.get_running_loop()

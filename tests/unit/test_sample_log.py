@@ -315,3 +315,16 @@ def test_a_full_disk_refuses_the_outcome_and_shows_until_a_write_succeeds(db: Sa
     assert not db.writable
     db._db.execute("PRAGMA max_page_count = 1073741823")
     assert db.record_outcome(outcome("p1", "held")) == 1 and db.writable
+
+
+def test_a_probe_turns_the_log_writable_again_once_the_disk_frees(db: SampleLog) -> None:
+    """Grasp probes an unwritable log every second: readiness comes back without waiting for the
+    next plan or outcome; the probe leaves nothing behind."""
+    pages = db._db.execute("PRAGMA page_count").fetchone()[0]
+    db._db.execute(f"PRAGMA max_page_count = {pages}")
+    db.last_write_error = "OperationalError: database or disk is full"
+    assert db.probe() is False and not db.writable
+    db._db.execute("PRAGMA max_page_count = 1073741823")
+    assert db.probe() is True and db.writable
+    tables = {r[0] for r in db._db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    assert "write_probe" not in tables
