@@ -168,6 +168,11 @@ class PruneResult:
     outcomes: int
 
 
+# A plan's candidates are ~37 KB each (9x32x32 float32 patches), 20 to a plan at most: a probe
+# of twice that tells whether the next plan can be recorded.
+_PROBE_BYTES = 2 * 1024 * 1024
+
+
 def _ts(at: datetime) -> float:
     return at.timestamp()
 
@@ -275,9 +280,11 @@ class SampleLog:
         return self.last_write_error is None
 
     def probe(self) -> bool:
-        """While unwritable: can the file grow by a page again? A write that needs a new page,
+        """While unwritable: can the log take a plan's write again? A write of `_PROBE_BYTES`,
         rolled back (it leaves nothing behind); True, and `writable` again, when it went through.
-        (Reads and deletes succeed on a full disk: only growth tells.) Blocking."""
+        (Reads and deletes succeed on a full disk: only growth tells; and a failed write leaves
+        some WAL blocks behind, so a probe of a page or two passes where a plan's write fails.)
+        Blocking."""
         if self.last_write_error is None:
             return True
         with self._lock:
@@ -285,7 +292,7 @@ class SampleLog:
                 self._db.execute("BEGIN IMMEDIATE")
                 try:
                     self._db.execute("CREATE TABLE IF NOT EXISTS write_probe (b BLOB)")
-                    self._db.execute("INSERT INTO write_probe VALUES (zeroblob(16384))")
+                    self._db.execute("INSERT INTO write_probe VALUES (zeroblob(?))", (_PROBE_BYTES,))
                 finally:
                     if self._db.in_transaction:
                         self._db.execute("ROLLBACK")

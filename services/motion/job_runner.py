@@ -66,6 +66,9 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+# How much longer than a plan try's budget the lease waits before it calls the planner side silent.
+_LEASE_SLACK, _LEASE_SLACK_MIN_S = 0.1, 2.0
+
 T = TypeVar("T")
 
 @dataclass(frozen=True)
@@ -487,7 +490,12 @@ class JobRunner:
             log.info("cycle %s plant %s: asking for a plan (try %d of %d, budget %s)", tracker.cycle_id, plant_id,
                      attempt, attempts, "the lease period" if budget_s is None else f"{budget_s:.3g} s")
             try:
-                with lease.stretched(budget_s):
+                # The source ends its try at its own budget, measured from its own start: the lease
+                # must outlast that (a source that overruns it is silent and still trips the
+                # lease), not race it — the fault matrix saw the lease expire 0.000 s late, as the
+                # source gave up at the same instant, and the cycle's `fault` became a failed job.
+                stretch_s = None if budget_s is None else budget_s + max(_LEASE_SLACK_MIN_S, _LEASE_SLACK * budget_s)
+                with lease.stretched(stretch_s):
                     plan = await self._ask_plan(tracker.cycle_id, plant_id, camera_pose, cancel)
             except _PlanFailed as exc:
                 reason = exc.reason

@@ -30,7 +30,7 @@ __all__ = ["ZenohPlanSource"]
 
 log = logging.getLogger(__name__)
 
-_RETRY_S = 0.5
+_RETRY_S, _RETRY_MAX_S = 0.5, 4.0
 _RECONNECT_SLACK_S = 2.0  # a router restart takes ~1–2 s (PLATFORM.md): ridden out within one attempt
 
 
@@ -65,6 +65,7 @@ class ZenohPlanSource(PlanSource):
         capture_s, plan_s = self.capture_budget.timeout_s, self.plan_budget.timeout_s
         deadline = time.monotonic() + capture_s + plan_s + _RECONNECT_SLACK_S
         attempt = 0
+        delay_s = _RETRY_S
         while True:
             attempt += 1
             try:
@@ -76,10 +77,14 @@ class ZenohPlanSource(PlanSource):
                 plan, _ = decode(reply, GraspPlan)
                 return plan
             except DependencyUnavailable as exc:
-                if time.monotonic() + _RETRY_S >= deadline:
+                if time.monotonic() + delay_s >= deadline:
                     raise
-                log.warning("cycle %s: planning attempt %d failed (%s); retrying", cycle_id, attempt, exc)
-                await asyncio.sleep(_RETRY_S)
+                log.warning("cycle %s: planning attempt %d failed (%s); retrying in %.1f s", cycle_id, attempt, exc,
+                            delay_s)
+                await asyncio.sleep(delay_s)
+                # Doubling: a dependency that stays away (grasp refusing plans on a full disk) is
+                # not asked fifty times a try, while a router restart is still ridden out at once.
+                delay_s = min(delay_s * 2, _RETRY_MAX_S)
 
     async def _timed(
         self, budget: LearnedBudget, timeout_s: float, session: zenoh.Session, topic: Topic,

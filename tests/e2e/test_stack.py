@@ -13,12 +13,13 @@ import asyncio
 import functools
 import os
 import signal
+import socket
 from pathlib import Path
 
 import httpx
 import pytest
 
-from services.site.stack import TRAINER_PORT, StackLayout, gantry_ports, stack_specs
+from services.site.stack import StackLayout, gantry_ports, stack_specs
 from services.site.supervisor import Supervisor
 from services.site.up import ensure_keys
 from tests.support.wait import async_wait_for
@@ -31,9 +32,26 @@ pytestmark = [pytest.mark.timeout(600), pytest.mark.slow]
 _wait = functools.partial(async_wait_for, interval_s=0.5, retry_on=(httpx.HTTPError,))
 
 
+def _ports_free(offset: int) -> bool:
+    ports = [7447 + offset, 8100 + offset, 8104 + offset]
+    for index in (1, 2):
+        p = gantry_ports(index, offset)
+        ports += [p.perception, p.grasp, p.motion, p.sim]
+    for port in ports:
+        with socket.socket() as sock:
+            try:
+                sock.bind(("127.0.0.1", port))
+            except OSError:
+                return False
+    return True
+
+
 async def _scenario(root: Path) -> None:
+    # Ports apart from a site that may run on the defaults here (and from the other e2e stacks).
+    offset = next((o for o in range(3000, 4000, 100) if _ports_free(o)), None)
+    assert offset is not None, "no free block of ports for a second stack"
     # Half-resolution rendering keeps two simulated cameras affordable on two shared cores.
-    layout = StackLayout(root=root, gantries=2, extra_env={"LEAFGRASP_SIM_RENDER_SCALE": "0.5"})
+    layout = StackLayout(root=root, gantries=2, port_offset=offset, extra_env={"LEAFGRASP_SIM_RENDER_SCALE": "0.5"})
     ensure_keys(layout)
     with open(root / "stack.log", "w") as log:
         await _run(layout, Supervisor(stack_specs(layout), stream=log))
@@ -43,7 +61,8 @@ async def _run(layout: StackLayout, supervisor: Supervisor) -> None:
     await supervisor.start()
     try:
         async with httpx.AsyncClient(timeout=20.0) as client:
-            gantries = {gid: gantry_ports(i) for i, gid in ((1, "g1"), (2, "g2"))}
+            gantries = {gid: gantry_ports(i, layout.port_offset) for i, gid in ((1, "g1"), (2, "g2"))}
+            trainer_port = layout.trainer_port
             for ports in gantries.values():
                 for port in (ports.perception, ports.grasp, ports.motion):
                     async def ready(port: int = port) -> bool:
@@ -51,7 +70,7 @@ async def _run(layout: StackLayout, supervisor: Supervisor) -> None:
                     await _wait(ready, 120, f"readyz on {port}")
 
             # The trainer's champion (the shipped model, version 1) is released to every gantry.
-            models = (await client.get(f"http://127.0.0.1:{TRAINER_PORT}/v1/models")).json()
+            models = (await client.get(f"http://127.0.0.1:{trainer_port}/v1/models")).json()
             champion = next(m["model_version"] for m in models["models"] if m["version"] == models["champion"])
             for gid, ports in gantries.items():
                 async def serving(ports=ports) -> bool:  # noqa: ANN001
@@ -125,11 +144,11 @@ async def _run(layout: StackLayout, supervisor: Supervisor) -> None:
                 assert stats["labelled_samples"] == labelled, (gid, stats, finished)
 
             async def trainer_has_all() -> bool:
-                view = (await client.get(f"http://127.0.0.1:{TRAINER_PORT}/v1/gantries")).json()
+                view = (await client.get(f"http://127.0.0.1:{trainer_port}/v1/gantries")).json()
                 by_id = {g["gantry_id"]: g for g in view["gantries"]}
                 return set(by_id) >= {"g1", "g2"} and view["total_samples"] >= pulled_expected
             await _wait(trainer_has_all, 90, "the trainer to pull every labelled sample from both gantries")
-            view = (await client.get(f"http://127.0.0.1:{TRAINER_PORT}/v1/gantries")).json()
+            view = (await client.get(f"http://127.0.0.1:{trainer_port}/v1/gantries")).json()
             assert view["total_samples"] == pulled_expected, view
             assert pulled_expected > 0, finished  # something was actually sampled and counted
     finally:
