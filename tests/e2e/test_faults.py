@@ -630,6 +630,8 @@ def _unplug(s: Site, devices: tuple[str, ...], duration_s: float, label: str, *,
     _poll(lambda: all(_ready(s, s.motion)[f"{d}_serial"] for d in devices), duration_s + 30, "ports reconnected")
     recovery_s = time.monotonic() - replug_at
     assert recovery_s >= -0.5, "readiness came back before the cable did"
+    # The controller powered up again with the cable: unhomed, so nothing moves before homing.
+    assert not s.http.get(f"{s.motion}/v1/state").json()["homed"]
     labels, _ = _conserved(s)
     _record(Row(label,
                 f"job {job['status']} ({(job.get('reason') or '')[:70]}); readiness false "
