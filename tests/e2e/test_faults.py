@@ -445,11 +445,11 @@ def test_releases_replayed_truncated_oversized_are_refused(site: Site) -> None:
             trainer_session.close()
     _record(Row("Release replayed (older sequence after a newer one)",
                 f"refused: {replay['last_rejection_reason'][:110]}; served sequence {served['sequence']} unchanged; "
-                "readiness true", 0.0, 0))
+                "readiness true", None, _lost(s)))
     _record(Row("Release truncated (half the wire bytes)",
-                f"refused: {truncated['last_rejection_reason'][:110]}; served model unchanged", 0.0, 0))
+                f"refused: {truncated['last_rejection_reason'][:110]}; served model unchanged", None, _lost(s)))
     _record(Row("Release oversized (65 MiB model)",
-                f"refused: {oversized['last_rejection_reason'][:110]}; served model unchanged", 0.0, 0,
+                f"refused: {oversized['last_rejection_reason'][:110]}; served model unchanged", None, _lost(s),
                 note=f"({len(huge) / 2**20:.0f} MiB on the wire)"))
 
 
@@ -512,11 +512,11 @@ def test_a_decompression_bomb_on_the_scene_key_is_refused_before_decoding(site: 
     rss_after = _rss_kib(grasp_pid)
     assert s.stack.pid(f"{GID}-grasp") == grasp_pid and _is_ready(s, s.grasp)
     assert rss_after - rss_before < 50 * 1024, (rss_before, rss_after)  # the 100 MB were never allocated
-    _record(Row("None (baseline job)", f"job done: {[c['outcome'] for c in baseline['cycles']]}", None, 0,
+    _record(Row("None (baseline job)", f"job done: {[c['outcome'] for c in baseline['cycles']]}", None, _lost(s),
                 note=f"({labels} labels)"))
     _record(Row(f"Decompression bomb ({len(bomb) // 1024} KB scene message whose PNG inflates to 100 MB)",
                 f"refused before decoding (scenes_rejected +1 within {refused_s:.2f} s); grasp RSS "
-                f"{rss_before // 1024} → {rss_after // 1024} MiB; same process, still ready", 0.0, 0))
+                f"{rss_before // 1024} → {rss_after // 1024} MiB; same process, still ready", None, _lost(s)))
 
 
 def _rss_kib(pid: int | None) -> int:
@@ -562,7 +562,7 @@ def test_router_kill_and_restart_mid_job(site: Site) -> None:
                 f"job {job['status']}: {[c['outcome'] for c in job['cycles']]}"
                 + (f" (fault: {faults[0]['reason'][:80]})" if faults else "")
                 + f"; router back in {respawned:.1f} s",
-                ready_s, 0, note=f"({labels} labels so far, all joined {join_s:.1f} s after the job ended)"))
+                ready_s, _lost(s), note=f"({labels} labels so far, all joined {join_s:.1f} s after the job ended)"))
 
 
 def test_grasp_kill_9_mid_job(site: Site) -> None:
@@ -573,7 +573,7 @@ def test_grasp_kill_9_mid_job(site: Site) -> None:
     labels, join_s = _conserved(s)
     _record(Row("grasp SIGKILL mid-job (homing; the plan is asked while grasp restarts)",
                 f"job {job['status']}: {[c['outcome'] + (': ' + c['reason'][:60] if c['outcome'] == 'fault' else '') for c in job['cycles']]}",
-                ready_s, 0, note=f"(grasp restarted from its sample log; {labels} labels conserved)"))
+                ready_s, _lost(s), note=f"(grasp restarted from its sample log; {labels} labels conserved)"))
 
 
 def test_motion_kill_9_mid_job_recovers_its_job_store_and_outbox(site: Site) -> None:
@@ -606,7 +606,7 @@ def test_motion_kill_9_mid_job_recovers_its_job_store_and_outbox(site: Site) -> 
                 f"the interrupted job failed at restart ({job['reason'][:70]}); cycles kept: "
                 f"{[c['outcome'] for c in job['cycles']]}; outbox drained. The controller was "
                 f"{at_kill['state']} at the kill and {at_ready['state']} when motion was back, {moved_mm:.0f} mm "
-                "further: the move queued before the kill ran to its end (no host watchdog)", ready_s, 0,
+                "further: the move queued before the kill ran to its end (no host watchdog)", ready_s, _lost(s),
                 note=f"({labels} labels conserved)"))
 
 
@@ -636,7 +636,7 @@ def _unplug(s: Site, devices: tuple[str, ...], duration_s: float, label: str, *,
     _record(Row(label,
                 f"job {job['status']} ({(job.get('reason') or '')[:70]}); readiness false "
                 f"({', '.join(k for k, v in checks.items() if not v)}); estopped={state['estopped']}; "
-                "reconnected by itself after the replug", recovery_s, 0,
+                "reconnected by itself after the replug", recovery_s, _lost(s),
                 note=f"(recovery measured from the replug; {labels} labels conserved)"))
 
 
@@ -710,7 +710,7 @@ def test_a_full_disk_under_motions_stores_and_the_trainers_dataset(site: Site) -
                 f"job {job['status']} {[c['outcome'] for c in job['cycles']]}; motion readiness false "
                 f"({', '.join(k for k, v in motion_checks.items() if not v)}), outcomes delivered from memory: grasp labelled {grasp_during - before[1]} of {executed}; "
                 f"trainer readiness false, pulled {trainer_during - before[2]} while full (pages stay on the gantry)",
-                max(back.values()) + join_s, 0,
+                max(back.values()) + join_s, _lost(s),
                 note=f"(full {full_s:.0f} s; after the free: motion ready {back['motion']:.1f} s, trainer "
                      f"{back['trainer']:.1f} s (its pull backoff), every label in the trainer {join_s:.1f} s later; "
                      f"filled {', '.join(f'{k} {v // 2**20} MiB' for k, v in filled.items())})"))
@@ -750,7 +750,7 @@ def test_a_full_disk_under_grasps_sample_log(site: Site) -> None:
                 f"readiness false; {refused:.0f} plan(s) it could not record refused (503), motion executed none "
                 f"(the sim's grasp attempts stayed at {attempts_full}); after the free the "
                 f"cycle's retry got a recorded plan: job {job['status']} {[c['outcome'] for c in job['cycles']]}",
-                resumed_s + join_s, 0,
+                resumed_s + join_s, _lost(s),
                 note=f"(full {full_s:.0f} s; grasp ready {back['grasp']:.1f} s after the free (its 1 s probe), the "
                      f"job done {resumed_s:.1f} s after; filled {filled // 2**20} MiB)"))
 
