@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from alembic import context
 
+import services.trainer.registry_db  # noqa: F401 - its tables join the metadata
 from services.trainer.site_dataset import metadata
 
 connection = context.config.attributes.get("connection")
