@@ -16,6 +16,7 @@ from pydantic import BaseModel, Field
 
 from services.trainer.jobs import JobRecord
 from services.trainer.service import (
+    DecisionsPublic,
     GantriesPublic,
     LeadershipPublic,
     ModelsPublic,
@@ -83,6 +84,11 @@ def create_app(settings: TrainerSettings | None = None) -> FastAPI:
     async def list_models(service: Service) -> ModelsPublic:
         """Registered versions with manifests, training metrics, gate evaluations and aliases."""
         return await service.models()
+
+    @app.get("/v1/decisions", response_model=DecisionsPublic, tags=["models"], responses=_responses(503))
+    async def decisions(service: Service) -> DecisionsPublic:
+        """Every gate decision (pass, reject) and release decision, oldest first: the registry's audit trail."""
+        return await service.decisions()
 
     @app.post(
         "/v1/models/{version}/deploy",

@@ -26,7 +26,7 @@ from pydantic import BaseModel, Field
 
 from services.trainer.dataset import PatchDataset, data_snapshot, filter_samples, merge, split_by_scene
 from services.trainer.gate import GateData, GateDecision, decide_gate, evaluate_model, onnx_scorer, recipe_tag
-from services.trainer.registry import EVALUATION_FILENAME, ModelRegistry
+from services.trainer.registry import EVALUATION_FILENAME, Registry
 from services.trainer.settings import TrainerSettings
 from services.trainer.site_dataset import SiteDataset
 from shared.errors import Conflict, LeafGraspError, ModelError, NotFound
@@ -120,7 +120,7 @@ class JobManager:
         self,
         settings: TrainerSettings,
         store: SiteDataset,
-        registry: ModelRegistry,
+        registry: Registry,
         release: ReleaseFn,
         *,
         on_finished: Callable[[JobRecord], None] | None = None,
@@ -378,7 +378,9 @@ class JobManager:
 
         with self.registry.staging() as staging:
             self._phase(job_id, "exporting")
-            number = self.registry.next_version()
+            # Reserved, not peeked: another trainer on the site's database may register meanwhile,
+            # and the manifest names its number before the commit.
+            number = self.registry.reserve_version()
             manifest = export_result(
                 result, staging, version=f"graspcnn-{number}", parent=parent.version if parent else None
             )

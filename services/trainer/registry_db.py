@@ -160,13 +160,13 @@ class DatabaseRegistry(Registry):
         return conn.execute(sa.select(model_versions.c.version).where(
             model_versions.c.name == self.name, model_versions.c.version == int(version))).first() is not None
 
-    def _row(self, version: int, *columns: sa.Column[Any]) -> sa.Row[Any]:
+    def _row(self, version: int, *columns: sa.Column[Any]) -> tuple[Any, ...]:
         with self.engine.connect() as conn:
             row = conn.execute(sa.select(*columns).where(
                 model_versions.c.name == self.name, model_versions.c.version == int(version))).first()
         if row is None:
             raise NotFound(f"model version {version} is not in the registry")
-        return row
+        return tuple(row)
 
     # ------------------------------------------------------------------ versions
 
@@ -278,15 +278,13 @@ class DatabaseRegistry(Registry):
 
     def seed(self, default_model_dir: Path) -> bool:
         default_model_dir = Path(default_model_dir)
-        files = {
-            "manifest_json": (default_model_dir / MANIFEST_FILENAME).read_text(encoding="utf-8"),
-            "model_onnx": (default_model_dir / MODEL_FILENAME).read_bytes(),
-            "evaluation_json": _read_optional(default_model_dir / EVALUATION_FILENAME),
-        }
-        parsed = ModelManifest.model_validate_json(files["manifest_json"])
-        if sha256_bytes(files["model_onnx"]) != parsed.sha256:
+        manifest_json = (default_model_dir / MANIFEST_FILENAME).read_text(encoding="utf-8")
+        model_onnx = (default_model_dir / MODEL_FILENAME).read_bytes()
+        parsed = ModelManifest.model_validate_json(manifest_json)
+        if sha256_bytes(model_onnx) != parsed.sha256:
             raise ModelError(f"{default_model_dir}: model sha256 does not match its manifest")
-        files["sha256"] = parsed.sha256
+        files = {"manifest_json": manifest_json, "model_onnx": model_onnx, "sha256": parsed.sha256,
+                 "evaluation_json": _read_optional(default_model_dir / EVALUATION_FILENAME)}
         # One transaction: two trainers starting on an empty database seed it once.
         with self._writing() as (conn, row):
             if conn.execute(sa.select(sa.func.count()).select_from(model_versions).where(

@@ -17,7 +17,6 @@ import os
 import socket
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -31,7 +30,8 @@ from pydantic import BaseModel, Field
 from services.trainer.jobs import JobManager, JobRecord
 from services.trainer.leadership import Leadership, LeadershipState
 from services.trainer.puller import PullerConfig, SamplePuller
-from services.trainer.registry import ModelRegistry
+from services.trainer.registry import ChampionChange, Registry
+from services.trainer.registry_db import DatabaseRegistry, DatabaseReleaseSequence, open_registry
 from services.trainer.settings import TrainerSettings
 from services.trainer.site_dataset import SiteDataset, StoreResult
 from shared.errors import DependencyUnavailable, ModelError, NotFound
@@ -47,6 +47,7 @@ from shared.zenoh_io.query import AsyncQueryable, QueryRequest
 __all__ = [
     "LATEST_KEY",
     "RELEASE_KEY",
+    "DecisionsPublic",
     "GantriesPublic",
     "GantryPublic",
     "ModelPublic",
@@ -112,6 +113,13 @@ class ModelsPublic(BaseModel):
     champion: int | None
     challenger: int | None
     champion_history: list[int]
+    champion_changes: list[ChampionChange] = Field(
+        default_factory=list, description="every promote (release) and rollback, oldest first, with time and reason")
+    store: Literal["files", "database"] = Field("files", description="where the registry lives")
+
+
+class DecisionsPublic(BaseModel):
+    decisions: list[dict[str, Any]] = Field(description="the gate's and releases' decisions, oldest first (append-only)")
 
 
 class LeadershipPublic(BaseModel):
@@ -225,9 +233,9 @@ class TrainerService:
                               declare=self._declare, log=log,
                               http_url=settings.advertised_http_url(), credentials=settings.zenoh_auth())
         self.store: SiteDataset | None = None
-        self.registry: ModelRegistry | None = None
+        self.registry: Registry | None = None
         self.signer: ReleaseSigner | None = None
-        self.sequence: ReleaseSequence | None = None
+        self.sequence: ReleaseSequence | DatabaseReleaseSequence | None = None
         self.puller: SamplePuller | None = None
         self.jobs: JobManager | None = None
         self._current: _Release | None = None
@@ -254,21 +262,29 @@ class TrainerService:
         s = self.settings
         s.data_dir.mkdir(parents=True, exist_ok=True)
         self.store = await asyncio.to_thread(SiteDataset, s.dataset_sqlalchemy_url)
-        self.registry = await asyncio.to_thread(ModelRegistry, s.registry_path)
+        holder = f"{socket.gethostname()}:{os.getpid()}:{s.http_port}"
+        # In the database, every trainer on it sees every version, alias and decision: a standby
+        # on another host releases what the leader registered (the weights are in the rows).
+        self.registry = await asyncio.to_thread(
+            open_registry, s.registry_path, self.store.engine if s.registry_in_database else None, actor=holder)
         await asyncio.to_thread(self.registry.seed, s.default_model_dir)
         self.signer = await asyncio.to_thread(
             ReleaseSigner.from_file, s.private_key_file, create=s.may_generate_key
         )
         log.info("release signing key %s (%s)", self.signer.key_id, s.private_key_file)
-        self.sequence = await asyncio.to_thread(ReleaseSequence, s.data_dir / "release_sequence.json")
+        local_sequence = await asyncio.to_thread(ReleaseSequence, s.data_dir / "release_sequence.json")
+        if isinstance(self.registry, DatabaseRegistry):
+            # Shared by the site's trainers; never below what this one released from files before.
+            self.sequence = await asyncio.to_thread(DatabaseReleaseSequence, self.registry, local_sequence.last)
+        else:
+            self.sequence = local_sequence
         champion = self.registry.resolve("champion")
         self._current = await asyncio.to_thread(self._build_release, champion)
         self._set_model_info(self._current)
         self.jobs = JobManager(
             s, self.store, self.registry, self._release_new, on_finished=self._job_finished
         )
-        self.leadership = Leadership(self.store.engine, f"{socket.gethostname()}:{os.getpid()}:{s.http_port}",
-                                     retry_s=s.leader_retry_s)
+        self.leadership = Leadership(self.store.engine, holder, retry_s=s.leader_retry_s)
         self.node.start()
         self.started = True
         log.info("trainer started: champion version %d (%s)", champion, self._current.manifest.version)
@@ -395,7 +411,7 @@ class TrainerService:
 
     # ------------------------------------------------------------------ releases
 
-    def _need(self) -> tuple[ModelRegistry, ReleaseSigner]:
+    def _need(self) -> tuple[Registry, ReleaseSigner]:
         if self.registry is None or self.signer is None:
             raise DependencyUnavailable("the trainer is not started")
         return self.registry, self.signer
@@ -436,12 +452,13 @@ class TrainerService:
             release.key_id,
         )
 
-    def _publish(self, version: int, promote: Callable[[], Any]) -> _Release:
+    def _publish(self, version: int, reason: str) -> _Release:
         """Sign, publish, then move the alias; serialised so that `latest` never goes backwards."""
+        registry, _ = self._need()
         with self._release_lock:
             release = self._build_release(version)
             self._put(release)
-            promote()
+            registry.promote(version, reason=reason, sequence=release.sequence)
             self._current = release
             self._set_model_info(release)
             return release
@@ -454,8 +471,7 @@ class TrainerService:
 
     def _release_new(self, version: int) -> datetime:
         """For jobs (worker thread): a new version (challenger) is released, then made champion."""
-        registry, _ = self._need()
-        return self._publish(version, lambda: registry.promote(version)).released_at
+        return self._publish(version, "passed the evaluation gate").released_at
 
     def _public(self, release: _Release) -> ReleasePublic:
         return ReleasePublic(
@@ -471,8 +487,8 @@ class TrainerService:
     async def deploy(self, version: int) -> ReleasePublic:
         """Make `version` champion and release it (NotFound for an unknown version)."""
         registry, _ = self._need()
-        await asyncio.to_thread(registry.model_dir, version)
-        release = await asyncio.to_thread(self._publish, version, lambda: registry.promote(version))
+        await asyncio.to_thread(registry.resolve, version)  # NotFound before anything is signed
+        release = await asyncio.to_thread(self._publish, version, "deployed through the API")
         log.info("deployed version %d", version)
         return self._public(release)
 
@@ -488,7 +504,7 @@ class TrainerService:
                 previous = history[-2]
                 release = self._build_release(previous)
                 self._put(release)
-                registry.rollback()
+                registry.rollback(reason="rolled back through the API", sequence=release.sequence)
                 self._current = release
                 self._set_model_info(release)
                 return release
@@ -515,6 +531,7 @@ class TrainerService:
         registry, _ = self._need()
         versions = await asyncio.to_thread(registry.list)
         aliases = await asyncio.to_thread(registry.aliases)
+        changes = await asyncio.to_thread(registry.champion_changes)
         return ModelsPublic(
             models=[
                 ModelPublic(
@@ -533,7 +550,13 @@ class TrainerService:
             champion=aliases.champion,
             challenger=aliases.challenger,
             champion_history=aliases.champion_history,
+            champion_changes=changes,
+            store="database" if isinstance(registry, DatabaseRegistry) else "files",
         )
+
+    async def decisions(self) -> DecisionsPublic:
+        registry, _ = self._need()
+        return DecisionsPublic(decisions=await asyncio.to_thread(registry.decisions))
 
     async def gantries(self) -> GantriesPublic:
         if self.store is None or self.puller is None or self.jobs is None:

@@ -8,7 +8,12 @@ Shared (`ServiceSettings`): ``ZENOH_CONNECT`` (default ``tcp/127.0.0.1:7447``), 
 onnxruntime / OpenCV thread budget, default 1), ``DATA_DIR`` (default ``data/trainer``).
 
 Trainer:
-- ``REGISTRY_DIR``: model registry root (default ``<data_dir>/registry``; models in ``graspcnn/<N>/``).
+- ``REGISTRY_DIR``: model registry root (default ``<data_dir>/registry``; models in ``graspcnn/<N>/``);
+  with the registry in the database, the local folder for staging and verified copies of versions.
+- ``REGISTRY_STORE`` (auto|files|database): where the registry (versions with their ONNX bytes,
+  aliases, champion changes, gate decisions, the release sequence) lives; auto: in the site's
+  database when ``DATABASE_URL`` is set or the dataset is on PostgreSQL (trainers on several
+  hosts share it), else files under ``REGISTRY_DIR``.
 - ``DATASET_URL``: SQLAlchemy URL of the site dataset (default ``sqlite:///<data_dir>/dataset.db``;
   ``postgresql+psycopg://user:pw@host/db`` selects PostgreSQL, which needs the psycopg package).
 - ``PRIVATE_KEY_PATH``: the site's Ed25519 release key, PEM (default
@@ -36,6 +41,7 @@ Trainer:
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
@@ -57,9 +63,10 @@ class TrainerSettings(ServiceSettings):
     data_dir: Path = Path("data/trainer")
 
     registry_dir: Path | None = None
+    registry_store: Literal["auto", "files", "database"] = "auto"
     dataset_url: str | None = None
     # The site's shared database (LEAFGRASP_TRAINER_DATABASE_URL=postgresql+psycopg://user@host/db):
-    # site dataset and leadership there; wins over dataset_url. Unset: SQLite in data_dir.
+    # site dataset, registry and leadership there; wins over dataset_url. Unset: SQLite in data_dir.
     database_url: str | None = None
     leader_retry_s: float = Field(default=1.0, gt=0, le=10, description="a standby's try for the leader lock")
     private_key_path: Path | None = None
@@ -97,6 +104,15 @@ class TrainerSettings(ServiceSettings):
     @property
     def registry_path(self) -> Path:
         return self.registry_dir if self.registry_dir is not None else self.data_dir / "registry"
+
+    @property
+    def registry_in_database(self) -> bool:
+        """The registry on the site dataset's database (shared by every trainer on it)."""
+        if self.registry_store != "auto":
+            return self.registry_store == "database"
+        # "postgresql", "postgresql+psycopg", …: the backend is the URL scheme before any "+driver".
+        backend = self.dataset_sqlalchemy_url.split(":", 1)[0].split("+", 1)[0]
+        return self.database_url is not None or backend == "postgresql"
 
     @property
     def dataset_sqlalchemy_url(self) -> str:
