@@ -140,7 +140,7 @@ services:
   trainer:
     build: {context: ., dockerfile: docker/Dockerfile.trainer}
     command: ["python", "-m", "services.trainer"]
-    environment:
+    environment: &trainer-env
       LEAFGRASP_ZENOH_CONNECT: tcp/router:7447
       LEAFGRASP_ENVIRONMENT: production
       LEAFGRASP_THREADS: "1"
@@ -151,8 +151,9 @@ services:
       LEAFGRASP_TRAINER_HTTP_PORT: "8104"
       LEAFGRASP_TRAINER_DATA_DIR: /data/trainer
       LEAFGRASP_TRAINER_PRIVATE_KEY_PATH: /keys/release_signing_key.pem
-      # The site dataset and the trainers' leadership on PostgreSQL: a second trainer with the
-      # same URL (and the same registry and key volumes) stands by and takes over within seconds.
+      # The site dataset, the model registry (versions with their ONNX bytes, aliases, champion
+      # changes, gate decisions, the release sequence) and the trainers' leadership on
+      # PostgreSQL: trainer-standby below, with the same URL and key, takes over within seconds.
       LEAFGRASP_TRAINER_DATABASE_URL: postgresql+psycopg://leafgrasp:${LEAFGRASP_POSTGRES_PASSWORD:?set LEAFGRASP_POSTGRES_PASSWORD}@postgres:5432/leafgrasp
       LEAFGRASP_ZENOH_CREDENTIALS: /run/zenoh/zenoh.json
     volumes:
@@ -164,6 +165,27 @@ services:
       postgres: {condition: service_healthy}
     healthcheck: {<<: *healthcheck, test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8104/readyz')"]}
     ports: ["8104:8104"]
+    restart: unless-stopped
+
+  # The second trainer: stands by on the advisory lock and leads when the first one dies. It
+  # shares nothing with it but the database (and the release key): its data volume is its own,
+  # the registry's versions come from PostgreSQL. On another host, run this service there with
+  # the URL naming this postgres.
+  trainer-standby:
+    build: {context: ., dockerfile: docker/Dockerfile.trainer}
+    command: ["python", "-m", "services.trainer"]
+    environment:
+      <<: *trainer-env
+      LEAFGRASP_TRAINER_HTTP_ADVERTISE_URL: http://trainer-standby:8104
+    volumes:
+      - trainer-standby-data:/data
+      - trainer-keys:/keys:ro
+      - {type: volume, source: zenoh-auth, target: /run/zenoh, read_only: true, volume: {subpath: trainer}}
+    depends_on:
+      router: {condition: service_started}
+      postgres: {condition: service_healthy}
+    healthcheck: {<<: *healthcheck, test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8104/readyz')"]}
+    ports: ["8106:8104"]
     restart: unless-stopped
 
   postgres:
@@ -202,6 +224,7 @@ services:
 volumes:
   gantry-data: {}
   trainer-data: {}
+  trainer-standby-data: {}
   postgres-data: {}
   zenoh-auth: {}      # written by provision: one folder per Zenoh user, the router's own
   trainer-keys: {}    # the release signing key pair: mounted by the trainer only

@@ -22,9 +22,10 @@ LOCATION_KEYS = {"LEAFGRASP_ZENOH_CONNECT", "LEAFGRASP_DATA_DIR", "LEAFGRASP_ENV
                  "LEAFGRASP_SIM_GRIPPER_LINK", "LEAFGRASP_MOTION_GANTRY_PORT", "LEAFGRASP_MOTION_GRIPPER_PORT",
                  "LEAFGRASP_GRASP_PUBLIC_KEY", "LEAFGRASP_TRAINER_PRIVATE_KEY_PATH", "LEAFGRASP_TRAINER_DATA_DIR",
                  "LEAFGRASP_ZENOH_CREDENTIALS"}
-# Compose-only: infrastructure (`leafgrasp up` keeps the site dataset in SQLite) and the one-shot
-# container that provisions credentials and keys (`ensure_keys` locally).
-COMPOSE_ONLY = {"postgres", "provision"}
+# Compose-only: infrastructure (`leafgrasp up` keeps the site dataset and registry in SQLite and
+# files), the second trainer standing by on it, and the one-shot container that provisions
+# credentials and keys (`ensure_keys` locally).
+COMPOSE_ONLY = {"postgres", "provision", "trainer-standby"}
 
 
 def _compose():
@@ -63,7 +64,7 @@ def test_torch_only_in_the_trainer_image():
         if "build" not in service:
             continue
         dockerfile = (ROOT / service["build"]["dockerfile"]).read_text()
-        assert ("[trainer]" in dockerfile) == (name == "trainer"), name
+        assert ("[trainer]" in dockerfile) == (name in ("trainer", "trainer-standby")), name
 
 
 def _mounts(service: dict) -> list[dict]:
@@ -89,6 +90,7 @@ def test_the_router_port_is_published_on_loopback_unless_configured():
 def test_each_zenoh_service_mounts_its_own_credentials_only():
     compose = _compose()
     users = {name: user_for(name, "g1") for name in GANTRY_SERVICES} | {s: user_for(s) for s in ("trainer", "ops")}
+    users["trainer-standby"] = user_for("trainer")
     for name, user in users.items():
         service = compose[name]
         zenoh_mounts = [m for m in _mounts(service) if m["source"] == "zenoh-auth"]
@@ -106,7 +108,7 @@ def test_only_the_public_key_reaches_the_gantry_containers():
     for name, service in compose.items():
         sources = {m["source"] for m in _mounts(service)}
         if "trainer-keys" in sources:
-            assert name in ("trainer", "provision"), name
+            assert name in ("trainer", "trainer-standby", "provision"), name
     grasp = {m["source"]: m for m in _mounts(compose["grasp"])}
     assert grasp["public-keys"]["read_only"] and "trainer-keys" not in grasp
 
@@ -138,3 +140,39 @@ def test_provision_writes_what_the_router_and_services_read(tmp_path: Path):
         assert stat.S_IMODE(path.stat().st_mode) == 0o600, user
     assert stat.S_IMODE((root / ROUTER_DICTIONARY).stat().st_mode) == 0o600
     assert [p.name for p in (tmp_path / "public-keys").iterdir()] == ["release_signing_key.pub.pem"]
+
+
+def test_the_standby_trainer_shares_the_registry_through_postgres_only():
+    """The second trainer is the first one's twin on the same database: same image, command and
+    environment (but where it says it answers), its own data volume: the registry reaches it
+    through PostgreSQL, not a shared folder (a standby on another host has none)."""
+    from services.trainer.settings import TrainerSettings
+
+    compose = _compose()
+    trainer, standby, postgres = compose["trainer"], compose["trainer-standby"], compose["postgres"]
+    assert standby["build"] == trainer["build"] and standby["command"] == trainer["command"]
+    differs = {k for k in set(trainer["environment"]) | set(standby["environment"])
+               if trainer["environment"].get(k) != standby["environment"].get(k)}
+    assert differs == {"LEAFGRASP_TRAINER_HTTP_ADVERTISE_URL"}
+    assert standby["environment"]["LEAFGRASP_TRAINER_HTTP_ADVERTISE_URL"] == "http://trainer-standby:8104"
+    # The URL names the postgres service, its user and database; both wait for it to be healthy.
+    url = trainer["environment"]["LEAFGRASP_TRAINER_DATABASE_URL"]
+    pg = postgres["environment"]
+    assert url.startswith(f"postgresql+psycopg://{pg['POSTGRES_USER']}:")
+    assert url.endswith(f"@postgres:5432/{pg['POSTGRES_DB']}")
+    assert pg["POSTGRES_PASSWORD"] in url
+    for service in (trainer, standby):
+        assert service["depends_on"]["postgres"] == {"condition": "service_healthy"}
+    # With that URL the trainer keeps its registry in the database (the setting's own rule).
+    env = {k: v for k, v in standby["environment"].items() if k.startswith("LEAFGRASP_TRAINER_")}
+    settings = TrainerSettings.model_validate({k.removeprefix("LEAFGRASP_TRAINER_").lower(): v for k, v in env.items()})
+    assert settings.registry_in_database
+    # No data volume in common: only the read-only key and each one's Zenoh credentials.
+    mounts = {m["source"]: m for m in _mounts(standby)}
+    shared = set(mounts) & {m["source"] for m in _mounts(trainer)}
+    assert shared == {"trainer-keys", "zenoh-auth"}, shared
+    assert mounts["trainer-keys"]["read_only"]
+    data = next(m for m in _mounts(standby) if m["target"] == "/data")
+    assert data["source"] == "trainer-standby-data" and data["source"] in yaml.safe_load(
+        (ROOT / "docker-compose.yml").read_text())["volumes"]
+    assert standby["ports"] != trainer["ports"]
