@@ -162,4 +162,9 @@ class TrainerView(BaseModel):
     champion_history: list[int] = Field(default_factory=list, description="every release, in order")
     models: list[dict[str, Any]] = Field(default_factory=list, description="the trainer's /v1/models entries")
     jobs: list[dict[str, Any]] = Field(default_factory=list, description="training jobs with their gate decisions")
+    champion_changes: list[dict[str, Any]] = Field(
+        default_factory=list, description="every release and rollback, with its time, reason, sequence and trainer")
+    decisions: list[dict[str, Any]] = Field(
+        default_factory=list, description="the registry's gate and release decisions (kept across trainer failovers)")
+    store: str | None = Field(None, description="where the trainer keeps its registry: files or database")
     error: str | None = None

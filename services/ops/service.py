@@ -278,15 +278,17 @@ class OpsService:
         if url is None:
             return TrainerView(reachable=False, error="the trainer has not said where its HTTP API is")
         try:
-            models, jobs = await asyncio.gather(self._call("GET", f"{url}/v1/models"),
-                                                self._call("GET", f"{url}/v1/jobs"))
+            models, jobs, decisions = await asyncio.gather(self._call("GET", f"{url}/v1/models"),
+                                                           self._call("GET", f"{url}/v1/jobs"),
+                                                           self._call("GET", f"{url}/v1/decisions"))
         except LeafGraspError as exc:
             self.view.trainer_url = None  # ask again next time: it may have moved
             return TrainerView(reachable=False, url=url, error=exc.message)
         body = models.json()
         return TrainerView(reachable=True, url=url, champion=body.get("champion"), challenger=body.get("challenger"),
                            champion_history=body.get("champion_history", []), models=body.get("models", []),
-                           jobs=jobs.json().get("jobs", []))
+                           jobs=jobs.json().get("jobs", []), champion_changes=body.get("champion_changes", []),
+                           decisions=decisions.json().get("decisions", []), store=body.get("store"))
 
 
 def _float(value: object) -> float | None:

@@ -199,7 +199,14 @@ def models(view: TrainerView) -> str:
         rows.append(f"<tr><td>{esc(m.get('version'))}</td><td>{esc(m.get('model_version'))}</td>"
                     f"<td>{esc(aliases)}</td><td>{esc(str(m.get('created_at', ''))[:19])}</td></tr>")
     gates = []
-    for job in view.jobs[-8:]:
+    # The registry's decisions outlive the trainer that took them (its job records do not).
+    for entry in [d for d in view.decisions if d.get("kind") in ("pass", "reject")][-8:]:
+        verdict = "passed" if entry.get("kind") == "pass" else "refused"
+        raw = entry.get("reasons")
+        reasons: list[object] = raw if isinstance(raw, list) else []
+        gates.append(f"<li>{esc(str(entry.get('job_id', ''))[:8])}: {verdict} – {esc('; '.join(map(str, reasons)))}"
+                     "</li>")
+    for job in [] if view.decisions else view.jobs[-8:]:
         gate = job.get("gate")
         if not gate:
             continue
@@ -207,6 +214,10 @@ def models(view: TrainerView) -> str:
         gates.append(f"<li>{esc(job.get('job_id', '')[:8])}: {verdict} – {esc('; '.join(gate.get('reasons', [])))}"
                      "</li>")
     history = " → ".join(str(v) for v in view.champion_history) or "–"
+    last_change = view.champion_changes[-1] if view.champion_changes else None
+    if last_change is not None:
+        history += (f" (last: {last_change.get('action')} to {last_change.get('version')}, "
+                    f"{str(last_change.get('at', ''))[:19]}, {last_change.get('reason') or 'no reason given'})")
     return (f'<p>Champion <b data-testid="champion">{esc(view.champion)}</b>, challenger {esc(view.challenger)}; '
             f"releases: {esc(history)}</p>"
             f"<table><thead><tr><th>version</th><th>model</th><th>aliases</th><th>created</th></tr></thead>"
