@@ -252,12 +252,16 @@ async def wait_job(http: httpx.AsyncClient, job_id: str, timeout_s: float) -> tu
     return final, phases
 
 
+@pytest.mark.parametrize("store", ["files", "database"])
 async def test_trainer_end_to_end(
     tmp_path: Path,
     zenoh_router_proc: RouterProcess,
     zenoh_session: Callable[[], zenoh.Session],
+    store: str,
 ) -> None:
-    settings_ = trainer_settings(tmp_path, zenoh_router_proc.endpoint)
+    # "database": the registry in the site dataset's SQLite file (what PostgreSQL does across hosts,
+    # tests/integration/test_trainer_failover.py).
+    settings_ = trainer_settings(tmp_path, zenoh_router_proc.endpoint).model_copy(update={"registry_store": store})
     observer = zenoh_session()
     releases = Releases(observer, lambda: settings_.private_key_file.parent / PUBLIC_KEY_PEM_FILENAME)
     async with (
@@ -371,6 +375,16 @@ async def test_trainer_end_to_end(
         await releases.wait_for("graspcnn-3", timeout_s=10)
         models = (await http.get("/v1/models")).json()
         assert models["champion"] == 3 and models["champion_history"] == [1, 2, 3]
+        # Every champion change on record with its reason and release sequence.
+        assert models["store"] == store
+        changes = [(c["action"], c["version"], c["reason"]) for c in models["champion_changes"]]
+        assert changes == [("promote", 1, "seeded with the shipped default model"),
+                           ("promote", 2, "passed the evaluation gate"), ("promote", 3, "passed the evaluation gate"),
+                           ("promote", 1, "deployed through the API"), ("rollback", 3, "rolled back through the API")]
+        sequences = [c["sequence"] for c in models["champion_changes"][1:]]
+        assert sequences == sorted(sequences) and len(set(sequences)) == 4
+        decisions = (await http.get("/v1/decisions")).json()["decisions"]
+        assert [(d["kind"], d["version"]) for d in decisions] == [("pass", 2), ("pass", 3)]
 
         # --- metrics and health
         text = (await http.get("/metrics")).text
