@@ -59,7 +59,7 @@ JobId = Annotated[str, Path(max_length=64, description="a job id from POST /v1/t
 def _responses(*codes: int) -> dict[int | str, dict[str, object]]:
     described = {
         404: "Unknown version or job",
-        409: "The current state forbids it (a job is running, nothing to roll back to)",
+        409: "The current state forbids it (a job is running, nothing to roll back to, this trainer stands by)",
         503: "A dependency (Zenoh, the store) is unavailable",
     }
     return {code: {"model": ErrorBody, "description": described[code]} for code in codes}
@@ -95,7 +95,7 @@ def create_app(settings: TrainerSettings | None = None) -> FastAPI:
         response_model=ReleasePublic,
         tags=["models"],
         dependencies=auth,
-        responses=_responses(404, 503),
+        responses=_responses(404, 409, 503),
     )
     async def deploy(version: Version, service: Service) -> ReleasePublic:
         """Make `version` the champion and release it to every gantry."""

@@ -32,14 +32,17 @@ from pathlib import Path
 from typing import Any, Literal
 
 import sqlalchemy as sa
+from pydantic import ValidationError
 from sqlalchemy.engine import Connection, Engine
 
 from services.trainer.registry import (
+    ALIASES,
     EVALUATION_FILENAME,
     MODEL_NAME,
     Aliases,
     ChampionChange,
     ModelRegistry,
+    ModelVersion,
     Registry,
     _make_writable,
     decision_entry,
@@ -189,15 +192,28 @@ class DatabaseRegistry(Registry):
         return data
 
     def evaluation(self, version: int) -> dict[str, Any] | None:
-        text = self._row(version, model_versions.c.evaluation_json)[0]
-        if text is None:
-            return None
-        try:
-            data = json.loads(text)
-        except ValueError as exc:
-            log.warning("model version %d: evaluation unreadable: %s", version, exc)
-            return None
-        return data if isinstance(data, dict) else None
+        return _json_object(self._row(version, model_versions.c.evaluation_json)[0])
+
+    def list(self) -> builtins.list[ModelVersion]:
+        """One query for every version's manifest and evaluation (not their bytes); `path` is
+        where `model_dir` keeps the local copy, which listing does not write."""
+        aliases = self.aliases()
+        with self.engine.connect() as conn:
+            rows = conn.execute(sa.select(model_versions.c.version, model_versions.c.manifest_json,
+                                          model_versions.c.evaluation_json)
+                                .where(model_versions.c.name == self.name).order_by(model_versions.c.version)).all()
+        out = []
+        for version, manifest_json, evaluation_json in rows:
+            try:
+                manifest = ModelManifest.model_validate_json(manifest_json)
+            except ValidationError as exc:
+                log.error("registry version %d unreadable: %s", version, exc)
+                continue
+            evaluation = _json_object(evaluation_json)
+            out.append(ModelVersion(version=version, path=str(self.model_root / str(version)), manifest=manifest,
+                                    evaluation=evaluation,
+                                    aliases=[a for a in ALIASES if getattr(aliases, a) == version]))
+        return out
 
     def model_dir(self, version: int) -> Path:
         """A local read-only copy of the version's files, written once and checked on every call
@@ -257,8 +273,13 @@ class DatabaseRegistry(Registry):
         }
         with self._writing() as (conn, row):
             number = self._insert_version(conn, row, version, files)
+        # The version is in the database now; the local copy is a convenience (written again on
+        # demand by model_dir), so failing to place it must not fail the commit.
         with self._lock:
-            self._place(staging, self.model_root / str(number))
+            try:
+                self._place(staging, self.model_root / str(number))
+            except OSError as exc:
+                log.warning("version %d registered; its local copy was not placed: %s", number, exc)
         log.info("registered %s as version %d (sha256 %s) in the database", manifest.version, number,
                  manifest.sha256[:12])
         return number
@@ -402,6 +423,17 @@ def open_registry(root: Path, engine: Engine | None, *, actor: str | None = None
     if engine is None:
         return ModelRegistry(root, actor=actor)
     return DatabaseRegistry(engine, root, actor=actor)
+
+
+def _json_object(text: str | None) -> dict[str, Any] | None:
+    if text is None:
+        return None
+    try:
+        data = json.loads(text)
+    except ValueError as exc:
+        log.warning("a version's evaluation is unreadable: %s", exc)
+        return None
+    return data if isinstance(data, dict) else None
 
 
 def _same_text(path: Path, text: str) -> bool:

@@ -34,7 +34,7 @@ from services.trainer.registry import ChampionChange, Registry
 from services.trainer.registry_db import DatabaseRegistry, DatabaseReleaseSequence, open_registry
 from services.trainer.settings import TrainerSettings
 from services.trainer.site_dataset import SiteDataset, StoreResult
-from shared.errors import DependencyUnavailable, ModelError, NotFound
+from shared.errors import Conflict, DependencyUnavailable, ModelError, NotFound
 from shared.files import write_json_atomic
 from shared.messages import ModelRelease
 from shared.model_manifest import DataSnapshot, ModelManifest, TrainReport, sha256_bytes
@@ -484,8 +484,17 @@ class TrainerService:
             sequence=release.sequence,
         )
 
+    def _require_leader(self, what: str) -> None:
+        """Conflict on a standby: two trainers releasing at once would race each other's sequence
+        and champion (the registry would stay consistent, the gantries' view would flap)."""
+        lead = self.leadership
+        if lead is not None and lead.exclusive and not lead.leading.is_set():
+            raise Conflict(f"this trainer ({lead.holder}) stands by; {what} on the leading trainer "
+                           "(GET /v1/leadership says which)")
+
     async def deploy(self, version: int) -> ReleasePublic:
         """Make `version` champion and release it (NotFound for an unknown version)."""
+        self._require_leader("deploy")
         registry, _ = self._need()
         await asyncio.to_thread(registry.resolve, version)  # NotFound before anything is signed
         release = await asyncio.to_thread(self._publish, version, "deployed through the API")
@@ -494,6 +503,7 @@ class TrainerService:
 
     async def rollback(self) -> ReleasePublic:
         """Champion ← the previous champion, released (Conflict when there is none)."""
+        self._require_leader("roll back")
         registry, _ = self._need()
 
         def run() -> _Release:
@@ -600,6 +610,7 @@ class TrainerService:
     def submit_train(self, note: str | None = None) -> JobRecord:
         if self.jobs is None:
             raise DependencyUnavailable("the trainer is not started")
+        self._require_leader("train")
         return self.jobs.submit("manual", note=note)
 
     def job(self, job_id: str) -> JobRecord:

@@ -242,6 +242,9 @@ async def test_standby_releases_the_version_the_dead_leader_registered(
     try:
         async with httpx.AsyncClient(timeout=10.0) as client, FakeGantry(session, "g1", 60, seed=5) as gantry:
             leader, standby = await _leader_and_standby(client, trainers)
+            # A standby releases nothing: the leader alone moves the champion.
+            refused = await client.post(standby.url + "/v1/models/1/deploy", headers=AUTH)
+            assert refused.status_code == 409 and "stands by" in refused.json()["error"]["message"], refused.text
 
             async def pulled() -> bool:
                 return (await leader.get(client, "/v1/gantries"))["total_samples"] >= 60
