@@ -321,6 +321,9 @@ class DatabaseRegistry(Registry):
 
     def aliases(self) -> Aliases:
         with self.engine.connect() as conn:
+            if conn.dialect.name == "postgresql":
+                # One snapshot for both reads: the champion and the history it ends with agree.
+                conn = conn.execution_options(isolation_level="REPEATABLE READ")
             row = conn.execute(sa.select(registry_models).where(registry_models.c.name == self.name)).mappings().one()
             changes = self._changes(conn)
         return Aliases(champion=row["champion"], challenger=row["challenger"],
