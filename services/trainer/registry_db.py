@@ -317,6 +317,40 @@ class DatabaseRegistry(Registry):
         log.info("registry seeded with the default model %s as version 1 champion", default_model_dir)
         return True
 
+    def import_files(self, files: ModelRegistry) -> bool:
+        """Into an empty database: the file registry's versions under their numbers, its champion
+        history (as promotes), challenger and decisions (as written). One transaction; False and
+        nothing done when the database holds versions already (another trainer imported first)."""
+        versions = files.versions()
+        if not versions:
+            return False
+        aliases = files.aliases()
+        with self._writing() as (conn, row):
+            if conn.execute(sa.select(sa.func.count()).select_from(model_versions).where(
+                    model_versions.c.name == self.name)).scalar():
+                return False
+            for number in versions:
+                self._insert_version(conn, row, number, {
+                    "manifest_json": files.manifest_json(number), "model_onnx": files.model_bytes(number),
+                    "sha256": files.manifest(number).sha256, "evaluation_json": _read_optional(
+                        files.model_dir(number) / EVALUATION_FILENAME)})
+            previous = None
+            for number in aliases.champion_history:
+                conn.execute(champion_changes.insert().values(
+                    name=self.name, at=aliases.updated_at or utc_now(), action="promote", version=number,
+                    previous=previous, reason="imported from the file registry", sequence=None, by=self.actor))
+                previous = number
+            conn.execute(registry_models.update().where(registry_models.c.name == self.name).values(
+                champion=aliases.champion, challenger=aliases.challenger, last_version=max(versions)))
+            for entry in files.decisions():
+                conn.execute(gate_decisions.insert().values(
+                    name=self.name, at=_parse_at(entry.get("at")), kind=str(entry.get("kind")),
+                    version=entry.get("version"), entry_json=json.dumps(entry, separators=(",", ":")),
+                    recorded_by=self.actor))
+        log.warning("imported the file registry %s into the database: versions %s, champion %s",
+                    files.model_root, versions, aliases.champion)
+        return True
+
     # ------------------------------------------------------------------ aliases
 
     def aliases(self) -> Aliases:
@@ -422,10 +456,21 @@ class DatabaseReleaseSequence:
 
 
 def open_registry(root: Path, engine: Engine | None, *, actor: str | None = None) -> Registry:
-    """The database store on `engine`, else the file store at `root`."""
+    """The database store on `engine`, else the file store at `root`. A site moving to the
+    database with a file registry at `root` brings it along (`import_files`, once)."""
     if engine is None:
         return ModelRegistry(root, actor=actor)
-    return DatabaseRegistry(engine, root, actor=actor)
+    registry = DatabaseRegistry(engine, root, actor=actor)
+    if any(p.name.isdigit() for p in (Path(root) / registry.name).glob("*")):
+        registry.import_files(ModelRegistry(root, registry.name))
+    return registry
+
+
+def _parse_at(value: object) -> datetime:
+    try:
+        return _utc(datetime.fromisoformat(str(value)))
+    except ValueError:
+        return utc_now()
 
 
 def _json_object(text: str | None) -> dict[str, Any] | None:

@@ -401,3 +401,36 @@ def test_the_registry_migration_goes_down_and_up(db_opener: Opener, tmp_path: Pa
     again = DatabaseRegistry(reg.engine, tmp_path / "host")  # upgrades to head on open
     assert current_revision(reg.engine) == head_revision()
     assert again.versions() == [] and again.seed(DEFAULT_MODEL_DIR)
+
+
+def test_a_file_registry_moves_into_the_database_once(db_opener: Opener, tmp_path: Path) -> None:
+    """A site switching to the database keeps its versions, champion history, challenger and
+    decisions: the first trainer to open it imports the file registry at its registry folder."""
+    from services.trainer.registry_db import open_registry
+
+    root = tmp_path / "host"
+    files = ModelRegistry(root)
+    files.seed(DEFAULT_MODEL_DIR)
+    v2, v3, v4 = (files.add(files.model_dir(1)) for _ in range(3))
+    files.promote(v2)
+    files.promote(v3)
+    files.rollback()
+    files.set_challenger(v4)
+    files.record_decision("pass", v2, job_id="j2")
+    files.record_decision("reject", None, candidate="graspcnn-x")
+    probe = db_opener(tmp_path / "probe")  # the database's engine (and its schema)
+    assert isinstance(probe, DatabaseRegistry) and probe.versions() == []
+    moved = open_registry(root, probe.engine)
+    assert isinstance(moved, DatabaseRegistry)
+    assert moved.versions() == [1, 2, 3, 4]
+    aliases = moved.aliases()
+    assert (aliases.champion, aliases.challenger, aliases.champion_history) == (v2, v4, [1, v2])
+    assert moved.decisions() == files.decisions()
+    assert all(moved.model_bytes(v) == files.model_bytes(v) and moved.manifest_json(v) == files.manifest_json(v)
+               for v in (1, 2, 3, 4))
+    assert moved.reserve_version() == 5
+    moved.promote(v3, reason="after the move")
+    # Opened again (every start, or the second trainer): nothing imported twice.
+    again = open_registry(root, probe.engine)
+    assert again.versions() == [1, 2, 3, 4] and len(again.decisions()) == 2
+    assert again.aliases().champion_history == [1, v2, v3]
