@@ -27,7 +27,8 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from services.sim.grasp_physics import EndEffector, GraspCheck, WorldPart, check_grasp, surfaces_of_world
+from services.sim.grasp_physics import EndEffector
+from services.sim.physics_truth import PhysicsTruth, physics_truth_from_scene
 
 if TYPE_CHECKING:
     from services.sim.plant import LeafSpec
@@ -297,64 +298,12 @@ def judge_grasp(truth: GroundTruth, pixel: tuple[float, float], point_m: Sequenc
     return out
 
 
-@dataclass
-class PhysicsTruth:
-    """What the physics judge needs of a scene: its world's surfaces, where the camera was (the
-    gantry knows its kinematics whether or not the pair reported a pose), the end effector."""
-
-    parts: list[WorldPart]
-    camera_rotation: np.ndarray  # (3, 3) camera → world (z up)
-    camera_centre_m: np.ndarray  # (3,)
-    end_effector: EndEffector
-    leaf_azimuth_rad: dict[int, float]  # each leaf's midrib direction, for the expert's yaw
-
-    def to_world(self, point_cam_m: Sequence[float]) -> np.ndarray:
-        result: np.ndarray = self.camera_rotation @ np.asarray(point_cam_m, np.float64) + self.camera_centre_m
-        return result
-
-    def tool_for_plan(self, point_cam_m: Sequence[float], leaf_axis_rad: float) -> tuple[np.ndarray, np.ndarray]:
-        """(fingertip centre, closing direction) in the world, as motion executes a plan: the
-        fingertips `grasp_depth_m` below the point along the true vertical, the fingers closing
-        across the midrib seen from above (`shared.machine.kinematics.grasp_targets`)."""
-        midrib = self.camera_rotation @ np.array([math.cos(leaf_axis_rad), math.sin(leaf_axis_rad), 0.0])
-        if math.hypot(midrib[0], midrib[1]) < 1e-6:
-            midrib = np.array([1.0, 0.0, 0.0])
-        closing = np.array([-midrib[1], midrib[0], 0.0])
-        tip = self.to_world(point_cam_m) - np.array([0.0, 0.0, self.end_effector.grasp_depth_m])
-        return tip, closing
-
-    def check_world(self, point_world_m: np.ndarray, closing: np.ndarray) -> GraspCheck:
-        tip = np.asarray(point_world_m, np.float64) - np.array([0.0, 0.0, self.end_effector.grasp_depth_m])
-        return check_grasp(self.parts, tip, closing, self.end_effector)
-
-    def expert_accept(self, truth: GroundTruth, leaf_id: int) -> Callable[[int, int], bool]:
-        """For the expert search: the GT surface point at (x, y), fingers across the leaf's midrib."""
-        az = self.leaf_azimuth_rad.get(leaf_id, 0.0)
-        closing = np.array([-math.sin(az), math.cos(az), 0.0])
-
-        def accept(x: int, y: int) -> bool:
-            return self.check_world(self.to_world(truth.points_m[y, x]), closing).success
-        return accept
-
-
-def physics_truth_from_scene(scene: GeneratedScene, end_effector: EndEffector | None = None) -> PhysicsTruth:
-    """The physics judge's truth of a generated scene: its world sampled for the grasp physics."""
-    from services.sim.render import camera_for_world
-
-    cam = camera_for_world(scene.world)
-    surfaces = surfaces_of_world(scene.world)
-    return PhysicsTruth([WorldPart(surfaces, (0.0, 0.0, 0.0), "")], cam.rotation.astype(np.float64),
-                        cam.centre_m.astype(np.float64), end_effector or EndEffector(),
-                        {leaf.instance_id: leaf.azimuth_rad for leaf in scene.world.leaves})
-
-
 def judge_physics(physics: PhysicsTruth, point_m: Sequence[float], leaf_axis_rad: float = 0.0) -> Verdict:
     """Would the end effector take a sample executing a plan at `point_m` (camera frame, m) with the
     midrib at `leaf_axis_rad` in the image? Decided by the grasp physics along the true vertical."""
     if not np.all(np.isfinite(np.asarray(point_m, np.float64))):
         return Verdict(success=False, reason="depth", detail="the plan's point is not finite", mode="physics")
-    tip, closing = physics.tool_for_plan(point_m, leaf_axis_rad)
-    check = check_grasp(physics.parts, tip, closing, physics.end_effector)
+    check = physics.check_plan(point_m, leaf_axis_rad)
     depth_err = None if check.lamina_height_mm is None else \
         abs(check.lamina_height_mm - physics.end_effector.grasp_depth_m * 1000.0)
     return Verdict(success=check.success, reason=None if check.success else check.rule,  # type: ignore[arg-type]
@@ -443,7 +392,7 @@ def _projected_px(spec: LeafSpec, cam: CameraExtrinsics, calib: StereoCalibratio
     from services.sim.plant import sample_leaf
 
     near = float(cam.centre_m[2]) - (spec.base_m[2] + 0.6 * spec.length_m)
-    xyz = cam.to_camera(sample_leaf(spec, 1.4 * max(near, 0.08) / calib.fx).xyz)
+    xyz = cam.to_camera(sample_leaf(spec, 1.4 * max(near, 0.08) / calib.fx, colour=False).xyz)
     xyz = xyz[xyz[:, 2] > 0.02]
     u = np.rint(calib.fx * xyz[:, 0] / xyz[:, 2] + calib.cx).astype(np.int64)
     v = np.rint(calib.fy * xyz[:, 1] / xyz[:, 2] + calib.cy).astype(np.int64)

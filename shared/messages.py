@@ -161,6 +161,9 @@ class SampleRecord(BaseModel):
     validated: bool | None = Field(None, description="passed pre-grasp validation (None: not checked)")
     propensity: float | None = Field(None, description="probability the plan's policy had of executing it")
     reason: str | None = Field(None, description="the outcome's reason (the physics' rule in simulation)")
+    # Sample log schema 4: the plant the plan was for (the trainer splits by it; None from older
+    # services or when neither the scene nor the outcome named one: the trainer uses scene_id).
+    plant_id: str | None = Field(None, description="the plant the plan was for (splits are per plant)")
 
 
 class SampleBatch(BaseModel):

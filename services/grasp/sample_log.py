@@ -58,9 +58,16 @@ LABELS: dict[str, int] = {"held": 1, "empty": 0}
 # 2: candidates and samples record the score maps version of their patch (1 before the column).
 # 3: candidates and samples record whether validation passed them and the probability the plan's
 #    policy had of executing them (exploration, issue 11); samples the outcome's reason.
-_SCHEMA_VERSION = 3
-_V3_COLUMNS = {"candidates": ("validated INTEGER", "propensity REAL"),
-               "samples": ("validated INTEGER", "propensity REAL", "reason TEXT")}
+# 4: plans, candidates, samples and outcomes record the plant (the plan's, else the outcome's), so
+#    the trainer splits by plant, not by camera frame: two frames of one plant on both sides of a
+#    split would leak (issue 11). Rows from before say NULL: the trainer falls back to the scene.
+_SCHEMA_VERSION = 4
+_ADDED_COLUMNS = {"plans": ("plant_id TEXT",),
+                  "candidates": ("maps_version INTEGER NOT NULL DEFAULT 1", "validated INTEGER", "propensity REAL",
+                                 "plant_id TEXT"),
+                  "samples": ("maps_version INTEGER NOT NULL DEFAULT 1", "validated INTEGER", "propensity REAL",
+                              "reason TEXT", "plant_id TEXT"),
+                  "outcomes": ("plant_id TEXT",)}
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -71,7 +78,8 @@ CREATE TABLE IF NOT EXISTS plans (
     status TEXT NOT NULL,
     chosen_index INTEGER,
     created_at REAL NOT NULL,
-    plan_json TEXT NOT NULL
+    plan_json TEXT NOT NULL,
+    plant_id TEXT
 );
 CREATE INDEX IF NOT EXISTS plans_created ON plans(created_at);
 CREATE TABLE IF NOT EXISTS candidates (
@@ -87,7 +95,8 @@ CREATE TABLE IF NOT EXISTS candidates (
     patch BLOB NOT NULL,
     maps_version INTEGER NOT NULL DEFAULT 1,
     validated INTEGER,
-    propensity REAL
+    propensity REAL,
+    plant_id TEXT
 );
 CREATE INDEX IF NOT EXISTS candidates_plan ON candidates(plan_id);
 CREATE INDEX IF NOT EXISTS candidates_created ON candidates(created_at);
@@ -109,7 +118,8 @@ CREATE TABLE IF NOT EXISTS samples (
     maps_version INTEGER NOT NULL DEFAULT 1,
     validated INTEGER,
     propensity REAL,
-    reason TEXT
+    reason TEXT,
+    plant_id TEXT
 );
 CREATE TABLE IF NOT EXISTS outcomes (
     plan_id TEXT PRIMARY KEY,
@@ -117,14 +127,15 @@ CREATE TABLE IF NOT EXISTS outcomes (
     cycle_id TEXT NOT NULL,
     outcome TEXT NOT NULL,
     reason TEXT,
-    received_at REAL NOT NULL
+    received_at REAL NOT NULL,
+    plant_id TEXT
 );
 CREATE INDEX IF NOT EXISTS outcomes_received ON outcomes(received_at);
 """
 
 _SAMPLE_COLUMNS = (
     "cursor, sample_id, plan_id, scene_id, candidate_index, chosen, geometric, cnn, "
-    "valid_depth_fraction, created_at, outcome, label, patch, maps_version, validated, propensity, reason"
+    "valid_depth_fraction, created_at, outcome, label, patch, maps_version, validated, propensity, reason, plant_id"
 )
 
 
@@ -219,11 +230,11 @@ class SampleLog:
                 self._db.execute("INSERT INTO meta(key, value) VALUES ('schema_version', ?)", (str(_SCHEMA_VERSION),))
                 self._db.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('acked_cursor', '0')")
                 self._db.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('gantry_id', ?)", (self.gantry_id,))
-            elif int(row[0]) in (1, 2):
+            elif int(row[0]) in (1, 2, 3):
                 # Schema 1 logs hold version-1 patches: the column's default says so. Rows logged
-                # before schema 3 know neither validation nor propensity: NULL says so.
-                wanted = {table: ["maps_version INTEGER NOT NULL DEFAULT 1", *cols] for table, cols in _V3_COLUMNS.items()}
-                for table, columns in wanted.items():
+                # before schema 3 know neither validation nor propensity, before 4 not the plant:
+                # NULL says so.
+                for table, columns in _ADDED_COLUMNS.items():
                     have = {r[1] for r in self._db.execute(f"PRAGMA table_info({table})").fetchall()}
                     for column in columns:
                         if column.split()[0] not in have:
@@ -322,27 +333,30 @@ class SampleLog:
                 SCORE_MAPS_VERSION,
                 None if c.validated is None else int(c.validated),
                 c.propensity,
+                plan.plant_id,
             )
             for k, c in enumerate(cands)
         ]
         with self._lock, self._tx() as db:
             cur = db.execute(
-                "INSERT OR IGNORE INTO plans(plan_id, scene_id, cycle_id, status, chosen_index, created_at, plan_json)"
-                " VALUES (?, ?, ?, ?, ?, ?, ?)",
-                (plan.plan_id, plan.scene, plan.cycle_id, plan.status, chosen_index, now, _plan_json(plan)),
+                "INSERT OR IGNORE INTO plans(plan_id, scene_id, cycle_id, status, chosen_index, created_at, plan_json,"
+                " plant_id) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (plan.plan_id, plan.scene, plan.cycle_id, plan.status, chosen_index, now, _plan_json(plan),
+                 plan.plant_id),
             )
             if cur.rowcount == 0:
                 return 0  # logged before
             self._pending_since.setdefault(plan.plan_id, self._monotonic())
             db.executemany(
                 "INSERT OR IGNORE INTO candidates(sample_id, plan_id, scene_id, candidate_index, chosen, geometric,"
-                " cnn, valid_depth_fraction, created_at, patch, maps_version, validated, propensity)"
-                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                " cnn, valid_depth_fraction, created_at, patch, maps_version, validated, propensity, plant_id)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 rows,
             )
-            early = db.execute("SELECT outcome, reason FROM outcomes WHERE plan_id = ?", (plan.plan_id,)).fetchone()
+            early = db.execute("SELECT outcome, reason, plant_id FROM outcomes WHERE plan_id = ?",
+                               (plan.plan_id,)).fetchone()
             if early is not None:
-                self._join(db, plan.plan_id, early[0], early[1])
+                self._join(db, plan.plan_id, early[0], early[1], early[2])
         return len(rows)
 
     def record_outcome(self, outcome: GraspOutcome) -> int:
@@ -365,14 +379,15 @@ class SampleLog:
                 return 0
             self._pending_since.setdefault(outcome.plan_id, self._monotonic())
             db.execute(
-                "INSERT INTO outcomes(plan_id, outcome_id, cycle_id, outcome, reason, received_at)"
-                " VALUES (?, ?, ?, ?, ?, ?)",
+                "INSERT INTO outcomes(plan_id, outcome_id, cycle_id, outcome, reason, received_at, plant_id)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?)",
                 (outcome.plan_id, outcome.outcome_id, outcome.cycle_id, outcome.outcome, outcome.reason,
-                 self._clock()),
+                 self._clock(), outcome.plant_id),
             )
-            return self._join(db, outcome.plan_id, outcome.outcome, outcome.reason)
+            return self._join(db, outcome.plan_id, outcome.outcome, outcome.reason, outcome.plant_id)
 
-    def _join(self, db: sqlite3.Connection, plan_id: str, outcome: OutcomeKind | str, reason: str | None = None) -> int:
+    def _join(self, db: sqlite3.Connection, plan_id: str, outcome: OutcomeKind | str, reason: str | None = None,
+              plant_id: str | None = None) -> int:
         label = LABELS.get(outcome)
         if label is None:
             return 0  # fault / no_target: the candidates stay unlabelled until they expire
@@ -381,12 +396,12 @@ class SampleLog:
         moved = db.execute(
             "INSERT OR IGNORE INTO samples(sample_id, plan_id, scene_id, candidate_index, chosen, geometric, cnn,"
             " valid_depth_fraction, created_at, outcome, label, labelled_at, patch, maps_version, validated,"
-            " propensity, reason)"
+            " propensity, reason, plant_id)"
             " SELECT sample_id, plan_id, scene_id, candidate_index, chosen, geometric, cnn, valid_depth_fraction,"
             " created_at, ?, CASE WHEN chosen = 1 THEN ? ELSE NULL END, ?, patch, maps_version, validated,"
-            " propensity, ?"
+            " propensity, ?, COALESCE(plant_id, ?)"  # the plan's plant; else the outcome's (motion knows it)
             " FROM candidates WHERE plan_id = ? ORDER BY candidate_index",
-            (outcome, label, now, reason, plan_id),
+            (outcome, label, now, reason, plant_id, plan_id),
         ).rowcount
         db.execute("DELETE FROM candidates WHERE plan_id = ?", (plan_id,))
         if moved:
@@ -480,7 +495,7 @@ class SampleLog:
         patches = np.empty((len(rows), *PATCH_SHAPE), np.float32)
         for k, row in enumerate(rows):
             (cursor, sid, plan_id, scene_id, index, chosen, geometric, cnn, valid, created, outcome, label,
-             blob, maps_version, validated, propensity, reason) = row
+             blob, maps_version, validated, propensity, reason, plant_id) = row
             if len(blob) != _PATCH_BYTES:
                 raise BadInput(f"sample {sid} has a patch of {len(blob)} bytes, not {_PATCH_BYTES}")
             patches[k] = np.frombuffer(blob, np.float32).reshape(PATCH_SHAPE)
@@ -503,6 +518,7 @@ class SampleLog:
                     validated=None if validated is None else bool(validated),
                     propensity=propensity,
                     reason=reason,
+                    plant_id=plant_id,
                 )
             )
         if more:

@@ -2,16 +2,21 @@
 
 A job (triggered by enough new labelled samples or by a request) builds its data (the cached
 teacher set merged with the site's outcome samples, outcome labels winning; the gate's outcome
-hold-out removed), trains GraspPointCNN with the service's thread budget, exports to a registry
-staging folder with `parent` = the champion's version, runs the evaluation gate against the
-champion, and on a pass registers a new integer version (challenger), releases it and makes it
-champion. Progress (phase, epoch/total) and every number land in the job record, which is also
-written to ``<data_dir>/jobs/<id>.json``.
+hold-out removed, whole plants by a stable hash), trains GraspPointCNN with the service's thread
+budget, exports to a registry staging folder with `parent` = the champion's version, and runs the
+release gate against the champion — the same gate as the fleet learning benchmark
+(`services.trainer.fleet_gate.decide_release`): a frozen simulated set of plants judged by the
+grasp physics, and a doubly robust off-policy estimate on the held-out plants' logged outcomes,
+with its interval. Every decision, pass or reject, is recorded in the registry with its numbers
+(`ModelRegistry.record_decision`); on a pass the job registers a new integer version, releases it
+and makes it champion. Progress (phase, epoch/total) and every number land in the job record,
+which is also written to ``<data_dir>/jobs/<id>.json``.
 """
 
 from __future__ import annotations
 
 import asyncio
+import builtins
 import contextlib
 import logging
 import threading
@@ -25,7 +30,9 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field
 
 from services.trainer.dataset import PatchDataset, data_snapshot, filter_samples, merge, split_by_scene
-from services.trainer.gate import GateData, GateDecision, decide_gate, evaluate_model, onnx_scorer, recipe_tag
+from services.trainer.fleet_gate import GateWorld, ReleaseDecision, decide_release, logged_plan, make_world
+from services.trainer.gate import recipe_tag
+from services.trainer.offpolicy import LoggedPlan
 from services.trainer.registry import EVALUATION_FILENAME, ModelRegistry
 from services.trainer.settings import TrainerSettings
 from services.trainer.site_dataset import SiteDataset
@@ -76,14 +83,15 @@ class JobRecord(BaseModel):
     candidate_model_version: str | None = None  # the manifest version string of the candidate
     version: int | None = None  # registry version, once registered (gate passed)
     metrics: TrainReport | None = None
-    gate: GateDecision | None = None
+    gate: ReleaseDecision | None = None
     released_at: datetime | None = None
     error: str | None = None
     phase_seconds: dict[str, float] = Field(default_factory=dict)  # wall time spent in each phase
 
 
 def split_holdout(outcomes: PatchDataset, fraction: float) -> tuple[PatchDataset, PatchDataset]:
-    """(train part, gate hold-out) of the outcome samples, whole scenes by a stable hash."""
+    """(train part, gate hold-out) of the outcome samples, whole plants by a stable hash (the site
+    dataset's groups are plants: `SiteDataset.to_dataset`)."""
     if outcomes.scene_count < 2:
         return outcomes, PatchDataset.empty()
     return split_by_scene(outcomes, fraction, salt=HOLDOUT_SALT)
@@ -355,14 +363,19 @@ class JobManager:
         self._update(job_id, data=data, parent_version=champion)
 
         self._phase(job_id, "preparing_gate")
-        gate_data = GateData.load_or_build(s.gate_dir, s.frozen_val_seeds, s.benchmark_seeds)
+        gate_worlds = self._gate_worlds()
+        holdout_plants = set(holdout_raw.scene_ids.tolist())
+        holdout_plans = [logged_plan(o) for o in self.store.logged_outcomes(holdout_plants)] if holdout_plants else []
         data = {
             **data,
-            "frozen_val_samples": len(gate_data.frozen),
-            "benchmark_scenes": len(gate_data.bench),
-            "gate_data": gate_data.fingerprint(),
+            "holdout_plants": len(holdout_plants),
+            "holdout_logged_plans": len(holdout_plans),
+            "frozen_plants": len(gate_worlds),
+            "frozen_seeds": [s.physics_gate_first_seed, s.physics_gate_first_seed + s.physics_gate_plants - 1],
         }
         self._update(job_id, data=data)
+        train_rewards = [int(v) for v in outcome_train.labels.tolist()]
+        reward_baseline = float(sum(train_rewards) / len(train_rewards)) if train_rewards else None
 
         self._phase(job_id, "training")
         config = TrainConfig(
@@ -385,7 +398,7 @@ class JobManager:
             self._update(job_id, candidate_model_version=manifest.version)
 
             self._phase(job_id, "evaluating")
-            decision = self._gate(staging, champion, gate_data, holdout)
+            decision = self._gate(staging, champion, gate_worlds, holdout_plans, reward_baseline)
             write_json_atomic(
                 staging / EVALUATION_FILENAME,
                 {
@@ -400,14 +413,14 @@ class JobManager:
             if not decision.passed:
                 log.info("training job %s rejected by the gate: %s", job_id, "; ".join(decision.reasons))
                 self.registry.record_decision("reject", None, job_id=job_id, candidate=manifest.version,
-                                              champion=champion, reasons=decision.reasons, deltas=decision.deltas)
+                                              reasons=decision.reasons, **decision.numbers())
                 return {"state": "rejected"}
 
             self._phase(job_id, "registering")
             version = self.registry.commit(staging, number)
         self.registry.set_challenger(version)
-        self.registry.record_decision("pass", version, job_id=job_id, champion=champion, reasons=decision.reasons,
-                                      deltas=decision.deltas)
+        self.registry.record_decision("pass", version, job_id=job_id, candidate=manifest.version,
+                                      reasons=decision.reasons, **decision.numbers())
         self._update(job_id, version=version)
 
         self._phase(job_id, "releasing")
@@ -431,26 +444,43 @@ class JobManager:
             train_log.setLevel(previous_level)
             train_log.removeFilter(progress)
 
-    def _gate(
-        self, candidate_dir: Path, champion: int | None, gate_data: GateData, holdout: PatchDataset
-    ) -> GateDecision:
+    def _gate_worlds(self) -> builtins.list[GateWorld]:
+        """The frozen simulated plants, made once and cached in the gate folder (rendering and
+        perceiving one takes seconds; the physics' surfaces are kept with it)."""
+        s = self.settings
+        if s.physics_gate_plants == 0:
+            return []
+        import cv2
+
+        from services.perception.pipeline import Perception
+        from services.sim.scenes import DEFAULT_CALIBRATION
+
+        cv2.setNumThreads(s.threads)
+        calib = DEFAULT_CALIBRATION.scaled(s.physics_gate_scale)
+        perception = Perception()
+        seeds = range(s.physics_gate_first_seed, s.physics_gate_first_seed + s.physics_gate_plants)
+        return [make_world(seed, perception, calib, s.gate_dir / "physics") for seed in seeds]
+
+    def _gate(self, candidate_dir: Path, champion: int | None, worlds: builtins.list[GateWorld],
+              holdout: builtins.list[LoggedPlan], reward_baseline: float | None) -> ReleaseDecision:
+        from services.grasp.cnn import GraspCNN
+
         threads = self.settings.threads
-        scorer, _ = onnx_scorer(candidate_dir, threads=threads)
-        candidate_eval = evaluate_model(scorer, gate_data.frozen, holdout, gate_data.bench)
-        champion_eval = None
+        candidate = GraspCNN(candidate_dir, num_threads=threads)
+        candidate.canary()
+        champion_cnn = None
         problem = None
         if champion is not None:
             try:
-                champ_scorer, _ = onnx_scorer(self.registry.model_dir(champion), threads=threads)
+                champion_cnn = GraspCNN(self.registry.model_dir(champion), num_threads=threads)
             except ModelError as exc:
                 # A champion that no longer loads must not block its own replacement; said loudly.
                 log.error("champion version %d cannot be evaluated: %s", champion, exc.message)
-                problem = f"champion version {champion} cannot be evaluated: {exc.message}"
-            else:
-                champion_eval = evaluate_model(champ_scorer, gate_data.frozen, holdout, gate_data.bench)
-        decision = decide_gate(
-            candidate_eval, champion_eval, self.settings.gate_config, champion_version=champion
-        )
+                problem = f"champion version {champion} cannot be evaluated (judged against geometric): {exc.message}"
+        decision = decide_release(candidate, champion_cnn, worlds, holdout, self.settings.gate_grasp_config,
+                                  reward_baseline=reward_baseline,
+                                  frozen_tolerance=self.settings.gate_frozen_tolerance)
+        update: dict[str, Any] = {"champion_version": champion}
         if problem is not None:
-            decision = decision.model_copy(update={"reasons": [problem, *decision.reasons]})
-        return decision
+            update["reasons"] = [problem, *decision.reasons]
+        return decision.model_copy(update=update)

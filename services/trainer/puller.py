@@ -263,7 +263,9 @@ class SamplePuller:
         reply = await get_one(
             self.session,
             key_for(gantry_id, Topic.GRASP_SAMPLES),
-            parameters={"after": str(after), "limit": str(self.config.page_size)},
+            # "all": the executed plans' other candidates come along (not labels: the gate's
+            # off-policy estimate replays a challenger on them; site_dataset.plan_candidates).
+            parameters={"after": str(after), "limit": str(self.config.page_size), "include": "all"},
             timeout_s=self.config.timeout_s,
         )
         batch, arrays = decode(reply.payload, SampleBatch)

@@ -22,8 +22,16 @@ Trainer:
   (an existing .npz PatchDataset to use instead).
 - ``FROZEN_VAL_FIRST_SEED`` (1900), ``FROZEN_VAL_SCENES`` (40): the gate's frozen validation set.
 - ``BENCHMARK_FIRST_SEED`` (1950), ``BENCHMARK_SCENES`` (20): the gate's benchmark slice.
-- ``OUTCOME_HOLDOUT_FRACTION`` (0.2): share of outcome scenes held out for the gate, never trained on.
-- ``GATE_VAL_TOLERANCE`` (0.02), ``GATE_BENCH_TOLERANCE`` (0.05).
+- ``OUTCOME_HOLDOUT_FRACTION`` (0.2): share of outcome plants held out for the gate's off-policy
+  estimate, never trained on.
+- ``PHYSICS_GATE_FIRST_SEED`` (32000), ``PHYSICS_GATE_PLANTS`` (20), ``PHYSICS_GATE_SCALE`` (0.5): the
+  release gate's frozen simulated set (compound and crowded plants in turn, rendered at that scale,
+  judged by the grasp physics; the learning benchmark's gate set, bench/seeds.py), cached in
+  ``<data_dir>/gate/physics``; 0 plants: no frozen test. ``GATE_FROZEN_TOLERANCE`` (0): how many
+  fewer frozen plants the challenger may sample than the champion.
+- ``GATE_LEAF_VETO`` (0): the grasp service's ``cnn_leaf_veto`` the gate replays the models with.
+- ``GATE_VAL_TOLERANCE`` (0.02), ``GATE_BENCH_TOLERANCE`` (0.05): the teacher-set gate's
+  (`services.trainer.gate`, no longer what a job releases by).
 - ``TRAIN_MAX_EPOCHS`` (200), ``TRAIN_PATIENCE`` (15), ``TRAIN_MAX_WALL_TIME_S`` (none),
   ``TRAIN_AUGMENT_COPIES`` (3), ``TRAIN_SEED`` (0): the training recipe's knobs (tests cap them).
 - ``PUBLISH_ON_START`` (true): publish the champion's release once at start, for gantries that
@@ -41,6 +49,7 @@ from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
 import services.grasp
+from services.grasp.config import GraspConfig
 from services.trainer.gate import GateConfig, SeedRange
 from shared.settings import ServiceSettings
 from shared.signing import PRIVATE_KEY_FILENAME
@@ -80,6 +89,11 @@ class TrainerSettings(ServiceSettings):
     benchmark_scenes: int = Field(default=20, ge=0)
     outcome_holdout_fraction: float = Field(default=0.2, gt=0, lt=1)
 
+    physics_gate_first_seed: int = 32000
+    physics_gate_plants: int = Field(default=20, ge=0)
+    physics_gate_scale: float = Field(default=0.5, gt=0, le=1)
+    gate_frozen_tolerance: int = Field(default=0, ge=0)
+    gate_leaf_veto: float = Field(default=0.0, ge=0, le=1)
     gate_val_tolerance: float = Field(default=0.02, ge=0, le=1)
     gate_bench_tolerance: float = Field(default=0.05, ge=0, le=1)
 
@@ -126,6 +140,11 @@ class TrainerSettings(ServiceSettings):
     @property
     def gate_config(self) -> GateConfig:
         return GateConfig(val_tolerance=self.gate_val_tolerance, bench_tolerance=self.gate_bench_tolerance)
+
+    @property
+    def gate_grasp_config(self) -> GraspConfig:
+        """The planner the gate replays both models with: the grasp service's hybrid, greedy."""
+        return GraspConfig(mode="hybrid", cnn_leaf_veto=self.gate_leaf_veto)
 
     @property
     def gate_dir(self) -> Path:

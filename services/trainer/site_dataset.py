@@ -29,7 +29,7 @@ from shared.errors import BadInput, DependencyUnavailable
 from shared.messages import SampleRecord
 from shared.patch_spec import SCORE_MAPS_VERSION, PatchSpec
 
-__all__ = ["GantryCursor", "SiteDataset", "StoreResult", "sqlite_url"]
+__all__ = ["GantryCursor", "LoggedOutcome", "SiteDataset", "StoreResult", "plant_of", "sqlite_url"]
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +58,29 @@ samples = sa.Table(
     sa.Column("valid_depth_fraction", sa.Float, nullable=False),
     sa.Column("patch", sa.LargeBinary, nullable=False),  # float32 [9, 32, 32], C order, little-endian
     sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
+    sa.Column("stored_at", sa.DateTime(timezone=True), nullable=False),
+    # Revision 0003 (issue 11); NULL on rows stored before it.
+    sa.Column("plant_id", sa.String(255), nullable=True),
+    sa.Column("validated", sa.Boolean, nullable=True),
+    sa.Column("propensity", sa.Float, nullable=True),
+    sa.Column("reason", sa.String(64), nullable=True),
+)
+
+# The candidates of a labelled plan that were not executed (revision 0003): not training labels,
+# but what the gate's off-policy estimate needs to replay another policy on the logged plan.
+plan_candidates = sa.Table(
+    "plan_candidates",
+    metadata,
+    sa.Column("sample_id", sa.String(255), primary_key=True),
+    sa.Column("gantry_id", sa.String(64), nullable=False),
+    sa.Column("plan_id", sa.String(128), nullable=False, index=True),
+    sa.Column("plant_id", sa.String(255), nullable=True),
+    sa.Column("scene_id", sa.String(255), nullable=False),
+    sa.Column("candidate_index", sa.Integer, nullable=False),
+    sa.Column("geometric", sa.Float, nullable=False),
+    sa.Column("validated", sa.Boolean, nullable=True),
+    sa.Column("propensity", sa.Float, nullable=True),
+    sa.Column("patch", sa.LargeBinary, nullable=False),
     sa.Column("stored_at", sa.DateTime(timezone=True), nullable=False),
 )
 
@@ -103,6 +126,22 @@ class StoreResult:
 
 
 @dataclass(frozen=True)
+class LoggedOutcome:
+    """One executed plan as stored: its candidates (executed one included) in index order."""
+
+    plan_id: str  # <gantry>/<plan_id>
+    plant: str
+    candidate_index: npt.NDArray[np.int64]
+    geometric: npt.NDArray[np.float32]
+    valid: npt.NDArray[np.bool_]
+    patches: npt.NDArray[np.float32]
+    executed: int  # position of the executed candidate in the arrays
+    propensity: float
+    reward: int
+    reason: str | None
+
+
+@dataclass(frozen=True)
 class GantryCursor:
     gantry_id: str
     cursor: int
@@ -124,7 +163,16 @@ def _label(record: SampleRecord) -> int | None:
         return int(record.label)
     if record.label is not None:
         raise BadInput(f"sample {record.sample_id}: label must be 0, 1 or null, got {record.label}")
+    if not record.chosen and (record.validated is not None or record.propensity is not None):
+        # A schema-3+ log labels only the executed candidate: a neighbour of a held plan was not
+        # tried, and its plan's outcome is no label for it.
+        return None
     return {"held": 1, "empty": 0}.get(record.outcome or "")
+
+
+def plant_of(record: SampleRecord) -> str:
+    """The plant a sample is split by: the logged plant, else its scene (logs before schema 4)."""
+    return record.plant_id or record.scene_id
 
 
 class SiteDataset:
@@ -201,6 +249,7 @@ class SiteDataset:
         arr = np.ascontiguousarray(arr, dtype="<f4")
         now = now or datetime.now(UTC)
         rows: dict[str, dict[str, Any]] = {}
+        neighbours: dict[str, dict[str, Any]] = {}
         unlabelled = 0
         stale_maps = 0
         in_page_dupes = 0
@@ -212,6 +261,13 @@ class SiteDataset:
             label = _label(rec)
             if label is None:
                 unlabelled += 1
+                if (not rec.chosen and rec.outcome in ("held", "empty") and rec.maps_version == SCORE_MAPS_VERSION
+                        and rec.sample_id not in neighbours):
+                    neighbours[rec.sample_id] = {
+                        "sample_id": rec.sample_id, "gantry_id": gantry_id, "plan_id": rec.plan_id,
+                        "plant_id": rec.plant_id, "scene_id": rec.scene_id, "candidate_index": rec.candidate_index,
+                        "geometric": float(rec.geometric), "validated": rec.validated, "propensity": rec.propensity,
+                        "patch": arr[i].tobytes(), "stored_at": now}
                 continue
             if rec.maps_version != SCORE_MAPS_VERSION:
                 stale_maps += 1
@@ -236,12 +292,21 @@ class SiteDataset:
                 "patch": arr[i].tobytes(),
                 "created_at": rec.created_at.astimezone(UTC) if rec.created_at.tzinfo else rec.created_at,
                 "stored_at": now,
+                "plant_id": rec.plant_id,
+                "validated": rec.validated,
+                "propensity": rec.propensity,
+                "reason": None if rec.reason is None else rec.reason[:64],
             }
         with self._lock, self._engine.begin() as conn:
             existing = self._existing_ids(conn, list(rows))
             new_rows = [row for sid, row in rows.items() if sid not in existing]
             if new_rows:
                 conn.execute(samples.insert(), new_rows)
+            if neighbours:
+                known = self._existing_ids(conn, list(neighbours), plan_candidates)
+                fresh = [row for sid, row in neighbours.items() if sid not in known]
+                if fresh:
+                    conn.execute(plan_candidates.insert(), fresh)
             duplicates = len(existing) + in_page_dupes
             cursor = self._advance_cursor(
                 conn, gantry_id, next_cursor, len(new_rows), duplicates, unlabelled, now
@@ -257,11 +322,11 @@ class SiteDataset:
         )
 
     @staticmethod
-    def _existing_ids(conn: Connection, ids: list[str]) -> set[str]:
+    def _existing_ids(conn: Connection, ids: list[str], table: sa.Table = samples) -> set[str]:
         found: set[str] = set()
         for i in range(0, len(ids), _IN_CHUNK):
             chunk = ids[i : i + _IN_CHUNK]
-            result = conn.execute(sa.select(samples.c.sample_id).where(samples.c.sample_id.in_(chunk)))
+            result = conn.execute(sa.select(table.c.sample_id).where(table.c.sample_id.in_(chunk)))
             found.update(result.scalars())
         return found
 
@@ -353,10 +418,15 @@ class SiteDataset:
             return list(conn.execute(sa.select(samples.c.sample_id).order_by(samples.c.sample_id)).scalars())
 
     def to_dataset(self, *, exclude_scenes: Iterable[str] = ()) -> PatchDataset:
-        """Every stored sample as a PatchDataset (source "outcome"), in sample_id order."""
+        """Every stored sample as a PatchDataset (source "outcome"), in sample_id order.
+
+        The dataset's `scenes` (what every split groups by) are plants: the logged plant id, or
+        the scene id for samples stored before the log knew the plant. `exclude_scenes` names
+        those groups."""
         excluded = set(exclude_scenes)
         query = sa.select(
-            samples.c.sample_id, samples.c.scene_id, samples.c.label, samples.c.source, samples.c.patch
+            samples.c.sample_id, sa.func.coalesce(samples.c.plant_id, samples.c.scene_id).label("scene_id"),
+            samples.c.label, samples.c.source, samples.c.patch
         ).order_by(samples.c.sample_id)
         ids: list[str] = []
         scenes: list[str] = []
@@ -383,3 +453,41 @@ class SiteDataset:
         return PatchDataset(
             patches, np.array(labels, np.uint8), np.array(scenes), np.array(sources), np.array(ids)
         )
+
+    def logged_outcomes(self, plants: Iterable[str] | None = None) -> list[LoggedOutcome]:
+        """The executed plans whose candidate set is known (stored from schema 3+ logs: the
+        executed sample has its validation and propensity), optionally only those of `plants`."""
+        wanted = None if plants is None else set(plants)
+        plant_col = sa.func.coalesce(samples.c.plant_id, samples.c.scene_id).label("plant")
+        executed = sa.select(samples.c.gantry_id, samples.c.plan_id, plant_col, samples.c.candidate_index,
+                             samples.c.geometric, samples.c.validated, samples.c.propensity, samples.c.label,
+                             samples.c.reason, samples.c.patch).where(
+            samples.c.chosen.is_(True), samples.c.propensity.is_not(None), samples.c.source == "outcome")
+        out: list[LoggedOutcome] = []
+        with self._engine.connect() as conn:
+            plans = [r for r in conn.execute(executed) if wanted is None or r.plant in wanted]
+            others: dict[tuple[str, str], list[Any]] = {}
+            keys = [r.plan_id for r in plans]
+            for i in range(0, len(keys), _IN_CHUNK):
+                rows = conn.execute(sa.select(plan_candidates).where(
+                    plan_candidates.c.plan_id.in_(keys[i : i + _IN_CHUNK])))
+                for row in rows:
+                    others.setdefault((row.gantry_id, row.plan_id), []).append(row)
+        for r in plans:
+            cands = [(r.candidate_index, r.geometric, bool(r.validated), r.patch, True),
+                     *((c.candidate_index, c.geometric, bool(c.validated), c.patch, False)
+                       for c in others.get((r.gantry_id, r.plan_id), []))]
+            cands.sort(key=lambda c: c[0])
+            if any(len(c[3]) != _PATCH_BYTES for c in cands):
+                continue
+            patches = np.frombuffer(b"".join(c[3] for c in cands), dtype="<f4").reshape(
+                len(cands), *_SPEC.shape).astype(np.float32)
+            out.append(LoggedOutcome(
+                plan_id=f"{r.gantry_id}/{r.plan_id}", plant=r.plant,
+                candidate_index=np.array([c[0] for c in cands], np.int64),
+                geometric=np.array([c[1] for c in cands], np.float32),
+                valid=np.array([c[2] for c in cands], bool), patches=patches,
+                executed=next(k for k, c in enumerate(cands) if c[4]), propensity=float(r.propensity),
+                reward=int(r.label), reason=r.reason))
+        out.sort(key=lambda p: p.plan_id)
+        return out

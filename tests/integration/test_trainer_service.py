@@ -33,6 +33,7 @@ from hypothesis import strategies as st
 
 from services.trainer.app import create_app
 from services.trainer.puller import ack_key
+from services.trainer.registry import ModelRegistry
 from services.trainer.service import LATEST_KEY, RELEASE_KEY
 from services.trainer.settings import DEFAULT_MODEL_DIR, TrainerSettings
 from shared.http import running_server
@@ -220,17 +221,16 @@ def trainer_settings(tmp_path: Path, router: str) -> TrainerSettings:
         pull_page_size=16,
         pull_timeout_s=2.0,
         pull_backoff_max_s=1.0,
-        # Tiny recipe: outcome samples only, one scene each for the frozen set and the benchmark,
-        # a few epochs; the gate's tolerances let any candidate through (the gate itself is
-        # unit-tested: tests/unit/test_gate.py).
+        # Tiny recipe: outcome samples only, one plant in the release gate's frozen physics set,
+        # a few epochs; the gate's tolerance lets any candidate through (the gate itself is
+        # unit-tested: tests/unit/test_learning.py). The fake gantries log no propensities, so
+        # the off-policy half has no plans to replay (said in the decision's reasons).
         teacher_scenes=0,
-        frozen_val_scenes=1,
-        benchmark_scenes=1,
+        physics_gate_plants=1,
+        gate_frozen_tolerance=1,
         train_max_epochs=3,
         train_patience=3,
         train_augment_copies=0,
-        gate_val_tolerance=1.0,
-        gate_bench_tolerance=1.0,
     )
 
 
@@ -308,7 +308,10 @@ async def test_trainer_end_to_end(
         # The job snapshots the dataset when it starts: pages stored meanwhile count for the next.
         assert 60 <= final["data"]["outcome_samples"] <= 70 and final["data"]["holdout_samples"] > 0
         assert final["gate"]["passed"] and final["gate"]["champion_version"] == 1
-        assert final["gate"]["candidate"]["benchmark"]["scenes"] == 1
+        assert final["gate"]["frozen_n"] == 1 and final["gate"]["holdout_plans"] == 0
+        # The registry recorded the decision with its numbers (decisions.jsonl).
+        (passed,) = [d for d in ModelRegistry(settings_.registry_path).decisions() if d["kind"] == "pass"]
+        assert passed["version"] == 2 and passed["frozen_n"] == 1 and passed["champion_version"] == 1
         release2, manifest2 = await releases.wait_for("graspcnn-2", timeout_s=10)
         assert manifest2.parent == first_manifest.version
         assert manifest2.data_snapshot.outcome_count > 0

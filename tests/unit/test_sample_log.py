@@ -315,3 +315,39 @@ def test_a_full_disk_refuses_the_outcome_and_shows_until_a_write_succeeds(db: Sa
     assert not db.writable
     db._db.execute("PRAGMA max_page_count = 1073741823")
     assert db.record_outcome(outcome("p1", "held")) == 1 and db.writable
+
+
+def test_samples_carry_the_plant_of_the_plan_else_of_the_outcome(db: SampleLog) -> None:
+    plan, patches, cands = make_plan("with-plant")
+    db.record_plan(plan.model_copy(update={"plant_id": "A03"}), patches, cands, 1)
+    db.record_outcome(outcome("with-plant", "held").model_copy(update={"plant_id": "B07"}))
+    # A plan whose scene named no plant gets the plant motion's outcome names, in either order.
+    db.record_outcome(outcome("early", "empty").model_copy(update={"plant_id": "C01"}))
+    record(db, "early")
+    record(db, "unknown")
+    db.record_outcome(outcome("unknown", "held"))
+    plants = {(r.plan_id, r.candidate_index): r.plant_id for r in db.batch(0, 100, labelled_only=False)[0]}
+    assert {plants[("with-plant", i)] for i in range(3)} == {"A03"}  # the plan's own plant wins
+    assert {plants[("early", i)] for i in range(3)} == {"C01"}
+    assert {plants[("unknown", i)] for i in range(3)} == {None}
+
+
+def test_a_schema_3_log_migrates_to_plants_and_keeps_its_rows(tmp_path: Path, clock: Clock) -> None:
+    path = tmp_path / "v3.sqlite3"
+    log = SampleLog(path, GANTRY, clock=clock)
+    record(log, "old")
+    log.record_outcome(outcome("old", "held"))
+    record(log, "pending")
+    log.close()
+    con = sqlite3.connect(path)  # back to schema 3: no plant columns anywhere
+    for table in ("plans", "candidates", "samples", "outcomes"):
+        con.execute(f"ALTER TABLE {table} DROP COLUMN plant_id")
+    con.execute("UPDATE meta SET value = '3' WHERE key = 'schema_version'")
+    con.commit()
+    con.close()
+    log = SampleLog(path, GANTRY, clock=clock)
+    assert log.dump_meta()["schema_version"] == "4"
+    log.record_outcome(outcome("pending", "empty").model_copy(update={"plant_id": "P9"}))
+    by_plan = {r.plan_id: r.plant_id for r in log.batch(0, 10)[0]}
+    assert by_plan == {"old": None, "pending": "P9"}  # logged before: unknown, said as None
+    log.close()

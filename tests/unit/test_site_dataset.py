@@ -187,8 +187,11 @@ def test_a_dataset_from_before_migrations_is_stamped_and_upgraded(dataset_url: s
 
     engine = sa.create_engine(dataset_url)
     old = sa.MetaData()
-    for table in (samples, cursors, meta):  # what `create_all` made before alembic
+    for table in (cursors, meta):  # what `create_all` made before alembic
         table.to_metadata(old)
+    added_later = {"plant_id", "validated", "propensity", "reason"}  # revision 0003
+    sa.Table("samples", old, *(sa.Column(c.name, c.type, primary_key=c.primary_key, nullable=c.nullable)
+                               for c in samples.columns if c.name not in added_later))
     old.create_all(engine)
     with engine.begin() as conn:
         conn.execute(meta.insert().values(key="labelled_at_last_train", value="3"))
@@ -199,3 +202,42 @@ def test_a_dataset_from_before_migrations_is_stamped_and_upgraded(dataset_url: s
         assert store.get_meta("labelled_at_last_train") == "3"  # its rows survived
     finally:
         store.close()
+
+
+def _logged_plan_page(gantry: str, plan: str, plant: str | None, scene: str, executed: int, outcome: str,
+                      cursor0: int) -> tuple[list[SampleRecord], np.ndarray]:
+    """One schema-4 plan of 3 candidates as a grasp service's `include=all` page sends it."""
+    now = datetime(2026, 1, 2, 3, 4, 5, tzinfo=UTC)
+    records = [SampleRecord(sample_id=f"{gantry}/{plan}/{i}", cursor=cursor0 + i, gantry_id=gantry, plan_id=plan,
+                            scene_id=scene, candidate_index=i, chosen=i == executed, geometric=0.1 * i,
+                            outcome=outcome, label=({"held": 1, "empty": 0}[outcome] if i == executed else None),
+                            created_at=now, validated=i != 2, propensity=(0.9 if i == executed else 0.05),
+                            reason="blocked" if outcome == "empty" else None, plant_id=plant,
+                            maps_version=SCORE_MAPS_VERSION)
+               for i in range(3)]
+    patches = np.stack([np.full((9, 32, 32), 10 * cursor0 + i, np.float32) for i in range(3)])
+    return records, patches
+
+
+def test_plants_split_the_dataset_and_logged_plans_keep_their_candidates(store: SiteDataset) -> None:
+    r1, p1 = _logged_plan_page("g1", "pa", "plant-A", "frame-1", 1, "held", 1)
+    r2, p2 = _logged_plan_page("g1", "pb", "plant-A", "frame-2", 0, "empty", 4)  # the same plant, another frame
+    r3, p3 = _logged_plan_page("g1", "pc", None, "frame-3", 2, "held", 7)  # an older service: no plant
+    result = store.store_batch("g1", [*r1, *r2, *r3], np.concatenate([p1, p2, p3]), 9)
+    # Only executed candidates are labels; their neighbours are kept apart, never as labels.
+    assert (result.inserted, result.unlabelled) == (3, 6)
+    ds = store.to_dataset()
+    assert sorted(ds.scene_ids.tolist()) == ["frame-3", "plant-A", "plant-A"]
+    assert ds.scene_count == 2  # both frames of plant-A land on one side of any split
+    plans = {p.plan_id: p for p in store.logged_outcomes()}
+    assert set(plans) == {"g1/pa", "g1/pb", "g1/pc"}
+    pb = plans["g1/pb"]
+    assert pb.plant == "plant-A" and pb.reward == 0 and pb.reason == "blocked"
+    assert pb.executed == 0 and pb.propensity == pytest.approx(0.9)
+    assert pb.candidate_index.tolist() == [0, 1, 2] and pb.valid.tolist() == [True, True, False]
+    np.testing.assert_array_equal(pb.patches[:, 0, 0, 0], [40, 41, 42])  # each candidate's own patch
+    assert plans["g1/pc"].plant == "frame-3"
+    assert [p.plan_id for p in store.logged_outcomes({"plant-A"})] == ["g1/pa", "g1/pb"]
+    # A re-sent page stores nothing twice.
+    again = store.store_batch("g1", r1, p1, 9)
+    assert again.inserted == 0 and len(store.logged_outcomes()) == 3
