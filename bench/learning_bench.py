@@ -36,89 +36,104 @@ from typing import Any
 
 import numpy as np
 
-from bench.judge import PhysicsTruth, bootstrap_ci, judge_physics, physics_truth_from_scene
+from bench.judge import bootstrap_ci
 from bench.seeds import LEARNING_FLEET_SEEDS, LEARNING_GATE_SEEDS, LEARNING_HELDOUT_SEEDS
 from services.grasp.candidates import valid_depth_fractions
 from services.grasp.cnn import GraspCNN
 from services.grasp.config import GraspConfig
-from services.grasp.decision import decide
 from services.grasp.exploration import ExplorationConfig, Explorer
 from services.grasp.model_slot import ModelSlot
 from services.grasp.planner import GraspPlanner
 from services.grasp.sample_log import LoggedCandidate, SampleLog
-from services.trainer.offpolicy import (
-    LoggedPlan,
-    SequentialWatch,
-    calibration,
-    fusion_policy,
-    off_policy_compare,
-    release_gate,
-)
+from services.trainer.fleet_gate import LEVELS, GateWorld, ScoreCache, decide_release, execute, make_world
+from services.trainer.offpolicy import LoggedPlan, SequentialWatch, calibration
 from services.trainer.registry import ModelRegistry
 from shared.messages import GraspOutcome
-from shared.scene import LeafScene
 
 __all__ = ["main", "run"]
 
 log = logging.getLogger("bench.learning_bench")
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "services" / "grasp" / "default_model"
-LEVELS = ("compound", "crowded")
 SCALE = 0.5  # the teacher's resolution: a scene renders in ~1.2 s instead of ~5 s here
 HOLDOUT_SALT = "learning-bench-ope"
 OPE_HOLDOUT_SHARE = 0.25  # plants whose logged plans the off-policy estimate uses, never trained on
 
 
-def _level(seed: int) -> str:
-    return LEVELS[seed % len(LEVELS)]
-
-
-@dataclass
-class World:
-    name: str
-    level: str
-    scene: LeafScene
-    physics: PhysicsTruth
-
-
-def make_world(seed: int, perception: Any, calibration_: Any, cache: Path | None = None) -> World:
-    """Render, perceive and sample the world's surfaces for the physics; with `cache`, a world made
-    before (same seed, level, scale) is read back instead (a local pickle the bench itself wrote)."""
-    import pickle
-
-    level = _level(seed)
-    path = None if cache is None else cache / f"{seed}_{level}_{calibration_.width}.pkl"
-    if path is not None and path.exists():
-        with open(path, "rb") as fh:
-            world: World = pickle.load(fh)
-        return world
-    world = _make_world(seed, level, perception, calibration_)
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        with open(tmp, "wb") as fh:
-            pickle.dump(world, fh, protocol=pickle.HIGHEST_PROTOCOL)
-        tmp.replace(path)
-    return world
-
-
-def _make_world(seed: int, level: str, perception: Any, calibration_: Any) -> World:
-    from services.sim.scenes import generate_scene
-
-    generated = generate_scene(seed, level, calibration_)
-    scene = perception.perceive(generated.pair.left_bgr, generated.pair.right_bgr, generated.calibration,
-                                scene_id=generated.name, camera_pose=generated.camera_pose)
-    return World(generated.name, level, scene, physics_truth_from_scene(generated))
+World = GateWorld  # one plant: its perceived scene and its physics (services/trainer/fleet_gate.py)
 
 
 def judge(world: World, planner: GraspPlanner) -> tuple[bool, str, Any]:
     """(success, reason, PlanResult) of one plan executed in the world by the grasp physics."""
-    result = planner.plan(world.scene, validate_all=True)
-    g = result.plan.grasp
-    if result.plan.status != "ok" or g is None:
-        return False, "no_target", result
-    verdict = judge_physics(world.physics, g.point_m, g.leaf_axis_rad)
-    return verdict.success, "sampled" if verdict.success else (verdict.reason or "failed"), result
+    return execute(world, planner)
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(threads: int) -> None:
+    import cv2
+
+    from services.perception.pipeline import Perception
+
+    cv2.setNumThreads(threads)
+    _WORKER["perception"] = Perception()
+
+
+def _worker_make(seed: int, calibration_: Any, cache: Path | None) -> World:
+    return make_world(seed, _WORKER["perception"], calibration_, cache)
+
+
+class WorldSource:
+    """The worlds the bench needs, in the order it needs them, made ahead by `workers` processes
+    (none: in this process). A world is made once whatever uses it: the learning hybrid and frozen
+    geometric judge the same fleet plant, held-out and gate plants serve every round."""
+
+    def __init__(self, order: Sequence[int], calibration_: Any, cache: Path | None, workers: int, threads: int,
+                 ahead: int = 12) -> None:
+        self._order = list(order)
+        self._calib, self._cache = calibration_, cache
+        self._ahead = ahead
+        self._next = 0
+        self.waited_s = 0.0  # the loop's time waiting for a world (all of it with no workers)
+        self._futures: dict[int, Any] = {}
+        self._pool = None
+        self._perception: Any = None
+        if workers > 0:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            self._pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                                             initargs=(threads,))
+            self._fill()
+        else:
+            from services.perception.pipeline import Perception
+
+            self._perception = Perception()
+
+    def _fill(self) -> None:
+        assert self._pool is not None
+        while self._next < len(self._order) and len(self._futures) < self._ahead:
+            seed = self._order[self._next]
+            self._futures[seed] = self._pool.submit(_worker_make, seed, self._calib, self._cache)
+            self._next += 1
+
+    def get(self, seed: int) -> World:
+        t0 = time.perf_counter()
+        try:
+            if self._pool is None:
+                return make_world(seed, self._perception, self._calib, self._cache)
+            if seed not in self._futures:
+                raise KeyError(f"world {seed} was not asked for ahead (order: {self._order[:3]}…)")
+            world: World = self._futures.pop(seed).result()
+            self._fill()
+            return world
+        finally:
+            self.waited_s += time.perf_counter() - t0
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(cancel_futures=True)
 
 
 def learning_config(veto: float, exploration: ExplorationConfig | None = None) -> GraspConfig:
@@ -175,9 +190,9 @@ class Trainer:
     plans: dict[str, LoggedPlan] = field(default_factory=dict)
     teacher: list[Any] = field(default_factory=list)  # PatchDataset per plant (prior labels)
     decisions: list[dict[str, Any]] = field(default_factory=list)
-    gate_cache: dict[str, list[bool]] = field(default_factory=dict)
+    gate_cache: dict[str, list[bool]] = field(default_factory=dict)  # frozen-set successes by model version
     release_sequence: int = 0  # each release, a rollback included, goes out with a higher one
-    _scores: dict[tuple[str, str], np.ndarray] = field(default_factory=dict)
+    score_cache: ScoreCache = field(default_factory=ScoreCache)
 
     def pull(self, gantries: Sequence[Gantry]) -> int:
         """Page each gantry's sample feed after its cursor (labelled and unlabelled neighbours: the
@@ -203,7 +218,7 @@ class Trainer:
                     continue
                 c = chosen[0]
                 self.plans[f"{g.gantry_id}/{plan_id}"] = LoggedPlan(
-                    plan_id=f"{g.gantry_id}/{plan_id}", plant=c.scene_id,
+                    plan_id=f"{g.gantry_id}/{plan_id}", plant=c.plant_id or c.scene_id,
                     patches=np.stack([patch_rows[k] for k in order]).astype(np.float32),
                     geometric=np.array([r.geometric for r in recs], np.float32),
                     valid=np.array([bool(r.validated) for r in recs]),
@@ -265,24 +280,7 @@ class Trainer:
         return staging, manifest, info
 
     def scores(self, cnn: GraspCNN | None, plan: LoggedPlan) -> np.ndarray | None:
-        if cnn is None:
-            return None
-        key = (cnn.version, plan.plan_id)
-        if key not in self._scores:
-            self._scores[key] = cnn.predict(plan.patches)
-        return self._scores[key]
-
-    def policy(self, cnn: GraspCNN | None, cfg: GraspConfig) -> Any:
-        def decide_fn(s_cv: np.ndarray, s_ml: np.ndarray | None) -> np.ndarray:
-            return decide(s_cv, s_ml, cfg).scores
-        return fusion_policy(lambda p: self.scores(cnn, p), decide_fn, self.veto)
-
-    def frozen_gate(self, cnn: GraspCNN | None, gate_worlds: Sequence[World], cfg: GraspConfig) -> list[bool]:
-        key = cnn.version if cnn is not None else "geometric"
-        if key not in self.gate_cache:
-            planner = GraspPlanner(cfg, cnn)
-            self.gate_cache[key] = [judge(w, planner)[0] for w in gate_worlds]
-        return self.gate_cache[key]
+        return self.score_cache.of(cnn, plan)
 
     def release(self, version: int, gantries: Sequence[Gantry]) -> list[str]:
         from services.trainer.service import encode_release
@@ -323,14 +321,12 @@ def _evaluate(worlds: Sequence[World], cnn: GraspCNN | None, cfg: GraspConfig) -
 def run(args: argparse.Namespace) -> dict[str, Any]:
     import cv2
 
-    from services.perception.pipeline import Perception
     from services.sim.scenes import DEFAULT_CALIBRATION
     from shared.signing import ReleaseSigner, generate_keypair
 
     cv2.setNumThreads(args.threads)
     started = time.perf_counter()
     calib = DEFAULT_CALIBRATION.scaled(SCALE)
-    perception = Perception()
     work = Path(tempfile.mkdtemp(prefix="learning_bench_"))
     private, public = generate_keypair(work / "keys")
     signer = ReleaseSigner.from_file(private)
@@ -353,16 +349,23 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     heldout_seeds = list(range(LEARNING_HELDOUT_SEEDS.start, LEARNING_HELDOUT_SEEDS.start + args.heldout))
     gate_seeds = list(range(LEARNING_GATE_SEEDS.start, LEARNING_GATE_SEEDS.start + args.gate))
-    heldout = []
-    for s in heldout_seeds:
-        heldout.append(make_world(s, perception, calib, args.cache))
+    fleet_seeds = list(range(LEARNING_FLEET_SEEDS.start, LEARNING_FLEET_SEEDS.start + args.rounds * args.plants))
+    # Every world once, in the order used, made ahead by worker processes: while a round trains,
+    # the next round's plants are rendered (a round's worth ahead).
+    worlds = WorldSource([*heldout_seeds, *gate_seeds, *fleet_seeds], calib, args.cache, args.workers, args.threads,
+                         ahead=max(12, args.plants))
+    heldout = [worlds.get(s) for s in heldout_seeds]
     progress(f"{len(heldout)} held-out plants perceived")
-    gate_worlds = [make_world(s, perception, calib, args.cache) for s in gate_seeds]
+    gate_worlds = [worlds.get(s) for s in gate_seeds]
     progress(f"{len(gate_worlds)} gate plants perceived")
     geo_heldout = _evaluate(heldout, None, GraspConfig(mode="geometric"))
 
+    eval_s = [0.0]
+
     def heldout_eval(cnn: GraspCNN | None) -> dict[str, Any]:
+        t0 = time.perf_counter()
         res = _evaluate(heldout, cnn, greedy_cfg)
+        eval_s[0] += time.perf_counter() - t0
         out: dict[str, Any] = {"model": cnn.version if cnn else None}
         for name, pick in (("all", None), *((lvl, lvl) for lvl in LEVELS)):
             idx = [i for i, w in enumerate(heldout) if pick is None or w.level == pick]
@@ -387,7 +390,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         geo_live: list[bool] = []
         rolled_back = None
         for k in range(args.plants):
-            world = make_world(fleet_seed, perception, calib, args.cache)
+            world = worlds.get(fleet_seed)
             g = gantries[k % len(gantries)]
             rec = g.cycle(world)
             live.append(rec)
@@ -430,25 +433,18 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         challenger.canary()
         champion_version = registry.resolve("champion")
         champion = GraspCNN(registry.model_dir(champion_version))
-        frozen_c = trainer.frozen_gate(challenger, gate_worlds, greedy_cfg)
-        frozen_k = trainer.frozen_gate(champion, gate_worlds, greedy_cfg)
         hold = trainer.holdout_plans()
+        # The DR reward model: the fleet's training-side success rate for every action (see
+        # fleet_gate.decide_release) — the same gate the trainer service's jobs release by.
         base_rate = float(np.mean([p.reward for p in trainer.plans.values() if not _holdout(p.plant)]))
-
-        def q(plan: LoggedPlan, action: int, _c: float = base_rate) -> float:
-            # A fixed reward model for DR: the fleet's training-side success rate for every action
-            # (passing a leaf too: the next leaf is as good as an average one). Neutral between the
-            # two policies compared; the importance-weighted correction does the rest.
-            return _c
-
-        ope = off_policy_compare(hold, trainer.policy(challenger, greedy_cfg), trainer.policy(champion, greedy_cfg),
-                                 q, resamples=1000, seed=r)
-        passed, reasons = release_gate(frozen_c, frozen_k, ope)
-        calib_c = calibration([float(trainer.scores(challenger, p)[p.executed]) for p in hold],
-                              [p.reward for p in hold])
-        numbers = {"frozen_challenger": sum(frozen_c), "frozen_champion": sum(frozen_k), "frozen_n": len(gate_worlds),
-                   "ope": ope.model_dump(), "holdout_plans": len(hold), "calibration_brier": calib_c.brier,
-                   "calibration_ece": calib_c.ece, "train": info, "reasons": reasons}
+        decision = decide_release(challenger, champion, gate_worlds, hold, greedy_cfg, reward_baseline=base_rate,
+                                  seed=r, frozen_cache=trainer.gate_cache, scores=trainer.score_cache)
+        passed, reasons = decision.passed, decision.reasons
+        ope = decision.ope
+        numbers = {"frozen_challenger": decision.frozen_challenger, "frozen_champion": decision.frozen_champion,
+                   "frozen_n": decision.frozen_n, "ope": ope.model_dump() if ope else {}, "holdout_plans": len(hold),
+                   "calibration_brier": decision.calibration_brier, "calibration_ece": decision.calibration_ece,
+                   "train": info, "reasons": reasons}
         if passed:
             version = registry.commit(staging)
             registry.promote(version)
@@ -502,9 +498,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "decisions": registry.decisions(),
         "final_calibration": final_cal.model_dump() if final_cal else None,
         "wall_s": time.perf_counter() - started,
+        "world_wait_s": worlds.waited_s,
+        "heldout_eval_s": eval_s[0],
     }
     for g in gantries:
         g.log.close()
+    worlds.close()
     return report
 
 
@@ -645,6 +644,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--watch-window", type=int, default=80)
     # One thread: on the shared 2 cores two torch threads ran training ~10x slower (PLATFORM.md).
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--workers", type=int, default=2,
+                        help="processes rendering and perceiving worlds ahead of the loop (0: in-process)")
     parser.add_argument("--cache", type=Path, default=None,
                         help="folder to keep rendered+perceived worlds in (a rerun reads them back)")
     parser.add_argument("--out", type=Path, default=Path("bench/results/learning.json"))
@@ -654,7 +655,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         report = json.loads(args.out.read_text(encoding="utf-8"))
         _write_outputs(report, args.out, json_too=False)
         return 0
-    if min(args.rounds, args.plants, args.gantries, args.heldout, args.gate) < 1:
+    if min(args.rounds, args.plants, args.gantries, args.heldout, args.gate) < 1 or args.workers < 0:
         print("learning_bench: every count must be at least 1", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.WARNING)

@@ -242,7 +242,7 @@ def surfaces_of_world(world: PlantWorld, spacing_m: float = 0.001) -> Surfaces:
     """Sample a generated plant's leaves (every one, neighbours' too) and tubes; add its pot, the
     floor under it and its solids. 1 mm spacing: the edge distance at the pinch is interpolated
     between samples (see `check_grasp`), the rules' thresholds are several mm."""
-    leaves = [sample_leaf(leaf, spacing_m) for leaf in world.leaves]
+    leaves = [sample_leaf(leaf, spacing_m, colour=False) for leaf in world.leaves]
     tubes = [sample_tube(t, spacing_m, world.seed + i) for i, t in enumerate(world.tubes)]
     radii = [np.full(len(s.xyz), t.radius_m, np.float32) for s, t in zip(tubes, world.tubes, strict=True)]
     empty3 = np.zeros((0, 3), np.float32)

@@ -207,8 +207,10 @@ def leaf_local_m(spec: LeafSpec, xyz_world_m: np.ndarray) -> np.ndarray:
     return np.asarray((np.asarray(xyz_world_m, np.float64) - np.asarray(spec.base_m)) @ rot)
 
 
-def sample_leaf(spec: LeafSpec, spacing_m: float) -> SurfacePoints:
-    """Sample one leaf's surface on a grid of `spacing_m` in leaf space."""
+def sample_leaf(spec: LeafSpec, spacing_m: float, *, colour: bool = True) -> SurfacePoints:
+    """Sample one leaf's surface on a grid of `spacing_m` in leaf space. `colour=False` leaves the
+    albedo black: the grasp physics needs the geometry only, and the texture is most of the cost
+    (11 ms of 15 ms per leaf here)."""
     n_x = max(8, int(np.ceil(spec.length_m / spacing_m)) + 1)
     n_y = max(8, int(np.ceil(2.0 * spec.half_width_m * (1.0 + spec.serration) / spacing_m)) + 1)
     x = np.linspace(0.0, spec.length_m, n_x, dtype=np.float32)
@@ -228,15 +230,18 @@ def sample_leaf(spec: LeafSpec, spacing_m: float) -> SurfacePoints:
     rot = _rotation(spec.azimuth_rad, spec.elevation_rad, spec.roll_rad)
     xyz = local @ rot.T + np.asarray(spec.base_m, np.float32)
     normal = nloc @ rot.T
-    tex = _leaf_texture(spec, (256, 512))
-    tu = np.clip((lx / spec.length_m) * 511.0, 0, 511).astype(np.int32)
-    tv = np.clip((ly / half_span * 0.5 + 0.5) * 255.0, 0, 255).astype(np.int32)
-    colour = tex[tv, tu]
     count = len(ix)
+    if colour:
+        tex = _leaf_texture(spec, (256, 512))
+        tu = np.clip((lx / spec.length_m) * 511.0, 0, 511).astype(np.int32)
+        tv = np.clip((ly / half_span * 0.5 + 0.5) * 255.0, 0, 255).astype(np.int32)
+        albedo = tex[tv, tu]
+    else:
+        albedo = np.zeros((count, 3), np.float32)
     return SurfacePoints(
         xyz=xyz.astype(np.float32),
         normal=normal.astype(np.float32),
-        colour=colour.astype(np.float32),
+        colour=albedo.astype(np.float32),
         instance=np.full(count, spec.instance_id, np.int32),
         kind=np.full(count, KIND_LEAF, np.uint8),
         edge_mm=(edge_px[iy, ix] * spacing_m * 1000.0).astype(np.float32),

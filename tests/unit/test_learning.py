@@ -244,7 +244,7 @@ def test_learning_bench_runs_the_whole_loop_and_records_every_decision(tmp_path)
 
     args = argparse.Namespace(rounds=1, plants=32, gantries=2, heldout=2, gate=2, veto=0.5, epsilon=0.5, budget=1.0,
                               teacher_weight=0.2, epochs=2, train_budget_s=30.0, watch_worse_by=0.15,
-                              watch_window=80, threads=1, cache=None, out=tmp_path / "l.json")
+                              watch_window=80, threads=1, workers=0, cache=None, out=tmp_path / "l.json")
     report = run(args)
     (r,) = report["rounds"]
     assert "skipped" not in r, "too few training plans: raise plants"
@@ -261,3 +261,28 @@ def test_learning_bench_runs_the_whole_loop_and_records_every_decision(tmp_path)
         assert r["served_after"] == report["round0_heldout"]["model"]
     _write_outputs(report, args.out)
     assert "| 1 |" in render_markdown(report) and (tmp_path / "l_curve.png").stat().st_size > 1000
+
+
+def test_the_release_gate_replays_both_models_on_logged_plans_and_says_its_numbers():
+    from services.grasp.cnn import GraspCNN
+    from services.trainer.fleet_gate import decide_release
+    from services.trainer.offpolicy import LoggedPlan
+    from services.trainer.settings import DEFAULT_MODEL_DIR
+
+    cnn = GraspCNN(DEFAULT_MODEL_DIR)
+    rng = np.random.default_rng(3)
+    plans = [LoggedPlan(plan_id=f"p{i}", plant=f"plant{i}", patches=rng.random((4, 9, 32, 32), dtype=np.float32),
+                        geometric=rng.random(4).astype(np.float32), valid=np.array([True, True, True, False]),
+                        executed=int(i % 3), propensity=0.8 if i % 3 == 0 else 0.1, reward=int(i % 2))
+             for i in range(12)]
+    cfg = GraspConfig(mode="hybrid")
+    same = decide_release(cnn, cnn, [], plans, cfg, reward_baseline=0.5)
+    assert same.passed and same.ope is not None and same.ope.differing == 0 and same.ope.dr_diff == 0.0
+    assert same.holdout_plans == 12 and same.frozen_n == 0 and same.calibration_brier is not None
+    # Against frozen geometric (no champion model) the hybrid may choose differently; the numbers say how.
+    vs_geo = decide_release(cnn, None, [], plans, cfg.model_copy(update={"cnn_leaf_veto": 0.99}))
+    assert vs_geo.champion is None and vs_geo.ope is not None and vs_geo.ope.differing > 0
+    assert vs_geo.reward_baseline == pytest.approx(0.5)  # default: the held-out logged success rate
+    # Nothing logged with a candidate set: the off-policy half is said not to have run.
+    none = decide_release(cnn, cnn, [], [], cfg)
+    assert none.passed and none.ope is None and any("off-policy test not run" in r for r in none.reasons)
