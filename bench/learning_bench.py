@@ -23,6 +23,7 @@ import hashlib
 import json
 import logging
 import math
+import os
 import sys
 import tempfile
 import time
@@ -326,6 +327,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     cv2.setNumThreads(args.threads)
     started = time.perf_counter()
+    load_start = list(os.getloadavg())  # the machine is shared: its load says what the wall times mean
     calib = DEFAULT_CALIBRATION.scaled(SCALE)
     work = Path(tempfile.mkdtemp(prefix="learning_bench_"))
     private, public = generate_keypair(work / "keys")
@@ -483,6 +485,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                  f"{rounds[-1]['served_after']}; held-out hybrid {ev['all']['hybrid']:.1f} % vs geometric "
                  f"{ev['all']['geometric']:.1f} % (compound {ev['compound']['hybrid']:.1f}/{ev['compound']['geometric']:.1f},"
                  f" crowded {ev['crowded']['hybrid']:.1f}/{ev['crowded']['geometric']:.1f})")
+    worlds.close()  # the workers' CPU time is counted once they have exited
+    import resource
+
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     final_cnn = gantries[0].slot.cnn
     final_hold = trainer.holdout_plans()
     final_cal = calibration([float(trainer.scores(final_cnn, p)[p.executed]) for p in final_hold],
@@ -499,11 +505,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "final_calibration": final_cal.model_dump() if final_cal else None,
         "wall_s": time.perf_counter() - started,
         "world_wait_s": worlds.waited_s,
+        "cpu_s": own.ru_utime + own.ru_stime, "workers_cpu_s": kids.ru_utime + kids.ru_stime,
+        "load_average_start": load_start, "load_average_end": list(os.getloadavg()),
         "heldout_eval_s": eval_s[0],
     }
     for g in gantries:
         g.log.close()
-    worlds.close()
     return report
 
 
@@ -586,7 +593,12 @@ def _f0(value: float | None) -> str:
 
 
 def render_markdown(report: dict[str, Any]) -> str:
-    lines = ["# Fleet learning benchmark (issue 11)", "", f"`{report['command']}` — {report['wall_s']:.0f} s, "
+    timing = ""
+    if "cpu_s" in report:
+        timing = (f" (this process {report['cpu_s']:.0f} CPU s, world workers {report['workers_cpu_s']:.0f} CPU s, "
+                  f"{report['world_wait_s']:.0f} s waiting for worlds; load average "
+                  f"{report['load_average_start'][0]:.1f} at the start, {report['load_average_end'][0]:.1f} at the end)")
+    lines = ["# Fleet learning benchmark (issue 11)", "", f"`{report['command']}` — {report['wall_s']:.0f} s{timing}, "
              f"{report['gantries']} gantries, scenes at {report['scale']} scale", "",
              "| round | fleet learning % [95 % CI] | fleet geometric % | explored (success %) | vetoed | gate | "
              "served after | held-out hybrid % | held-out geometric % | compound h/g | crowded h/g | McNemar p |",

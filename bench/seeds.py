@@ -21,7 +21,7 @@ STACK_SEEDS = range(60000, 61000)  # bench/stack_bench.py
 # round, the held-out plants every served model is judged on, and the gate's frozen simulated set.
 LEARNING_FLEET_SEEDS = range(30000, 31000)
 LEARNING_HELDOUT_SEEDS = range(31000, 32000)
-LEARNING_GATE_SEEDS = range(32000, 32200)
+LEARNING_GATE_SEEDS = range(32000, 32200)  # also the trainer service's frozen physics set (TrainerSettings)
 
 
 @dataclass(frozen=True)

@@ -286,3 +286,12 @@ def test_the_release_gate_replays_both_models_on_logged_plans_and_says_its_numbe
     # Nothing logged with a candidate set: the off-policy half is said not to have run.
     none = decide_release(cnn, cnn, [], [], cfg)
     assert none.passed and none.ope is None and any("off-policy test not run" in r for r in none.reasons)
+
+
+def test_the_trainer_service_gates_on_the_learning_benchs_frozen_plants():
+    from bench.seeds import LEARNING_GATE_SEEDS
+    from services.trainer.settings import TrainerSettings
+
+    s = TrainerSettings()
+    first, n = s.physics_gate_first_seed, s.physics_gate_plants
+    assert n > 0 and first in LEARNING_GATE_SEEDS and first + n - 1 in LEARNING_GATE_SEEDS
