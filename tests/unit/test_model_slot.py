@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import statistics
 import threading
 import time
@@ -151,7 +152,9 @@ def tampered(release: ModelRelease, **changes: Any) -> ModelRelease:
 @pytest.mark.parametrize(
     ("name", "change", "reason"),
     [
-        ("good", lambda r, m, k: (tampered(r, manifest_json=r.manifest_json.replace('"seed": 0', '"seed": 1')), m),
+        # One byte of the signed manifest changed (the training seed, whatever the shipped model's is).
+        ("good", lambda r, m, k: (tampered(r, manifest_json=re.sub(r'"seed": (\d+)', lambda s: f'"seed": {int(s[1]) + 1}',
+                                                                    r.manifest_json, count=1)), m),
          "bad_signature"),
         ("good", lambda r, m, k: (tampered(r, signature_hex="00" * 64), m), "bad_signature"),
         ("good", lambda r, m, k: (tampered(r, key_id="0123456789abcdef"), m), "unknown_key"),
