@@ -8,7 +8,12 @@ Shared (`ServiceSettings`): ``ZENOH_CONNECT`` (default ``tcp/127.0.0.1:7447``), 
 onnxruntime / OpenCV thread budget, default 1), ``DATA_DIR`` (default ``data/trainer``).
 
 Trainer:
-- ``REGISTRY_DIR``: model registry root (default ``<data_dir>/registry``; models in ``graspcnn/<N>/``).
+- ``REGISTRY_DIR``: model registry root (default ``<data_dir>/registry``; models in ``graspcnn/<N>/``);
+  with the registry in the database, the local folder for staging and verified copies of versions.
+- ``REGISTRY_STORE`` (auto|files|database): where the registry (versions with their ONNX bytes,
+  aliases, champion changes, gate decisions, the release sequence) lives; auto: in the site's
+  database when ``DATABASE_URL`` is set or the dataset is on PostgreSQL (trainers on several
+  hosts share it), else files under ``REGISTRY_DIR``.
 - ``DATASET_URL``: SQLAlchemy URL of the site dataset (default ``sqlite:///<data_dir>/dataset.db``;
   ``postgresql+psycopg://user:pw@host/db`` selects PostgreSQL, which needs the psycopg package).
 - ``PRIVATE_KEY_PATH``: the site's Ed25519 release key, PEM (default
@@ -22,8 +27,16 @@ Trainer:
   (an existing .npz PatchDataset to use instead).
 - ``FROZEN_VAL_FIRST_SEED`` (1900), ``FROZEN_VAL_SCENES`` (40): the gate's frozen validation set.
 - ``BENCHMARK_FIRST_SEED`` (1950), ``BENCHMARK_SCENES`` (20): the gate's benchmark slice.
-- ``OUTCOME_HOLDOUT_FRACTION`` (0.2): share of outcome scenes held out for the gate, never trained on.
-- ``GATE_VAL_TOLERANCE`` (0.02), ``GATE_BENCH_TOLERANCE`` (0.05).
+- ``OUTCOME_HOLDOUT_FRACTION`` (0.2): share of outcome plants held out for the gate's off-policy
+  estimate, never trained on.
+- ``PHYSICS_GATE_FIRST_SEED`` (32000), ``PHYSICS_GATE_PLANTS`` (20), ``PHYSICS_GATE_SCALE`` (0.5): the
+  release gate's frozen simulated set (compound and crowded plants in turn, rendered at that scale,
+  judged by the grasp physics; the learning benchmark's gate set, bench/seeds.py), cached in
+  ``<data_dir>/gate/physics``; 0 plants: no frozen test. ``GATE_FROZEN_TOLERANCE`` (0): how many
+  fewer frozen plants the challenger may sample than the champion.
+- ``GATE_LEAF_VETO`` (0): the grasp service's ``cnn_leaf_veto`` the gate replays the models with.
+- ``GATE_VAL_TOLERANCE`` (0.02), ``GATE_BENCH_TOLERANCE`` (0.05): the teacher-set gate's
+  (`services.trainer.gate`, no longer what a job releases by).
 - ``TRAIN_MAX_EPOCHS`` (200), ``TRAIN_PATIENCE`` (15), ``TRAIN_MAX_WALL_TIME_S`` (none),
   ``TRAIN_AUGMENT_COPIES`` (3), ``TRAIN_SEED`` (0): the training recipe's knobs (tests cap them).
 - ``PUBLISH_ON_START`` (true): publish the champion's release once at start, for gantries that
@@ -36,11 +49,13 @@ Trainer:
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
 import services.grasp
+from services.grasp.config import GraspConfig
 from services.trainer.gate import GateConfig, SeedRange
 from shared.settings import ServiceSettings
 from shared.signing import PRIVATE_KEY_FILENAME
@@ -57,9 +72,10 @@ class TrainerSettings(ServiceSettings):
     data_dir: Path = Path("data/trainer")
 
     registry_dir: Path | None = None
+    registry_store: Literal["auto", "files", "database"] = "auto"
     dataset_url: str | None = None
     # The site's shared database (LEAFGRASP_TRAINER_DATABASE_URL=postgresql+psycopg://user@host/db):
-    # site dataset and leadership there; wins over dataset_url. Unset: SQLite in data_dir.
+    # site dataset, registry and leadership there; wins over dataset_url. Unset: SQLite in data_dir.
     database_url: str | None = None
     leader_retry_s: float = Field(default=1.0, gt=0, le=10, description="a standby's try for the leader lock")
     private_key_path: Path | None = None
@@ -80,6 +96,11 @@ class TrainerSettings(ServiceSettings):
     benchmark_scenes: int = Field(default=20, ge=0)
     outcome_holdout_fraction: float = Field(default=0.2, gt=0, lt=1)
 
+    physics_gate_first_seed: int = 32000
+    physics_gate_plants: int = Field(default=20, ge=0)
+    physics_gate_scale: float = Field(default=0.5, gt=0, le=1)
+    gate_frozen_tolerance: int = Field(default=0, ge=0)
+    gate_leaf_veto: float = Field(default=0.0, ge=0, le=1)
     gate_val_tolerance: float = Field(default=0.02, ge=0, le=1)
     gate_bench_tolerance: float = Field(default=0.05, ge=0, le=1)
 
@@ -97,6 +118,15 @@ class TrainerSettings(ServiceSettings):
     @property
     def registry_path(self) -> Path:
         return self.registry_dir if self.registry_dir is not None else self.data_dir / "registry"
+
+    @property
+    def registry_in_database(self) -> bool:
+        """The registry on the site dataset's database (shared by every trainer on it)."""
+        if self.registry_store != "auto":
+            return self.registry_store == "database"
+        # "postgresql", "postgresql+psycopg", …: the backend is the URL scheme before any "+driver".
+        backend = self.dataset_sqlalchemy_url.split(":", 1)[0].split("+", 1)[0]
+        return self.database_url is not None or backend == "postgresql"
 
     @property
     def dataset_sqlalchemy_url(self) -> str:
@@ -126,6 +156,11 @@ class TrainerSettings(ServiceSettings):
     @property
     def gate_config(self) -> GateConfig:
         return GateConfig(val_tolerance=self.gate_val_tolerance, bench_tolerance=self.gate_bench_tolerance)
+
+    @property
+    def gate_grasp_config(self) -> GraspConfig:
+        """The planner the gate replays both models with: the grasp service's hybrid, greedy."""
+        return GraspConfig(mode="hybrid", cnn_leaf_veto=self.gate_leaf_veto)
 
     @property
     def gate_dir(self) -> Path:
