@@ -606,7 +606,7 @@ def test_motion_kill_9_mid_job_recovers_its_job_store_and_outbox(site: Site) -> 
                 f"the interrupted job failed at restart ({job['reason'][:70]}); cycles kept: "
                 f"{[c['outcome'] for c in job['cycles']]}; outbox drained. The controller was "
                 f"{at_kill['state']} at the kill and {at_ready['state']} when motion was back, {moved_mm:.0f} mm "
-                "further: the move queued before the kill ran to its end (no host watchdog)", ready_s, _lost(s),
+                "further: what was queued kept running with nobody on the host (no host watchdog)", ready_s, _lost(s),
                 note=f"({labels} labels conserved)"))
 
 
