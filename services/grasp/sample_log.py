@@ -179,6 +179,11 @@ class PruneResult:
     outcomes: int
 
 
+# A plan's candidates are ~37 KB each (9x32x32 float32 patches), 20 to a plan at most: a probe
+# of twice that tells whether the next plan can be recorded.
+_PROBE_BYTES = 2 * 1024 * 1024
+
+
 def _ts(at: datetime) -> float:
     return at.timestamp()
 
@@ -284,6 +289,30 @@ class SampleLog:
     def writable(self) -> bool:
         """False since a write failed (a full disk) until one succeeds: grasp's readiness."""
         return self.last_write_error is None
+
+    def probe(self) -> bool:
+        """While unwritable: can the log take a plan's write again? A write of `_PROBE_BYTES`,
+        rolled back (it leaves nothing behind); True, and `writable` again, when it went through.
+        (Reads and deletes succeed on a full disk: only growth tells; and a failed write leaves
+        some WAL blocks behind, so a probe of a page or two passes where a plan's write fails.)
+        Blocking."""
+        if self.last_write_error is None:
+            return True
+        with self._lock:
+            try:
+                self._db.execute("BEGIN IMMEDIATE")
+                try:
+                    self._db.execute("CREATE TABLE IF NOT EXISTS write_probe (b BLOB)")
+                    self._db.execute("INSERT INTO write_probe VALUES (zeroblob(?))", (_PROBE_BYTES,))
+                finally:
+                    if self._db.in_transaction:
+                        self._db.execute("ROLLBACK")
+            except sqlite3.Error as exc:
+                self.last_write_error = f"{type(exc).__name__}: {exc}"
+                return False
+            log.warning("%s: sample log writable again (was: %s)", self.path, self.last_write_error)
+            self.last_write_error = None
+            return True
 
     def close(self) -> None:
         with self._lock:

@@ -69,6 +69,7 @@ _RECENT_SCENES = 4  # full-resolution scenes are ~15 MB each
 _RECENT_PLANS = 512
 _PLAN_CACHE = 32
 _DEFAULT_SAMPLE_LIMIT = 100
+_PROBE_PERIOD_S = 1.0  # how often an unwritable sample log is probed (readiness back within it)
 
 
 class GraspService:
@@ -138,6 +139,7 @@ class GraspService:
         self._model_changed()
         self.node.start()
         self._tasks.spawn(self._prune_forever(), "grasp sample-log prune")
+        self._tasks.spawn(self._probe_while_unwritable(), "grasp sample-log probe")
 
     async def stop(self) -> None:
         self._stopping = True
@@ -288,6 +290,21 @@ class GraspService:
             log.exception("planning scene %s failed", info.scene_id)
             plan = self._error_plan(info, config, cnn, f"internal error: {type(exc).__name__}")
         self.metrics.plans.labels(plan.status).inc()
+        log_task = asyncio.create_task(self._log_plan(plan, result, fractions), name=f"log plan {plan.plan_id}")
+        self._log_tasks.add(log_task)
+        log_task.add_done_callback(self._log_done)
+        if plan.status == "ok" and self.sample_log is not None:
+            # A plan is served only once its candidates are in the sample log: a grasp motion
+            # executes from a plan that was never recorded (a full disk) can never be labelled.
+            # Refused, the cycle is retried or recorded `fault` at motion, and nothing moves.
+            try:
+                await asyncio.shield(log_task)
+            except (sqlite3.Error, OSError) as exc:
+                self.metrics.plans_unrecorded.inc()
+                raise DependencyUnavailable(
+                    f"plan {plan.plan_id} not served: the sample log cannot record its candidates ({exc}); "
+                    "a grasp from it could never be labelled"
+                ) from exc
         self._remember_plan(plan)
         self._publish(Topic.GRASP_PLAN, encode(plan))
         log.info(
@@ -299,9 +316,6 @@ class GraspService:
             plan.leaf_id,
             plan.reason or plan.error or plan.decided_by,
         )
-        log_task = asyncio.create_task(self._log_plan(plan, result, fractions), name=f"log plan {plan.plan_id}")
-        self._log_tasks.add(log_task)
-        log_task.add_done_callback(self._log_done)
         return plan
 
     @staticmethod
@@ -440,6 +454,19 @@ class GraspService:
         assert self.sample_log is not None
         loop = asyncio.get_running_loop()
         return await loop.run_in_executor(self._log_pool, self.sample_log.stats)
+
+    async def _probe_while_unwritable(self) -> None:
+        """Readiness comes back by itself once the disk takes writes again (not only at the next
+        plan or outcome): while the log is unwritable, probe it every second."""
+        loop = asyncio.get_running_loop()
+        while True:
+            await asyncio.sleep(_PROBE_PERIOD_S)
+            sample_log = self.sample_log
+            if sample_log is not None and not sample_log.writable:
+                try:
+                    await loop.run_in_executor(self._log_pool, sample_log.probe)
+                except Exception:
+                    log.exception("probing the sample log failed")
 
     async def _prune_forever(self) -> None:
         loop = asyncio.get_running_loop()

@@ -204,6 +204,35 @@ def test_a_dataset_from_before_migrations_is_stamped_and_upgraded(dataset_url: s
         store.close()
 
 
+def test_a_full_disk_fails_the_page_keeps_the_cursor_and_shows_until_a_commit(tmp_path: Path) -> None:
+    """SQLite may not grow the file (a full disk): the page is refused as a whole, the cursor
+    stays where it was (the gantry keeps the page), `writable` is false until a commit succeeds."""
+    (tmp_path / "site").mkdir()
+    store = SiteDataset(sqlite_url(tmp_path / "site" / "dataset.db"))
+    full = {"on": False}
+
+    @sa.event.listens_for(store.engine, "connect")
+    def _limit(dbapi_conn: Any, _record: Any) -> None:
+        if full["on"]:
+            pages = dbapi_conn.execute("PRAGMA page_count").fetchone()[0]
+            dbapi_conn.execute(f"PRAGMA max_page_count = {pages}")
+
+    try:
+        store.store_batch("g1", *page("g1", 0, 3), 3)
+        full["on"] = True
+        store.engine.dispose()  # new connections: the limit applies to them
+        with pytest.raises(sa.exc.OperationalError, match="full"):
+            store.store_batch("g1", *page("g1", 3, 40), 43)
+        assert not store.writable and "full" in (store.last_write_error or "")
+        assert store.cursor("g1") == 3 and store.count() == 3
+        full["on"] = False
+        store.engine.dispose()
+        result = store.store_batch("g1", *page("g1", 3, 40), 43)
+        assert result.inserted == 40 and store.writable and store.cursor("g1") == 43
+    finally:
+        store.close()
+
+
 def _logged_plan_page(gantry: str, plan: str, plant: str | None, scene: str, executed: int, outcome: str,
                       cursor0: int) -> tuple[list[SampleRecord], np.ndarray]:
     """One schema-4 plan of 3 candidates as a grasp service's `include=all` page sends it."""
