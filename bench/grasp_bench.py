@@ -158,17 +158,19 @@ def _rounded(value: Any) -> Any:
 def run_bench(n: int, first_seed: int, model_dir: Path, *, dense: int = 0, dense_seed: int = DENSE_SEED,
               compound: int = 0, compound_seed: int | None = None, tilted: int = 0, tilted_seed: int | None = None,
               thresholds: JudgeThresholds | None = None, rules: MetricRules | None = None,
-              end_effector: EndEffector | None = None, progress: bool = True) -> dict[str, Any]:
+              end_effector: EndEffector | None = None, progress: bool = True,
+              segmentation: str | None = None) -> dict[str, Any]:
     """Render, perceive, plan with every method, judge under both judges; the report as a JSON-able dict.
 
     `n` mixed scenes from `first_seed`, `dense` crowded ones from `dense_seed`, `compound` and
-    `tilted` (without a reported camera pose) from their sets' first seeds unless given.
+    `tilted` (without a reported camera pose) from their sets' first seeds unless given;
+    `segmentation` names a segmentation backend other than perception's default.
     """
     import cv2
 
     from bench.baseline import plan_baseline
     from services.grasp.planner import GraspPlanner
-    from services.perception.pipeline import Perception
+    from services.perception.pipeline import Perception, PerceptionConfig
     from services.sim.scenes import generate_scene
 
     if n < 1 or min(dense, compound, tilted) < 0:
@@ -189,7 +191,10 @@ def run_bench(n: int, first_seed: int, model_dir: Path, *, dense: int = 0, dense
     th, rl, ee = thresholds or JudgeThresholds(), rules or MetricRules(), end_effector or EndEffector()
     cv2.setNumThreads(2)
     cnn = _load_cnn(model_dir)
-    perception = Perception()
+    perception_config = PerceptionConfig()
+    if segmentation is not None:
+        perception_config.segmentation.backend = segmentation
+    perception = Perception(perception_config)
     planners = {m.key: GraspPlanner(m.config, cnn) for m in METHODS if m.config is not None}
     records: dict[JudgeMode, dict[str, list[GraspRecord]]] = {mode: {m.key: [] for m in METHODS} for mode in JUDGE_MODES}
     scenes: list[dict[str, Any]] = []
@@ -475,7 +480,7 @@ def report_json(report: dict[str, Any]) -> str:
 def run_from_args(args: argparse.Namespace) -> int:
     report = run_bench(args.n, args.seed, args.model, dense=args.dense, dense_seed=args.dense_seed,
                        compound=args.compound, compound_seed=args.compound_seed, tilted=args.tilted,
-                       tilted_seed=args.tilted_seed, progress=not args.quiet)
+                       tilted_seed=args.tilted_seed, progress=not args.quiet, segmentation=args.segmentation)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(report_json(report))
     sys.stdout.write(render_markdown(report))

@@ -24,7 +24,7 @@ import numpy as np
 
 from bench.middlebury import DATA_DIR, StereoSample, disparity_errors, load_aloe, load_jadeplant_q, plain_sgbm
 from services.perception.depth import DepthConfig, SgbmDepth
-from services.perception.pipeline import Perception
+from services.perception.pipeline import Perception, PerceptionConfig
 from services.sim.plant import ALL_DIFFICULTIES, generate_world
 from services.sim.render import render_pair
 from services.sim.scenes import DEFAULT_CALIBRATION, difficulty_for
@@ -182,11 +182,18 @@ def machine_info() -> dict[str, Any]:
 
 
 def run_benchmark(n: int, seed: int, *, middlebury: bool = True, difficulty: str | None = None,
+                  segmentation: str | None = None,
                   log: Callable[[str], None] = lambda s: print(s, file=sys.stderr)) -> dict[str, Any]:
-    """`difficulty` None: easy, medium, hard in turn; else every scene at that generator level."""
+    """`difficulty` None: easy, medium, hard in turn; else every scene at that generator level.
+
+    `segmentation` names a segmentation backend other than the default (e.g. classical, learned).
+    """
     cv2.setNumThreads(2)
     machine = machine_info()
-    perception = Perception()
+    config = PerceptionConfig()
+    if segmentation is not None:
+        config.segmentation.backend = segmentation
+    perception = Perception(config)
     # Warm up once on a scene outside the benchmark's seeds: first calls allocate and build matchers.
     warm = render_pair(generate_world(seed - 1, "medium"), DEFAULT_CALIBRATION)
     perception.perceive(warm.left_bgr, warm.right_bgr, DEFAULT_CALIBRATION)
@@ -198,7 +205,8 @@ def run_benchmark(n: int, seed: int, *, middlebury: bool = True, difficulty: str
             f"total {result.timing_ms['total']:.0f} ms, render {result.render_s:.2f} s")
     report: dict[str, Any] = {
         "command": f"python -m bench.perception_bench --n {n} --seed {seed}"
-                   + (f" --difficulty {difficulty}" if difficulty else ""),
+                   + (f" --difficulty {difficulty}" if difficulty else "")
+                   + (f" --segmentation {segmentation}" if segmentation else ""),
         "machine": machine,
         "config": {
             "scenes": n, "seeds": [seed, seed + n - 1],
@@ -291,10 +299,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--no-middlebury", action="store_true")
     parser.add_argument("--difficulty", choices=ALL_DIFFICULTIES, default=None,
                         help="every scene at this generator level (default: easy, medium, hard in turn)")
+    parser.add_argument("--segmentation", choices=("classical", "learned"), default=None,
+                        help="segmentation backend (default: the perception default)")
     args = parser.parse_args(argv)
     if args.n < 1:
         parser.error("--n must be at least 1")
-    report = run_benchmark(args.n, args.seed, middlebury=not args.no_middlebury, difficulty=args.difficulty)
+    report = run_benchmark(args.n, args.seed, middlebury=not args.no_middlebury, difficulty=args.difficulty,
+                           segmentation=args.segmentation)
     report["command"] += f" --out {args.out}"
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1))

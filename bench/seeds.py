@@ -11,7 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 __all__ = ["TRAINING_SEEDS", "TEST_SEEDS", "VALIDATION_SEEDS", "STACK_SEEDS", "LEARNING_FLEET_SEEDS",
-           "LEARNING_HELDOUT_SEEDS", "LEARNING_GATE_SEEDS", "BenchSet", "BENCH_SETS", "RESERVED_SEEDS"]
+           "LEARNING_HELDOUT_SEEDS", "LEARNING_GATE_SEEDS", "LEAF_SEG_TRAINING_SEEDS",
+           "LEAF_SEG_HELDOUT_SEEDS", "BenchSet", "BENCH_SETS", "RESERVED_SEEDS"]
 
 TRAINING_SEEDS = range(1000, 2000)  # the CNN's teacher data; the trainer's frozen validation 1900–1939 is inside
 TEST_SEEDS = range(9001, 9011)  # unit and integration tests
@@ -22,6 +23,11 @@ STACK_SEEDS = range(60000, 61000)  # bench/stack_bench.py
 LEARNING_FLEET_SEEDS = range(30000, 31000)
 LEARNING_HELDOUT_SEEDS = range(31000, 32000)
 LEARNING_GATE_SEEDS = range(32000, 32200)
+# The learned leaf segmenter (services/perception/leaf_seg_model, trained by
+# `python -m services.trainer.leaf_seg_train`): its training scenes, and the held-out scenes its
+# weights are checked on in tests/unit/test_learned_segmentation.py.
+LEAF_SEG_TRAINING_SEEDS = range(63000, 64000)
+LEAF_SEG_HELDOUT_SEEDS = range(64000, 64100)
 
 
 @dataclass(frozen=True)
@@ -50,4 +56,5 @@ BENCH_SETS: dict[str, BenchSet] = {s.name: s for s in (
 
 RESERVED_SEEDS: dict[str, range] = {"training": TRAINING_SEEDS, "test": TEST_SEEDS, "validation": VALIDATION_SEEDS,
                                     "stack": STACK_SEEDS, "learning_fleet": LEARNING_FLEET_SEEDS,
-                                    "learning_heldout": LEARNING_HELDOUT_SEEDS, "learning_gate": LEARNING_GATE_SEEDS}
+                                    "learning_heldout": LEARNING_HELDOUT_SEEDS, "learning_gate": LEARNING_GATE_SEEDS,
+                                    "leaf_seg_training": LEAF_SEG_TRAINING_SEEDS, "leaf_seg_heldout": LEAF_SEG_HELDOUT_SEEDS}

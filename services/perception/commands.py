@@ -26,7 +26,8 @@ logger = logging.getLogger(__name__)
 def add_backend_args(p: argparse.ArgumentParser) -> None:
     """The depth and segmentation backend options (`make_perception` reads them)."""
     p.add_argument("--depth", choices=["sgbm", "raft_onnx"], default="sgbm")
-    p.add_argument("--segmentation", choices=["classical", "yolo_onnx"], default="classical")
+    p.add_argument("--segmentation", choices=["classical", "learned", "yolo_onnx"], default=None,
+                   help="segmentation backend (default: perception's default, SegmentationConfig.backend)")
     p.add_argument("--raft-model", type=Path, help="RAFT-Stereo ONNX file (depth raft_onnx)")
     p.add_argument("--yolo-model", type=Path, help="YOLOv8-seg ONNX file (segmentation yolo_onnx)")
 
@@ -38,7 +39,9 @@ def make_perception(args: argparse.Namespace) -> Perception:
     from services.perception.segmentation import SegmentationConfig
 
     depth = DepthConfig(backend=args.depth, raft_model_path=args.raft_model)
-    seg = SegmentationConfig(backend=args.segmentation, yolo_model_path=args.yolo_model)
+    seg = SegmentationConfig(yolo_model_path=args.yolo_model)
+    if args.segmentation is not None:
+        seg.backend = args.segmentation
     return Perception(PerceptionConfig(depth=depth, segmentation=seg))
 
 

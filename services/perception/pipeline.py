@@ -11,7 +11,8 @@ from pydantic import BaseModel, Field
 
 from services.perception.depth import DepthConfig, make_depth_backend
 from services.perception.fusion import leaf_properties
-from services.perception.segmentation import SegmentationConfig, make_segmenter
+from services.perception.segmentation import SegmentationConfig
+from services.perception.segmenters import make_segmenter
 from shared.calibration import Rectifier, StereoCalibration
 from shared.errors import BadInput
 from shared.scene import CameraPose, LeafScene, SceneInfo

@@ -25,7 +25,6 @@ __all__ = [
     "Segmenter",
     "ClassicalSegmenter",
     "YoloOnnxSegmenter",
-    "make_segmenter",
     "excess_green_mask",
     "letterbox",
 ]
@@ -34,7 +33,7 @@ logger = logging.getLogger(__name__)
 
 
 class SegmentationConfig(BaseModel):
-    backend: str = Field("classical", pattern="^(classical|yolo_onnx)$")
+    backend: str = Field("classical", pattern="^(classical|learned|yolo_onnx)$")
     scale: float = Field(0.4, gt=0, le=1.0, description="classical backend works at this image scale")
     exg_threshold: float = Field(0.1, description="excess-green chromaticity (2g−r−b) above which a pixel is vegetation")
     # Dark-green and shaded leaves reach R+G+B of 50–70; after the blur below their excess green is
@@ -59,6 +58,16 @@ class SegmentationConfig(BaseModel):
                                         "are one leaf (0: off)")
     merge_max_step_share: float = Field(0.15, ge=0, le=1, description="...at most this share of that boundary "
                                         "may be a depth step")
+    learned_model_dir: Path | None = Field(None, description="learned backend: folder with model.onnx and "
+                                           "manifest.json (None: the shipped leaf_seg_model)")
+    learned_leaf_logit: float = Field(0.0, description="learned backend: leaf where the leaf logit is above this")
+    learned_boundary_logit: float = Field(0.0, description="learned backend: outline band where its logit is above this")
+    learned_instances: str = Field("outline", pattern="^(outline|classical)$",
+                                   description="learned backend: instances from the predicted outline band "
+                                   "(outline) or from the classical seeds on the predicted leaf and stem mask")
+    learned_depth_steps: bool = Field(True, description="learned backend: depth steps also separate leaf cores")
+    learned_min_core_radius_m: float = Field(0.002, ge=0, description="learned backend: a leaf core smaller than "
+                                             "a disk of this radius is a crumb of the outline band, not a leaf")
     yolo_model_path: Path | None = None
     yolo_confidence: float = Field(0.35, ge=0, le=1)
     yolo_iou: float = Field(0.5, ge=0, le=1)
@@ -184,14 +193,24 @@ class ClassicalSegmenter(Segmenter):
         self.config = config
 
     def segment(self, left_bgr: np.ndarray, depth_m: np.ndarray, fx_px: float) -> Segmentation:
+        return self.segment_vegetation(left_bgr, depth_m, fx_px, None)
+
+    def segment_vegetation(self, left_bgr: np.ndarray, depth_m: np.ndarray, fx_px: float,
+                           vegetation: np.ndarray | None) -> Segmentation:
+        """`segment` with the vegetation mask given (bool, any size; None: excess green decides)."""
         cfg = self.config
         h, w = left_bgr.shape[:2]
         size = (max(1, round(w * cfg.scale)), max(1, round(h * cfg.scale)))
         small = cv2.resize(left_bgr, size, interpolation=cv2.INTER_AREA) if cfg.scale != 1 else left_bgr
         depth = cv2.resize(depth_m, size, interpolation=cv2.INTER_NEAREST) if cfg.scale != 1 else depth_m
         fx = fx_px * cfg.scale
-        colour = cv2.GaussianBlur(small, (0, 0), cfg.colour_blur_sigma_px) if cfg.colour_blur_sigma_px > 0 else small
-        veg: np.ndarray = excess_green_mask(colour, cfg.exg_threshold, cfg.min_brightness).astype(np.uint8)
+        veg: np.ndarray
+        if vegetation is None:
+            colour = (cv2.GaussianBlur(small, (0, 0), cfg.colour_blur_sigma_px) if cfg.colour_blur_sigma_px > 0
+                      else small)
+            veg = excess_green_mask(colour, cfg.exg_threshold, cfg.min_brightness).astype(np.uint8)
+        else:
+            veg = _upscale_labels(vegetation.astype(np.uint8), size)
         veg = cv2.morphologyEx(veg, cv2.MORPH_OPEN, _disk(1))
         empty = Segmentation(np.zeros((h, w), np.uint16), np.zeros((h, w), bool), {})
         if int(veg.sum()) < 20:
@@ -493,9 +512,3 @@ class YoloOnnxSegmenter(Segmenter):
             remap[old] = new_id
             new_scores[new_id] = scores[old]
         return Segmentation(remap[labels], np.zeros((h, w), bool), new_scores)
-
-
-def make_segmenter(config: SegmentationConfig) -> Segmenter:
-    if config.backend == "yolo_onnx":
-        return YoloOnnxSegmenter(config)
-    return ClassicalSegmenter(config)

@@ -36,7 +36,7 @@ class PerceptionSettings(ServiceSettings):
       ``BUDGET_HEADROOM`` (3) × the p95 of recent grab times, at most ``GRAB_TIMEOUT_MAX_S`` (120 s),
       and ``GRAB_TIMEOUT_INITIAL_S`` (30 s) before the first frame was timed;
     - ``DEPTH_BACKEND`` (``sgbm``/``raft_onnx``), ``RAFT_MODEL``, ``SEGMENTATION_BACKEND``
-      (``classical``/``yolo_onnx``), ``YOLO_MODEL``;
+      (``classical``/``learned``/``yolo_onnx``), ``YOLO_MODEL``;
     - ``PUBLISH_FRAMES``: publish each captured pair on ``…/perception/frame`` (default true);
     - ``MAX_UPLOAD_BYTES``: largest image file ``POST /v1/perceive`` accepts (default 32 MiB);
     - ``MAX_UPLOAD_PIXELS``: largest image (width × height) it accepts (default 16 Mpx).
@@ -62,7 +62,7 @@ class PerceptionSettings(ServiceSettings):
     budget_headroom: float = Field(default=3.0, ge=1.0, le=20.0, description="learned budget = headroom x p95")
     depth_backend: Literal["sgbm", "raft_onnx"] = "sgbm"
     raft_model: Path | None = None
-    segmentation_backend: Literal["classical", "yolo_onnx"] = "classical"
+    segmentation_backend: Literal["classical", "learned", "yolo_onnx"] = "classical"
     yolo_model: Path | None = None
     publish_frames: bool = True
     max_upload_bytes: int = Field(default=32 * 1024 * 1024, ge=1024)

@@ -1,0 +1,77 @@
+"""The learned leaf segmenter: the shipped weights load, are the ones their manifest names, were
+trained on their own seed range, and find leaves on generated scenes nobody trained or tuned on."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench.perception_bench import IOU_MATCH, MIN_VISIBLE_PX, match_instances
+from bench.seeds import BENCH_SETS, LEAF_SEG_HELDOUT_SEEDS, LEAF_SEG_TRAINING_SEEDS, RESERVED_SEEDS
+from services.perception.depth import DepthConfig, make_depth_backend
+from services.perception.learned_segmentation import (
+    DEFAULT_LEAF_SEG_DIR,
+    LearnedSegmenter,
+    load_leaf_seg_manifest,
+)
+from services.perception.segmentation import SegmentationConfig
+from services.perception.segmenters import make_segmenter
+from services.sim.plant import generate_world
+from services.sim.render import render_pair
+from services.sim.scenes import DEFAULT_CALIBRATION
+from shared.errors import ModelError
+
+# The shipped weights on these held-out scenes (one per hard level; never trained or tuned on)
+# reach the recall in BENCHMARKS.md; the floor leaves room for thread-count rounding only, so a
+# broken model, a wrong input scale or colour order fails it.
+HELDOUT = ((LEAF_SEG_HELDOUT_SEEDS.start + 90, "compound"), (LEAF_SEG_HELDOUT_SEEDS.start + 91, "crowded"),
+           (LEAF_SEG_HELDOUT_SEEDS.start + 92, "tilted_nopose"), (LEAF_SEG_HELDOUT_SEEDS.start + 93, "wild"))
+RECALL_FLOOR = 0.70
+
+
+def test_shipped_weights_load_and_match_their_manifest() -> None:
+    seg = make_segmenter(SegmentationConfig(backend="learned"))
+    assert isinstance(seg, LearnedSegmenter)
+    manifest = seg.manifest
+    assert manifest["architecture"]["parameters"] <= 1_000_000
+    used = manifest["data"]["seeds_used"]
+    assert used and all(s in LEAF_SEG_TRAINING_SEEDS for s in used)
+    others = {**{k: v for k, v in RESERVED_SEEDS.items() if k != "leaf_seg_training"},
+              **{f"bench {n}": b.seeds for n, b in BENCH_SETS.items()}}
+    for name, seeds in others.items():
+        assert not any(s in seeds for s in used), f"training seeds overlap {name}"
+
+
+def test_a_tampered_or_missing_model_is_refused(tmp_path: Path) -> None:
+    folder = tmp_path / "model"
+    shutil.copytree(DEFAULT_LEAF_SEG_DIR, folder)
+    with (folder / "model.onnx").open("ab") as f:
+        f.write(b"\0")
+    with pytest.raises(ModelError) as err:
+        load_leaf_seg_manifest(folder)
+    assert err.value.code == "model_malformed"
+    (folder / "model.onnx").unlink()
+    with pytest.raises(ModelError) as err:
+        LearnedSegmenter(SegmentationConfig(backend="learned", learned_model_dir=folder))
+    assert err.value.code == "model_missing"
+
+
+@pytest.mark.slow
+def test_shipped_weights_reach_the_recall_floor_on_held_out_hard_scenes() -> None:
+    seg = LearnedSegmenter(SegmentationConfig(backend="learned"))
+    depth = make_depth_backend(DepthConfig())
+    hits = total = 0
+    for seed, level in HELDOUT:
+        pair = render_pair(generate_world(seed, level), DEFAULT_CALIBRATION)
+        z = DEFAULT_CALIBRATION.depth_from_disparity(depth.disparity(pair.left_bgr, pair.right_bgr, DEFAULT_CALIBRATION))
+        out = seg.segment(pair.left_bgr, z, DEFAULT_CALIBRATION.fx)
+        assert out.labels.shape == pair.labels.shape and out.labels.dtype == np.uint16
+        iou, gt_px, _ = match_instances(pair.labels, out.labels)
+        gt = [i for i in range(1, len(gt_px)) if gt_px[i] >= MIN_VISIBLE_PX]
+        hits += sum(bool(iou[i, 1:].max(initial=0.0) >= IOU_MATCH) for i in gt)
+        total += len(gt)
+    assert total >= 20
+    assert hits / total >= RECALL_FLOOR, f"recall {hits}/{total}"
