@@ -75,3 +75,15 @@ def test_shipped_weights_reach_the_recall_floor_on_held_out_hard_scenes() -> Non
         total += len(gt)
     assert total >= 20
     assert hits / total >= RECALL_FLOOR, f"recall {hits}/{total}"
+
+
+def test_no_leaves_in_empty_frames() -> None:
+    seg = LearnedSegmenter(SegmentationConfig(backend="learned"))
+    h, w = DEFAULT_CALIBRATION.height, DEFAULT_CALIBRATION.width
+    nan = np.full((h, w), np.nan, np.float32)
+    black = np.zeros((h, w, 3), np.uint8)
+    assert seg.segment(black, nan, DEFAULT_CALIBRATION.fx).labels.max() == 0
+    soil = np.empty_like(black)
+    soil[:] = (50, 70, 100)
+    soil = (soil + np.random.default_rng(0).normal(0, 6, soil.shape)).clip(0, 255).astype(np.uint8)
+    assert seg.segment(soil, nan, DEFAULT_CALIBRATION.fx).labels.max() == 0
