@@ -1,7 +1,12 @@
 """Train the learned leaf segmenter on generated scenes and export it as ONNX with a manifest.
 
-    python -m services.trainer.leaf_seg_train --seeds 63000-63099 --minutes 20 \\
-        --out services/perception/leaf_seg_model --cache /tmp/segdata
+    python -m services.trainer.leaf_seg_train --seeds 63000-63399 --cached-only --minutes 30 \\
+        --cache /tmp/segdata --out /tmp/leafseg_a
+    python -m services.trainer.leaf_seg_train --seeds 63000-63399 --cached-only --minutes 15 --lr 1e-3 \\
+        --background-p 0.5 --init /tmp/leafseg_a/model.onnx --cache /tmp/segdata --out services/perception/leaf_seg_model
+
+(the shipped model's manifest holds the exact commands; `--cached-only` trains on the scenes a
+renderer beside it has cached so far, listed in the manifest.)
 
 A tiny U-Net (LeafSegNet) reads the left image at the segmenter's working scale and predicts three
 maps: leaf lamina, the leaf outline (so touching leaves come apart) and stems. Instances are made
@@ -96,14 +101,37 @@ def _augment(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.clip(x, 0, 255)
 
 
+def _recolour_background(img: np.ndarray, plant: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Backgrounds in colours and textures the generator does not make (real benches, trays and
+    labels differ from the rendered ones): the hue of everything that is not plant rotated, or a
+    random smooth colour field with noise put in its place. Leaf and stem pixels are untouched."""
+    if rng.random() < 0.6:
+        hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV).astype(np.int32)
+        hsv[..., 0] = (hsv[..., 0] + int(rng.integers(0, 180))) % 180
+        hsv[..., 1] = np.clip(hsv[..., 1] * rng.uniform(0.3, 1.6), 0, 255)
+        hsv[..., 2] = np.clip(hsv[..., 2] * rng.uniform(0.6, 1.6), 0, 255)
+        other = cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2BGR)
+    else:
+        h, w = img.shape[:2]
+        corners = rng.uniform(0, 255, (2, 2, 3)).astype(np.float32)
+        field = cv2.resize(corners, (w, h), interpolation=cv2.INTER_LINEAR)
+        other = np.clip(field + rng.normal(0, rng.uniform(2, 25), (h, w, 3)), 0, 255).astype(np.uint8)
+    return np.where(plant[..., None], img, other)
+
+
 def _batch(images: np.ndarray, targets: np.ndarray, idx: np.ndarray, crop: int,
-           rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+           rng: np.random.Generator, background_p: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     h, w = images.shape[1:3]
     xs, ys = [], []
     for i in idx:
         y0, x0 = int(rng.integers(0, h - crop + 1)), int(rng.integers(0, w - crop + 1))
-        im = _augment(images[i, y0:y0 + crop, x0:x0 + crop], rng)
+        raw = images[i, y0:y0 + crop, x0:x0 + crop]
         tg = targets[i, :, y0:y0 + crop, x0:x0 + crop]
+        if rng.random() < background_p:
+            # A 2 px margin: antialiased leaf edges keep their own background colour.
+            plant = cv2.dilate((tg[0] | tg[2]).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+            raw = _recolour_background(raw, plant, rng)
+        im = _augment(raw, rng)
         if rng.random() < 0.5:
             im, tg = im[:, ::-1], tg[:, :, ::-1]
         if rng.random() < 0.5:
@@ -126,7 +154,8 @@ def _loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 def train(samples: Sequence[SegSample], *, minutes: float, crop: int = 192, batch: int = 6, lr: float = 3e-3,
           seed: int = 0, more: Callable[[], Sequence[SegSample]] | None = None,
-          steps: int | None = None) -> tuple[LeafSegNet, dict[str, float]]:
+          steps: int | None = None, init: Path | None = None,
+          background_p: float = 0.0) -> tuple[LeafSegNet, dict[str, float]]:
     """Train for `minutes` of wall time (or `steps` steps), the learning rate on a cosine over it.
 
     `more`, when given, is asked every 50 steps for the full sample list again (scenes a renderer
@@ -137,6 +166,9 @@ def train(samples: Sequence[SegSample], *, minutes: float, crop: int = 192, batc
     images, targets = _stack(samples)
     used = len(samples)
     net = LeafSegNet()
+    if init is not None:
+        x0, _ = _batch(images, targets, rng.integers(0, len(images), 16), crop, rng)
+        init_from_onnx(net, init, x0)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     t0 = time.perf_counter()
     budget_s = minutes * 60
@@ -146,7 +178,7 @@ def train(samples: Sequence[SegSample], *, minutes: float, crop: int = 192, batc
     # changes as other work comes and goes.
     while (steps is None and time.perf_counter() - t0 < budget_s) or (steps is not None and step < steps):
         idx = rng.integers(0, len(images), batch)
-        x, y = _batch(images, targets, idx, crop, rng)
+        x, y = _batch(images, targets, idx, crop, rng, background_p)
         frac = step / steps if steps is not None else (time.perf_counter() - t0) / budget_s
         for group in opt.param_groups:
             group["lr"] = lr * 0.5 * (1 + np.cos(np.pi * min(frac, 1.0))) if step > 20 else lr * (step + 1) / 21
@@ -167,6 +199,44 @@ def train(samples: Sequence[SegSample], *, minutes: float, crop: int = 192, batc
     net.eval()
     return net, {"steps": step, "final_loss": float(np.mean(losses[-100:])), "seconds": time.perf_counter() - t0,
                  "scenes_used": used}
+
+
+def init_from_onnx(net: LeafSegNet, path: Path, calibration: torch.Tensor) -> None:
+    """Start from an exported model: its convolutions (batch norm folded in at export) go back into
+    `net`, and each batch norm is set so that, in training mode on `calibration`, it passes its
+    input's statistics through unchanged — the net then computes what the file computes."""
+    import onnx
+    from onnx import numpy_helper
+
+    model = onnx.load(str(path))
+    init = {t.name: numpy_helper.to_array(t).copy() for t in model.graph.initializer}
+    convs_file = [(init[n.input[1]], init[n.input[2]]) for n in model.graph.node if n.op_type == "Conv"]
+    convs = [m for m in net.modules() if isinstance(m, nn.Conv2d)]
+    norms = [m for m in net.modules() if isinstance(m, nn.BatchNorm2d)]
+    if len(convs_file) != len(convs):
+        raise ValueError(f"{path} has {len(convs_file)} convolutions, LeafSegNet {len(convs)}")
+    with torch.no_grad():
+        for conv, (w, _) in zip(convs, convs_file, strict=True):
+            conv.weight.copy_(torch.from_numpy(w))
+        net.head.bias.copy_(torch.from_numpy(convs_file[-1][1]))
+    bias = {id(bn): torch.from_numpy(b) for bn, (_, b) in zip(norms, convs_file[:-1], strict=True)}
+
+    def calibrate(bn: nn.Module, args: tuple[torch.Tensor, ...]) -> None:
+        assert isinstance(bn, nn.BatchNorm2d)
+        x = args[0]
+        mean, var = x.mean(dim=(0, 2, 3)), x.var(dim=(0, 2, 3), unbiased=False)
+        with torch.no_grad():
+            bn.weight.copy_(torch.sqrt(var + bn.eps))
+            bn.bias.copy_(mean + bias[id(bn)])
+            bn.running_mean.copy_(mean)  # type: ignore[operator]
+            bn.running_var.copy_(var)  # type: ignore[operator]
+
+    hooks = [bn.register_forward_pre_hook(calibrate) for bn in norms]
+    net.train()
+    with torch.no_grad():
+        net(calibration)
+    for hook in hooks:
+        hook.remove()
 
 
 def export(net: LeafSegNet, path: Path) -> None:
@@ -198,6 +268,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seeds", type=_seed_ranges, default=_seed_ranges("63000-63099"),
                         help="training scene seeds as inclusive ranges, e.g. 63000-63079,63200-63239")
     parser.add_argument("--minutes", type=float, default=20.0, help="training wall time")
+    parser.add_argument("--init", type=Path, default=None, help="start from this exported model.onnx")
+    parser.add_argument("--lr", type=float, default=3e-3)
+    parser.add_argument("--background-p", type=float, default=0.0,
+                        help="share of crops whose non-plant pixels are recoloured (see _recolour_background)")
     parser.add_argument("--steps", type=int, default=None, help="a fixed step count instead of --minutes")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--cache", type=Path, default=None, help="folder for rendered samples (reused)")
@@ -229,7 +303,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"no cached scene of {args.seeds} in {args.cache}")
     else:
         samples = [s for r in args.seeds for s in load_samples(r, WORK_SCALE, args.cache)]
-    net, report = train(samples, minutes=args.minutes, more=cached if args.cached_only else None, steps=args.steps)
+    net, report = train(samples, minutes=args.minutes, more=cached if args.cached_only else None,
+                        steps=args.steps, init=args.init, background_p=args.background_p, lr=args.lr)
     used_seeds = sorted(s.seed for s in (cached() if args.cached_only else samples))[: int(report["scenes_used"])]
     args.out.mkdir(parents=True, exist_ok=True)
     model_path = args.out / "model.onnx"
@@ -251,9 +326,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                  "levels": list(LEVEL_CYCLE),
                  "level_of_seed": "LEVEL_CYCLE[seed % len(LEVEL_CYCLE)]",
                  "targets": "leaf = labels > 0; boundary = leaf px with another label in 3x3; stem = stem_mask"},
-        "recipe": {"crop_px": 192, "batch": 6, "optimizer": "AdamW lr 3e-3 cosine, wd 1e-4", "minutes": args.minutes,
+        "recipe": {"crop_px": 192, "batch": 6, "optimizer": f"AdamW lr {args.lr:g} cosine, wd 1e-4",
+                   "minutes": args.minutes, "init": str(args.init) if args.init else None,
+                   "background_p": args.background_p,
                    "augment": "gain, offset, contrast, colour cast ±10 %, blur, noise, flips", **report},
     }
+    parent = args.init.parent / "manifest.json" if args.init else None
+    # Fine-tuned from another export: its manifest (seeds, recipe) comes along, the lineage stays whole.
+    manifest["parent"] = json.loads(parent.read_text()) if parent is not None and parent.is_file() else None
     (args.out / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
     logger.info("leaf-seg: wrote %s (%s)", model_path, digest[:12])
     return 0

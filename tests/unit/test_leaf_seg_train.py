@@ -45,3 +45,34 @@ def test_training_command_writes_a_loadable_model(tmp_path: Path) -> None:
     assert seg.manifest["data"]["seeds_used"] == [63000, 63001]
     logits = seg.maps(np.zeros((1080, 1440, 3), np.uint8))
     assert logits.shape == (3, 432, 576)
+    # Fine-tuning from the export, backgrounds recoloured: the lineage is kept in the manifest.
+    tuned = tmp_path / "tuned"
+    assert main(["--seeds", "63000-63001", "--cached-only", "--cache", str(cache), "--steps", "2", "--threads", "1",
+                 "--init", str(out / "model.onnx"), "--background-p", "1", "--out", str(tuned)]) == 0
+    child = LearnedSegmenter(SegmentationConfig(backend="learned", learned_model_dir=tuned)).manifest
+    assert child["parent"]["sha256"] == seg.manifest["sha256"]
+    assert child["sha256"] != seg.manifest["sha256"]
+
+
+def test_fine_tuning_starts_from_what_the_file_computes(tmp_path: Path) -> None:
+    import onnxruntime as ort
+    import torch
+
+    from services.trainer.leaf_seg_train import LeafSegNet, export, init_from_onnx
+
+    torch.manual_seed(0)
+    net = LeafSegNet()
+    net.train()
+    with torch.no_grad():
+        net(torch.rand(4, 3, 64, 64))  # running statistics away from their defaults
+    net.eval()
+    export(net, tmp_path / "m.onnx")
+    x = torch.rand(2, 3, 64, 64)
+    restored = LeafSegNet()
+    init_from_onnx(restored, tmp_path / "m.onnx", x)
+    restored.train()  # batch statistics: the calibration makes them reproduce the file here
+    with torch.no_grad():
+        got = restored(x).numpy()
+    sess = ort.InferenceSession(str(tmp_path / "m.onnx"), providers=["CPUExecutionProvider"])
+    want = np.concatenate([sess.run(None, {"image": x[i : i + 1].numpy()})[0] for i in range(2)])
+    assert np.abs(got - want).max() < 1e-3 * max(1.0, float(np.abs(want).max()))
