@@ -24,12 +24,12 @@ from services.sim.render import render_pair
 from services.sim.scenes import DEFAULT_CALIBRATION
 from shared.errors import ModelError
 
-# The shipped weights on these held-out scenes (one per hard level; never trained or tuned on)
-# reach the recall in BENCHMARKS.md; the floor leaves room for thread-count rounding only, so a
-# broken model, a wrong input scale or colour order fails it.
+# The shipped weights on these held-out scenes (one per hard level; never trained or tuned on) find
+# 88 of 100 GT leaves (classical: 64 on the same scenes); the floor is below that by a margin for
+# thread-count rounding and above the classical backend, so a model that lost what it learned fails.
 HELDOUT = ((LEAF_SEG_HELDOUT_SEEDS.start + 90, "compound"), (LEAF_SEG_HELDOUT_SEEDS.start + 91, "crowded"),
            (LEAF_SEG_HELDOUT_SEEDS.start + 92, "tilted_nopose"), (LEAF_SEG_HELDOUT_SEEDS.start + 93, "wild"))
-RECALL_FLOOR = 0.70
+RECALL_FLOOR = 0.80
 
 
 def test_shipped_weights_load_and_match_their_manifest() -> None:
