@@ -26,6 +26,7 @@ import warnings
 from collections.abc import Callable, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -218,6 +219,7 @@ def init_from_onnx(net: LeafSegNet, path: Path, calibration: torch.Tensor) -> No
     with torch.no_grad():
         for conv, (w, _) in zip(convs, convs_file, strict=True):
             conv.weight.copy_(torch.from_numpy(w))
+        assert net.head.bias is not None
         net.head.bias.copy_(torch.from_numpy(convs_file[-1][1]))
     bias = {id(bn): torch.from_numpy(b) for bn, (_, b) in zip(norms, convs_file[:-1], strict=True)}
 
@@ -225,11 +227,12 @@ def init_from_onnx(net: LeafSegNet, path: Path, calibration: torch.Tensor) -> No
         assert isinstance(bn, nn.BatchNorm2d)
         x = args[0]
         mean, var = x.mean(dim=(0, 2, 3)), x.var(dim=(0, 2, 3), unbiased=False)
+        assert bn.running_mean is not None and bn.running_var is not None
         with torch.no_grad():
             bn.weight.copy_(torch.sqrt(var + bn.eps))
             bn.bias.copy_(mean + bias[id(bn)])
-            bn.running_mean.copy_(mean)  # type: ignore[operator]
-            bn.running_var.copy_(var)  # type: ignore[operator]
+            bn.running_mean.copy_(mean)
+            bn.running_var.copy_(var)
 
     hooks = [bn.register_forward_pre_hook(calibrate) for bn in norms]
     net.train()
@@ -310,7 +313,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     model_path = args.out / "model.onnx"
     export(net, model_path)
     digest = hashlib.sha256(model_path.read_bytes()).hexdigest()
-    manifest = {
+    manifest: dict[str, Any] = {
         "kind": "leaf_segmenter",
         "sha256": digest,
         "created_at": datetime.now(UTC).isoformat(),
