@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 __all__ = ["TRAINING_SEEDS", "TEST_SEEDS", "VALIDATION_SEEDS", "STACK_SEEDS", "LEARNING_FLEET_SEEDS",
-           "LEARNING_HELDOUT_SEEDS", "LEARNING_GATE_SEEDS", "BenchSet", "BENCH_SETS", "RESERVED_SEEDS"]
+           "LEARNING_HELDOUT_SEEDS", "LEARNING_GATE_SEEDS", "LEAF_VETO_VALIDATION_SEEDS", "BenchSet", "BENCH_SETS", "RESERVED_SEEDS"]
 
 TRAINING_SEEDS = range(1000, 2000)  # the CNN's teacher data; the trainer's frozen validation 1900–1939 is inside
 TEST_SEEDS = range(9001, 9011)  # unit and integration tests
@@ -22,6 +22,10 @@ STACK_SEEDS = range(60000, 61000)  # bench/stack_bench.py
 LEARNING_FLEET_SEEDS = range(30000, 31000)
 LEARNING_HELDOUT_SEEDS = range(31000, 32000)
 LEARNING_GATE_SEEDS = range(32000, 32200)  # also the trainer service's frozen physics set (TrainerSettings)
+# bench/leaf_veto_validation.py: where the grasp service's leaf veto threshold is chosen. A slice of
+# VALIDATION_SEEDS that bench/validation.py's twins (20000–23999) and learning_headroom never use.
+LEAF_VETO_VALIDATION_SEEDS = range(24000, 25000)
+assert VALIDATION_SEEDS.start <= LEAF_VETO_VALIDATION_SEEDS.start and LEAF_VETO_VALIDATION_SEEDS.stop <= VALIDATION_SEEDS.stop
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,8 @@ import pytest
 
 from bench.grasp_bench import METHODS, TABLE2, render_markdown, report_json, run_bench
 from bench.judge import FAILURE_REASONS
-from bench.seeds import BENCH_SETS, RESERVED_SEEDS, VALIDATION_SEEDS
+from bench.seeds import BENCH_SETS, LEAF_VETO_VALIDATION_SEEDS, RESERVED_SEEDS, VALIDATION_SEEDS
+from services.grasp.config import GraspConfig
 from shared.errors import BadInput
 
 MODEL = Path("services/grasp/default_model")
@@ -55,3 +56,18 @@ def test_every_seed_range_is_disjoint_from_every_other():
         assert ra.stop <= rb.start or rb.stop <= ra.start, f"{a} {ra} overlaps {b} {rb}"
     with pytest.raises(BadInput, match="validation"):
         run_bench(2, VALIDATION_SEEDS.start, MODEL, progress=False)
+
+
+def test_the_leaf_veto_is_chosen_on_validation_seeds_only():
+    # Inside the validation range, so disjoint from every benchmark, learning and test range above;
+    # and clear of bench/validation.py's twins (20000 + 1000 per set, up to 1000 seeds each).
+    assert VALIDATION_SEEDS.start + 1000 * len(BENCH_SETS) <= LEAF_VETO_VALIDATION_SEEDS.start
+    assert LEAF_VETO_VALIDATION_SEEDS.stop <= VALIDATION_SEEDS.stop
+
+
+def test_the_bench_runs_hybrid_as_the_service_ships_it():
+    # Table 2/3 measure the grasp service's default hybrid (its leaf veto included), not a copy.
+    methods = {m.key: m.config for m in METHODS}
+    assert methods["hybrid"] == GraspConfig(mode="hybrid") == GraspConfig()
+    assert all(c.cnn_leaf_veto == GraspConfig().cnn_leaf_veto for k, c in methods.items()
+               if c is not None and c.mode == "hybrid")

@@ -127,3 +127,54 @@ def test_plan_cli_single_and_batch(tmp_path, small_scenes, capsys):
     assert (tmp_path / "pics" / f"{small_scenes[0].name}.png").exists()
     assert main(["plan", "--scenes", str(root), "--mode", "geometric"]) == 2  # --out missing
     assert main(["plan", str(first / "left.png"), str(first / "right.png"), "--calib", str(tmp_path / "x.json")]) == 2
+
+
+class _PerLeafCNN:
+    """S_ML alike for every candidate of a leaf, one value per leaf in the order the planner scores
+    leaves (it calls predict once per leaf it tries, best-ranked first)."""
+
+    version = "fake-per-leaf"
+
+    def __init__(self, per_leaf: tuple[float, ...]) -> None:
+        self.per_leaf, self.calls = per_leaf, 0
+
+    def predict(self, patches):
+        value = self.per_leaf[min(self.calls, len(self.per_leaf) - 1)]
+        self.calls += 1
+        return np.full(len(patches), value, np.float32)
+
+
+def _two_flat_leaves():
+    """Two flat 40 mm-radius discs 0.4 m away, side by side; leaf 1 the freer one (ranked first)."""
+    shape = (CALIB.height, CALIB.width)
+    depth, labels = np.full(shape, np.nan, np.float32), np.zeros(shape, np.uint16)
+    yy, xx = np.mgrid[: shape[0], : shape[1]]
+    leaves = []
+    for leaf_id, cx, clearance in ((1, 200, 120.0), (2, 440, 60.0)):
+        disc = (xx - cx) ** 2 + (yy - 240) ** 2 <= 60**2
+        depth[disc], labels[disc] = 0.4, leaf_id
+        leaves.append(leaf(leaf_id, centroid=(float(cx), 240.0), clearance=clearance, extent=60.0, area=50.0)
+                      .model_copy(update={"pixels": int(disc.sum()), "valid_depth_pixels": int(disc.sum()),
+                                          "centroid_m": ((cx - CALIB.cx) * 0.4 / CALIB.fx, 0.0, 0.4),
+                                          "bbox_px": (cx - 61, 178, cx + 61, 302)}))
+    return _scene(leaves, depth, labels)
+
+
+@pytest.mark.parametrize(("veto", "per_leaf", "leaf_id", "vetoed"), [
+    (0.5, (0.3, 0.8), 2, True),    # best leaf below the threshold, the next above: the next leaf
+    (0.5, (0.8, 0.3), 1, False),   # best leaf above: left alone, whatever the next one scores
+    (0.25, (0.3, 0.8), 1, False),  # the same scores under a lower threshold: left alone
+    (0.0, (0.3, 0.8), 1, False),   # the veto off
+    (0.5, (0.3, 0.3), 1, True),    # every leaf below: the best leaf is kept as the fallback
+])
+def test_the_leaf_veto_moves_to_the_next_leaf_only_when_the_best_leafs_s_ml_is_below_it(veto, per_leaf, leaf_id,
+                                                                                         vetoed):
+    scene = _two_flat_leaves()
+    assert GraspPlanner(GraspConfig(mode="geometric")).plan(scene).leaf_id == 1
+    result = GraspPlanner(GraspConfig(mode="hybrid", cnn_leaf_veto=veto), _PerLeafCNN(per_leaf)).plan(scene)
+    assert result.plan.status == "ok" and result.leaf_id == leaf_id
+    assert result.plan.candidates[result.chosen_index].validated is True
+    assert ("leaf 1: CNN predicts failure" in (result.plan.reason or "")) is vetoed
+    # The veto belongs to the hybrid: neural-only ranks by S_ML within the leaf and keeps the leaf order.
+    neural = GraspPlanner(GraspConfig(mode="neural", cnn_leaf_veto=veto), _PerLeafCNN(per_leaf)).plan(scene)
+    assert neural.leaf_id == 1
