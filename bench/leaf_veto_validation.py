@@ -1,7 +1,7 @@
 """Choosing the grasp service's learned leaf veto (`GraspConfig.cnn_leaf_veto`, issue 11) on
 validation plants only, and saying where hybrid, neural-only and geometric choose differently.
 
-Each plant (compound, crowded and the mixed easy/medium/hard level, seeds in
+Each plant (compound, crowded, the mixed easy/medium/hard level and tilted-without-pose, seeds in
 `bench.seeds.LEAF_VETO_VALIDATION_SEEDS`, never a benchmark, held-out, gate or fleet plant) is
 rendered at half resolution (the learning bench's scale), perceived once, planned with geometric,
 neural-only and hybrid at every veto threshold with the shipped default model, and each plan is
@@ -30,9 +30,14 @@ from bench.seeds import LEAF_VETO_VALIDATION_SEEDS
 
 __all__ = ["LEVEL_SEEDS", "main", "plan_world"]
 
-LEVELS = ("compound", "crowded", "mixed")
-# Each level's first seed: a third of the range each (mixed is easy/medium/hard by seed).
+LEVELS = ("compound", "crowded", "mixed", "tilted-without-pose")
+# Each level's first seed, 300 apart (mixed is easy/medium/hard by seed); at most MAX_PLANTS a level.
 LEVEL_SEEDS = {lvl: LEAF_VETO_VALIDATION_SEEDS.start + 300 * k for k, lvl in enumerate(LEVELS)}
+MAX_PLANTS = 100
+# The scene generator's difficulty for each level, and whether the camera reports its pose
+# (bench.seeds.BENCH_SETS: the tilted set reports none, the planner finds the vertical itself).
+_GENERATOR = {"compound": ("compound", True), "crowded": ("crowded", True), "mixed": (None, True),
+              "tilted-without-pose": ("tilted_nopose", False)}
 DEFAULT_VETOES = (0.0, 0.3, 0.4, 0.5, 0.6, 0.7)
 _CACHE_VERSION = 1
 
@@ -62,10 +67,11 @@ def _world(seed: int, level: str, cache: Path | None) -> Any:
         with open(path, "rb") as fh:  # a local pickle this bench wrote itself
             world: Any = pickle.load(fh)
         return world
-    generated = generate_scene(seed, None if level == "mixed" else level, calib)
+    difficulty, pose_reported = _GENERATOR[level]
+    generated = generate_scene(seed, difficulty, calib)
     scene = _WORKER["perception"].perceive(generated.pair.left_bgr, generated.pair.right_bgr, generated.calibration,
                                            scene_id=generated.name, plant_id=generated.name,
-                                           camera_pose=generated.camera_pose)
+                                           camera_pose=generated.camera_pose if pose_reported else None)
     world = GateWorld(generated.name, level, scene, physics_truth_from_scene(generated))
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -134,7 +140,8 @@ def summarise(rows: Sequence[dict[str, Any]], vetoes: Sequence[float]) -> dict[s
                 "failures": dict(Counter(r["plans"][m]["reason"] for r in sub if not r["plans"][m]["success"]))}
         pairs = {}
         for a, b in [("hybrid", "geometric"), ("neural", "geometric"), ("neural", "hybrid"),
-                     *((_key(v), "geometric") for v in vetoes if v > 0), *((_key(v), "hybrid") for v in vetoes if v > 0)]:
+                     *((_key(v), "geometric") for v in vetoes if v > 0), *((_key(v), "hybrid") for v in vetoes if v > 0),
+                     *(("neural", _key(v)) for v in vetoes if v > 0)]:
             cell: dict[str, Any] = {}
             for kind in ("leaf", "point"):
                 where = [r for r in sub if _differs(r["plans"][a], r["plans"][b]) == kind]
@@ -215,10 +222,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--cache", type=Path, default=None, help="folder keeping rendered+perceived plants")
     parser.add_argument("--out", type=Path, default=Path("bench/results/leaf_veto.json"))
+    parser.add_argument("--resummarise", action="store_true", help="only recount --out's plants and redraw its .md")
     args = parser.parse_args(argv)
-    if not 1 <= args.n <= 300 or args.workers < 1 or set(args.levels) - set(LEVELS) or \
+    if args.resummarise:
+        report = json.loads(args.out.read_text(encoding="utf-8"))
+        report["summary"] = summarise(report["plants"], report["vetoes"])
+        args.out.write_text(json.dumps(report, indent=1), encoding="utf-8")
+        args.out.with_suffix(".md").write_text(render_markdown(report), encoding="utf-8")
+        return 0
+    if not 1 <= args.n <= MAX_PLANTS or args.workers < 1 or set(args.levels) - set(LEVELS) or \
             any(not 0 <= v <= 1 for v in args.vetoes) or 0.0 not in args.vetoes:
-        print("leaf_veto_validation: --n 1..300, --workers ≥ 1, levels among compound,crowded,mixed, "
+        print(f"leaf_veto_validation: --n 1..{MAX_PLANTS}, --workers ≥ 1, levels among {','.join(LEVELS)}, "
               "vetoes in [0, 1] including 0 (the veto off, the baseline)", file=sys.stderr)
         return 2
     report = run(args)
