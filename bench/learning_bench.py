@@ -646,7 +646,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--gantries", type=int, default=2)
     parser.add_argument("--heldout", type=int, default=100, help="held-out plants (compound and crowded in turn)")
     parser.add_argument("--gate", type=int, default=20, help="plants of the gate's frozen simulated set")
-    parser.add_argument("--veto", type=float, default=0.5, help="leaf veto: S_ML below which a leaf is passed over")
+    parser.add_argument("--veto", type=float, default=GraspConfig().cnn_leaf_veto,
+                        help="leaf veto: S_ML below which a leaf is passed over (default: the grasp service's)")
     parser.add_argument("--epsilon", type=float, default=0.2)
     parser.add_argument("--budget", type=float, default=0.25)
     parser.add_argument("--teacher-weight", type=float, default=0.2)

@@ -81,7 +81,14 @@ class GraspConfig(BaseModel):
     static_cnn_weight: float = Field(0.3, ge=0, le=1, description="static mode: S = (1-w)·S_CV + w·S_ML")
     # Which validated candidate a plan executes beyond the greedy one, and how often (issue 11).
     exploration: ExplorationConfig = ExplorationConfig()
-    cnn_leaf_veto: float = Field(0.0, ge=0, le=1, description=(
+    # Chosen on validation plants only (`python -m bench.leaf_veto_validation --n 100`, seeds 24000–24999,
+    # shipped model graspcnn-fleet-r4-8b699b, judged by the grasp physics, 100 plants a level, paired).
+    # Veto off → 0.5: compound 61 → 62 % (2 wins : 1 loss), crowded 86 → 87 % (1 : 0), mixed 96 → 96 %
+    # (no leaf vetoed), tilted-without-pose 86 → 88 % (2 : 0); all 400: 82.2 → 83.2 % (5 : 1, p = 0.22),
+    # against geometric 81.5 % (11 : 4, p = 0.12). The only threshold of 0.3–0.7 no worse than off on
+    # every level and better on compound and crowded, by few plants: 0.45 and 0.6 lost to the veto off
+    # on compound (0 : 2, 1 : 4), so the gain is small and not yet significant (BENCHMARKS.md, issue 11).
+    cnn_leaf_veto: float = Field(0.5, ge=0, le=1, description=(
         "hybrid: a leaf whose best validated candidate has S_ML below this is passed over for the next "
         "ranked leaf (kept as the fallback); 0 turns the veto off"))
     gripper_clearance_radius_m: float = Field(0.015, gt=0, description="corridor radius above the point")

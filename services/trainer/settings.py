@@ -34,7 +34,8 @@ Trainer:
   judged by the grasp physics; the learning benchmark's gate set, bench/seeds.py), cached in
   ``<data_dir>/gate/physics``; 0 plants: no frozen test. ``GATE_FROZEN_TOLERANCE`` (0): how many
   fewer frozen plants the challenger may sample than the champion.
-- ``GATE_LEAF_VETO`` (0): the grasp service's ``cnn_leaf_veto`` the gate replays the models with.
+- ``GATE_LEAF_VETO`` (the grasp service's default ``GraspConfig.cnn_leaf_veto``, 0.5): the leaf veto the gate
+  replays the models with.
 - ``GATE_VAL_TOLERANCE`` (0.02), ``GATE_BENCH_TOLERANCE`` (0.05): the teacher-set gate's
   (`services.trainer.gate`, no longer what a job releases by).
 - ``TRAIN_MAX_EPOCHS`` (200), ``TRAIN_PATIENCE`` (15), ``TRAIN_MAX_WALL_TIME_S`` (none),
@@ -100,7 +101,8 @@ class TrainerSettings(ServiceSettings):
     physics_gate_plants: int = Field(default=20, ge=0)
     physics_gate_scale: float = Field(default=0.5, gt=0, le=1)
     gate_frozen_tolerance: int = Field(default=0, ge=0)
-    gate_leaf_veto: float = Field(default=0.0, ge=0, le=1)
+    # The gate replays the models as the grasp service plans: its default leaf veto unless set.
+    gate_leaf_veto: float = Field(default=GraspConfig.model_fields["cnn_leaf_veto"].default, ge=0, le=1)
     gate_val_tolerance: float = Field(default=0.02, ge=0, le=1)
     gate_bench_tolerance: float = Field(default=0.05, ge=0, le=1)
 
