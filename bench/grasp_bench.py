@@ -288,7 +288,8 @@ def _report(records: dict[JudgeMode, dict[str, list[GraspRecord]]], scenes: list
                        for mode in JUDGE_MODES} for name, subset in by_set.items()}
         methods[m.key] = {
             "label": m.label,
-            "config": None if m.config is None else m.config.model_dump(mode="json", include={"mode", "without", "cnn_cap"}),
+            "config": None if m.config is None else m.config.model_dump(
+                mode="json", include={"mode", "without", "cnn_cap", "cnn_leaf_veto"}),
             "metrics": sets["mixed"]["physics"],
             "metrics_image": sets["mixed"]["image"],
             "metrics_dense": sets["crowded"]["physics"] if "crowded" in sets else None,
@@ -341,13 +342,19 @@ def _osr_cell(m: dict[str, Any], paper: float | None) -> str:
     return f"{_cell(m['osr'], paper)}{interval}"
 
 
+def _leaf_veto(methods: dict[str, Any]) -> str:
+    veto = (methods.get("hybrid", {}).get("config") or {}).get("cnn_leaf_veto")
+    return "unrecorded" if veto is None else ("off" if veto == 0 else f"{veto:g}")
+
+
 def render_markdown(report: dict[str, Any]) -> str:
     """Tables 2 and 3 next to the paper's numbers, breakdowns, failures and the judge's criteria."""
     meta, methods = report["meta"], report["methods"]
     out = [f"## Grasp benchmark: {meta['n']} generated scenes (seeds {meta['seeds'][0]}–{meta['seeds'][1]}; "
            f"easy/medium/hard {meta['difficulty_counts']['easy']}/{meta['difficulty_counts']['medium']}/"
            f"{meta['difficulty_counts']['hard']}), model {meta['model_version']}, perception "
-           f"{meta['perception']['depth']} + {meta['perception']['segmentation']}",
+           f"{meta['perception']['depth']} + {meta['perception']['segmentation']}, hybrid leaf veto "
+           f"{_leaf_veto(methods)}",
            "", "Each cell: ours (paper). OSR with a 95 % bootstrap interval over scenes. ECH n = scenes in the "
            "edge-case subset for that method. PT = median `timing_ms.total` (decoded pair → grasp); "
            "grasp = median `timing_ms.grasp`.", "",

@@ -40,6 +40,8 @@ def test_bench_reports_the_mixed_and_the_crowded_sets_apart(tmp_path):
     assert "crowded set: 1 scenes" in md and "crowded canopy (extra set)" in md
     for key in TABLE2:
         assert report["methods"][key]["label"] in md
+    veto = GraspConfig().cnn_leaf_veto  # the report says which leaf veto its hybrid ran with
+    assert report["methods"]["hybrid"]["config"]["cnn_leaf_veto"] == veto and f"hybrid leaf veto {veto:g}" in md
     json.loads(report_json(report))  # the file it writes is valid JSON
 
 
