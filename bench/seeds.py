@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 __all__ = ["TRAINING_SEEDS", "TEST_SEEDS", "VALIDATION_SEEDS", "STACK_SEEDS", "LEARNING_FLEET_SEEDS",
            "LEARNING_HELDOUT_SEEDS", "LEARNING_GATE_SEEDS", "LEAF_SEG_TRAINING_SEEDS",
-           "LEAF_SEG_HELDOUT_SEEDS", "BenchSet", "BENCH_SETS", "RESERVED_SEEDS"]
+           "LEAF_SEG_HELDOUT_SEEDS", "LEAF_VETO_VALIDATION_SEEDS", "BenchSet", "BENCH_SETS", "RESERVED_SEEDS"]
 
 TRAINING_SEEDS = range(1000, 2000)  # the CNN's teacher data; the trainer's frozen validation 1900–1939 is inside
 TEST_SEEDS = range(9001, 9011)  # unit and integration tests
@@ -28,6 +28,10 @@ LEARNING_GATE_SEEDS = range(32000, 32200)  # also the trainer service's frozen p
 # weights are checked on in tests/unit/test_learned_segmentation.py.
 LEAF_SEG_TRAINING_SEEDS = range(63000, 64000)
 LEAF_SEG_HELDOUT_SEEDS = range(64000, 64100)
+# bench/leaf_veto_validation.py: where the grasp service's leaf veto threshold is chosen. A slice of
+# VALIDATION_SEEDS that bench/validation.py's twins (20000–23999) and learning_headroom never use.
+LEAF_VETO_VALIDATION_SEEDS = range(24000, 25000)
+assert VALIDATION_SEEDS.start <= LEAF_VETO_VALIDATION_SEEDS.start and LEAF_VETO_VALIDATION_SEEDS.stop <= VALIDATION_SEEDS.stop
 
 
 @dataclass(frozen=True)
