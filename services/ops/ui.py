@@ -218,7 +218,7 @@ def models(view: TrainerView) -> str:
     if last_change is not None:
         history += (f" (last: {last_change.get('action')} to {last_change.get('version')}, "
                     f"{str(last_change.get('at', ''))[:19]}, {last_change.get('reason') or 'no reason given'})")
-    return (f'<p>Champion <b data-testid="champion">{esc(view.champion)}</b>, challenger {esc(view.challenger)}; '
+    return (f'<p>Champion <b data-testid="champion">{esc(view.champion)}</b>, challenger {esc(view.challenger) or "none"}; '
             f"releases: {esc(history)}</p>"
             f"<table><thead><tr><th>version</th><th>model</th><th>aliases</th><th>created</th></tr></thead>"
             f"<tbody>{''.join(rows)}</tbody></table>"
