@@ -64,6 +64,10 @@ TINY_RECIPE = {
     "LEAFGRASP_TRAINER_TRAIN_AUGMENT_COPIES": "0",
     "LEAFGRASP_TRAINER_GATE_VAL_TOLERANCE": "1.0",
     "LEAFGRASP_TRAINER_GATE_BENCH_TOLERANCE": "1.0",
+    # The release gate (fleet_gate): one frozen physics plant, one plant of tolerance — the tiny
+    # test model's S_ML means nothing, and this test is about who releases, not what.
+    "LEAFGRASP_TRAINER_PHYSICS_GATE_PLANTS": "1",
+    "LEAFGRASP_TRAINER_GATE_FROZEN_TOLERANCE": "1",
     "LEAFGRASP_API_TOKEN": TOKEN,
 }
 
