@@ -8,7 +8,13 @@ is lost is never sent twice. Safety: no motion before homing, none outside `Work
 none on a status older than `status_max_age_s`; an alarm, an unexpected reset or a lost port
 fails whatever is in flight and leaves the machine unhomed.
 
-Threads: a reader (dispatches every line, reconnects after a port loss) and a status poller.
+Bounded queue: grbl has no host watchdog, so a line it accepted runs to its end even after the
+host died. Moves are therefore streamed as segments of at most `max_segment_mm`, and a segment is
+sent only while the travel queued ahead of the reported position stays within
+`max_queued_travel_mm` (see `grbl_stream`): a host that dies leaves at most that much behind.
+
+Threads: a reader (dispatches every line, reconnects after a port loss), a status poller and a
+streamer (sends the segments of queued moves; it dies with the process, which is the point).
 """
 
 from __future__ import annotations
@@ -23,12 +29,14 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
+from typing import cast
 
 import serial
 from pydantic import BaseModel, ConfigDict, Field
 
 from services.motion.errors import ControllerReset, GrblAlarm, GrblCommandError, MotionHeld
 from services.motion.gantry import CommandAck, GantryController, GantryEvent, GantryStatus
+from services.motion.grbl_stream import Segment, queued_travel, split_move
 from shared.errors import BadInput, DeviceError, DeviceNotConnected, DeviceTimeout, UnsafeCommand
 from shared.machine.limits import MachinePose, WorkspaceLimits
 from shared.protocols import grbl
@@ -65,6 +73,17 @@ class GrblConfig(BaseModel):
     reconnect_backoff_initial_s: float = Field(default=0.1, gt=0)
     reconnect_backoff_max_s: float = Field(default=2.0, gt=0)
     command_id_prefix: str = "grbl"
+    # What a dead host can leave the controller to run. The driver's fastest feed (travel moves,
+    # 15000 mm/min = 250 mm/s) must not starve between 5 Hz status reports: after a top-up at
+    # least W - L is queued, 0.2 s of travel (50 mm) later W - L - 50 must still cover grbl's
+    # stopping distance v²/2a = 250² / (2 × 500 mm/s², the twin's $120) = 62.5 mm or its planner
+    # slows the machine down; a further 0.2 s of margin for a late report under load: W - L ≥
+    # 162.5 mm. With four segments (L = W / 4) that is W ≥ 217 mm: 240 mm and 60 mm segments.
+    # At 20000 mm/min (333 mm/s, the feed limit) a real grbl would dip a little between reports.
+    max_queued_travel_mm: float = Field(
+        default=240.0, gt=0, description="most travel sent but not yet executed (mm; degrees count as mm)"
+    )
+    max_segment_mm: float = Field(default=60.0, gt=0, description="longest line a move is sent as")
 
 
 @dataclass(eq=False)
@@ -81,12 +100,25 @@ class _Pending:
     acked_at: float = 0.0
     abandoned: bool = False
     epoch: int = 0
+    acked_status_seq: int = -1  # status reports received before this line's answer
 
     def finish(self, result: grbl.GrblLine | DeviceError, now: float) -> None:
         if not self.done.is_set():
             self.result = result
             self.acked_at = now
             self.done.set()
+
+
+@dataclass(eq=False)
+class _Stream:
+    """One call's segments, sent in order by the streamer thread."""
+
+    segments: list[Segment]
+    deadline: float
+    epoch: int
+    sent: int = 0  # segments sent so far
+    error: DeviceError | None = None
+    finished: bool = False  # every segment sent and acknowledged, or `error`
 
 
 class GrblDriver(GantryController):
@@ -101,10 +133,12 @@ class GrblDriver(GantryController):
         self._serial: serial.Serial | None = None
         self._cond = threading.Condition()
         self._send_lock = threading.Lock()
+        self._queue_lock = threading.Lock()  # one move at a time is split from the planned end
         self._write_lock = threading.Lock()
         self._closing = threading.Event()
         self._reader: threading.Thread | None = None
         self._poller: threading.Thread | None = None
+        self._streamer: threading.Thread | None = None
         self._rx_buf = bytearray()
         self._ids = itertools.count(1)
         # Everything below is guarded by _cond.
@@ -126,6 +160,13 @@ class GrblDriver(GantryController):
         self._interruption: DeviceError | None = None
         self._expect_banner = False
         self._needs_resync = False
+        self._last_ack_status_seq = 0
+        # Streaming (guarded by _cond): moves waiting for the streamer, segments sent and not yet
+        # behind the machine, and where the last move queued ends (None: ask the controller).
+        self._streams: deque[_Stream] = deque()
+        self._in_flight_segments: deque[Segment] = deque()
+        self._planned_end: tuple[float, ...] | None = None
+        self._stream_error: DeviceError | None = None
         self.reconnect_attempt = 0  # > 0 while the reader is reconnecting after a lost port
 
     # ---- lifecycle -------------------------------------------------------------------------
@@ -164,8 +205,10 @@ class GrblDriver(GantryController):
             self._link_up = True
         self._reader = threading.Thread(target=self._reader_main, name="grbl-reader", daemon=True)
         self._poller = threading.Thread(target=self._poller_main, name="grbl-status-poller", daemon=True)
+        self._streamer = threading.Thread(target=self._streamer_main, name="grbl-streamer", daemon=True)
         self._reader.start()
         self._poller.start()
+        self._streamer.start()
         self._emit_event("connected", f"{self.config.port}: rx budget {self._rx_budget} bytes")
 
     def close(self) -> None:
@@ -173,6 +216,7 @@ class GrblDriver(GantryController):
         with self._cond:
             self._link_up = False
             self._fail_pending_locked(DeviceNotConnected("gantry driver closed"))
+            self._fail_streams_locked(DeviceNotConnected("gantry driver closed"))
             self._cond.notify_all()
             ser, self._serial = self._serial, None
         if ser is not None:
@@ -183,10 +227,12 @@ class GrblDriver(GantryController):
     def _stop_threads(self) -> None:
         self._closing.set()
         current = threading.current_thread()
-        for thread in (self._reader, self._poller):
+        with self._cond:
+            self._cond.notify_all()  # the streamer waits on it
+        for thread in (self._reader, self._poller, self._streamer):
             if thread is not None and thread is not current:
                 thread.join(timeout=3.0)
-        self._reader = self._poller = None
+        self._reader = self._poller = self._streamer = None
 
     # ---- state -----------------------------------------------------------------------------
 
@@ -218,6 +264,8 @@ class GrblDriver(GantryController):
                 raise self._interruption or ControllerReset("gantry interrupted right after homing")
             self._homed = True
             self._alarm = None
+            self._planned_end = None
+            self._stream_error = None
             # Reports from before this ok still show the pre-homing Alarm state; ignore them.
             self._homed_seq = self._status_seq
         # Units and distance mode are modal and a reset restores the defaults; set them anyway.
@@ -253,11 +301,24 @@ class GrblDriver(GantryController):
         timeout_s: float | None = None,
         command_id: str | None = None,
     ) -> CommandAck:
+        """The controller gets the move as segments (see the module docstring); the ack is the
+        first segment's, under the move's command id and line. wait=False returns once that one
+        is queued: the streamer thread sends the rest, within `max_queued_travel_mm`."""
         axes = _axes_of(target)
         feed = self.config.default_feed_mm_per_min if feed_mm_per_min is None else feed_mm_per_min
         self._check_motion(axes, feed)
-        line = self._motion_line(axes, feed, rapid)
-        ack = self._await(self._submit(line, command_id=command_id), self.config.command_timeout_s)
+        cid = command_id or self._next_id()
+        deadline = time.monotonic() + (timeout_s or self.config.motion_timeout_s)
+        stream = self._queue_stream([(axes, self._motion_line(axes, feed, rapid), cid)], feed, rapid, deadline)
+        try:
+            first = self._await_sent(stream, 0, deadline)
+            ack = self._await(first, self.config.command_timeout_s)
+        except MotionHeld:
+            raise  # the streamer keeps the rest of the move for a resume
+        except DeviceError as exc:
+            self._abandon_stream(stream, exc)
+            raise
+        ack = CommandAck(cid, stream.segments[-1].line, ack.sent_at_monotonic_s, ack.acked_at_monotonic_s)
         if wait:
             self.wait_idle(timeout_s=timeout_s)
         return ack
@@ -269,23 +330,30 @@ class GrblDriver(GantryController):
         feed_mm_per_min: float,
         timeout_s: float | None = None,
     ) -> list[CommandAck]:
+        """One ack per target (its first segment's, under the target's line); returns once the
+        last segment is queued, which with the bounded queue is near the path's end. A hold seen
+        meanwhile raises `MotionHeld` (the streamer keeps the rest for a resume)."""
         moves = [_axes_of(t) for t in targets]
         for axes in moves:
             self._check_motion(axes, feed_mm_per_min)
-        lines = [self._motion_line(axes, feed_mm_per_min, False) for axes in moves]
         deadline = time.monotonic() + (timeout_s or self.config.motion_timeout_s)
-        entries: list[_Pending] = []
-        checked = 0
-        for line in lines:
-            self._check_state_for_motion()
-            while checked < len(entries) and entries[checked].done.is_set():
-                if not isinstance(entries[checked].result, grbl.Ok):
-                    break
-                checked += 1
-            if checked < len(entries) and entries[checked].done.is_set():
-                break  # stop streaming after a refused line; its error is raised below
-            entries.append(self._submit(line, deadline=deadline))
-        return [self._await(e, max(0.0, deadline - time.monotonic())) for e in entries]
+        planned = [(axes, self._motion_line(axes, feed_mm_per_min, False), self._next_id()) for axes in moves]
+        stream = self._queue_stream(planned, feed_mm_per_min, False, deadline)
+        try:
+            self._await_sent(stream, len(stream.segments) - 1, deadline)
+            acks: list[CommandAck] = []
+            for _axes, line, cid in planned:
+                mine = [s for s in stream.segments if s.command_id == cid or s.command_id.startswith(cid + ".")]
+                first = self._await(mine[0].entry, max(0.0, deadline - time.monotonic()))
+                for seg in mine[1:]:
+                    self._await(seg.entry, max(0.0, deadline - time.monotonic()))
+                acks.append(CommandAck(cid, line, first.sent_at_monotonic_s, first.acked_at_monotonic_s))
+        except MotionHeld:
+            raise  # the streamer keeps the rest of the move for a resume
+        except DeviceError as exc:
+            self._abandon_stream(stream, exc)
+            raise
+        return acks
 
     def jog(
         self, target: Mapping[str, float], *, feed_mm_per_min: float, command_id: str | None = None
@@ -293,6 +361,9 @@ class GrblDriver(GantryController):
         axes = _axes_of(target)
         self._check_motion(axes, feed_mm_per_min)
         line = f"$J=G90 G21 {grbl.format_axis_words(axes)} F{grbl.format_number(feed_mm_per_min, 1)}"
+        self._await_streams_sent(time.monotonic() + self.config.command_timeout_s)
+        with self._cond:
+            self._planned_end = None  # a jog may be cancelled anywhere on its way
         return self._await(self._submit(line, command_id=command_id), self.config.command_timeout_s)
 
     def dwell(self, seconds: float, *, command_id: str | None = None) -> CommandAck:
@@ -300,8 +371,10 @@ class GrblDriver(GantryController):
         if not (math.isfinite(seconds) and 0 <= seconds <= 60):
             raise BadInput(f"dwell must be 0..60 s, got {seconds}")
         self._check_state_for_motion()
+        deadline = time.monotonic() + self.config.motion_timeout_s
+        self._await_streams_sent(deadline)  # after the moves queued before it, as grbl would
         entry = self._submit(f"G4 P{grbl.format_number(seconds, 3)}", command_id=command_id)
-        return self._await(entry, self.config.motion_timeout_s)
+        return self._await(entry, max(0.0, deadline - time.monotonic()))
 
     def wait_idle(self, *, timeout_s: float | None = None) -> GantryStatus:
         deadline = time.monotonic() + (timeout_s or self.config.motion_timeout_s)
@@ -314,17 +387,21 @@ class GrblDriver(GantryController):
                     raise self._interruption or ControllerReset("gantry controller was interrupted")
                 if not self._link_up:
                     raise DeviceNotConnected("gantry not connected")
+                if self._stream_error is not None:
+                    error, self._stream_error = self._stream_error, None
+                    raise error
                 st = self._status
                 # Only a report that arrived after this call began counts: an older Idle may
-                # predate the moves just queued.
-                if st is not None and self._status_seq > seq0:
+                # predate the moves just queued. Nor one from before the last answer: the
+                # streamer may have sent a segment after it.
+                if st is not None and self._status_seq > max(seq0, self._last_ack_status_seq):
                     if st.state == MachineState.ALARM:
                         # No latched ALARM:N means the homing lock: grblHAL's alarm 11.
                         code = 11 if self._alarm is None else self._alarm
                         raise GrblAlarm(code, grbl.alarm_text(code))
                     if st.state in (MachineState.HOLD, MachineState.DOOR):
                         raise MotionHeld(f"motion held ({st.state.value}); resume or cancel explicitly")
-                    if st.state == MachineState.IDLE and not self._pending:
+                    if st.state == MachineState.IDLE and not self._pending and not self._streams:
                         break
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
@@ -439,6 +516,235 @@ class GrblDriver(GantryController):
         if rapid:
             return f"G90 G0 {words}"
         return f"G90 G1 {words} F{grbl.format_number(feed, 1)}"
+
+    def _line_from_words(self, words: str, feed: float, rapid: bool) -> str:
+        return f"G90 G0 {words}" if rapid else f"G90 G1 {words} F{grbl.format_number(feed, 1)}"
+
+    # ---- streaming (bounded queue) ---------------------------------------------------------
+
+    def _queue_stream(
+        self, moves: list[tuple[dict[str, float], str, str]], feed: float, rapid: bool, deadline: float
+    ) -> _Stream:
+        """Split `moves` (target, its line, its command id) from where the last queued move ends
+        and hand them to the streamer."""
+        axes = self._controller_axes or self.config.axes
+        with self._queue_lock:
+            start = self._planned_start(axes, deadline)
+            segments: list[Segment] = []
+            for target, line, cid in moves:
+                segs = split_move(
+                    start,
+                    target,
+                    axes=axes,
+                    max_segment_mm=min(self.config.max_segment_mm, self.config.max_queued_travel_mm),
+                    line_for=lambda words: self._line_from_words(words, feed, rapid),
+                    final_line=line,
+                    command_id=cid,
+                )
+                segments += segs
+                start = segs[-1].end
+            with self._cond:
+                stream = _Stream(segments, deadline, self._epoch)
+                self._streams.append(stream)
+                self._planned_end = start
+                self._cond.notify_all()
+        return stream
+
+    def _planned_start(self, axes: str, deadline: float) -> tuple[float, ...]:
+        with self._cond:
+            if self._planned_end is not None and len(self._planned_end) == len(axes):
+                return self._planned_end
+            seq0 = max(self._status_seq, self._last_ack_status_seq)
+        # Unknown after homing, a jog or an interruption: ask now rather than wait for a poll.
+        self._write(grbl.STATUS_QUERY)
+        with self._cond:
+            while self._status_seq <= seq0 or self._status is None:
+                remaining = min(deadline, time.monotonic() + self.config.command_timeout_s) - time.monotonic()
+                if remaining <= 0:
+                    raise DeviceTimeout("no gantry status report to plan the move from")
+                self._cond.wait(remaining)
+            position = self._status.position(axes)
+            if position is None:
+                raise DeviceError("gantry status reports carry no machine position (MPos); cannot stream")
+            return grbl.positions_to_tuple(position, axes)
+
+    def _await_sent(self, stream: _Stream, index: int, deadline: float) -> _Pending:
+        """Wait until segment `index` of `stream` is sent; a hold seen meanwhile raises."""
+        with self._cond:
+            seq0 = self._status_seq
+            while True:
+                entry = stream.segments[index].entry
+                if entry is not None:
+                    return cast(_Pending, entry)
+                if stream.error is not None:
+                    self._consume_stream_error_locked(stream)
+                    raise stream.error
+                self._raise_if_held_locked(seq0)
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise DeviceTimeout(f"gantry move {stream.segments[index].command_id} not sent within its budget")
+                self._cond.wait(remaining)
+
+    def _await_streams_sent(self, deadline: float) -> None:
+        """Lines other than moves go after every segment queued before them."""
+        with self._cond:
+            seq0 = self._status_seq
+            while any(s.sent < len(s.segments) for s in self._streams):
+                self._raise_if_held_locked(seq0)
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise DeviceTimeout("queued gantry moves not sent within the budget")
+                self._cond.wait(remaining)
+
+    def _raise_if_held_locked(self, seq0: int) -> None:
+        st = self._status
+        if st is not None and self._status_seq > seq0 and st.state in (MachineState.HOLD, MachineState.DOOR):
+            raise MotionHeld(f"motion held ({st.state.value}); resume or cancel explicitly")
+
+    def _abandon_stream(self, stream: _Stream, exc: DeviceError) -> None:
+        """The caller gave up on `stream` (and raises `exc`): nothing more of it is sent."""
+        with self._cond:
+            if not stream.finished:
+                self._finish_stream_locked(stream, exc)
+            self._consume_stream_error_locked(stream)
+
+    def _consume_stream_error_locked(self, stream: _Stream) -> None:
+        if self._stream_error is stream.error:
+            self._stream_error = None  # the caller raises it; wait_idle must not raise it again
+
+    def _finish_stream_locked(self, stream: _Stream, error: DeviceError | None) -> None:
+        stream.finished = True
+        stream.error = error
+        with contextlib.suppress(ValueError):
+            self._streams.remove(stream)
+        if error is not None:
+            # The moves queued after it start where it would have ended: they go too.
+            for later in list(self._streams):
+                later.finished, later.error = True, error
+            self._streams.clear()
+            self._planned_end = None
+            if stream.epoch == self._epoch:
+                self._stream_error = error  # an interruption is reported by the epoch instead
+            log.error("gantry: stream of %s stopped: %s", stream.segments[0].command_id, error)
+        self._cond.notify_all()
+
+    def _fail_streams_locked(self, exc: DeviceError) -> None:
+        for stream in self._streams:
+            stream.finished, stream.error = True, exc
+        self._streams.clear()
+        self._in_flight_segments.clear()
+        self._planned_end = None
+
+    def _stream_failure_locked(self, stream: _Stream, now: float) -> DeviceError | None:
+        if stream.epoch != self._epoch:
+            return self._interruption or ControllerReset("gantry controller was interrupted")
+        if not self._link_up:
+            return DeviceNotConnected("gantry not connected")
+        for seg in stream.segments[: stream.sent]:
+            entry = cast(_Pending, seg.entry)
+            if entry.done.is_set():
+                if isinstance(entry.result, DeviceError):
+                    return entry.result
+                if isinstance(entry.result, grbl.ErrorLine):
+                    return GrblCommandError(
+                        entry.result.code, entry.result.text, command_id=entry.command_id, line=entry.line
+                    )
+            elif now > stream.deadline or self._ack_lost_locked(entry, now):
+                try:
+                    self._cond.release()  # _await takes the lock itself
+                    self._await(entry, 0.0)
+                except DeviceError as exc:
+                    return exc
+                finally:
+                    self._cond.acquire()
+        if now > stream.deadline:
+            return DeviceTimeout(f"gantry move {stream.segments[0].command_id} not sent within its budget")
+        return None
+
+    def _ack_lost_locked(self, entry: _Pending, now: float) -> bool:
+        """A segment's ``ok`` is lost when, well after it was sent, a report shows the RX buffer
+        empty (the line was parsed) and the planner not full (so grbl was not holding the line
+        back, as it does while its planner is full — in a feed hold, say): its ok came first."""
+        timeout_s = self.config.command_timeout_s
+        st = self._status
+        return (
+            st is not None
+            and now - entry.sent_at > timeout_s
+            and self._status_at > entry.sent_at + timeout_s / 2
+            and st.rx_bytes_free is not None
+            and st.rx_bytes_free >= self._rx_budget
+            and st.planner_blocks_free is not None
+            and st.planner_blocks_free > 0
+        )
+
+    def _window_allows_locked(self, seg: Segment) -> bool:
+        """Whether sending `seg` keeps the travel queued ahead of the machine within bound."""
+        segs = self._in_flight_segments
+        st = self._status
+        axes = self._controller_axes or self.config.axes
+        position = None if st is None else st.position(axes)
+        if st is not None and st.state == MachineState.IDLE:
+            # Idle: every line answered before this report has run.
+            while segs and segs[0].entry.done.is_set() and segs[0].entry.acked_status_seq < self._status_seq:
+                segs.popleft()
+        ahead = sum(s.length_mm for s in segs)
+        if segs and position is not None:
+            behind, ahead = queued_travel(segs, grbl.positions_to_tuple(position, axes))
+            for _ in range(behind):
+                segs.popleft()
+        return not segs or ahead + seg.length_mm <= self.config.max_queued_travel_mm + 1e-9
+
+    def _streamer_main(self) -> None:
+        while not self._closing.is_set():
+            try:
+                self._stream_once()
+            except Exception as exc:  # a bug here must not leave moves waiting on a dead thread
+                log.exception("gantry streamer failed")
+                with self._cond:
+                    self._fail_streams_locked(DeviceError(f"gantry streamer failed: {exc}"))
+                    self._stream_error = DeviceError(f"gantry streamer failed: {exc}")
+                    self._cond.notify_all()
+                self._closing.wait(0.1)  # no busy loop on a bug that repeats
+
+    def _stream_once(self) -> None:
+        """One step of the streamer: finish, fail, wait, or send the next segment."""
+        with self._cond:
+            stream = self._streams[0] if self._streams else None
+            if stream is None:
+                self._cond.wait(0.5)
+                return
+            now = time.monotonic()
+            failure = self._stream_failure_locked(stream, now)
+            if stream.finished:
+                return
+            if failure is not None:
+                self._finish_stream_locked(stream, failure)
+                return
+            wait_s = max(0.0, min(0.5, stream.deadline - now))
+            if stream.sent == len(stream.segments):
+                if all(cast(_Pending, s.entry).done.is_set() for s in stream.segments):
+                    self._finish_stream_locked(stream, None)
+                else:
+                    self._cond.wait(wait_s)
+                return
+            seg = stream.segments[stream.sent]
+            if not self._window_allows_locked(seg):
+                self._cond.wait(wait_s)
+                return
+        try:
+            entry = self._submit(seg.line, command_id=seg.command_id, deadline=stream.deadline)
+        except (DeviceError, BadInput) as exc:
+            error = exc if isinstance(exc, DeviceError) else DeviceError(exc.message)
+            with self._cond:
+                if not stream.finished:
+                    self._finish_stream_locked(stream, error)
+            return
+        with self._cond:
+            seg.entry = entry
+            stream.sent += 1
+            if entry.epoch == self._epoch and not stream.finished:
+                self._in_flight_segments.append(seg)
+            self._cond.notify_all()
 
     # ---- sending ---------------------------------------------------------------------------
 
@@ -584,6 +890,7 @@ class GrblDriver(GantryController):
         self._interruption = exc
         self._epoch += 1
         self._fail_pending_locked(exc)
+        self._fail_streams_locked(exc)
         self._cond.notify_all()
 
     def _dispatch(self, text: str) -> None:
@@ -601,6 +908,7 @@ class GrblDriver(GantryController):
                 if self._pending:
                     entry = self._pending.popleft()
                     self._in_flight_bytes -= entry.nbytes
+                    entry.acked_status_seq = self._last_ack_status_seq = self._status_seq
                     if entry.abandoned:
                         log.warning("gantry: late %s for abandoned command %s", text, entry.command_id)
                     entry.finish(parsed, now)
@@ -805,6 +1113,8 @@ class GrblDriver(GantryController):
             self._pending.clear()
             self._in_flight_bytes = 0
             self._needs_resync = False
+            self._in_flight_segments.clear()
+            self._planned_end = None
         log.info(
             "gantry handshake on %s: axes %s, rx buffer %d bytes, planner %s blocks, state %s",
             self.config.port,

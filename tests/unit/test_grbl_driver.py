@@ -165,6 +165,8 @@ def test_thousand_lines_one_ack_each_in_order_within_rx_budget(
     homed: GrblDriver, emulator: GrblEmulator
 ) -> None:
     targets = [{"X": 100.0 + 0.5 * i} for i in range(1000)]
+    # From the first target, so that no line is longer than a segment and each goes as it is.
+    homed.move_to({"X": 100.0}, feed_mm_per_min=20000)
     before = emulator.snapshot_stats()
     acks = homed.move_path(targets, feed_mm_per_min=20000, timeout_s=30)
     homed.wait_idle(timeout_s=30)
