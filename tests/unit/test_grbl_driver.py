@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import math
+import os
+import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
 import serial
@@ -318,10 +324,12 @@ def test_unexpected_banner_fails_in_flight_and_never_resumes(
 ) -> None:
     homed.move_to({"X": 600.0}, feed_mm_per_min=6000, wait=False)
     wait_for(lambda: emulator.position()["X"] > 1.0, what="motion")
-    before = len(emulator.snapshot_stats().lines)
     emulator.power_cycle()
     with pytest.raises(ControllerReset, match="unexpected"):
         homed.wait_idle(timeout_s=2)
+    # Counted once the driver has seen the reset: the streamer may have sent a segment of the
+    # move before the banner reached it, never one after.
+    before = len(emulator.snapshot_stats().lines)
     assert not homed.status().homed
     with pytest.raises(UnsafeCommand):
         homed.move_to({"X": 600.0})
@@ -377,3 +385,84 @@ def test_settings_are_send_response(homed: GrblDriver, emulator: GrblEmulator) -
     assert homed.settings[110] == "25000.000"
     with pytest.raises(BadInput):
         homed.write_setting(1, "5\n$H")
+
+
+# ---- bounded queue: what a dead host leaves the controller to run ---------------------------
+
+
+def queued_mm(emu: GrblEmulator) -> float:
+    """Travel the emulator has accepted and not yet run (the block running and the planner)."""
+    return emu._call(lambda: math.dist(emu._position(time.monotonic()), emu._planned_end()))
+
+
+def test_long_move_is_streamed_with_a_bounded_queue_and_no_stutter(
+    homed: GrblDriver, emulator: GrblEmulator
+) -> None:
+    cfg = homed.config
+    before = len(emulator.snapshot_stats().lines)
+    start = time.monotonic()
+    homed.move_to({"X": 1500.0}, feed_mm_per_min=15000, wait=False)  # 1500 mm at 250 mm/s: 6 s
+    peak, dry = 0.0, 0
+    while emulator.position()["X"] < 1499.0 and time.monotonic() - start < 20:
+        peak = max(peak, queued_mm(emulator))
+        dry += emulator.state == MachineState.IDLE  # the queue ran out mid-move
+        time.sleep(0.01)
+    status = homed.wait_idle(timeout_s=20)
+    elapsed = time.monotonic() - start
+    lines = emulator.snapshot_stats().lines[before:]
+    assert status.position["X"] == pytest.approx(1500.0)
+    assert len(lines) == math.ceil(1500.0 / cfg.max_segment_mm) and lines[-1] == "G90 G1 X1500.000 F15000.0"
+    assert cfg.max_queued_travel_mm - cfg.max_segment_mm - 1.0 < peak <= cfg.max_queued_travel_mm + 1e-6
+    assert dry == 0, f"the machine stopped {dry} times waiting for segments"
+    assert elapsed < 6.0 * 1.25, f"{elapsed:.2f} s for a 6 s move"
+
+
+def test_hold_keeps_the_rest_of_a_streamed_move_for_a_resume(homed: GrblDriver, emulator: GrblEmulator) -> None:
+    homed.move_to({"X": 900.0}, feed_mm_per_min=15000, wait=False)
+    wait_for(lambda: emulator.position()["X"] > 100.0, what="motion")
+    homed.stop()
+    wait_for(lambda: homed.status().state == MachineState.HOLD, what="hold")
+    sent = len(emulator.snapshot_stats().lines)
+    with pytest.raises(MotionHeld):
+        homed.wait_idle(timeout_s=2)
+    assert len(emulator.snapshot_stats().lines) == sent  # nothing more is sent while held
+    assert queued_mm(emulator) <= homed.config.max_queued_travel_mm + 1e-6
+    homed.resume()
+    assert homed.wait_idle(timeout_s=10).position["X"] == pytest.approx(900.0)
+
+
+_DRIVER_THEN_DIE = """
+import sys
+from services.motion.grbl_driver import GrblConfig, GrblDriver
+driver = GrblDriver(GrblConfig(port=sys.argv[1], banner_wait_s=0.05))
+driver.connect()
+driver.home()
+driver.move_to({"X": 2900.0}, feed_mm_per_min=15000, wait=False)
+print("moving", flush=True)
+sys.stdin.read()  # until the test kills this process
+"""
+
+
+def test_a_driver_process_killed_mid_move_leaves_at_most_the_bound(emulator: GrblEmulator) -> None:
+    """SIGKILL of the host process (no stop byte, no close): the controller runs what it has
+    queued and stops, within `max_queued_travel_mm`, far short of the 2900 mm target."""
+    bound = GrblConfig(port="unused").max_queued_travel_mm
+    root = Path(__file__).resolve().parents[2]
+    with subprocess.Popen(
+        [sys.executable, "-c", _DRIVER_THEN_DIE, emulator.port],
+        cwd=root, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        env={**os.environ, "PYTHONPATH": str(root)},
+    ) as child:
+        try:
+            assert child.stdout is not None and child.stdout.readline().strip() == "moving"
+            wait_for(lambda: emulator.position()["X"] > 600.0, timeout_s=10, what="the move under way")
+            at_kill = emulator.position()["X"]
+            os.kill(child.pid, signal.SIGKILL)
+            child.wait(timeout=5)
+        finally:
+            if child.poll() is None:
+                child.kill()
+    wait_for(lambda: emulator.state == MachineState.IDLE, timeout_s=5, what="the controller to stop")
+    travelled = emulator.position()["X"] - at_kill
+    print(f"travel after the kill: {travelled:.1f} mm (bound {bound} mm)")
+    assert 0.0 <= travelled <= bound + 1e-6, f"{travelled:.1f} mm after the kill (bound {bound} mm)"
