@@ -51,6 +51,11 @@ class MotionSettings(ServiceSettings):
     )
     gantry_reconnect_backoff_initial_s: float = Field(0.1, gt=0, description="after a lost gantry port; doubles")
     gantry_reconnect_backoff_max_s: float = Field(2.0, gt=0, description="cap of that delay; it never gives up")
+    gantry_max_queued_travel_mm: float = Field(
+        240.0, gt=0, description="most travel the controller may have queued: what it still runs if motion dies "
+        "(grbl has no host watchdog); the reasoning is at GrblConfig.max_queued_travel_mm"
+    )
+    gantry_max_segment_mm: float = Field(60.0, gt=0, description="long moves are sent as lines of at most this")
     connect_retry_s: float = Field(0.5, gt=0, description="first reconnect delay; doubles per failure")
     connect_retry_max_s: float = Field(5.0, gt=0, description="reconnect delay cap; retries never stop")
     gripper_link_check_s: float = Field(

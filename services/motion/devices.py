@@ -27,6 +27,8 @@ def make_gantry(settings: MotionSettings) -> GantryController:
                 homing_timeout_s=settings.home_timeout_s,
                 reconnect_backoff_initial_s=settings.gantry_reconnect_backoff_initial_s,
                 reconnect_backoff_max_s=settings.gantry_reconnect_backoff_max_s,
+                max_queued_travel_mm=settings.gantry_max_queued_travel_mm,
+                max_segment_mm=settings.gantry_max_segment_mm,
             )
         )
     raise BadInput(f"unknown gantry driver {settings.gantry_driver!r}")

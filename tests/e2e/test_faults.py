@@ -34,6 +34,7 @@ import asyncio
 import contextlib
 import dataclasses
 import json
+import math
 import os
 import re
 import signal
@@ -53,6 +54,7 @@ import httpx
 import numpy as np
 import pytest
 
+from services.motion.config import MotionSettings
 from services.site.stack import StackLayout, gantry_ports, stack_specs
 from services.site.supervisor import ChildSpec, Supervisor
 from services.site.up import ensure_keys
@@ -583,17 +585,23 @@ def test_motion_kill_9_mid_job_recovers_its_job_store_and_outbox(site: Site) -> 
     _poll(lambda: len(_job(s, job_id)["cycles"]) >= 1, 180, "the first cycle recorded")
     pid = s.stack.pid(f"{GID}-motion")
     assert pid is not None
+    # Killed mid-move: as the job's cycle for the second plant travels there (at travel feed).
+    _poll(lambda: _gantry(s)["state"] == "Run", 60, "the gantry moving", interval_s=0.02)
     t_kill = time.monotonic()
     os.kill(pid, signal.SIGKILL)
     # What the controller does with nobody on the host: grbl has no host watchdog, so whatever
     # motion had queued before it died still runs (the heartbeat lease lived in that process).
-    at_kill = s.http.get(f"{s.sim}/v1/world", params={"attempts_limit": 0}).json()["gantry"]
+    # The driver keeps that below `max_queued_travel_mm`; the state is read right after the kill.
+    at_kill = _gantry(s)
     _poll(lambda: s.stack.pid(f"{GID}-motion") not in (None, pid) and s.stack.alive(f"{GID}-motion"), 60,
           "motion restarted")
     _poll(lambda: _is_ready(s, s.motion), 120, "motion ready again")
     ready_s = time.monotonic() - t_kill
-    at_ready = s.http.get(f"{s.sim}/v1/world", params={"attempts_limit": 0}).json()["gantry"]
-    moved_mm = max(abs(at_ready["position"][a] - at_kill["position"][a]) for a in at_kill["position"])
+    at_ready = _gantry(s)
+    linear = [a for a in at_kill["position"] if a in "XYZU"]
+    moved_mm = math.dist([at_ready["position"][a] for a in linear], [at_kill["position"][a] for a in linear])
+    bound_mm = MotionSettings.model_fields["gantry_max_queued_travel_mm"].default
+    assert moved_mm <= bound_mm + 1.0, f"{moved_mm:.0f} mm after the kill, above the {bound_mm:g} mm bound"
     job = _finished(s, job_id, 30)
     # The job the dead process ran is failed with a reason at start-up, never left `running`.
     assert job["status"] == "failed" and job["reason"], job
@@ -606,8 +614,13 @@ def test_motion_kill_9_mid_job_recovers_its_job_store_and_outbox(site: Site) -> 
                 f"the interrupted job failed at restart ({job['reason'][:70]}); cycles kept: "
                 f"{[c['outcome'] for c in job['cycles']]}; outbox drained. The controller was "
                 f"{at_kill['state']} at the kill and {at_ready['state']} when motion was back, {moved_mm:.0f} mm "
-                "further: what was queued kept running with nobody on the host (no host watchdog)", ready_s, _lost(s),
+                f"further: what was queued ran on with nobody on the host, within the driver's {bound_mm:g} mm "
+                "bound on queued travel (grbl has no host watchdog)", ready_s, _lost(s),
                 note=f"({labels} labels conserved)"))
+
+
+def _gantry(s: Site) -> dict[str, Any]:
+    return s.http.get(f"{s.sim}/v1/world", params={"attempts_limit": 0}).json()["gantry"]
 
 
 def _unplug(s: Site, devices: tuple[str, ...], duration_s: float, label: str, *, after_a_cycle: bool) -> None:
