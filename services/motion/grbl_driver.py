@@ -336,6 +336,8 @@ class GrblDriver(GantryController):
         moves = [_axes_of(t) for t in targets]
         for axes in moves:
             self._check_motion(axes, feed_mm_per_min)
+        if not moves:
+            return []
         deadline = time.monotonic() + (timeout_s or self.config.motion_timeout_s)
         planned = [(axes, self._motion_line(axes, feed_mm_per_min, False), self._next_id()) for axes in moves]
         stream = self._queue_stream(planned, feed_mm_per_min, False, deadline)

@@ -466,3 +466,9 @@ def test_a_driver_process_killed_mid_move_leaves_at_most_the_bound(emulator: Grb
     travelled = emulator.position()["X"] - at_kill
     print(f"travel after the kill: {travelled:.1f} mm (bound {bound} mm)")
     assert 0.0 <= travelled <= bound + 1e-6, f"{travelled:.1f} mm after the kill (bound {bound} mm)"
+
+
+def test_an_empty_path_sends_nothing(homed: GrblDriver, emulator: GrblEmulator) -> None:
+    before = motion_lines(emulator)
+    assert homed.move_path([], feed_mm_per_min=6000) == []
+    assert motion_lines(emulator) == before
