@@ -49,7 +49,9 @@ class GantryEvent:
 
 @dataclass(frozen=True)
 class CommandAck:
-    """A line the controller accepted (``ok`` means queued, not done)."""
+    """A line the controller accepted (``ok`` means queued, not done). A move a driver sends as
+    segments (the grbl driver's bounded queue) is acknowledged by its first segment's ``ok``,
+    under the move's command id and its whole line."""
 
     command_id: str
     line: str
