@@ -38,7 +38,6 @@ import math
 import os
 import re
 import signal
-import socket
 import sqlite3
 import struct
 import subprocess
@@ -61,6 +60,7 @@ from services.site.up import ensure_keys
 from shared.zenoh_io.access import load_credentials
 from shared.zenoh_io.keys import SiteTopic, Topic, key_for, site_key
 from shared.zenoh_io.session import client_config, open_session
+from tests.support.ports import free_port_offset
 
 pytestmark = [pytest.mark.timeout(600), pytest.mark.slow]
 
@@ -75,15 +75,6 @@ LABELLED = ("sampled", "empty")
 # ---- the stack, on its own event loop (the cases are plain blocking code) -------------------
 
 
-def _ports_free(offset: int) -> bool:
-    p = gantry_ports(1, offset)
-    for port in (7447 + offset, 8100 + offset, 8104 + offset, p.perception, p.grasp, p.motion, p.sim):
-        with socket.socket() as sock:
-            try:
-                sock.bind(("127.0.0.1", port))
-            except OSError:
-                return False
-    return True
 
 
 class _StackThread:
@@ -252,8 +243,7 @@ def _poll(predicate: Callable[[], Any], timeout_s: float, what: str, interval_s:
 
 @pytest.fixture(scope="module")
 def site(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Site]:
-    offset = next((o for o in range(1600, 3000, 100) if _ports_free(o)), None)
-    assert offset is not None, "no free block of ports for the fault-matrix stack"
+    offset = free_port_offset(range(1600, 3000, 100), gantries=1)
     root = tmp_path_factory.mktemp("fault_site")
     clock_shift = root / "grasp_clock_shift_s"
     clock_shift.write_text("0")

@@ -13,7 +13,6 @@ from __future__ import annotations
 import asyncio
 import os
 import shutil
-import socket
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -26,6 +25,7 @@ import pytest
 from services.site.stack import StackLayout, gantry_ports, stack_specs
 from services.site.supervisor import Supervisor
 from services.site.up import ensure_keys
+from tests.support.ports import free_port_offset
 from tests.support.wait import wait_for
 
 pytestmark = [pytest.mark.timeout(900), pytest.mark.slow]
@@ -35,18 +35,6 @@ SHOTS = Path(__file__).resolve().parents[2] / "runs" / "ops_dashboard"
 SSE_MAX_STREAM_S = 4.0
 
 
-def _ports_free(offset: int) -> bool:
-    ports = [7447 + offset, 8100 + offset, 8104 + offset]
-    for index in (1, 2):
-        p = gantry_ports(index, offset)
-        ports += [p.perception, p.grasp, p.motion, p.sim]
-    for port in ports:
-        with socket.socket() as sock:
-            try:
-                sock.bind(("127.0.0.1", port))
-            except OSError:
-                return False
-    return True
 
 
 @dataclass
@@ -106,8 +94,7 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Site]:
     if not CHROMIUM.exists():
         pytest.skip("Debian's chromium is not installed (scripts/setup.sh installs it)")
     # Ports apart from a site that may already run on the defaults on this machine.
-    offset = next((o for o in range(500, 1500, 100) if _ports_free(o)), None)
-    assert offset is not None, "no free block of ports for a second stack"
+    offset = free_port_offset(range(500, 1500, 100), gantries=2)
     root = tmp_path_factory.mktemp("ops_site")
     layout = StackLayout(root=root, gantries=2, port_offset=offset, extra_env={
         "LEAFGRASP_SIM_RENDER_SCALE": "0.5",  # two simulated cameras on two shared cores

@@ -13,7 +13,6 @@ import asyncio
 import functools
 import os
 import signal
-import socket
 from pathlib import Path
 
 import httpx
@@ -22,6 +21,7 @@ import pytest
 from services.site.stack import StackLayout, gantry_ports, stack_specs
 from services.site.supervisor import Supervisor
 from services.site.up import ensure_keys
+from tests.support.ports import free_port_offset
 from tests.support.wait import async_wait_for
 
 pytestmark = [pytest.mark.timeout(600), pytest.mark.slow]
@@ -32,24 +32,11 @@ pytestmark = [pytest.mark.timeout(600), pytest.mark.slow]
 _wait = functools.partial(async_wait_for, interval_s=0.5, retry_on=(httpx.HTTPError,))
 
 
-def _ports_free(offset: int) -> bool:
-    ports = [7447 + offset, 8100 + offset, 8104 + offset]
-    for index in (1, 2):
-        p = gantry_ports(index, offset)
-        ports += [p.perception, p.grasp, p.motion, p.sim]
-    for port in ports:
-        with socket.socket() as sock:
-            try:
-                sock.bind(("127.0.0.1", port))
-            except OSError:
-                return False
-    return True
 
 
 async def _scenario(root: Path) -> None:
     # Ports apart from a site that may run on the defaults here (and from the other e2e stacks).
-    offset = next((o for o in range(3000, 4000, 100) if _ports_free(o)), None)
-    assert offset is not None, "no free block of ports for a second stack"
+    offset = free_port_offset(range(3000, 4000, 100), gantries=2)
     # Half-resolution rendering keeps two simulated cameras affordable on two shared cores.
     layout = StackLayout(root=root, gantries=2, port_offset=offset, extra_env={"LEAFGRASP_SIM_RENDER_SCALE": "0.5"})
     ensure_keys(layout)
