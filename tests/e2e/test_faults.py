@@ -30,7 +30,6 @@ How each fault is injected, and why that is honest:
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import dataclasses
 import json
@@ -41,7 +40,6 @@ import signal
 import sqlite3
 import struct
 import subprocess
-import threading
 import time
 import zlib
 from collections.abc import Callable, Iterator
@@ -55,12 +53,12 @@ import pytest
 
 from services.motion.config import MotionSettings
 from services.site.stack import StackLayout, gantry_ports, stack_specs
-from services.site.supervisor import ChildSpec, Supervisor
 from services.site.up import ensure_keys
 from shared.zenoh_io.access import load_credentials
 from shared.zenoh_io.keys import SiteTopic, Topic, key_for, site_key
 from shared.zenoh_io.session import client_config, open_session
 from tests.support.ports import free_port_offset
+from tests.support.stack_thread import StackThread
 
 pytestmark = [pytest.mark.timeout(600), pytest.mark.slow]
 
@@ -70,64 +68,6 @@ CLOCK_SHIFT_PATH = REPO / "tests" / "support" / "clock_shift"
 GID = "g1"
 TMPFS_BYTES = 48 * 1024 * 1024
 LABELLED = ("sampled", "empty")
-
-
-# ---- the stack, on its own event loop (the cases are plain blocking code) -------------------
-
-
-
-
-class _StackThread:
-    def __init__(self, specs: list[ChildSpec], log: Path) -> None:
-        self.specs = specs
-        self.log_path = log
-        self.supervisor: Supervisor | None = None
-        self.started = threading.Event()
-        self.error: BaseException | None = None
-        self._loop = asyncio.new_event_loop()
-        self._stop: asyncio.Event | None = None
-        self._thread = threading.Thread(target=self._run, name="fault-stack", daemon=True)
-
-    def _run(self) -> None:
-        asyncio.set_event_loop(self._loop)
-        try:
-            self._loop.run_until_complete(self._main())
-        finally:
-            self._loop.close()
-
-    async def _main(self) -> None:
-        self._stop = asyncio.Event()
-        with open(self.log_path, "w") as log:
-            # Restarts are part of the drill: allow more than `up`'s default before giving up.
-            self.supervisor = Supervisor(self.specs, stream=log, max_restarts=20)
-            try:
-                await self.supervisor.start()
-                self.started.set()
-                await self._stop.wait()
-            except BaseException as exc:
-                self.error = exc
-                self.started.set()
-            finally:
-                await self.supervisor.stop()
-
-    def start(self) -> None:
-        self._thread.start()
-        self.started.wait(600)
-        if self.error is not None:
-            raise RuntimeError(f"the stack did not come up: {self.error}") from self.error
-
-    def stop(self) -> None:
-        if self._stop is not None:
-            self._loop.call_soon_threadsafe(self._stop.set)
-        self._thread.join(60)
-
-    def pid(self, name: str) -> int | None:
-        assert self.supervisor is not None
-        return self.supervisor.pid(name)
-
-    def alive(self, name: str) -> bool:
-        assert self.supervisor is not None
-        return self.supervisor.alive().get(name, False)
 
 
 class _Tmpfs:
@@ -180,7 +120,7 @@ class _Tmpfs:
 @dataclass
 class Site:
     layout: StackLayout
-    stack: _StackThread
+    stack: StackThread
     http: httpx.Client
     motion: str
     grasp: str
@@ -266,7 +206,7 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Site]:
             spec = dataclasses.replace(spec, env=env)
         specs.append(spec)
     OUT.mkdir(parents=True, exist_ok=True)
-    stack = _StackThread(specs, OUT / "stack.log")
+    stack = StackThread(specs, OUT / "stack.log", max_restarts=20)
     ports = gantry_ports(1, offset)
     base = "http://127.0.0.1"
     try:

@@ -10,10 +10,8 @@ Each test saves a screenshot under runs/ops_dashboard/.
 
 from __future__ import annotations
 
-import asyncio
 import os
 import shutil
-import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import datetime
@@ -23,9 +21,9 @@ import httpx
 import pytest
 
 from services.site.stack import StackLayout, gantry_ports, stack_specs
-from services.site.supervisor import Supervisor
 from services.site.up import ensure_keys
 from tests.support.ports import free_port_offset
+from tests.support.stack_thread import StackThread
 from tests.support.wait import wait_for
 
 pytestmark = [pytest.mark.timeout(900), pytest.mark.slow]
@@ -35,58 +33,11 @@ SHOTS = Path(__file__).resolve().parents[2] / "runs" / "ops_dashboard"
 SSE_MAX_STREAM_S = 4.0
 
 
-
-
 @dataclass
 class Site:
     layout: StackLayout
     ops: str
     motion: dict[str, str]
-
-
-class _StackThread:
-    """The supervisor on its own event loop, so the tests can use Playwright's sync API."""
-
-    def __init__(self, layout: StackLayout, log: Path) -> None:
-        self.layout = layout
-        self.log_path = log
-        self.started = threading.Event()
-        self.error: BaseException | None = None
-        self._loop = asyncio.new_event_loop()
-        self._stop: asyncio.Event | None = None
-        self._thread = threading.Thread(target=self._run, name="stack", daemon=True)
-
-    def _run(self) -> None:
-        asyncio.set_event_loop(self._loop)
-        try:
-            self._loop.run_until_complete(self._main())
-        finally:
-            self._loop.close()
-
-    async def _main(self) -> None:
-        self._stop = asyncio.Event()
-        with open(self.log_path, "w") as log:
-            supervisor = Supervisor(stack_specs(self.layout), stream=log)
-            try:
-                await supervisor.start()
-                self.started.set()
-                await self._stop.wait()
-            except BaseException as exc:
-                self.error = exc
-                self.started.set()
-            finally:
-                await supervisor.stop()
-
-    def start(self) -> None:
-        self._thread.start()
-        self.started.wait(600)
-        if self.error is not None:
-            raise RuntimeError(f"the stack did not come up: {self.error}") from self.error
-
-    def stop(self) -> None:
-        if self._stop is not None:
-            self._loop.call_soon_threadsafe(self._stop.set)
-        self._thread.join(60)
 
 
 @pytest.fixture(scope="module")
@@ -105,7 +56,7 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Site]:
         "LEAFGRASP_OPS_SSE_MAX_STREAM_S": str(SSE_MAX_STREAM_S),
     })
     ensure_keys(layout)
-    stack = _StackThread(layout, root / "stack.log")
+    stack = StackThread(stack_specs(layout), root / "stack.log")
     stack.start()
     try:
         ops = f"http://127.0.0.1:{layout.ops_port}"

@@ -140,16 +140,7 @@ async def test_standby_takes_over_without_losing_or_repeating(
     trainers = [Trainer(n, tmp_path, shared, zenoh_router_proc.endpoint, database) for n in ("a", "b")]
     try:
         async with httpx.AsyncClient(timeout=5.0) as client:
-            for t in trainers:
-                await wait(lambda t=t: t.get(client, "/healthz"), 120, f"trainer {t.name} up", interval_s=0.2,
-                           retry_on=(httpx.HTTPError,))
-
-            async def roles() -> dict[str, str]:
-                return {t.name: (await t.get(client, "/v1/leadership"))["role"] for t in trainers}
-            seen = await wait(lambda: _one_leader(roles()), 60, "exactly one leader", interval_s=0.2,
-                              retry_on=(httpx.HTTPError,))
-            leader = next(t for t in trainers if seen[t.name] == "leader")
-            standby = next(t for t in trainers if t is not leader)
+            leader, standby = await _leader_and_standby(client, trainers)
             assert (await standby.get(client, "/v1/leadership"))["role"] == "standby"
             champion = (await leader.get(client, "/v1/models"))["champion"]
             before, _ = decode((await get_one(session, LATEST_KEY, timeout_s=5.0)).payload, ModelRelease)
@@ -174,8 +165,11 @@ async def test_standby_takes_over_without_losing_or_repeating(
                 print(f"takeover after the leader's SIGKILL: {takeover_s:.2f} s")
                 assert takeover_s <= TAKEOVER_LIMIT_S, takeover_s
 
+                # The acknowledgement follows the store: wait for both (the count alone raced the
+                # last ack under load: acked 232 of 240).
                 async def all_pulled() -> bool:
-                    return (await standby.get(client, "/v1/gantries"))["total_samples"] >= SAMPLES
+                    stored = (await standby.get(client, "/v1/gantries"))["total_samples"] >= SAMPLES
+                    return stored and gantry.acked == gantry.last_cursor
                 await wait(all_pulled, 120, "the new leader to pull the rest", interval_s=0.2,
                            retry_on=(httpx.HTTPError,))
                 assert gantry.acked == gantry.last_cursor
