@@ -51,6 +51,9 @@ class GantryMirror:
         self.calibration = calibration
         self.images = images
         self._scenes: OrderedDict[str, tuple[np.ndarray, StereoCalibration]] = OrderedDict()
+        # Plans whose scene has not arrived: each topic has its own subscriber, so a plan can be
+        # translated before the scene it was made from; its markers are drawn when the scene comes.
+        self._plans_waiting: OrderedDict[str, tuple[GraspPlan, object]] = OrderedDict()
 
     def translate(self, topic: str, payload: bytes, *, received_ns: int | None = None) -> list[RosMessage]:
         """The ROS 2 messages of one LeafGrasp sample on per-gantry `topic` (a `Topic` value), stamped
@@ -87,20 +90,32 @@ class GantryMirror:
         self._scenes[scene.info.scene_id] = (scene.depth_m, scene.info.calibration)
         while len(self._scenes) > _SCENES_KEPT:
             self._scenes.popitem(last=False)
-        if not self.images:
-            return []
-        stamp = translate.stamp_of(now)
-        return [self._out(self.topics.depth, Types.IMAGE,
-                          translate.depth_image(scene.depth_m, stamp, self.frames.camera), stamp)]
+        out: list[RosMessage] = []
+        if self.images:
+            stamp = translate.stamp_of(now)
+            out.append(self._out(self.topics.depth, Types.IMAGE,
+                                 translate.depth_image(scene.depth_m, stamp, self.frames.camera), stamp))
+        waiting = self._plans_waiting.pop(scene.info.scene_id, None)
+        if waiting is not None:
+            plan, plan_stamp = waiting
+            out.append(self._markers(plan, plan_stamp))
+        return out
+
+    def _markers(self, plan: GraspPlan, stamp: object) -> RosMessage:
+        depth, calibration = self._scenes.get(plan.scene, (None, None))
+        return self._out(self.topics.candidates, Types.MARKER_ARRAY,
+                         translate.candidate_markers(plan, depth, calibration, stamp, self.frames.camera), stamp)
 
     def _plan(self, payload: bytes, now: int) -> list[RosMessage]:
         plan, _ = decode(payload, GraspPlan)
         stamp = translate.stamp_of(now)
-        depth, calibration = self._scenes.get(plan.scene, (None, None))
+        if plan.scene not in self._scenes and plan.candidates:
+            self._plans_waiting[plan.scene] = (plan, stamp)
+            while len(self._plans_waiting) > _SCENES_KEPT:
+                self._plans_waiting.popitem(last=False)
         out = [self._out(self.topics.plan, Types.GRASP_PLAN,
                          translate.grasp_plan_msg(plan, stamp, self.frames.camera), stamp),
-               self._out(self.topics.candidates, Types.MARKER_ARRAY,
-                         translate.candidate_markers(plan, depth, calibration, stamp, self.frames.camera), stamp)]
+               self._markers(plan, stamp)]
         pose = translate.grasp_pose(plan, stamp, self.frames.camera)
         if pose is not None:
             out.append(self._out(self.topics.grasp_pose, Types.POSE_STAMPED, pose, stamp))

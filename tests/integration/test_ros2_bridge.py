@@ -141,12 +141,18 @@ def test_a_ros_node_sees_the_gantry(bridge: tuple[zenoh.Session, ServiceProcess,
         session.put(key_for(GANTRY, topic), payload)
     wanted = {t.strip("/") for t in expected}
 
-    def all_arrived() -> bool:  # a sample on every topic, and both states
+    def sample(topic: str):  # type: ignore[no-untyped-def]
+        return _decoded(expected[topic], seen.samples[seen.topics()[topic.strip("/")]][-1][0])
+
+    def all_arrived() -> bool:  # a sample on every topic, both states, and the plan's markers placed
         found = seen.topics()
         joints = found.get(topics.joints.strip("/"))
-        return wanted <= set(found) and joints is not None and len(seen.samples[joints]) >= 2
+        # The plan may be translated before its scene (one subscriber per topic): its candidate
+        # markers then come a second time, placed, once the scene is in.
+        return (wanted <= set(found) and joints is not None and len(seen.samples[joints]) >= 2
+                and len(sample(topics.candidates).markers) == 3)
 
-    wait_for(all_arrived, timeout_s=10, what="a sample on every ROS 2 topic and both joint states")
+    wait_for(all_arrived, timeout_s=10, what="a sample on every ROS 2 topic, both joint states, placed markers")
 
     for topic, key in seen.topics().items():
         m = _KEY.match(key)
@@ -162,9 +168,6 @@ def test_a_ros_node_sees_the_gantry(bridge: tuple[zenoh.Session, ServiceProcess,
                          t.split("/")[9] == rmw.mangle("/" + topic))
             assert gid == rmw.gid_of(token)
     assert len(seen.samples[seen.topics()[topics.joints.strip("/")]]) == 2
-
-    def sample(topic: str):  # type: ignore[no-untyped-def]
-        return _decoded(expected[topic], seen.samples[seen.topics()[topic.strip("/")]][-1][0])
 
     assert bytes(sample(topics.image).data) == left.tobytes()
     np.testing.assert_array_equal(np.frombuffer(bytes(sample(topics.depth).data), "<f4").reshape(60, 80), depth)

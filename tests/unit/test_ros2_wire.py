@@ -305,3 +305,23 @@ def test_wire_decode_can_skip_arrays() -> None:
     _, arrays = decode(payload, StereoFrameInfo, only=("left_bgr",))
     assert list(arrays) == ["left_bgr"] and (arrays["left_bgr"] == 7).all()
     assert decode(payload, StereoFrameInfo, only=())[1] == {}
+
+
+def test_a_plan_translated_before_its_scene_gets_its_candidates_when_the_scene_comes() -> None:
+    # The bridge subscribes to each topic separately, so a plan can be translated before its scene.
+    mirror = GantryMirror("g1", default_motion_calibration(), images=False)
+    topics = GantryTopics("g1")
+    depth = np.full((48, 64), 0.4, np.float32)
+    info = SceneInfo(scene_id="s1", calibration=CAL, leaves=[], depth_backend="t", segmentation_backend="t")
+    scene = encode_scene(LeafScene(info, depth, np.zeros((48, 64), np.uint16), np.zeros((48, 64), bool)))
+
+    def spheres(messages: list) -> list:  # type: ignore[type-arg]
+        (m,) = [m for m in messages if m.topic == topics.candidates]
+        return [s for s in decoder(m.ros_type)(m.cdr).markers if s.ns == "candidates" and s.action == 0]
+
+    early = mirror.translate(Topic.GRASP_PLAN, encode(_plan()), received_ns=1_700_000_000_000_000_000)
+    assert spheres(early) == []  # no depth yet: nothing to place them at
+    late = mirror.translate(Topic.PERCEPTION_SCENE, scene, received_ns=1_700_000_000_100_000_000)
+    assert len(spheres(late)) == 2
+    assert late[0].stamp_ns == 1_700_000_000_000_000_000  # the plan's stamp, not the scene's
+    assert not [m for m in mirror.translate(Topic.PERCEPTION_SCENE, scene) if m.topic == topics.candidates]
