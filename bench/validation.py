@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import pickle
 import sys
 import time
 from collections import Counter
@@ -47,15 +48,29 @@ _OVERRIDES: dict[str, dict[str, Any]] = {
     "radius_19": {"gripper_clearance_radius_m": 0.019},
     "radius_19_own_8": {"gripper_clearance_radius_m": 0.019, "corridor_own_margin_m": 0.008},
     "slot_double_check": {"corridor_slot_below_m": 0.006},
-    "own_plane_4": {"corridor_own_plane_margin_m": 0.004},
-    "own_plane_6": {"corridor_own_plane_margin_m": 0.006},
-    "own_plane_8": {"corridor_own_plane_margin_m": 0.008},
     "no_vertical_estimate": {"estimate_vertical": False},
     "more_leaves": {"leaves_to_try": 8},
     "no_area_rank": {"graspable_area_ref_mm2": 0.0},
     "area_rank_100": {"graspable_area_ref_mm2": 100.0},
     "area_rank_400": {"graspable_area_ref_mm2": 400.0},
     "no_point_tilt": {"max_point_tilt_deg": 90.0},
+    "no_finger_check": {"finger_check": False},
+    "finger_margin_0": {"finger_margin_m": 0.0},
+    "finger_margin_5": {"finger_margin_m": 0.005},
+    "finger_error_0": {"finger_error_mm": 0.0},
+    "finger_error_4": {"finger_error_mm": 4.0},
+    "finger_area_25": {"finger_max_blocked_mm2": 25.0},
+    "finger_own_4": {"finger_own_margin_m": 0.004},
+    "finger_own_6": {"finger_own_margin_m": 0.006},
+    "finger_own_8": {"finger_own_margin_m": 0.008},
+    "finger_stems": {"finger_stems": True},
+    "finger_stems_3": {"finger_stems": True, "finger_stem_below_mm": 3.0},
+    "finger_stems_only": {"finger_stems": True, "finger_margin_m": 1.0},
+    "finger_stems_margin_5": {"finger_stems": True, "finger_margin_m": 0.005},
+    "finger_stems_margin_8": {"finger_stems": True, "finger_margin_m": 0.008},
+    "finger_stems_own_6": {"finger_stems": True, "finger_own_margin_m": 0.006},
+    "min_area_3": {"min_leaf_area_cm2": 3.0},
+    "min_area_2": {"min_leaf_area_cm2": 2.0},
     "point_tilt_20": {"max_point_tilt_deg": 20.0},
 }
 VARIANTS: dict[str, Callable[[], GraspConfig]] = {
@@ -129,6 +144,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--n", type=int, default=24, help="scenes per validation set")
     parser.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, of {', '.join(VARIANTS)}")
     parser.add_argument("--sets", default=",".join(BENCH_SETS), help="comma-separated validation twins of these sets")
+    parser.add_argument("--cache", metavar="PATH", help=(
+        "keep the perceived scenes in this pickle and reuse them when it exists (same --n, --sets and "
+        "--perception: the file records them); for comparing many variants over several runs"))
     parser.add_argument("--perception", default="{}", metavar="JSON",
                         help='perception config overrides for every variant, e.g. \'{"depth": {"min_depth_m": 0.2}}\'')
     args = parser.parse_args(argv)
@@ -144,7 +162,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"bench.validation: --perception is not JSON: {exc}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    scenes = _perceive_all(args.n, sets, perception_overrides)
+    key = {"n": args.n, "sets": sets, "perception": perception_overrides}
+    scenes = None
+    if args.cache:
+        try:
+            with open(args.cache, "rb") as f:
+                cached_key, cached = pickle.load(f)
+            scenes = cached if cached_key == key else None
+        except FileNotFoundError:
+            pass
+    if scenes is None:
+        scenes = _perceive_all(args.n, sets, perception_overrides)
+        if args.cache:
+            with open(args.cache, "wb") as f:
+                pickle.dump((key, scenes), f)
     print(f"| variant | {' | '.join(sets)} | failures by rule | grasp ms |")
     print(f"|---|{'---|' * len(sets)}---|---|")
     for name in names:

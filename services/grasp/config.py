@@ -99,6 +99,32 @@ class GraspConfig(BaseModel):
     # where an overhanging neighbour still meets the descending tool, and the target leaf's own
     # lamina only above the slot's top (its tilt inside the slot is the tilt rule's business).
     corridor_height_m: float = Field(0.15, gt=0, description="how far above the point the corridor is checked")
+    # The fingers' own paths (services.grasp.corridor.check_fingers), chosen on the validation twins
+    # (`python -m bench.validation --n 40 --sets compound,crowded`, 30 for mixed and tilted-without-pose):
+    # no finger check 65.0 / 95.0 % (compound / crowded); other leaves 2 mm above the point 60.0 / 97.5;
+    # 5 mm 65.0 / 97.5; stems under a finger from 5 mm below the point (the rachis beside a leaflet:
+    # most of the compound twin's blocked grasps) with leaves at 5 mm 67.5 / 97.5 (blocked 7 → 5);
+    # mixed and tilted-without-pose 93.3 / 93.3 with every variant. The target's own surface under a
+    # finger (4–8 mm) lost on both.
+    finger_check: bool = Field(True, description=(
+        "check the two fingers' paths down beside the point (closing across the midrib) for other "
+        "leaves higher than the point"))
+    finger_thickness_m: float = Field(0.004, gt=0, description="each finger along the closing axis, outside the pads")
+    finger_pad_width_m: float = Field(0.010, gt=0, description="the fingers' width across the closing axis")
+    finger_error_mm: float = Field(2.0, ge=0, description=(
+        "positioning error (gantry repeatability, hand-eye calibration, stereo): each finger's box grows by it"))
+    finger_margin_m: float = Field(0.005, ge=0, description=(
+        "another surface under a finger this much above the point is met before the lamina is in the slot"))
+    finger_max_blocked_mm2: float = Field(9.0, ge=0, description=(
+        "more surface than this under the fingers blocks (the physics brushes a 3 × 3 mm patch aside)"))
+    finger_own_margin_m: float | None = Field(None, ge=0, description=(
+        "the target leaf's own surface under a finger this much above the point blocks too (a "
+        "neighbouring leaflet merged into the target); None: not counted"))
+    finger_stems: bool = Field(True, description=(
+        "a detected stem or petiole under a finger from finger_stem_below_mm below the point up blocks: the "
+        "rachis beside a compound leaf's leaflet"))
+    finger_stem_below_mm: float = Field(5.0, ge=0, description=(
+        "how far under the point a stem under a finger still meets it (the tips go 6 mm below, 1 mm of lip)"))
     corridor_own_margin_m: float = Field(0.012, ge=0, description=(
         "the target leaf's own surface this much above the point (the 12 mm slot's top) blocks"))
     corridor_slot_below_m: float = Field(0.0, ge=0, description=(

@@ -14,6 +14,13 @@ pixels count only above `own_margin_m` (the slot depth: a tilted or curled lamin
 footprint, and that is the tilt rule's business, but lamina above the slot's top is something the
 fingers hit — often another leaf the segmentation merged in).
 
+The fingers themselves reach past that cylinder: they close across the midrib, so each lands
+beside the target leaf, 15–19 mm from the point along the closing axis and 5 mm across it — where
+a compound leaf's neighbouring leaflets lie. `check_fingers` measures those two boxes (grown by the
+positioning error) for any surface but the target's higher than the point: a leaflet there is met
+before the lamina is in the slot. A 19 mm cylinder would also block the clear space across the
+closing axis; the boxes do not.
+
 Without a camera pose the vertical is estimated from the ground the plant stands on: the plane of
 the far background (soil, tray, bench) fitted with RANSAC to the unlabelled depth. When that fails
 the camera axis stands in, and the planner widens its margins (`VerticalEstimate.source`).
@@ -28,7 +35,8 @@ import numpy as np
 
 from shared.calibration import StereoCalibration
 
-__all__ = ["CorridorRule", "CorridorCheck", "VerticalEstimate", "check_corridor", "estimate_vertical"]
+__all__ = ["CorridorRule", "CorridorCheck", "FingerRule", "VerticalEstimate", "check_corridor", "check_fingers",
+           "closing_axis", "estimate_vertical"]
 
 VerticalSource = Literal["pose", "ground_plane", "camera_axis"]
 
@@ -47,7 +55,7 @@ class CorridorCheck:
     blocked_mm2: float  # surface inside the corridor above its margin, mm² at its own depth
     highest_m: float  # the highest such surface above the point (0 when none)
 
-    def blocked(self, rule: CorridorRule) -> bool:
+    def blocked(self, rule: CorridorRule | FingerRule) -> bool:
         return self.blocked_mm2 > rule.max_blocked_mm2
 
 
@@ -64,6 +72,86 @@ def _project(points_cam: np.ndarray, calib: StereoCalibration) -> np.ndarray:
     return np.stack([calib.fx * points_cam[:, 0] / z + calib.cx, calib.fy * points_cam[:, 1] / z + calib.cy], axis=1)
 
 
+@dataclass(frozen=True)
+class FingerRule:
+    """The two open fingers' paths down to the point, beside the slot the corridor covers: each a box
+    along the closing axis from `half_opening_m` to `half_opening_m + thickness_m`, `half_width_m`
+    across it, each grown by `error_m` (where the gantry really puts them)."""
+
+    half_opening_m: float  # the pads' inner faces from the point, along the closing axis
+    thickness_m: float  # each finger along the closing axis
+    half_width_m: float  # half the pad width, across the closing axis
+    error_m: float  # positioning error: every side of each box grows by this
+    margin_m: float  # another surface under a finger this much above the point is met first
+    height_m: float
+    max_blocked_mm2: float
+    own_margin_m: float | None = None  # the target's own surface this high under a finger counts too
+
+    @property
+    def reach_m(self) -> float:
+        return float(np.hypot(self.half_opening_m + self.thickness_m + self.error_m, self.half_width_m + self.error_m))
+
+
+@dataclass
+class _Above:
+    """Known depth pixels inside a vertical cylinder's image bounds, relative to the point."""
+
+    d: np.ndarray  # (N, 3) camera-frame offset from the point
+    above_m: np.ndarray  # (N,) height above the point along the vertical
+    z_m: np.ndarray  # (N,) each pixel's depth
+    labels: np.ndarray  # (N,) each pixel's leaf label
+
+
+def _points_above(point_m: np.ndarray, down_cam: np.ndarray, depth_m: np.ndarray, labels: np.ndarray,
+                  calib: StereoCalibration, radius_m: float, height_m: float, low_m: float,
+                  only: np.ndarray | None) -> tuple[_Above, np.ndarray] | None:
+    """Every pixel the depth map knows within `radius_m` of the vertical through the point and
+    between `low_m` and `height_m` above it; with the unit vertical. None when there is none."""
+    down = np.asarray(down_cam, np.float64)
+    down = down / np.linalg.norm(down)
+    p = np.asarray(point_m, np.float64)
+    # The cylinder's image bounds: its axis from the point up to the approach height, widened by
+    # the radius at the nearest depth along it.
+    axis = np.array([p - down * t for t in np.linspace(0.0, height_m, 9)])
+    axis = axis[axis[:, 2] > 0.02]
+    if len(axis) == 0:
+        return None
+    uv = _project(axis, calib)
+    r_px = radius_m * calib.fx / float(axis[:, 2].min())
+    h, w = depth_m.shape
+    x0 = int(max(0, np.floor(uv[:, 0].min() - r_px)))
+    x1 = int(min(w, np.ceil(uv[:, 0].max() + r_px) + 1))
+    y0 = int(max(0, np.floor(uv[:, 1].min() - r_px)))
+    y1 = int(min(h, np.ceil(uv[:, 1].max() + r_px) + 1))
+    if x0 >= x1 or y0 >= y1:
+        return None
+    z = depth_m[y0:y1, x0:x1].astype(np.float64)
+    known = np.isfinite(z) & (z > 0)
+    if only is not None:
+        known &= only[y0:y1, x0:x1]
+    if not known.any():
+        return None
+    vv, uu = np.nonzero(known)
+    zk = z[vv, uu]
+    d = np.stack([(uu + x0 - calib.cx) * zk / calib.fx, (vv + y0 - calib.cy) * zk / calib.fy, zk], axis=1) - p
+    above_m = -(d @ down)  # height above the point along the vertical
+    # Only what stands above the lower margin can count: measure the rest no further.
+    keep = (above_m > low_m) & (above_m <= height_m)
+    if not keep.any():
+        return None
+    d, above_m = d[keep], above_m[keep]
+    radial2_m2 = np.einsum("ij,ij->i", d, d) - above_m * above_m
+    inside = radial2_m2 <= radius_m * radius_m
+    if not inside.any():
+        return None
+    return _Above(d[inside], above_m[inside], zk[keep][inside], labels[y0:y1, x0:x1][vv, uu][keep][inside]), down
+
+
+def _area_mm2(z_m: np.ndarray, calib: StereoCalibration) -> float:
+    # Each pixel's footprint at its own depth: a petiole across the corridor is a few mm².
+    return float(np.sum((z_m * 1000.0 / calib.fx) ** 2))
+
+
 def check_corridor(
     point_m: np.ndarray,
     down_cam: np.ndarray,
@@ -76,49 +164,65 @@ def check_corridor(
 ) -> CorridorCheck:
     """What the depth map sees inside the descent corridor above `point_m` (camera frame);
     `only` (bool, image-sized) restricts it to those pixels (the stem mask, say)."""
-    down = np.asarray(down_cam, np.float64)
-    down = down / np.linalg.norm(down)
-    p = np.asarray(point_m, np.float64)
-    # The corridor's image bounds: its axis from the point up to the approach height, widened by
-    # the radius at the nearest depth along it.
-    axis = np.array([p - down * t for t in np.linspace(0.0, rule.height_m, 9)])
-    axis = axis[axis[:, 2] > 0.02]
-    if len(axis) == 0:
+    found = _points_above(np.asarray(point_m, np.float64), down_cam, depth_m, labels, calib, rule.radius_m,
+                          rule.height_m, min(rule.other_margin_m, rule.own_margin_m), only)
+    if found is None:
         return CorridorCheck(0.0, 0.0)
-    uv = _project(axis, calib)
-    r_px = rule.radius_m * calib.fx / float(axis[:, 2].min())
-    h, w = depth_m.shape
-    x0 = int(max(0, np.floor(uv[:, 0].min() - r_px)))
-    x1 = int(min(w, np.ceil(uv[:, 0].max() + r_px) + 1))
-    y0 = int(max(0, np.floor(uv[:, 1].min() - r_px)))
-    y1 = int(min(h, np.ceil(uv[:, 1].max() + r_px) + 1))
-    if x0 >= x1 or y0 >= y1:
-        return CorridorCheck(0.0, 0.0)
-    z = depth_m[y0:y1, x0:x1].astype(np.float64)
-    known = np.isfinite(z) & (z > 0)
-    if only is not None:
-        known &= only[y0:y1, x0:x1]
-    if not known.any():
-        return CorridorCheck(0.0, 0.0)
-    vv, uu = np.nonzero(known)
-    zk = z[vv, uu]
-    d = np.stack([(uu + x0 - calib.cx) * zk / calib.fx, (vv + y0 - calib.cy) * zk / calib.fy, zk], axis=1) - p
-    above_m = -(d @ down)  # height above the point along the vertical
-    # Only what stands above the lower of the two margins can count: measure the rest no further.
-    low = min(rule.other_margin_m, rule.own_margin_m)
-    keep = (above_m > low) & (above_m <= rule.height_m)
-    if not keep.any():
-        return CorridorCheck(0.0, 0.0)
-    d, above_m, zk, vv, uu = d[keep], above_m[keep], zk[keep], vv[keep], uu[keep]
-    radial2_m2 = np.einsum("ij,ij->i", d, d) - above_m * above_m
-    own = labels[y0:y1, x0:x1][vv, uu] == leaf_id
-    hit = (radial2_m2 <= rule.radius_m * rule.radius_m) & (above_m > np.where(own, rule.own_margin_m,
-                                                                                 rule.other_margin_m))
+    pts, _ = found
+    own = pts.labels == leaf_id
+    hit = pts.above_m > np.where(own, rule.own_margin_m, rule.other_margin_m)
     if not hit.any():
         return CorridorCheck(0.0, 0.0)
-    # Each pixel's footprint at its own depth: a petiole across the corridor is a few mm².
-    area_mm2 = float(np.sum((zk[hit] * 1000.0 / calib.fx) ** 2))
-    return CorridorCheck(area_mm2, float(above_m[hit].max()))
+    return CorridorCheck(_area_mm2(pts.z_m[hit], calib), float(pts.above_m[hit].max()))
+
+
+def closing_axis(down_cam: np.ndarray, midrib_angle_rad: float) -> np.ndarray:
+    """The fingers' closing axis in the camera frame: horizontal (across the vertical) and across
+    the midrib, whose image angle sets the wrist yaw (`shared.machine.kinematics.grasp_targets`)."""
+    down = _unit(np.asarray(down_cam, np.float64))
+    midrib = np.array([np.cos(midrib_angle_rad), np.sin(midrib_angle_rad), 0.0])
+    level = midrib - (midrib @ down) * down
+    if np.linalg.norm(level) < 1e-9:  # looking along the midrib: any horizontal axis
+        level = np.array([1.0, 0.0, 0.0]) - down[0] * down
+    return _unit(np.cross(down, _unit(level)))
+
+
+def check_fingers(
+    point_m: np.ndarray,
+    down_cam: np.ndarray,
+    closing_cam: np.ndarray,
+    depth_m: np.ndarray,
+    labels: np.ndarray,
+    leaf_id: int,
+    calib: StereoCalibration,
+    rule: FingerRule,
+    only: np.ndarray | None = None,
+) -> CorridorCheck:
+    """What the depth map sees on the two fingers' paths down beside the point: surfaces other than
+    the target leaf's higher than the point by `rule.margin_m` (a neighbouring leaflet there is met
+    before the lamina is in the slot: it is pushed onto the target and shoves it out as the pads
+    close), and the target's own above `rule.own_margin_m` when set (a leaflet the segmentation
+    merged into the target looks like its own lamina). `only` restricts it to those pixels."""
+    low = rule.margin_m if rule.own_margin_m is None else min(rule.margin_m, rule.own_margin_m)
+    found = _points_above(np.asarray(point_m, np.float64), down_cam, depth_m, labels, calib, rule.reach_m,
+                          rule.height_m, low, only)
+    if found is None:
+        return CorridorCheck(0.0, 0.0)
+    pts, down = found
+    closing = np.asarray(closing_cam, np.float64)
+    across = np.cross(down, closing)
+    x = np.abs(pts.d @ closing)
+    y = np.abs(pts.d @ across)
+    e = rule.error_m
+    own = pts.labels == leaf_id
+    high = ~own & (pts.above_m > rule.margin_m)
+    if rule.own_margin_m is not None:
+        high |= own & (pts.above_m > rule.own_margin_m)
+    hit = ((x >= rule.half_opening_m - e) & (x <= rule.half_opening_m + rule.thickness_m + e)
+           & (y <= rule.half_width_m + e) & high)
+    if not hit.any():
+        return CorridorCheck(0.0, 0.0)
+    return CorridorCheck(_area_mm2(pts.z_m[hit], calib), float(pts.above_m[hit].max()))
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

@@ -157,7 +157,8 @@ class GraspPlanner:
                     cands[i].validated = False
                     continue
                 why = validate_point((u, v), point, leaf.id, scene.depth_m, scene.labels, scene.stem_mask, calib, cfg,
-                                     down_cam=approach, extra_margin_mm=extra_mm)
+                                     down_cam=approach, extra_margin_mm=extra_mm,
+                                     midrib_angle_rad=leaf.axis_angle_rad)
                 if why:
                     cands[i].rejected = why
                     cands[i].validated = False

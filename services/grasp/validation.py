@@ -3,13 +3,15 @@ and no stem stands beside it (`services.grasp.corridor` measures both in 3D)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from services.grasp.config import GraspConfig
-from services.grasp.corridor import CorridorRule, check_corridor
+from services.grasp.corridor import CorridorRule, FingerRule, check_corridor, check_fingers, closing_axis
 from shared.calibration import StereoCalibration
 
-__all__ = ["validate_point", "corridor_rule"]
+__all__ = ["validate_point", "corridor_rule", "finger_rule"]
 
 
 def corridor_rule(config: GraspConfig, extra_margin_mm: float = 0.0) -> CorridorRule:
@@ -19,6 +21,19 @@ def corridor_rule(config: GraspConfig, extra_margin_mm: float = 0.0) -> Corridor
         other_margin_m=-config.corridor_slot_below_m if config.corridor_slot_below_m > 0 else config.corridor_margin_m,
         own_margin_m=config.corridor_own_margin_m,
         max_blocked_mm2=config.corridor_max_blocked_mm2,
+    )
+
+
+def finger_rule(config: GraspConfig, extra_margin_mm: float = 0.0) -> FingerRule:
+    return FingerRule(
+        half_opening_m=config.gripper_clearance_radius_m,
+        thickness_m=config.finger_thickness_m,
+        half_width_m=config.finger_pad_width_m / 2,
+        error_m=(config.finger_error_mm + extra_margin_mm) / 1000.0,
+        margin_m=config.finger_margin_m,
+        height_m=config.corridor_height_m,
+        max_blocked_mm2=config.finger_max_blocked_mm2,
+        own_margin_m=config.finger_own_margin_m,
     )
 
 
@@ -33,6 +48,7 @@ def validate_point(
     config: GraspConfig,
     down_cam: np.ndarray | None = None,
     extra_margin_mm: float = 0.0,
+    midrib_angle_rad: float | None = None,
 ) -> str | None:
     """None when the grasp may be attempted, else the reason it may not. `down_cam`: the gantry's
     vertical in the camera frame (default the optical axis); `extra_margin_mm` widens the
@@ -50,6 +66,19 @@ def validate_point(
     if corridor.blocked(rule):
         return (f"approach corridor blocked ({corridor.blocked_mm2:.0f} mm² of surface up to "
                 f"{corridor.highest_m * 1000:.0f} mm above the point)")
+    if config.finger_check and midrib_angle_rad is not None:
+        fingers = finger_rule(config, extra_margin_mm)
+        closing = closing_axis(down, midrib_angle_rad)
+        under = check_fingers(point_m, down, closing, depth_m, labels, leaf_id, calib, fingers)
+        if under.blocked(fingers):
+            return (f"a finger's path blocked ({under.blocked_mm2:.0f} mm² of another surface up to "
+                    f"{under.highest_m * 1000:.0f} mm above the point)")
+        if config.finger_stems:
+            stem_rule = replace(fingers, margin_m=-config.finger_stem_below_mm / 1000.0, own_margin_m=None,
+                                max_blocked_mm2=0.0)
+            if check_fingers(point_m, down, closing, depth_m, labels, -1, calib, stem_rule,
+                             only=stem_mask).blocked_mm2 > 0:
+                return "a stem under a finger's path"
     clearance_mm = config.stem_clearance_mm + extra_margin_mm
     stems = check_corridor(point_m, down, depth_m, labels, -1, calib,
                            CorridorRule(clearance_mm / 1000.0, config.corridor_height_m,

@@ -37,7 +37,12 @@ class SegmentationConfig(BaseModel):
     # The learned backend finds more leaves on generated scenes (held-out 64000–64012, bench/seeds.py
     # LEAF_SEG_HELDOUT_SEEDS: recall@IoU0.5 0.86 against 0.69) but not yet on the real tomato pair,
     # where it calls wood, the tray rim and the QR label leaves (BENCHMARKS.md): classical stays the default.
-    backend: str = Field("classical", pattern="^(classical|learned|yolo_onnx)$")
+    backend: str = Field("classical", pattern="^(classical|learned|cascade|yolo_onnx)$", description=(
+        "cascade: classical, and the learned segmenter only where classical finds less than "
+        "cascade_min_leaf_cm2 of leaf (a purple-tinged or pale plant its colour test does not see)"))
+    cascade_min_leaf_cm2: float = Field(4.0, ge=0, description=(
+        "cascade backend: the learned segmenter runs when classical finds no instance this large "
+        "(the grasp planner's smallest leaf)"))
     scale: float = Field(0.4, gt=0, le=1.0, description="classical backend works at this image scale")
     exg_threshold: float = Field(0.1, description="excess-green chromaticity (2g−r−b) above which a pixel is vegetation")
     # Dark-green and shaded leaves reach R+G+B of 50–70; after the blur below their excess green is

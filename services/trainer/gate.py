@@ -278,6 +278,8 @@ def build_benchmark(seeds: Sequence[int] | range, *, good_share: float | None = 
                         scene.stem_mask,
                         calib,
                         cfg,
+                        down_cam=approach,
+                        midrib_angle_rad=leaf.axis_angle_rad,
                     )
                     is None
                     for u, v in pixels

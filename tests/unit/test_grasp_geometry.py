@@ -230,3 +230,33 @@ def test_approach_is_the_gantry_vertical_in_the_camera_frame():
     np.testing.assert_allclose(approach(CameraPose(x_m=1, y_m=0.5, z_m=0.6, roll_deg=180.0)), [0, 0, 1], atol=1e-9)
     tilted = approach(CameraPose(x_m=1, y_m=0.5, z_m=0.6, roll_deg=170.0))
     assert tilted[2] == pytest.approx(np.cos(np.radians(10)), abs=1e-6) and abs(tilted[1]) > 0.1
+
+
+def test_a_leaflet_where_a_finger_lands_blocks_and_the_same_leaflet_along_the_midrib_does_not():
+    # The fingers close across the midrib: with the midrib along image x they land 15–19 mm above and
+    # below the point in the image (0.67 mm a pixel at 0.4 m), where a compound leaf's next leaflet lies.
+    cfg = GraspConfig()
+    z, labels = _plane_scene(0.0)
+    stem = np.zeros(labels.shape, bool)
+    point = np.array([0.0, 0.0, 0.4])
+    labels[264:271, 317:324] = 2  # 16–20 mm from the point along image y, 8 mm higher: under a finger
+    z[264:271, 317:324] = 0.392
+    along_x = validate_point((320, 240), point, 1, z, labels, stem, CALIB, cfg, midrib_angle_rad=0.0)
+    assert along_x is not None and "finger" in along_x
+    # Turned 90°, the fingers land left and right of the point: that leaflet is beside the pads' width.
+    assert validate_point((320, 240), point, 1, z, labels, stem, CALIB, cfg, midrib_angle_rad=np.pi / 2) is None
+    assert validate_point((320, 240), point, 1, z, labels, stem, CALIB, cfg.model_copy(update={"finger_check": False}),
+                          midrib_angle_rad=0.0) is None
+    own = labels.copy()
+    own[264:271, 317:324] = 1  # the target's own lamina rising there: the curl rule's business
+    assert validate_point((320, 240), point, 1, z, own, stem, CALIB, cfg, midrib_angle_rad=0.0) is None
+    below = z.copy()
+    below[264:271, 317:324] = 0.41  # a leaflet under the target is pushed down, not met
+    assert validate_point((320, 240), point, 1, below, labels, stem, CALIB, cfg, midrib_angle_rad=0.0) is None
+    # A rachis where a finger lands, level with the lamina: the finger meets it before the lamina is in the slot.
+    flat, _ = _plane_scene(0.0)
+    rachis = np.zeros(labels.shape, bool)
+    rachis[264:268, 300:340] = True
+    refused = validate_point((320, 240), point, 1, flat, own, rachis, CALIB, cfg, midrib_angle_rad=0.0)
+    assert refused is not None and "stem under a finger" in refused
+    assert validate_point((320, 240), point, 1, flat, own, rachis, CALIB, cfg, midrib_angle_rad=np.pi / 2) is None
