@@ -26,6 +26,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", type=Path, default=Path("services/grasp/default_model"),
                         help="GraspPointCNN folder (model.onnx + manifest.json)")
     parser.add_argument("--out", type=Path, default=Path("bench/results/grasp.json"), help="JSON report")
-    parser.add_argument("--segmentation", choices=("classical", "learned"), default=None,
+    parser.add_argument("--segmentation", choices=("classical", "cascade", "learned"), default=None,
                         help="perception's segmentation backend (default: perception's default)")
     parser.add_argument("--quiet", action="store_true", help="no per-scene progress on stderr")

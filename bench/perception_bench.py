@@ -299,7 +299,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--no-middlebury", action="store_true")
     parser.add_argument("--difficulty", choices=ALL_DIFFICULTIES, default=None,
                         help="every scene at this generator level (default: easy, medium, hard in turn)")
-    parser.add_argument("--segmentation", choices=("classical", "learned"), default=None,
+    parser.add_argument("--segmentation", choices=("classical", "cascade", "learned"), default=None,
                         help="segmentation backend (default: the perception default)")
     args = parser.parse_args(argv)
     if args.n < 1:

@@ -26,7 +26,7 @@ logger = logging.getLogger(__name__)
 def add_backend_args(p: argparse.ArgumentParser) -> None:
     """The depth and segmentation backend options (`make_perception` reads them)."""
     p.add_argument("--depth", choices=["sgbm", "raft_onnx"], default="sgbm")
-    p.add_argument("--segmentation", choices=["classical", "learned", "yolo_onnx"], default=None,
+    p.add_argument("--segmentation", choices=["classical", "cascade", "learned", "yolo_onnx"], default=None,
                    help="segmentation backend (default: perception's default, SegmentationConfig.backend)")
     p.add_argument("--raft-model", type=Path, help="RAFT-Stereo ONNX file (depth raft_onnx)")
     p.add_argument("--yolo-model", type=Path, help="YOLOv8-seg ONNX file (segmentation yolo_onnx)")

@@ -36,8 +36,12 @@ logger = logging.getLogger(__name__)
 class SegmentationConfig(BaseModel):
     # The learned backend finds more leaves on generated scenes (held-out 64000–64012, bench/seeds.py
     # LEAF_SEG_HELDOUT_SEEDS: recall@IoU0.5 0.86 against 0.69) but not yet on the real tomato pair,
-    # where it calls wood, the tray rim and the QR label leaves (BENCHMARKS.md): classical stays the default.
-    backend: str = Field("classical", pattern="^(classical|learned|cascade|yolo_onnx)$", description=(
+    # where it calls wood, the tray rim and the QR label leaves (BENCHMARKS.md). The cascade asks it
+    # only where classical finds no usable leaf (purple-tinged and pale plants): on the validation
+    # twins (`python -m bench.validation --n 40|30 --perception '{"segmentation": {"backend": "cascade"}}'`)
+    # compound 67.5 -> 75.0 % (no target 7 -> 2 of 40), tilted-without-pose 93.3 -> 96.7 %, crowded
+    # 97.5 and mixed 93.3 unchanged; on the real pair it is the classical segmenter (a test says so).
+    backend: str = Field("cascade", pattern="^(classical|learned|cascade|yolo_onnx)$", description=(
         "cascade: classical, and the learned segmenter only where classical finds less than "
         "cascade_min_leaf_cm2 of leaf (a purple-tinged or pale plant its colour test does not see)"))
     cascade_min_leaf_cm2: float = Field(4.0, ge=0, description=(

@@ -62,7 +62,7 @@ class PerceptionSettings(ServiceSettings):
     budget_headroom: float = Field(default=3.0, ge=1.0, le=20.0, description="learned budget = headroom x p95")
     depth_backend: Literal["sgbm", "raft_onnx"] = "sgbm"
     raft_model: Path | None = None
-    segmentation_backend: Literal["classical", "learned", "yolo_onnx"] = "classical"
+    segmentation_backend: Literal["classical", "cascade", "learned", "yolo_onnx"] = "cascade"
     yolo_model: Path | None = None
     publish_frames: bool = True
     max_upload_bytes: int = Field(default=32 * 1024 * 1024, ge=1024)

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bench.middlebury import DATA_DIR
 from bench.perception_bench import IOU_MATCH, MIN_VISIBLE_PX, match_instances
 from bench.seeds import BENCH_SETS, LEAF_SEG_HELDOUT_SEEDS, LEAF_SEG_TRAINING_SEEDS, RESERVED_SEEDS
 from services.perception.depth import DepthConfig, make_depth_backend
@@ -17,12 +18,14 @@ from services.perception.learned_segmentation import (
     LearnedSegmenter,
     load_leaf_seg_manifest,
 )
+from services.perception.pipeline import Perception, PerceptionConfig
 from services.perception.segmentation import SegmentationConfig
-from services.perception.segmenters import make_segmenter
+from services.perception.segmenters import CascadeSegmenter, largest_leaf_cm2, make_segmenter
 from services.sim.plant import generate_world
 from services.sim.render import render_pair
 from services.sim.scenes import DEFAULT_CALIBRATION
 from shared.errors import ModelError
+from shared.scene_folders import load_stereo_input
 
 # The shipped weights on these held-out scenes (one per hard level; never trained or tuned on) find
 # 88 of 100 GT leaves (classical: 64 on the same scenes); the floor is below that by a margin for
@@ -87,3 +90,31 @@ def test_no_leaves_in_empty_frames() -> None:
     soil[:] = (50, 70, 100)
     soil = (soil + np.random.default_rng(0).normal(0, 6, soil.shape)).clip(0, 255).astype(np.uint8)
     assert seg.segment(soil, nan, DEFAULT_CALIBRATION.fx).labels.max() == 0
+
+
+@pytest.mark.slow
+def test_the_cascade_asks_the_learned_segmenter_only_where_colour_finds_no_leaf() -> None:
+    # Validation twin 22012 (compound, bench.seeds VALIDATION_SEEDS): a plant the colour test does not
+    # see at all (classical: no instance), which the learned segmenter finds.
+    cascade = make_segmenter(SegmentationConfig(backend="cascade"))
+    assert isinstance(cascade, CascadeSegmenter)
+    depth = make_depth_backend(DepthConfig())
+    pair = render_pair(generate_world(22012, "compound"), DEFAULT_CALIBRATION)
+    z = DEFAULT_CALIBRATION.depth_from_disparity(depth.disparity(pair.left_bgr, pair.right_bgr, DEFAULT_CALIBRATION))
+    classical = cascade.classical.segment(pair.left_bgr, z, DEFAULT_CALIBRATION.fx)
+    assert largest_leaf_cm2(classical, z, DEFAULT_CALIBRATION.fx) < 4.0
+    out = cascade.segment(pair.left_bgr, z, DEFAULT_CALIBRATION.fx)
+    assert cascade.fallbacks == 1
+    iou, gt_px, _ = match_instances(pair.labels, out.labels)
+    assert sum(bool(iou[i, 1:].max(initial=0.0) >= IOU_MATCH) for i in range(1, len(gt_px))) >= 1
+    # Where colour finds leaves (the real tomato pair, where the learned segmenter calls wood and the
+    # QR label leaves), the cascade is the classical segmenter.
+    rex = DATA_DIR / "rex_tomato_pair1"
+    if rex.is_dir():
+        stereo = load_stereo_input(rex / "left.png", rex / "right.png", rex / "calib.json")
+        perceived = {}
+        for backend in ("classical", "cascade"):
+            perception = Perception(PerceptionConfig(segmentation=SegmentationConfig(backend=backend)))
+            perceived[backend] = perception.perceive(stereo.left_bgr, stereo.right_bgr, stereo.calibration)
+        assert isinstance(perception.segmenter, CascadeSegmenter) and perception.segmenter.fallbacks == 0
+        np.testing.assert_array_equal(perceived["cascade"].labels, perceived["classical"].labels)
