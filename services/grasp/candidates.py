@@ -30,19 +30,18 @@ def top_candidates(maps: ScoreMaps, count: int, separation_px: float) -> np.ndar
         on_leaf = on_leaf[np.argpartition(-flat[on_leaf], _POOL)[:_POOL]]
     pool = on_leaf[np.argsort(-flat[on_leaf], kind="stable")]
     ys, xs = np.divmod(pool, score.shape[1])
-    pts = np.stack([xs, ys], axis=1).astype(np.float32)
+    # Greedy spacing: take the best pixel left, drop every one closer than the separation, repeat.
+    # Only the survivors are measured again (integer pixel offsets: the squares are exact).
+    sep2 = np.float32(separation_px * separation_px)  # float32, the planner's spacing rule since the start
+    left = np.arange(len(pool))
     chosen: list[int] = []
-    alive = np.ones(len(pool), bool)
-    sep2 = separation_px * separation_px
-    for i in range(len(pool)):
-        if not alive[i]:
-            continue
+    while left.size and len(chosen) < count:
+        i = int(left[0])
         chosen.append(i)
-        if len(chosen) == count:
-            break
-        d2 = np.sum((pts - pts[i]) ** 2, axis=1)
-        alive &= d2 >= sep2
-    out = pts[chosen].astype(np.int32)
+        rest = left[1:]
+        dx, dy = xs[rest] - xs[i], ys[rest] - ys[i]
+        left = rest[dx * dx + dy * dy >= sep2]
+    out = np.stack([xs[chosen], ys[chosen]], axis=1).astype(np.int32)
     out[:, 0] += maps.x0
     out[:, 1] += maps.y0
     return out
@@ -51,19 +50,11 @@ def top_candidates(maps: ScoreMaps, count: int, separation_px: float) -> np.ndar
 def extract_patches(maps: ScoreMaps, pixels: np.ndarray, calib: StereoCalibration, footprint_m: float) -> np.ndarray:
     """[K, 9, 32, 32] float32 patches (channel order PATCH_CHANNELS) centred on `pixels`."""
     n = len(pixels)
-    out = np.zeros((n, len(PATCH_CHANNELS), PATCH_SIZE_PX, PATCH_SIZE_PX), np.float32)
     if n == 0:
-        return out
+        return np.zeros((0, len(PATCH_CHANNELS), PATCH_SIZE_PX, PATCH_SIZE_PX), np.float32)
     known = maps.mask & np.isfinite(maps.depth_m)
     z_fill = float(np.median(maps.depth_m[known])) if known.any() else 0.4
     h, w = maps.mask.shape
-    # Channel-first stack with one zero row/column appended: out-of-crop samples index it.
-    stack = np.zeros((len(PATCH_CHANNELS), h + 1, w + 1), np.float32)
-    stack[0, :h, :w] = maps.depth_m
-    stack[0, h, :] = stack[0, :, w] = np.nan
-    stack[1, :h, :w] = maps.mask
-    for c, name in enumerate(MAP_NAMES, start=2):
-        stack[c, :h, :w] = maps.maps[name]
     cu = pixels[:, 0].astype(np.float32) - maps.x0
     cv_ = pixels[:, 1].astype(np.float32) - maps.y0
     iu, iv = np.clip(cu.astype(np.int64), 0, w - 1), np.clip(cv_.astype(np.int64), 0, h - 1)
@@ -71,15 +62,21 @@ def extract_patches(maps: ScoreMaps, pixels: np.ndarray, calib: StereoCalibratio
     z_c = np.where(np.isfinite(z_c) & (z_c > 0), z_c, z_fill)
     side_px = footprint_m * calib.fx / z_c  # (K,)
     grid = (np.arange(PATCH_SIZE_PX, dtype=np.float32) + 0.5) / PATCH_SIZE_PX - 0.5
-    # Nearest sampling, all candidates and channels in one gather: masks stay binary, no NaN smears.
+    # Nearest sampling (masks stay binary, no NaN smears), each channel gathered straight from its
+    # map for all candidates at once; samples off the crop read NaN depth and 0 elsewhere.
     xs = np.rint(cu[:, None] + grid[None, :] * side_px[:, None]).astype(np.int64)  # (K, 32)
     ys = np.rint(cv_[:, None] + grid[None, :] * side_px[:, None]).astype(np.int64)
-    xs = np.where((xs >= 0) & (xs < w), xs, w)
-    ys = np.where((ys >= 0) & (ys < h), ys, h)
-    sampled = stack[:, ys[:, :, None], xs[:, None, :]]  # (C, K, 32, 32)
-    out = np.ascontiguousarray(sampled.transpose(1, 0, 2, 3))
-    for k in range(n):
-        out[k, 0] = encode_relative_depth(out[k, 0], float(z_c[k]))
+    inside = ((ys >= 0) & (ys < h))[:, :, None] & ((xs >= 0) & (xs < w))[:, None, :]  # (K, 32, 32)
+    rows, cols = np.clip(ys, 0, h - 1)[:, :, None], np.clip(xs, 0, w - 1)[:, None, :]
+    out = np.empty((n, len(PATCH_CHANNELS), PATCH_SIZE_PX, PATCH_SIZE_PX), np.float32)
+    out[:, 0] = np.where(inside, maps.depth_m[rows, cols], np.float32(np.nan))
+    out[:, 1] = maps.mask[rows, cols] & inside
+    for c, name in enumerate(MAP_NAMES, start=2):
+        out[:, c] = np.where(inside, maps.maps[name][rows, cols], np.float32(0.0))
+    # Every patch's depth relative to its own centre, in one call (the offset taken in float64,
+    # as encode_relative_depth takes it).
+    rel = out[:, 0].astype(np.float64) - z_c.astype(np.float64)[:, None, None]
+    out[:, 0] = encode_relative_depth(rel, 0.0)
     return out
 
 # The patch layout is the model's contract: fail at import, not with silently shuffled channels.

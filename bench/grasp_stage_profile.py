@@ -1,0 +1,259 @@
+"""Where the grasp stage (`GraspPlanner.plan`) spends its time, and whether a change kept its decisions.
+
+Three steps, so that two checkouts of the planner can be timed on the very same perceived scenes:
+
+    python -m bench.grasp_stage_profile perceive --per-level 8 --out /tmp/scenes.pkl
+    python -m bench.grasp_stage_profile plan --scenes /tmp/scenes.pkl --repeat 5 --out /tmp/new.json
+    python -m bench.grasp_stage_profile compare /tmp/old.json /tmp/new.json
+
+`perceive` renders and perceives scenes of each benchmark set once (seeds from `bench/seeds.py`'s
+benchmark ranges: for timing only, nothing is tuned on them) and pickles the LeafScenes with their
+perception times. `plan` plans every scene in hybrid and geometric mode with the shipped model,
+`--repeat` times, and writes the median grasp-stage time per scene, a per-stage breakdown (the
+planner module's own calls wrapped with perf_counter: score maps, candidates, patches, CNN,
+validation, vertical, leaf ranking) and each plan's decision (status, leaf, pixel, every candidate's
+scores and verdict). Run it with another checkout first on PYTHONPATH to time that code:
+
+    PYTHONPATH=/work/wt/speed-base python bench/grasp_stage_profile.py plan --scenes … --out old.json
+
+`compare` fails (exit 1) unless both runs made the same decisions (scores to `--atol`) and prints
+the grasp-stage medians and their share of PT (perception + grasp) per set and mode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import pickle
+import statistics
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = ["main", "perceive_scenes", "plan_scenes", "compare_runs"]
+
+DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "services" / "grasp" / "default_model"
+SETS = ("mixed", "crowded", "compound", "tilted-without-pose")
+MODES = ("hybrid", "geometric")
+# Names the planner module imports and calls: each is one stage of the breakdown.
+STAGES = ("estimate_vertical", "graspable_area_mm2", "score_leaves", "compute_score_maps", "top_candidates",
+          "extract_patches", "decide", "validate_point")
+
+
+def perceive_scenes(per_level: int, out: Path, *, offset: int = 0) -> None:
+    """Render and perceive `per_level` scenes of every set (from its first seed + `offset`) into `out`."""
+    import cv2
+
+    from bench.seeds import BENCH_SETS
+    from services.perception.pipeline import Perception, PerceptionConfig
+    from services.sim.scenes import generate_scene
+
+    cv2.setNumThreads(2)
+    perception = Perception(PerceptionConfig())
+    records = []
+    for name in SETS:
+        spec = BENCH_SETS[name]
+        for seed in range(spec.seeds.start + offset, spec.seeds.start + offset + per_level):
+            scene = generate_scene(seed, spec.difficulty)
+            leaf_scene = perception.perceive(scene.pair.left_bgr, scene.pair.right_bgr, scene.calibration,
+                                             scene_id=scene.name,
+                                             camera_pose=scene.camera_pose if spec.camera_pose_reported else None)
+            leaf_scene.left_bgr = None  # planning never reads it
+            leaf_scene.extras = {}
+            records.append({"set": name, "seed": seed, "scene": leaf_scene,
+                            "perception_ms": leaf_scene.info.timing_ms.get("total", 0.0)})
+            print(f"{name} {seed}: {len(leaf_scene.leaves)} leaves, perception "
+                  f"{records[-1]['perception_ms']:.0f} ms", file=sys.stderr)
+    with out.open("wb") as f:
+        pickle.dump(records, f, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+class _StageClock:
+    """Wraps the planner module's stage functions (and the CNN's predict) with perf_counter sums."""
+
+    def __init__(self) -> None:
+        self.ms: dict[str, float] = defaultdict(float)
+        self._undo: list[Callable[[], None]] = []
+
+    def wrap(self, owner: Any, name: str, key: str | None = None) -> None:
+        original = getattr(owner, name, None)
+        if original is None:
+            return
+        key = key or name
+
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return original(*args, **kwargs)
+            finally:
+                self.ms[key] += (time.perf_counter() - t0) * 1000
+
+        setattr(owner, name, timed)
+        self._undo.append(lambda: setattr(owner, name, original))
+
+    def restore(self) -> None:
+        for undo in reversed(self._undo):
+            undo()
+        self._undo.clear()
+
+
+def _digest(*arrays: Any) -> str:
+    h = hashlib.sha1()
+    for a in arrays:
+        h.update(a.tobytes() if a is not None else b"-")
+    return h.hexdigest()[:16]
+
+
+def _decision(result: Any) -> dict[str, Any]:
+    plan = result.plan
+    maps = result.maps
+    return {
+        # Bytes of what the sample log keeps: the patches, and the chosen leaf's maps.
+        "patches_sha1": _digest(result.patches, result.pixels),
+        "maps_sha1": None if maps is None else _digest(maps.mask, maps.edge_mm, *(maps.maps[k] for k in sorted(maps.maps))),
+        "status": plan.status, "leaf": plan.leaf_id, "reason": plan.reason, "decided_by": plan.decided_by,
+        "vertical": plan.vertical,
+        "pixel": list(plan.grasp.pixel) if plan.grasp else None,
+        "point_m": list(plan.grasp.point_m) if plan.grasp else None,
+        "approach": list(plan.grasp.approach) if plan.grasp else None,
+        "score": plan.grasp.score if plan.grasp else None,
+        "leaves": [[s.id, s.score] for s in plan.leaves],
+        "candidates": [[list(c.pixel), c.geometric, c.cnn, c.confidence, c.weight, c.score, c.validated, c.rejected]
+                       for c in plan.candidates],
+    }
+
+
+def plan_scenes(scenes_path: Path, out: Path, *, repeat: int, model_dir: Path, threads: int,
+                stages: bool) -> None:
+    """Plan every pickled scene in each mode `repeat` times; write timings and decisions to `out`."""
+    import cv2
+    import numpy as np
+
+    import services.grasp.planner as planner_module
+    from services.grasp.cnn import GraspCNN
+    from services.grasp.config import GraspConfig
+    from services.grasp.planner import GraspPlanner
+
+    cv2.setNumThreads(2)
+    with scenes_path.open("rb") as f:
+        records = pickle.load(f)
+    cnn = GraspCNN(model_dir, num_threads=threads) if threads != 1 else GraspCNN(model_dir)
+    planners = {mode: GraspPlanner(GraspConfig(mode=mode), cnn) for mode in MODES}
+    clock = _StageClock()
+    if stages:
+        for name in STAGES:
+            clock.wrap(planner_module, name)
+        clock.wrap(cnn, "predict", "cnn.predict")
+        import services.grasp.validation as validation_module
+        clock.wrap(validation_module, "check_corridor")
+    rows = []
+    for _ in range(2):  # warm up: onnxruntime's first runs, numpy/cv2 caches
+        planners["hybrid"].plan(records[0]["scene"])
+    for rec in records:
+        for mode, planner in planners.items():
+            times, stage_runs, decision = [], [], None
+            for _ in range(repeat):
+                clock.ms.clear()
+                t0 = time.perf_counter()
+                result = planner.plan(rec["scene"])
+                times.append((time.perf_counter() - t0) * 1000)
+                stage_runs.append(dict(clock.ms))
+                decision = _decision(result)
+            stage_ms = {k: float(np.median([run.get(k, 0.0) for run in stage_runs]))
+                        for k in sorted({k for run in stage_runs for k in run})}
+            rows.append({"set": rec["set"], "seed": rec["seed"], "mode": mode, "grasp_ms": float(np.median(times)),
+                         "perception_ms": rec["perception_ms"], "stages_ms": stage_ms, "decision": decision})
+    clock.restore()
+    meta = {"planner": planner_module.__file__, "load_average": os.getloadavg(), "repeat": repeat,
+            "threads": threads, "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+    print(f"planned {len(records)} scenes x {len(MODES)} modes x {repeat} with {meta['planner']} "
+          f"(load average {meta['load_average'][0]:.1f})", file=sys.stderr)
+
+
+def _same(a: Any, b: Any, atol: float) -> bool:
+    if isinstance(a, float) and isinstance(b, float):
+        return abs(a - b) <= atol
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same(x, y, atol) for x, y in zip(a, b, strict=True))
+    return bool(a == b)
+
+
+def compare_runs(paths: Sequence[Path], *, atol: float = 1e-5) -> int:
+    """Print per set and mode the median grasp-stage ms and its share of PT for every run; 1 when
+    any run's decisions differ from the first run's."""
+    runs = [json.loads(p.read_text()) for p in paths]
+    bad = 0
+    ref = {(r["set"], r["seed"], r["mode"]): r["decision"] for r in runs[0]["rows"]}
+    for path, run in zip(paths[1:], runs[1:], strict=True):
+        for r in run["rows"]:
+            key = (r["set"], r["seed"], r["mode"])
+            if key not in ref or not _same(ref[key], r["decision"], atol):
+                bad += 1
+                print(f"DIFFERENT {path.name}: {key}\n  {ref.get(key)}\n  {r['decision']}")
+    n = len(ref)
+    print(f"decisions: {n - bad if len(runs) > 1 else n} of {n} per run identical to {paths[0].name}"
+          if not bad else f"decisions: {bad} differ")
+    header = "| set | mode | " + " | ".join(f"{p.stem} grasp ms (share of PT)" for p in paths) + " |"
+    print(header)
+    print("|---|---|" + "---|" * len(paths))
+    for name in (*SETS, "all"):
+        for mode in MODES:
+            cells = []
+            for run in runs:
+                rows = [r for r in run["rows"] if r["mode"] == mode and (name == "all" or r["set"] == name)]
+                if not rows:
+                    continue
+                g = statistics.median(r["grasp_ms"] for r in rows)
+                pt = statistics.median(r["grasp_ms"] + r["perception_ms"] for r in rows)
+                cells.append(f"{g:.1f} ({100 * g / pt:.0f} % of {pt:.0f})")
+            if cells:
+                print(f"| {name} | {mode} | " + " | ".join(cells) + " |")
+    for path, run in zip(paths, runs, strict=True):
+        print(f"{path.stem}: {run['meta']['planner']}, load average {run['meta']['load_average']}")
+        for name in SETS:
+            for mode in MODES:
+                rows = [r for r in run["rows"] if r["mode"] == mode and r["set"] == name]
+                keys = sorted({k for r in rows for k in r["stages_ms"]})
+                if keys:
+                    parts = ", ".join(f"{k} {statistics.median(r['stages_ms'].get(k, 0.0) for r in rows):.2f}"
+                                      for k in keys)
+                    print(f"  {name} {mode} stage medians (ms): {parts}")
+    return 1 if bad else 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("perceive", help="render and perceive scenes once, pickle them")
+    p.add_argument("--per-level", type=int, default=8)
+    p.add_argument("--offset", type=int, default=0, help="seeds from each set's first + this")
+    p.add_argument("--out", type=Path, required=True)
+    q = sub.add_parser("plan", help="plan the pickled scenes, timing each stage")
+    q.add_argument("--scenes", type=Path, required=True)
+    q.add_argument("--out", type=Path, required=True)
+    q.add_argument("--repeat", type=int, default=5)
+    q.add_argument("--model", type=Path, default=DEFAULT_MODEL)
+    q.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (the service's default 1)")
+    q.add_argument("--no-stages", action="store_true", help="time the whole plan only (no wrappers)")
+    c = sub.add_parser("compare", help="same decisions? grasp-stage medians per set and mode")
+    c.add_argument("runs", type=Path, nargs="+")
+    c.add_argument("--atol", type=float, default=1e-5)
+    args = parser.parse_args(argv)
+    if args.command == "perceive":
+        perceive_scenes(args.per_level, args.out, offset=args.offset)
+        return 0
+    if args.command == "plan":
+        plan_scenes(args.scenes, args.out, repeat=args.repeat, model_dir=args.model, threads=args.threads,
+                    stages=not args.no_stages)
+        return 0
+    return compare_runs(args.runs, atol=args.atol)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
