@@ -188,17 +188,16 @@ def compare_runs(paths: Sequence[Path], *, atol: float = 1e-5) -> int:
     """Print per set and mode the median grasp-stage ms and its share of PT for every run; 1 when
     any run's decisions differ from the first run's."""
     runs = [json.loads(p.read_text()) for p in paths]
-    bad = 0
+    bad = compared = 0
     ref = {(r["set"], r["seed"], r["mode"]): r["decision"] for r in runs[0]["rows"]}
     for path, run in zip(paths[1:], runs[1:], strict=True):
         for r in run["rows"]:
             key = (r["set"], r["seed"], r["mode"])
+            compared += 1
             if key not in ref or not _same(ref[key], r["decision"], atol):
                 bad += 1
                 print(f"DIFFERENT {path.name}: {key}\n  {ref.get(key)}\n  {r['decision']}")
-    n = len(ref)
-    print(f"decisions: {n - bad if len(runs) > 1 else n} of {n} per run identical to {paths[0].name}"
-          if not bad else f"decisions: {bad} differ")
+    print(f"decisions: {bad} of {compared} plans differ from {paths[0].name} (atol {atol:g})")
     header = "| set | mode | " + " | ".join(f"{p.stem} grasp ms (share of PT)" for p in paths) + " |"
     print(header)
     print("|---|---|" + "---|" * len(paths))

@@ -172,7 +172,15 @@ def estimate_vertical(
     offsets = np.einsum("ij,ij->i", a[usable], normals)
     if len(normals) == 0:
         return VerticalEstimate(optical, "camera_axis", 0.0, 0.0)
-    counts = (np.abs(pts @ normals.T - offsets) < tolerance_m).sum(axis=0)
+    # Scored a few hypotheses at a time: each block of residuals stays in cache (one 4000 × 200
+    # product is 6 MB, and four passes over it cost 4x as much as these blocks).
+    counts = np.empty(len(normals), np.int64)
+    pts_t = np.ascontiguousarray(pts.T)
+    for k in range(0, len(normals), 16):
+        residual = normals[k: k + 16] @ pts_t
+        residual -= offsets[k: k + 16, None]
+        np.abs(residual, out=residual)
+        counts[k: k + 16] = np.count_nonzero(residual < tolerance_m, axis=1)
     best = int(np.argmax(counts))  # the first of equals, as a sequential search keeps
     best_inliers = np.abs(pts @ normals[best] - offsets[best]) < tolerance_m
     share = float(best_inliers.mean())
