@@ -52,8 +52,12 @@ def extract_patches(maps: ScoreMaps, pixels: np.ndarray, calib: StereoCalibratio
     n = len(pixels)
     if n == 0:
         return np.zeros((0, len(PATCH_CHANNELS), PATCH_SIZE_PX, PATCH_SIZE_PX), np.float32)
-    known = maps.mask & np.isfinite(maps.depth_m)
-    z_fill = float(np.median(maps.depth_m[known])) if known.any() else 0.4
+    z_fill = maps.median_depth_m  # the score maps measured it
+    if z_fill is None:
+        known = maps.mask & np.isfinite(maps.depth_m)
+        z_fill = float(np.median(maps.depth_m[known])) if known.any() else float("nan")
+    if not np.isfinite(z_fill):
+        z_fill = 0.4
     h, w = maps.mask.shape
     cu = pixels[:, 0].astype(np.float32) - maps.x0
     cv_ = pixels[:, 1].astype(np.float32) - maps.y0

@@ -35,6 +35,7 @@ class ScoreMaps:
     maps: dict[str, np.ndarray]  # float32 (h, w) each, MAP_NAMES
     edge_mm: np.ndarray  # float32 (h, w) distance to the leaf's edge in millimetres
     inscribed_radius_mm: float  # edge_mm at the leaf's deepest point (0 for an empty mask)
+    median_depth_m: float | None = None  # of the leaf's known depth, NaN when none is known (None: not measured)
 
     @property
     def geometric(self) -> np.ndarray:
@@ -131,32 +132,36 @@ def compute_score_maps(
     mask = labels[y0:y1, x0:x1] == leaf_id
     depth = depth_m[y0:y1, x0:x1]
     known = mask & np.isfinite(depth)
-    z_leaf = float(np.median(depth[known])) if known.any() else float(config.workspace_depth_m[0])
+    median_m = float(np.median(depth[known])) if known.any() else float("nan")
+    z_leaf = median_m if np.isfinite(median_m) else float(config.workspace_depth_m[0])
     z = np.where(known, depth, np.float32(z_leaf)).astype(np.float32)  # for pixel ↔ metre scales only
+    z_per_fx = z / calib.fx  # metres per pixel, for every pixel ↔ millimetre scale below
     sigma_px = max(1.0, config.surface_fit_sigma_mm * 1e-3 * calib.fx / z_leaf)
     dz_du, dz_dv = _plane_slopes(depth, known, z_leaf, sigma_px)  # metres of depth per pixel
     # F as the paper writes it: exp(-5·|grad D|) with D the metric depth map (metres, per pixel).
     # On smooth lamina that is ≈ 1 (a 20° slope at 0.27 mm per pixel: 0.9995); it falls where the
     # surface steps. Tilt itself is scored by the approach term's leaf normal (erratum).
     flatness = np.exp(-config.flatness_alpha * np.sqrt(dz_du * dz_du + dz_dv * dz_dv))
-    gx = dz_du * (calib.fx / np.maximum(z, 1e-3))  # dZ/dX, metres per metre: the surface normal's slope
-    gy = dz_dv * (calib.fy / np.maximum(z, 1e-3))
+    z_safe = np.maximum(z, 1e-3)
+    gx = dz_du * (calib.fx / z_safe)  # dZ/dX, metres per metre: the surface normal's slope
+    gy = dz_dv * (calib.fy / z_safe)
     v = np.asarray(approach_cam, np.float32)
     v = v / np.linalg.norm(v)
-    us = (np.arange(x0, x1, dtype=np.float32) - calib.cx) / calib.fx
-    vs = (np.arange(y0, y1, dtype=np.float32) - calib.cy) / calib.fy
-    rx, ry = np.meshgrid(us, vs)
+    # The crop's rays and pixel offsets as a row (u) and a column (v), broadcast to the crop.
+    rx = ((np.arange(x0, x1, dtype=np.float32) - calib.cx) / calib.fx)[None, :]
+    ry = ((np.arange(y0, y1, dtype=np.float32) - calib.cy) / calib.fy)[:, None]
     ray_norm = np.sqrt(rx * rx + ry * ry + 1.0)
     approach_ray = np.abs(rx * v[0] + ry * v[1] + v[2]) / ray_norm
     # |n·v| with n ∝ (dZ/dX, dZ/dY, −1), the local normal facing the camera
     approach_normal = np.abs(gx * v[0] + gy * v[1] - v[2]) / np.sqrt(gx * gx + gy * gy + 1.0)
     edge_px = cv2.distanceTransform(np.pad(lamina_extent(mask), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
-    edge_mm = edge_px * (z / calib.fx) * 1000.0
+    edge_mm = edge_px * z_per_fx * 1000.0
     inscribed_radius_mm = float(edge_mm[mask].max()) if mask.any() else 0.0
     edge = np.minimum(1.0, edge_mm / _edge_reference_mm(inscribed_radius_mm, config))
     centre = np.array([(calib.width - 1) / 2, (calib.height - 1) / 2], np.float32)
     d_max = float(np.hypot(*centre))
-    px, py = np.meshgrid(np.arange(x0, x1, dtype=np.float32), np.arange(y0, y1, dtype=np.float32))
+    px = np.arange(x0, x1, dtype=np.float32)[None, :]
+    py = np.arange(y0, y1, dtype=np.float32)[:, None]
     d_centre = np.hypot(px - centre[0], py - centre[1])
     cos_theta = 1.0 / ray_norm  # angle between the ray to p and the optical (forward) axis
     share = config.accessibility_centre_share
@@ -173,7 +178,7 @@ def compute_score_maps(
             cy_, cx_ = (y0 + y1) / 2, (x0 + x1) / 2
             nearest = pts[np.argmin(np.hypot(pts[:, 0] - cx_, pts[:, 1] - cy_))]
             d_stem_px = np.hypot(px - nearest[0], py - nearest[1]).astype(np.float32)
-    d_stem_mm = d_stem_px * (z / calib.fx) * 1000.0
+    d_stem_mm = d_stem_px * z_per_fx * 1000.0
     stem = 1.0 - np.exp(-config.stem_alpha_per_mm * d_stem_mm)
     w = config.grasp_weights
     a_share = config.approach_ray_share
@@ -195,6 +200,13 @@ def compute_score_maps(
         "stem": stem,
         "geometric": geometric,
     }
-    for name in maps:
-        maps[name] = np.where(mask, np.clip(maps[name], 0.0, 1.0), 0.0).astype(np.float32)
-    return ScoreMaps(x0, y0, mask, depth, maps, edge_mm.astype(np.float32), inscribed_radius_mm)
+    off_leaf = ~mask
+    for name, term_map in maps.items():
+        # Clipped and zeroed in place: each map is a crop-sized float32 array of its own by now.
+        out = np.asarray(term_map, np.float32)
+        if out.shape != mask.shape:
+            out = np.broadcast_to(out, mask.shape).copy()
+        np.clip(out, 0.0, 1.0, out=out)
+        np.copyto(out, np.float32(0.0), where=off_leaf)
+        maps[name] = out
+    return ScoreMaps(x0, y0, mask, depth, maps, edge_mm.astype(np.float32), inscribed_radius_mm, median_m)
