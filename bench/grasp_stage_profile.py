@@ -35,7 +35,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["main", "perceive_scenes", "plan_scenes", "compare_runs"]
+__all__ = ["main", "perceive_scenes", "plan_scenes", "ab_runs", "compare_runs"]
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "services" / "grasp" / "default_model"
 SETS = ("mixed", "crowded", "compound", "tilted-without-pose")
@@ -128,52 +128,116 @@ def _decision(result: Any) -> dict[str, Any]:
     }
 
 
+class _Session:
+    """One checkout's planner on the pickled scenes: plans one (scene, mode) at a time."""
+
+    def __init__(self, scenes_path: Path, *, model_dir: Path, threads: int, stages: bool) -> None:
+        import cv2
+
+        import services.grasp.planner as planner_module
+        import services.grasp.validation as validation_module
+        from services.grasp.cnn import GraspCNN
+        from services.grasp.config import GraspConfig
+        from services.grasp.planner import GraspPlanner
+
+        cv2.setNumThreads(2)
+        with scenes_path.open("rb") as f:
+            self.records: list[dict[str, Any]] = pickle.load(f)
+        self.planner_file = planner_module.__file__
+        cnn = GraspCNN(model_dir, num_threads=threads)
+        self.planners = {mode: GraspPlanner(GraspConfig(mode=mode), cnn) for mode in MODES}
+        self.clock = _StageClock()
+        if stages:
+            for name in STAGES:
+                self.clock.wrap(planner_module, name)
+            self.clock.wrap(cnn, "predict", "cnn.predict")
+            self.clock.wrap(validation_module, "check_corridor")
+        for _ in range(2):  # warm up: onnxruntime's first runs, numpy/cv2 caches
+            self.planners["hybrid"].plan(self.records[0]["scene"])
+
+    def plan_one(self, index: int, mode: str) -> dict[str, Any]:
+        self.clock.ms.clear()
+        t0 = time.perf_counter()
+        result = self.planners[mode].plan(self.records[index]["scene"])
+        ms = (time.perf_counter() - t0) * 1000
+        return {"grasp_ms": ms, "stages_ms": dict(self.clock.ms), "decision": _decision(result)}
+
+
+def _row(rec: dict[str, Any], mode: str, runs: list[dict[str, Any]]) -> dict[str, Any]:
+    keys = sorted({k for run in runs for k in run["stages_ms"]})
+    return {"set": rec["set"], "seed": rec["seed"], "mode": mode,
+            "grasp_ms": statistics.median(run["grasp_ms"] for run in runs),
+            "grasp_ms_all": [run["grasp_ms"] for run in runs], "perception_ms": rec["perception_ms"],
+            "stages_ms": {k: statistics.median(run["stages_ms"].get(k, 0.0) for run in runs) for k in keys},
+            "decision": runs[-1]["decision"]}
+
+
+def _write(out: Path, rows: list[dict[str, Any]], planner_file: str, repeat: int, threads: int) -> None:
+    meta = {"planner": planner_file, "load_average": os.getloadavg(), "repeat": repeat, "threads": threads,
+            "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+
+
 def plan_scenes(scenes_path: Path, out: Path, *, repeat: int, model_dir: Path, threads: int,
                 stages: bool) -> None:
     """Plan every pickled scene in each mode `repeat` times; write timings and decisions to `out`."""
-    import cv2
-    import numpy as np
+    session = _Session(scenes_path, model_dir=model_dir, threads=threads, stages=stages)
+    rows = [_row(rec, mode, [session.plan_one(i, mode) for _ in range(repeat)])
+            for i, rec in enumerate(session.records) for mode in MODES]
+    session.clock.restore()
+    _write(out, rows, session.planner_file, repeat, threads)
+    print(f"planned {len(session.records)} scenes x {len(MODES)} modes x {repeat} with {session.planner_file} "
+          f"(load average {os.getloadavg()[0]:.1f})", file=sys.stderr)
 
-    import services.grasp.planner as planner_module
-    from services.grasp.cnn import GraspCNN
-    from services.grasp.config import GraspConfig
-    from services.grasp.planner import GraspPlanner
 
-    cv2.setNumThreads(2)
+def _serve(scenes_path: Path, *, model_dir: Path, threads: int, stages: bool) -> None:
+    """Worker of `ab`: plans the "index mode" lines read from stdin, one JSON line out for each."""
+    session = _Session(scenes_path, model_dir=model_dir, threads=threads, stages=stages)
+    print(json.dumps({"planner": session.planner_file, "scenes": len(session.records)}), flush=True)
+    for line in sys.stdin:
+        index, mode = line.split()
+        print(json.dumps(session.plan_one(int(index), mode)), flush=True)
+
+
+def ab_runs(scenes_path: Path, roots: Sequence[Path], out_dir: Path, *, repeat: int, model_dir: Path,
+            threads: int, stages: bool) -> list[Path]:
+    """Time the checkouts at `roots` interleaved: one worker process each, every (scene, mode)
+    planned by each in turn, the order reversed every other round (A B B A …), so load drift on a
+    shared machine falls on all of them alike. One result file per checkout in `out_dir`."""
+    import subprocess
+
+    workers = []
+    for root in roots:
+        env = {**os.environ, "PYTHONPATH": str(root)}
+        cmd = [sys.executable, str(Path(__file__).resolve()), "serve", "--scenes", str(scenes_path),
+               "--model", str(model_dir), "--threads", str(threads), *([] if stages else ["--no-stages"])]
+        proc = subprocess.Popen(cmd, cwd=root, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        assert proc.stdout is not None
+        hello = json.loads(proc.stdout.readline())
+        workers.append((proc, hello))
     with scenes_path.open("rb") as f:
-        records = pickle.load(f)
-    cnn = GraspCNN(model_dir, num_threads=threads) if threads != 1 else GraspCNN(model_dir)
-    planners = {mode: GraspPlanner(GraspConfig(mode=mode), cnn) for mode in MODES}
-    clock = _StageClock()
-    if stages:
-        for name in STAGES:
-            clock.wrap(planner_module, name)
-        clock.wrap(cnn, "predict", "cnn.predict")
-        import services.grasp.validation as validation_module
-        clock.wrap(validation_module, "check_corridor")
-    rows = []
-    for _ in range(2):  # warm up: onnxruntime's first runs, numpy/cv2 caches
-        planners["hybrid"].plan(records[0]["scene"])
-    for rec in records:
-        for mode, planner in planners.items():
-            times, stage_runs, decision = [], [], None
-            for _ in range(repeat):
-                clock.ms.clear()
-                t0 = time.perf_counter()
-                result = planner.plan(rec["scene"])
-                times.append((time.perf_counter() - t0) * 1000)
-                stage_runs.append(dict(clock.ms))
-                decision = _decision(result)
-            stage_ms = {k: float(np.median([run.get(k, 0.0) for run in stage_runs]))
-                        for k in sorted({k for run in stage_runs for k in run})}
-            rows.append({"set": rec["set"], "seed": rec["seed"], "mode": mode, "grasp_ms": float(np.median(times)),
-                         "perception_ms": rec["perception_ms"], "stages_ms": stage_ms, "decision": decision})
-    clock.restore()
-    meta = {"planner": planner_module.__file__, "load_average": os.getloadavg(), "repeat": repeat,
-            "threads": threads, "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
-    print(f"planned {len(records)} scenes x {len(MODES)} modes x {repeat} with {meta['planner']} "
-          f"(load average {meta['load_average'][0]:.1f})", file=sys.stderr)
+        records = [{k: v for k, v in rec.items() if k != "scene"} for rec in pickle.load(f)]
+    runs: list[dict[tuple[int, str], list[dict[str, Any]]]] = [defaultdict(list) for _ in workers]
+    for r in range(repeat):
+        for i in range(len(records)):
+            for mode in MODES:
+                order = range(len(workers)) if (r + i) % 2 == 0 else reversed(range(len(workers)))
+                for w in order:
+                    proc = workers[w][0]
+                    assert proc.stdin is not None and proc.stdout is not None
+                    proc.stdin.write(f"{i} {mode}\n")
+                    proc.stdin.flush()
+                    runs[w][(i, mode)].append(json.loads(proc.stdout.readline()))
+    outs = []
+    for w, (proc, hello) in enumerate(workers):
+        assert proc.stdin is not None
+        proc.stdin.close()
+        proc.wait()
+        rows = [_row(rec, mode, runs[w][(i, mode)]) for i, rec in enumerate(records) for mode in MODES]
+        out = out_dir / f"{Path(roots[w]).name}.json"
+        _write(out, rows, hello["planner"], repeat, threads)
+        outs.append(out)
+    return outs
 
 
 def _same(a: Any, b: Any, atol: float) -> bool:
@@ -240,6 +304,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     q.add_argument("--model", type=Path, default=DEFAULT_MODEL)
     q.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (the service's default 1)")
     q.add_argument("--no-stages", action="store_true", help="time the whole plan only (no wrappers)")
+    w = sub.add_parser("serve", help="(ab's worker) plan 'index mode' lines from stdin")
+    w.add_argument("--scenes", type=Path, required=True)
+    w.add_argument("--model", type=Path, default=DEFAULT_MODEL)
+    w.add_argument("--threads", type=int, default=1)
+    w.add_argument("--no-stages", action="store_true")
+    a = sub.add_parser("ab", help="time checkouts interleaved (one worker each), then compare them")
+    a.add_argument("--scenes", type=Path, required=True)
+    a.add_argument("--roots", type=Path, nargs="+", required=True, help="checkouts; the first is the reference")
+    a.add_argument("--out-dir", type=Path, required=True)
+    a.add_argument("--repeat", type=int, default=5)
+    a.add_argument("--model", type=Path, default=DEFAULT_MODEL)
+    a.add_argument("--threads", type=int, default=1)
+    a.add_argument("--no-stages", action="store_true")
+    a.add_argument("--atol", type=float, default=0.0)
     c = sub.add_parser("compare", help="same decisions? grasp-stage medians per set and mode")
     c.add_argument("runs", type=Path, nargs="+")
     c.add_argument("--atol", type=float, default=1e-5)
@@ -251,6 +329,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         plan_scenes(args.scenes, args.out, repeat=args.repeat, model_dir=args.model, threads=args.threads,
                     stages=not args.no_stages)
         return 0
+    if args.command == "serve":
+        _serve(args.scenes, model_dir=args.model, threads=args.threads, stages=not args.no_stages)
+        return 0
+    if args.command == "ab":
+        args.out_dir.mkdir(parents=True, exist_ok=True)
+        outs = ab_runs(args.scenes, args.roots, args.out_dir, repeat=args.repeat, model_dir=args.model,
+                       threads=args.threads, stages=not args.no_stages)
+        return compare_runs(outs, atol=args.atol)
     return compare_runs(args.runs, atol=args.atol)
 
 
