@@ -4,11 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from services.grasp.config import GraspConfig
-from services.grasp.score_maps import lamina_extent
+from services.grasp.score_maps import lamina_edge_distance_px
 from shared.calibration import StereoCalibration
 from shared.scene import LeafProperties
 
@@ -78,6 +77,6 @@ def graspable_area_mm2(labels: np.ndarray, leaf: LeafProperties, calib: StereoCa
         return 0.0
     step = max(1, int(np.ceil(max(crop.shape) / max_side_px)))
     small = crop[::step, ::step]
-    dist_px = cv2.distanceTransform(np.pad(lamina_extent(small), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+    dist_px = lamina_edge_distance_px(small)
     mm_per_px = step * leaf.mean_distance_m * 1000.0 / calib.fx
     return float(np.count_nonzero(small & (dist_px * mm_per_px >= margin_mm)) * mm_per_px * mm_per_px)

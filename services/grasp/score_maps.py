@@ -19,7 +19,7 @@ import numpy as np
 from services.grasp.config import GraspConfig
 from shared.calibration import StereoCalibration
 
-__all__ = ["ScoreMaps", "compute_score_maps", "lamina_extent"]
+__all__ = ["ScoreMaps", "compute_score_maps", "lamina_extent", "lamina_edge_distance_px"]
 
 MAP_NAMES = ("flatness", "approach_ray", "approach_normal", "edge", "accessibility", "stem", "geometric")
 
@@ -97,9 +97,21 @@ def lamina_extent(mask: np.ndarray) -> np.ndarray:
     not the leaf's margin, where tissue tears: measured to it, the deepest point of the leaf moves
     off the midrib. What lies on top is the approach-corridor check's business.
     """
-    flood = np.pad(mask.astype(np.uint8), 1)
-    cv2.floodFill(flood, None, (0, 0), 1)  # reaches the background from outside; holes stay 0
-    return (mask | (flood[1:-1, 1:-1] == 0)).astype(np.uint8)
+    return _padded_lamina(mask)[1:-1, 1:-1].copy()
+
+
+def _padded_lamina(mask: np.ndarray) -> np.ndarray:
+    """`lamina_extent` with a one-pixel zero border (what the edge distance transform needs)."""
+    flood = cv2.copyMakeBorder(mask.astype(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    # Marks the background reached from outside 2; the leaf stays 1 and its holes 0.
+    cv2.floodFill(flood, None, (0, 0), 2)
+    return np.not_equal(flood, 2).view(np.uint8)
+
+
+def lamina_edge_distance_px(mask: np.ndarray) -> np.ndarray:
+    """float32, per pixel of `mask`, the distance (pixels) to the outside of its lamina (0 off it)."""
+    dist: np.ndarray = cv2.distanceTransform(_padded_lamina(mask), cv2.DIST_L2, 5)[1:-1, 1:-1]
+    return dist
 
 
 def _edge_reference_mm(inscribed_radius_mm: float, config: GraspConfig) -> float:
@@ -154,7 +166,7 @@ def compute_score_maps(
     approach_ray = np.abs(rx * v[0] + ry * v[1] + v[2]) / ray_norm
     # |n·v| with n ∝ (dZ/dX, dZ/dY, −1), the local normal facing the camera
     approach_normal = np.abs(gx * v[0] + gy * v[1] - v[2]) / np.sqrt(gx * gx + gy * gy + 1.0)
-    edge_px = cv2.distanceTransform(np.pad(lamina_extent(mask), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+    edge_px = lamina_edge_distance_px(mask)
     edge_mm = edge_px * z_per_fx * 1000.0
     inscribed_radius_mm = float(edge_mm[mask].max()) if mask.any() else 0.0
     edge = np.minimum(1.0, edge_mm / _edge_reference_mm(inscribed_radius_mm, config))
