@@ -94,18 +94,26 @@ def check_corridor(
     y1 = int(min(h, np.ceil(uv[:, 1].max() + r_px) + 1))
     if x0 >= x1 or y0 >= y1:
         return CorridorCheck(0.0, 0.0)
-    z = depth_m[y0:y1, x0:x1].astype(np.float64)
-    known = np.isfinite(z) & (z > 0)
-    if only is not None:
-        known &= only[y0:y1, x0:x1]
-    if not known.any():
-        return CorridorCheck(0.0, 0.0)
-    vv, uu = np.nonzero(known)
-    zk = z[vv, uu]
-    d = np.stack([(uu + x0 - calib.cx) * zk / calib.fx, (vv + y0 - calib.cy) * zk / calib.fy, zk], axis=1) - p
-    above_m = -(d @ down)  # height above the point along the vertical
     # Only what stands above the lower of the two margins can count: measure the rest no further.
     low = min(rule.other_margin_m, rule.own_margin_m)
+    if only is not None:
+        vv, uu = np.nonzero(only[y0:y1, x0:x1])  # a few pixels (stems): gather them straight away
+    else:
+        # Most of the box is known depth: its height along the vertical is computed over the whole
+        # box without gathering, and only pixels within a hair (1 nm, far above float64 rounding)
+        # of the band are gathered and measured exactly as below.
+        zb = depth_m[y0:y1, x0:x1].astype(np.float64)
+        above_b = (((np.arange(x0, x1) - calib.cx)[None, :] * zb / calib.fx - p[0]) * -down[0]
+                   - ((np.arange(y0, y1) - calib.cy)[:, None] * zb / calib.fy - p[1]) * down[1]
+                   - (zb - p[2]) * down[2])
+        vv, uu = np.nonzero((above_b > low - 1e-9) & (above_b <= rule.height_m + 1e-9))  # NaN: False
+    zk = depth_m[y0:y1, x0:x1][vv, uu].astype(np.float64)
+    known = np.isfinite(zk) & (zk > 0)
+    if not known.any():
+        return CorridorCheck(0.0, 0.0)
+    vv, uu, zk = vv[known], uu[known], zk[known]
+    d = np.stack([(uu + x0 - calib.cx) * zk / calib.fx, (vv + y0 - calib.cy) * zk / calib.fy, zk], axis=1) - p
+    above_m = -(d @ down)  # height above the point along the vertical
     keep = (above_m > low) & (above_m <= rule.height_m)
     if not keep.any():
         return CorridorCheck(0.0, 0.0)
