@@ -134,6 +134,22 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return out
 
 
+def _inlier_counts(pts: np.ndarray, normals: np.ndarray, offsets: np.ndarray, tolerance_m: float,
+                   block: int = 16) -> np.ndarray:
+    """Per plane (unit `normals`, `offsets`), how many `pts` lie within `tolerance_m` of it.
+
+    A few planes at a time: each block of residuals stays in cache (all 200 hypotheses against
+    4000 points is a 6 MB matrix, and four passes over it cost four times these blocks)."""
+    counts = np.empty(len(normals), np.int64)
+    pts_t = np.ascontiguousarray(pts.T)
+    for k in range(0, len(normals), block):
+        residual = normals[k: k + block] @ pts_t
+        residual -= offsets[k: k + block, None]
+        np.abs(residual, out=residual)
+        counts[k: k + block] = np.count_nonzero(residual < tolerance_m, axis=1)
+    return counts
+
+
 def estimate_vertical(
     depth_m: np.ndarray,
     labels: np.ndarray,
@@ -180,15 +196,7 @@ def estimate_vertical(
     offsets = np.einsum("ij,ij->i", a[usable], normals)
     if len(normals) == 0:
         return VerticalEstimate(optical, "camera_axis", 0.0, 0.0)
-    # Scored a few hypotheses at a time: each block of residuals stays in cache (one 4000 × 200
-    # product is 6 MB, and four passes over it cost 4x as much as these blocks).
-    counts = np.empty(len(normals), np.int64)
-    pts_t = np.ascontiguousarray(pts.T)
-    for k in range(0, len(normals), 16):
-        residual = normals[k: k + 16] @ pts_t
-        residual -= offsets[k: k + 16, None]
-        np.abs(residual, out=residual)
-        counts[k: k + 16] = np.count_nonzero(residual < tolerance_m, axis=1)
+    counts = _inlier_counts(pts, normals, offsets, tolerance_m)
     best = int(np.argmax(counts))  # the first of equals, as a sequential search keeps
     best_inliers = np.abs(pts @ normals[best] - offsets[best]) < tolerance_m
     share = float(best_inliers.mean())

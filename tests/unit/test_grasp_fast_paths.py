@@ -1,0 +1,187 @@
+"""The grasp stage's vectorised paths give exactly what the plain formulations they replaced give.
+
+Each reference below is the straightforward version (the one the planner ran before it was made
+faster); the fast code must agree bit for bit, so no plan changes with the speed-up.
+`python -m bench.grasp_stage_profile ab` checks the same on whole perceived scenes.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from services.grasp.candidates import extract_patches, top_candidates
+from services.grasp.config import GraspConfig
+from services.grasp.corridor import CorridorCheck, CorridorRule, _inlier_counts, _project, check_corridor
+from services.grasp.score_maps import (
+    MAP_NAMES,
+    ScoreMaps,
+    compute_score_maps,
+    lamina_edge_distance_px,
+    lamina_extent,
+)
+from shared.calibration import StereoCalibration
+from shared.patch_spec import PATCH_CHANNELS, PATCH_SIZE_PX, encode_relative_depth
+
+CAL = StereoCalibration(width=640, height=480, fx=600.0, fy=600.0, cx=319.5, cy=239.5, baseline_m=0.08)
+
+
+def _blobby_leaf(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A tilted, wavy leaf (label 1) with holes and stereo gaps, a neighbour (label 2) above it."""
+    vv, uu = np.mgrid[0:CAL.height, 0:CAL.width].astype(np.float32)
+    depth = (0.40 + 0.0004 * (uu - 320) + 0.002 * np.sin(uu / 17.0) * np.cos(vv / 23.0)).astype(np.float32)
+    labels = np.zeros(depth.shape, np.uint16)
+    labels[((uu - 320) / 150) ** 2 + ((vv - 240) / 110) ** 2 < 1] = 1
+    labels[((uu - 420) / 40) ** 2 + ((vv - 200) / 30) ** 2 < 1] = 2
+    depth[labels == 2] -= 0.03
+    for _ in range(12):  # holes in the mask and in the depth
+        cx, cy, r = rng.integers(200, 440), rng.integers(150, 330), rng.integers(3, 12)
+        hole = (uu - cx) ** 2 + (vv - cy) ** 2 < r * r
+        if rng.random() < 0.5:
+            labels[hole] = 0
+        else:
+            depth[hole] = np.nan
+    return depth, labels
+
+
+def _reference_top_candidates(maps: ScoreMaps, count: int, separation_px: float) -> np.ndarray:
+    flat = maps.geometric.ravel()
+    on_leaf = np.flatnonzero(flat > 0)
+    if on_leaf.size > 4000:
+        on_leaf = on_leaf[np.argpartition(-flat[on_leaf], 4000)[:4000]]
+    pool = on_leaf[np.argsort(-flat[on_leaf], kind="stable")]
+    ys, xs = np.divmod(pool, maps.geometric.shape[1])
+    pts = np.stack([xs, ys], axis=1).astype(np.float32)
+    chosen: list[int] = []
+    alive = np.ones(len(pool), bool)
+    for i in range(len(pool)):
+        if not alive[i]:
+            continue
+        chosen.append(i)
+        if len(chosen) == count:
+            break
+        alive &= np.sum((pts - pts[i]) ** 2, axis=1) >= separation_px * separation_px
+    out = pts[chosen].astype(np.int32)
+    return out + np.array([maps.x0, maps.y0], np.int32)
+
+
+def _reference_patches(maps: ScoreMaps, pixels: np.ndarray, footprint_m: float) -> np.ndarray:
+    known = maps.mask & np.isfinite(maps.depth_m)
+    z_fill = float(np.median(maps.depth_m[known])) if known.any() else 0.4
+    h, w = maps.mask.shape
+    stack = np.zeros((len(PATCH_CHANNELS), h + 1, w + 1), np.float32)
+    stack[0, :h, :w] = maps.depth_m
+    stack[0, h, :] = stack[0, :, w] = np.nan
+    stack[1, :h, :w] = maps.mask
+    for c, name in enumerate(MAP_NAMES, start=2):
+        stack[c, :h, :w] = maps.maps[name]
+    cu = pixels[:, 0].astype(np.float32) - maps.x0
+    cv_ = pixels[:, 1].astype(np.float32) - maps.y0
+    z_c = maps.depth_m[np.clip(cv_.astype(np.int64), 0, h - 1), np.clip(cu.astype(np.int64), 0, w - 1)]
+    z_c = np.where(np.isfinite(z_c) & (z_c > 0), z_c, z_fill)
+    side_px = footprint_m * CAL.fx / z_c
+    grid = (np.arange(PATCH_SIZE_PX, dtype=np.float32) + 0.5) / PATCH_SIZE_PX - 0.5
+    xs = np.rint(cu[:, None] + grid[None, :] * side_px[:, None]).astype(np.int64)
+    ys = np.rint(cv_[:, None] + grid[None, :] * side_px[:, None]).astype(np.int64)
+    xs = np.where((xs >= 0) & (xs < w), xs, w)
+    ys = np.where((ys >= 0) & (ys < h), ys, h)
+    out = np.ascontiguousarray(stack[:, ys[:, :, None], xs[:, None, :]].transpose(1, 0, 2, 3))
+    for k in range(len(pixels)):
+        out[k, 0] = encode_relative_depth(out[k, 0], float(z_c[k]))
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_candidates_and_patches_are_the_plain_versions_bit_for_bit(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    depth, labels = _blobby_leaf(rng)
+    stem = np.zeros(depth.shape, bool)
+    stem[230:250, 100:500] = True
+    maps = compute_score_maps(depth, labels, stem, 1, (170, 130, 471, 351), CAL, np.array([0.05, 0.0, 1.0]),
+                              GraspConfig())
+    # Plateaus: equal scores must keep their (stable) order.
+    maps.maps["geometric"] = np.round(maps.geometric * 50) / 50
+    for count, separation in ((20, 10.0), (20, 10.1), (5, 0.0), (40, 3.5)):
+        got = top_candidates(maps, count, separation)
+        assert np.array_equal(got, _reference_top_candidates(maps, count, separation))
+    # Candidates at the crop's corners too: their patches reach outside it.
+    pixels = np.concatenate([top_candidates(maps, 20, 10.0),
+                             np.array([[maps.x0, maps.y0], [maps.x0 + maps.mask.shape[1] - 1, maps.y0 + 5]])])
+    got = extract_patches(maps, pixels, CAL, 0.04)
+    assert got.dtype == np.float32 and got.shape == (len(pixels), len(PATCH_CHANNELS), 32, 32)
+    assert got.tobytes() == _reference_patches(maps, pixels, 0.04).tobytes()
+
+
+def test_lamina_and_its_edge_distance_are_the_padded_flood_fill() -> None:
+    rng = np.random.default_rng(3)
+    _, labels = _blobby_leaf(rng)
+    for mask in (labels == 1, (labels == 1)[::3, ::3], np.zeros((7, 9), bool), np.ones((5, 5), bool)):
+        flood = np.pad(mask.astype(np.uint8), 1)
+        cv2.floodFill(flood, None, (0, 0), 1)
+        lamina = (mask | (flood[1:-1, 1:-1] == 0)).astype(np.uint8)
+        assert np.array_equal(lamina_extent(mask), lamina) and lamina_extent(mask).dtype == np.uint8
+        dist = cv2.distanceTransform(np.pad(lamina, 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+        assert lamina_edge_distance_px(mask).tobytes() == dist.tobytes()
+
+
+def test_inlier_counts_in_blocks_are_the_one_product() -> None:
+    rng = np.random.default_rng(4)
+    pts = rng.normal(0, 0.2, (4000, 3)) + np.array([0, 0, 0.6])
+    normals = rng.normal(size=(203, 3))
+    normals /= np.linalg.norm(normals, axis=1)[:, None]
+    offsets = np.einsum("ij,ij->i", pts[rng.integers(0, 4000, 203)], normals)
+    expected = (np.abs(pts @ normals.T - offsets) < 0.006).sum(axis=0)
+    assert np.array_equal(_inlier_counts(pts, normals, offsets, 0.006), expected)
+    assert np.array_equal(_inlier_counts(pts, normals, offsets, 0.006, block=1), expected)
+
+
+def _reference_corridor(point_m: np.ndarray, down_cam: np.ndarray, depth_m: np.ndarray, labels: np.ndarray,
+                        leaf_id: int, rule: CorridorRule, only: np.ndarray | None = None) -> CorridorCheck:
+    down = np.asarray(down_cam, np.float64) / np.linalg.norm(down_cam)
+    p = np.asarray(point_m, np.float64)
+    axis = np.array([p - down * t for t in np.linspace(0.0, rule.height_m, 9)])
+    axis = axis[axis[:, 2] > 0.02]
+    uv = _project(axis, CAL)
+    r_px = rule.radius_m * CAL.fx / float(axis[:, 2].min())
+    h, w = depth_m.shape
+    x0, x1 = int(max(0, np.floor(uv[:, 0].min() - r_px))), int(min(w, np.ceil(uv[:, 0].max() + r_px) + 1))
+    y0, y1 = int(max(0, np.floor(uv[:, 1].min() - r_px))), int(min(h, np.ceil(uv[:, 1].max() + r_px) + 1))
+    z = depth_m[y0:y1, x0:x1].astype(np.float64)
+    known = np.isfinite(z) & (z > 0)
+    if only is not None:
+        known &= only[y0:y1, x0:x1]
+    vv, uu = np.nonzero(known)
+    zk = z[vv, uu]
+    d = np.stack([(uu + x0 - CAL.cx) * zk / CAL.fx, (vv + y0 - CAL.cy) * zk / CAL.fy, zk], axis=1) - p
+    above = -(d @ down)
+    keep = (above > min(rule.other_margin_m, rule.own_margin_m)) & (above <= rule.height_m)
+    d, above, zk, vv, uu = d[keep], above[keep], zk[keep], vv[keep], uu[keep]
+    radial2 = np.einsum("ij,ij->i", d, d) - above * above
+    own = labels[y0:y1, x0:x1][vv, uu] == leaf_id
+    hit = (radial2 <= rule.radius_m ** 2) & (above > np.where(own, rule.own_margin_m, rule.other_margin_m))
+    if not hit.any():
+        return CorridorCheck(0.0, 0.0)
+    return CorridorCheck(float(np.sum((zk[hit] * 1000.0 / CAL.fx) ** 2)), float(above[hit].max()))
+
+
+def test_the_corridor_check_is_the_gather_everything_version() -> None:
+    rng = np.random.default_rng(5)
+    depth, labels = _blobby_leaf(rng)
+    stem = np.zeros(depth.shape, bool)
+    stem[236:244, 150:330] = True
+    depth[stem] -= 0.02
+    rule = CorridorRule(radius_m=0.015, height_m=0.15, other_margin_m=0.005, own_margin_m=0.012, max_blocked_mm2=14)
+    stem_rule = CorridorRule(0.012, 0.15, -0.012, 0.0, 0.0)
+    blocked = 0
+    for _ in range(40):
+        u, v = int(rng.integers(180, 460)), int(rng.integers(140, 340))
+        z = float(np.nan_to_num(depth[v, u], nan=0.4))
+        point = np.array([(u - CAL.cx) * z / CAL.fx, (v - CAL.cy) * z / CAL.fy, z])
+        down = np.array([rng.normal(0, 0.08), rng.normal(0, 0.08), 1.0])
+        got = check_corridor(point, down, depth, labels, 1, CAL, rule)
+        assert got == _reference_corridor(point, down, depth, labels, 1, rule)
+        assert check_corridor(point, down, depth, labels, -1, CAL, stem_rule, only=stem) == \
+            _reference_corridor(point, down, depth, labels, -1, stem_rule, only=stem)
+        blocked += got.blocked(rule)
+    assert 0 < blocked < 40  # the draws both block and clear
