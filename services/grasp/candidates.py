@@ -72,11 +72,16 @@ def extract_patches(maps: ScoreMaps, pixels: np.ndarray, calib: StereoCalibratio
     ys = np.rint(cv_[:, None] + grid[None, :] * side_px[:, None]).astype(np.int64)
     inside = ((ys >= 0) & (ys < h))[:, :, None] & ((xs >= 0) & (xs < w))[:, None, :]  # (K, 32, 32)
     rows, cols = np.clip(ys, 0, h - 1)[:, :, None], np.clip(xs, 0, w - 1)[:, None, :]
+    flat = rows * w + cols  # into each contiguous crop-sized map
+    off_crop = not inside.all()
     out = np.empty((n, len(PATCH_CHANNELS), PATCH_SIZE_PX, PATCH_SIZE_PX), np.float32)
-    out[:, 0] = np.where(inside, maps.depth_m[rows, cols], np.float32(np.nan))
-    out[:, 1] = maps.mask[rows, cols] & inside
+    out[:, 0] = maps.depth_m[rows, cols]  # a view into the scene's depth: indexed in 2D
+    out[:, 1] = np.ascontiguousarray(maps.mask).ravel().take(flat)
     for c, name in enumerate(MAP_NAMES, start=2):
-        out[:, c] = np.where(inside, maps.maps[name][rows, cols], np.float32(0.0))
+        out[:, c] = np.ascontiguousarray(maps.maps[name]).ravel().take(flat)
+    if off_crop:
+        out[:, 0][~inside] = np.nan
+        out[:, 1:][np.broadcast_to(~inside[:, None], out[:, 1:].shape)] = 0.0
     # Every patch's depth relative to its own centre, in one call (the offset taken in float64,
     # as encode_relative_depth takes it).
     rel = out[:, 0].astype(np.float64) - z_c.astype(np.float64)[:, None, None]
