@@ -72,11 +72,11 @@ def graspable_area_mm2(labels: np.ndarray, leaf: LeafProperties, calib: StereoCa
     percent of resolution do not matter; the planner measures its chosen point at full resolution).
     """
     x0, y0, x1, y1 = leaf.bbox_px
-    crop = labels[y0:y1, x0:x1] == leaf.id
-    if not crop.any():
+    side = max(min(y1, labels.shape[0]) - y0, min(x1, labels.shape[1]) - x0)
+    step = max(1, int(np.ceil(side / max_side_px)))
+    small = labels[y0:y1:step, x0:x1:step] == leaf.id  # only the pixels measured are compared
+    if not small.any():
         return 0.0
-    step = max(1, int(np.ceil(max(crop.shape) / max_side_px)))
-    small = crop[::step, ::step]
     dist_px = lamina_edge_distance_px(small)
     mm_per_px = step * leaf.mean_distance_m * 1000.0 / calib.fx
     return float(np.count_nonzero(small & (dist_px * mm_per_px >= margin_mm)) * mm_per_px * mm_per_px)

@@ -14,6 +14,7 @@ import pytest
 from services.grasp.candidates import extract_patches, top_candidates
 from services.grasp.config import GraspConfig
 from services.grasp.corridor import CorridorCheck, CorridorRule, _inlier_counts, _project, check_corridor
+from services.grasp.leaf_selection import graspable_area_mm2
 from services.grasp.score_maps import (
     MAP_NAMES,
     ScoreMaps,
@@ -23,6 +24,7 @@ from services.grasp.score_maps import (
 )
 from shared.calibration import StereoCalibration
 from shared.patch_spec import PATCH_CHANNELS, PATCH_SIZE_PX, encode_relative_depth
+from shared.scene import LeafProperties
 
 CAL = StereoCalibration(width=640, height=480, fx=600.0, fy=600.0, cx=319.5, cy=239.5, baseline_m=0.08)
 
@@ -185,3 +187,31 @@ def test_the_corridor_check_is_the_gather_everything_version() -> None:
             _reference_corridor(point, down, depth, labels, -1, stem_rule, only=stem)
         blocked += got.blocked(rule)
     assert 0 < blocked < 40  # the draws both block and clear
+
+
+def test_graspable_area_subsamples_before_comparing_labels() -> None:
+    rng = np.random.default_rng(6)
+    _, labels = _blobby_leaf(rng)
+
+    def reference(leaf: LeafProperties, margin_mm: float) -> float:
+        x0, y0, x1, y1 = leaf.bbox_px
+        crop = labels[y0:y1, x0:x1] == leaf.id
+        if not crop.any():
+            return 0.0
+        step = max(1, int(np.ceil(max(crop.shape) / 160)))
+        small = crop[::step, ::step]
+        flood = np.pad(small.astype(np.uint8), 1)
+        cv2.floodFill(flood, None, (0, 0), 1)
+        lamina = (small | (flood[1:-1, 1:-1] == 0)).astype(np.uint8)
+        dist_px = cv2.distanceTransform(np.pad(lamina, 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+        mm_per_px = step * leaf.mean_distance_m * 1000.0 / CAL.fx
+        return float(np.count_nonzero(small & (dist_px * mm_per_px >= margin_mm)) * mm_per_px * mm_per_px)
+
+    for leaf_id, bbox in ((1, (170, 130, 471, 351)), (2, (380, 170, 461, 231)), (1, (600, 400, 700, 520)),
+                          (1, (300, 200, 310, 205)), (3, (0, 0, 640, 480))):
+        leaf = LeafProperties(id=leaf_id, pixels=1, valid_depth_pixels=1, centroid_px=(0.0, 0.0),
+                              centroid_m=(0.0, 0.0, 0.4), mean_distance_m=0.4, area_cm2=10.0, normal=(0, 0, -1),
+                              plane_residual_mm=0.1, occlusion_ratio=0.0, touches_border=False, clearance_px=1.0,
+                              extent_px=1.0, axis_angle_rad=0.0, bbox_px=bbox)
+        for margin_mm in (0.0, 4.0, 8.0):
+            assert graspable_area_mm2(labels, leaf, CAL, margin_mm) == reference(leaf, margin_mm)
