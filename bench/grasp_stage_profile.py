@@ -157,17 +157,18 @@ class _Session:
 
     def plan_one(self, index: int, mode: str) -> dict[str, Any]:
         self.clock.ms.clear()
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         result = self.planners[mode].plan(self.records[index]["scene"])
-        ms = (time.perf_counter() - t0) * 1000
-        return {"grasp_ms": ms, "stages_ms": dict(self.clock.ms), "decision": _decision(result)}
+        ms, cpu_ms = (time.perf_counter() - t0) * 1000, (time.process_time() - c0) * 1000
+        return {"grasp_ms": ms, "cpu_ms": cpu_ms, "stages_ms": dict(self.clock.ms), "decision": _decision(result)}
 
 
 def _row(rec: dict[str, Any], mode: str, runs: list[dict[str, Any]]) -> dict[str, Any]:
     keys = sorted({k for run in runs for k in run["stages_ms"]})
     return {"set": rec["set"], "seed": rec["seed"], "mode": mode,
             "grasp_ms": statistics.median(run["grasp_ms"] for run in runs),
-            "grasp_ms_all": [run["grasp_ms"] for run in runs], "perception_ms": rec["perception_ms"],
+            "grasp_ms_all": [run["grasp_ms"] for run in runs],
+            "cpu_ms": statistics.median(run["cpu_ms"] for run in runs), "perception_ms": rec["perception_ms"],
             "stages_ms": {k: statistics.median(run["stages_ms"].get(k, 0.0) for run in runs) for k in keys},
             "decision": runs[-1]["decision"]}
 
@@ -262,7 +263,7 @@ def compare_runs(paths: Sequence[Path], *, atol: float = 1e-5) -> int:
                 bad += 1
                 print(f"DIFFERENT {path.name}: {key}\n  {ref.get(key)}\n  {r['decision']}")
     print(f"decisions: {bad} of {compared} plans differ from {paths[0].name} (atol {atol:g})")
-    header = "| set | mode | " + " | ".join(f"{p.stem} grasp ms (share of PT)" for p in paths) + " |"
+    header = "| set | mode | " + " | ".join(f"{p.stem} grasp ms (share of PT) / CPU ms" for p in paths) + " |"
     print(header)
     print("|---|---|" + "---|" * len(paths))
     for name in (*SETS, "all"):
@@ -274,7 +275,8 @@ def compare_runs(paths: Sequence[Path], *, atol: float = 1e-5) -> int:
                     continue
                 g = statistics.median(r["grasp_ms"] for r in rows)
                 pt = statistics.median(r["grasp_ms"] + r["perception_ms"] for r in rows)
-                cells.append(f"{g:.1f} ({100 * g / pt:.0f} % of {pt:.0f})")
+                cpu = statistics.median(r.get("cpu_ms", float("nan")) for r in rows)
+                cells.append(f"{g:.1f} ({100 * g / pt:.0f} % of {pt:.0f}) / {cpu:.1f}")
             if cells:
                 print(f"| {name} | {mode} | " + " | ".join(cells) + " |")
     for path, run in zip(paths, runs, strict=True):

@@ -90,6 +90,15 @@ def _plane_slopes(depth_m: np.ndarray, known: np.ndarray, z_ref_m: float,
     return slopes[0], slopes[1]
 
 
+def _hypot32(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """float32 √(x² + y²), broadcast: the squares summed and rooted in float64 and rounded once,
+    which is how glibc's hypotf computes np.hypot for float32 (the same bits:
+    tests/unit/test_grasp_fast_paths.py), vectorised instead of one libm call per pixel (5x)."""
+    x64, y64 = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    out: np.ndarray = np.sqrt(x64 * x64 + y64 * y64).astype(np.float32)
+    return out
+
+
 def lamina_extent(mask: np.ndarray) -> np.ndarray:
     """uint8 mask of the lamina the edge distance measures to: the leaf with its holes filled.
 
@@ -175,7 +184,7 @@ def compute_score_maps(
     d_max = float(np.hypot(*centre))
     px = np.arange(x0, x1, dtype=np.float32)[None, :]
     py = np.arange(y0, y1, dtype=np.float32)[:, None]
-    d_centre = np.hypot(px - centre[0], py - centre[1])
+    d_centre = _hypot32(px - centre[0], py - centre[1])
     cos_theta = 1.0 / ray_norm  # angle between the ray to p and the optical (forward) axis
     share = config.accessibility_centre_share
     accessibility = share * (1.0 - d_centre / d_max) + (1.0 - share) * cos_theta
@@ -190,7 +199,7 @@ def compute_score_maps(
             pts = np.stack([sx * 4, sy * 4], axis=1).astype(np.float32)
             cy_, cx_ = (y0 + y1) / 2, (x0 + x1) / 2
             nearest = pts[np.argmin(np.hypot(pts[:, 0] - cx_, pts[:, 1] - cy_))]
-            d_stem_px = np.hypot(px - nearest[0], py - nearest[1]).astype(np.float32)
+            d_stem_px = _hypot32(px - nearest[0], py - nearest[1])
     d_stem_mm = d_stem_px * z_per_fx * 1000.0
     stem = 1.0 - np.exp(-config.stem_alpha_per_mm * d_stem_mm)
     w = config.grasp_weights

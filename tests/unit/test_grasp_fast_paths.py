@@ -18,6 +18,7 @@ from services.grasp.leaf_selection import graspable_area_mm2
 from services.grasp.score_maps import (
     MAP_NAMES,
     ScoreMaps,
+    _hypot32,
     compute_score_maps,
     lamina_edge_distance_px,
     lamina_extent,
@@ -215,3 +216,14 @@ def test_graspable_area_subsamples_before_comparing_labels() -> None:
                               extent_px=1.0, axis_angle_rad=0.0, bbox_px=bbox)
         for margin_mm in (0.0, 4.0, 8.0):
             assert graspable_area_mm2(labels, leaf, CAL, margin_mm) == reference(leaf, margin_mm)
+
+
+def test_vectorised_hypot_is_numpys_bit_for_bit() -> None:
+    # Every pixel offset of a 1440 × 1080 image from its centre, and wide random float32 pairs.
+    dx = np.arange(1440, dtype=np.float32)[None, :] - np.float32(719.5)
+    dy = np.arange(1080, dtype=np.float32)[:, None] - np.float32(539.5)
+    assert _hypot32(dx, dy).tobytes() == np.hypot(dx, dy).tobytes()
+    rng = np.random.default_rng(7)
+    a = (rng.normal(0, 300, 200_000) * rng.choice([1e-4, 1.0, 30.0], 200_000)).astype(np.float32)
+    b = rng.normal(0, 300, 200_000).astype(np.float32)
+    assert _hypot32(a, b).tobytes() == np.hypot(a, b).tobytes()
