@@ -1,23 +1,23 @@
 """Where the grasp stage (`GraspPlanner.plan`) spends its time, and whether a change kept its decisions.
 
-Three steps, so that two checkouts of the planner can be timed on the very same perceived scenes:
+Perceive once, then plan the same scenes with one or more checkouts of the planner:
 
-    python -m bench.grasp_stage_profile perceive --per-level 8 --out /tmp/scenes.pkl
+    python -m bench.grasp_stage_profile perceive --per-level 8 --repeat 3 --out /tmp/scenes.pkl
+    python -m bench.grasp_stage_profile ab --scenes /tmp/scenes.pkl --roots /work/wt/base . --out-dir /tmp/ab
     python -m bench.grasp_stage_profile plan --scenes /tmp/scenes.pkl --repeat 5 --out /tmp/new.json
-    python -m bench.grasp_stage_profile compare /tmp/old.json /tmp/new.json
 
-`perceive` renders and perceives scenes of each benchmark set once (seeds from `bench/seeds.py`'s
+`perceive` renders and perceives scenes of each benchmark set (seeds from `bench/seeds.py`'s
 benchmark ranges: for timing only, nothing is tuned on them) and pickles the LeafScenes with their
-perception times. `plan` plans every scene in hybrid and geometric mode with the shipped model,
-`--repeat` times, and writes the median grasp-stage time per scene, a per-stage breakdown (the
-planner module's own calls wrapped with perf_counter: score maps, candidates, patches, CNN,
-validation, vertical, leaf ranking) and each plan's decision (status, leaf, pixel, every candidate's
-scores and verdict). Run it with another checkout first on PYTHONPATH to time that code:
-
-    PYTHONPATH=/work/wt/speed-base python bench/grasp_stage_profile.py plan --scenes … --out old.json
-
-`compare` fails (exit 1) unless both runs made the same decisions (scores to `--atol`) and prints
-the grasp-stage medians and their share of PT (perception + grasp) per set and mode.
+perception times (median of `--repeat`). `ab` starts one worker process per checkout (its root on
+PYTHONPATH) and has them plan every scene in hybrid and geometric mode with the shipped model in
+turn, A B then B A, `--repeat` rounds, so a shared machine's load falls on all alike; it writes
+one result file per checkout and compares them. `plan` does the same for the current checkout
+alone. A result holds per scene and mode the median wall and CPU time of the grasp stage, a
+per-stage breakdown (the planner module's own calls wrapped with perf_counter: vertical, graspable
+area, score maps, candidates, patches, CNN, corridor checks) and the plan's decision: status,
+leaf, pixel, every candidate's scores and verdict, and digests of the patches and the chosen
+leaf's maps. `compare` exits 1 unless every run decided as the first did (scores within `--atol`,
+digests equal) and prints the medians and their share of PT (perception + grasp) per set and mode.
 """
 
 from __future__ import annotations
@@ -45,8 +45,9 @@ STAGES = ("estimate_vertical", "graspable_area_mm2", "score_leaves", "compute_sc
           "extract_patches", "decide", "validate_point")
 
 
-def perceive_scenes(per_level: int, out: Path, *, offset: int = 0) -> None:
-    """Render and perceive `per_level` scenes of every set (from its first seed + `offset`) into `out`."""
+def perceive_scenes(per_level: int, out: Path, *, offset: int = 0, repeat: int = 1) -> None:
+    """Render and perceive `per_level` scenes of every set (from its first seed + `offset`) into `out`;
+    the perception time kept is the median of `repeat` runs."""
     import cv2
 
     from bench.seeds import BENCH_SETS
@@ -60,13 +61,15 @@ def perceive_scenes(per_level: int, out: Path, *, offset: int = 0) -> None:
         spec = BENCH_SETS[name]
         for seed in range(spec.seeds.start + offset, spec.seeds.start + offset + per_level):
             scene = generate_scene(seed, spec.difficulty)
-            leaf_scene = perception.perceive(scene.pair.left_bgr, scene.pair.right_bgr, scene.calibration,
-                                             scene_id=scene.name,
-                                             camera_pose=scene.camera_pose if spec.camera_pose_reported else None)
+            times = []
+            for _ in range(repeat):
+                leaf_scene = perception.perceive(scene.pair.left_bgr, scene.pair.right_bgr, scene.calibration,
+                                                 scene_id=scene.name,
+                                                 camera_pose=scene.camera_pose if spec.camera_pose_reported else None)
+                times.append(leaf_scene.info.timing_ms.get("total", 0.0))
             leaf_scene.left_bgr = None  # planning never reads it
             leaf_scene.extras = {}
-            records.append({"set": name, "seed": seed, "scene": leaf_scene,
-                            "perception_ms": leaf_scene.info.timing_ms.get("total", 0.0)})
+            records.append({"set": name, "seed": seed, "scene": leaf_scene, "perception_ms": statistics.median(times)})
             print(f"{name} {seed}: {len(leaf_scene.leaves)} leaves, perception "
                   f"{records[-1]['perception_ms']:.0f} ms", file=sys.stderr)
     with out.open("wb") as f:
@@ -299,6 +302,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--per-level", type=int, default=8)
     p.add_argument("--offset", type=int, default=0, help="seeds from each set's first + this")
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--repeat", type=int, default=1, help="perception runs per scene (its time: their median)")
     q = sub.add_parser("plan", help="plan the pickled scenes, timing each stage")
     q.add_argument("--scenes", type=Path, required=True)
     q.add_argument("--out", type=Path, required=True)
@@ -325,7 +329,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     c.add_argument("--atol", type=float, default=1e-5)
     args = parser.parse_args(argv)
     if args.command == "perceive":
-        perceive_scenes(args.per_level, args.out, offset=args.offset)
+        perceive_scenes(args.per_level, args.out, offset=args.offset, repeat=args.repeat)
         return 0
     if args.command == "plan":
         plan_scenes(args.scenes, args.out, repeat=args.repeat, model_dir=args.model, threads=args.threads,
