@@ -12,6 +12,7 @@ from a local plane fit (`_plane_slopes`), d_edge from the leaf's hole-filled out
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -90,6 +91,26 @@ def _plane_slopes(depth_m: np.ndarray, known: np.ndarray, z_ref_m: float,
     return slopes[0], slopes[1]
 
 
+@lru_cache(maxsize=4)
+def _camera_terms(shape: tuple[int, int], width: int, height: int, fx: float, fy: float, cx: float, cy: float,
+                  centre_share: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel of an image of `shape`, what depends on the camera alone: the length of the pixel's
+    ray (z = 1) and the accessibility term. Computed once per camera (12 MB at 1440×1080, read-only)
+    and cropped per leaf: the same arithmetic per pixel as on the crop, so the same values."""
+    h, w = shape
+    rx = ((np.arange(w, dtype=np.float32) - cx) / fx)[None, :]
+    ry = ((np.arange(h, dtype=np.float32) - cy) / fy)[:, None]
+    ray_norm = np.sqrt(rx * rx + ry * ry + 1.0)
+    centre = np.array([(width - 1) / 2, (height - 1) / 2], np.float32)
+    d_max = float(np.hypot(*centre))
+    d_centre = _hypot32(np.arange(w, dtype=np.float32)[None, :] - centre[0],
+                        np.arange(h, dtype=np.float32)[:, None] - centre[1])
+    cos_theta = 1.0 / ray_norm  # angle between the ray to p and the optical (forward) axis
+    accessibility = centre_share * (1.0 - d_centre / d_max) + (1.0 - centre_share) * cos_theta
+    ray_norm.flags.writeable = accessibility.flags.writeable = False
+    return ray_norm, accessibility
+
+
 def _hypot32(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """float32 √(x² + y²), broadcast: the squares summed and rooted in float64 and rounded once,
     which is how glibc's hypotf computes np.hypot for float32 (the same bits:
@@ -155,7 +176,7 @@ def compute_score_maps(
     known = mask & np.isfinite(depth)
     median_m = float(np.median(depth[known])) if known.any() else float("nan")
     z_leaf = median_m if np.isfinite(median_m) else float(config.workspace_depth_m[0])
-    z = np.where(known, depth, np.float32(z_leaf)).astype(np.float32)  # for pixel ↔ metre scales only
+    z = np.where(known, depth, np.float32(z_leaf)).astype(np.float32, copy=False)  # pixel ↔ metre scales only
     z_per_fx = z / calib.fx  # metres per pixel, for every pixel ↔ millimetre scale below
     sigma_px = max(1.0, config.surface_fit_sigma_mm * 1e-3 * calib.fx / z_leaf)
     dz_du, dz_dv = _plane_slopes(depth, known, z_leaf, sigma_px)  # metres of depth per pixel
@@ -164,14 +185,17 @@ def compute_score_maps(
     # surface steps. Tilt itself is scored by the approach term's leaf normal (erratum).
     flatness = np.exp(-config.flatness_alpha * np.sqrt(dz_du * dz_du + dz_dv * dz_dv))
     z_safe = np.maximum(z, 1e-3)
-    gx = dz_du * (calib.fx / z_safe)  # dZ/dX, metres per metre: the surface normal's slope
-    gy = dz_dv * (calib.fy / z_safe)
+    fx_over_z = calib.fx / z_safe
+    gx = dz_du * fx_over_z  # dZ/dX, metres per metre: the surface normal's slope
+    gy = dz_dv * (fx_over_z if calib.fy == calib.fx else calib.fy / z_safe)
     v = np.asarray(approach_cam, np.float32)
     v = v / np.linalg.norm(v)
     # The crop's rays and pixel offsets as a row (u) and a column (v), broadcast to the crop.
     rx = ((np.arange(x0, x1, dtype=np.float32) - calib.cx) / calib.fx)[None, :]
     ry = ((np.arange(y0, y1, dtype=np.float32) - calib.cy) / calib.fy)[:, None]
-    ray_norm = np.sqrt(rx * rx + ry * ry + 1.0)
+    ray_norm_img, accessibility_img = _camera_terms(labels.shape, calib.width, calib.height, calib.fx, calib.fy,
+                                                    calib.cx, calib.cy, config.accessibility_centre_share)
+    ray_norm = ray_norm_img[y0:y1, x0:x1]
     approach_ray = np.abs(rx * v[0] + ry * v[1] + v[2]) / ray_norm
     # |n·v| with n ∝ (dZ/dX, dZ/dY, −1), the local normal facing the camera
     approach_normal = np.abs(gx * v[0] + gy * v[1] - v[2]) / np.sqrt(gx * gx + gy * gy + 1.0)
@@ -180,14 +204,7 @@ def compute_score_maps(
     inscribed_radius_mm = float(edge_mm[mask].max()) if mask.any() else 0.0
     # min(1, ·) as a clip: the same values (no NaN here), at a third of np.minimum's cost.
     edge = np.clip(edge_mm / _edge_reference_mm(inscribed_radius_mm, config), -np.inf, 1.0)
-    centre = np.array([(calib.width - 1) / 2, (calib.height - 1) / 2], np.float32)
-    d_max = float(np.hypot(*centre))
-    px = np.arange(x0, x1, dtype=np.float32)[None, :]
-    py = np.arange(y0, y1, dtype=np.float32)[:, None]
-    d_centre = _hypot32(px - centre[0], py - centre[1])
-    cos_theta = 1.0 / ray_norm  # angle between the ray to p and the optical (forward) axis
-    share = config.accessibility_centre_share
-    accessibility = share * (1.0 - d_centre / d_max) + (1.0 - share) * cos_theta
+    accessibility = accessibility_img[y0:y1, x0:x1].copy()  # a map of its own: clipped in place below
     stem_crop = stem_mask[y0:y1, x0:x1]
     if stem_crop.any():
         d_stem_px = cv2.distanceTransform((~stem_crop).astype(np.uint8), cv2.DIST_L2, 5)
@@ -199,7 +216,8 @@ def compute_score_maps(
             pts = np.stack([sx * 4, sy * 4], axis=1).astype(np.float32)
             cy_, cx_ = (y0 + y1) / 2, (x0 + x1) / 2
             nearest = pts[np.argmin(np.hypot(pts[:, 0] - cx_, pts[:, 1] - cy_))]
-            d_stem_px = _hypot32(px - nearest[0], py - nearest[1])
+            d_stem_px = _hypot32(np.arange(x0, x1, dtype=np.float32)[None, :] - nearest[0],
+                                 np.arange(y0, y1, dtype=np.float32)[:, None] - nearest[1])
     d_stem_mm = d_stem_px * z_per_fx * 1000.0
     stem = 1.0 - np.exp(-config.stem_alpha_per_mm * d_stem_mm)
     w = config.grasp_weights
