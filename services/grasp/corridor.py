@@ -125,14 +125,22 @@ def _points_above(point_m: np.ndarray, down_cam: np.ndarray, depth_m: np.ndarray
     y1 = int(min(h, np.ceil(uv[:, 1].max() + r_px) + 1))
     if x0 >= x1 or y0 >= y1:
         return None
-    z = depth_m[y0:y1, x0:x1].astype(np.float64)
-    known = np.isfinite(z) & (z > 0)
     if only is not None:
-        known &= only[y0:y1, x0:x1]
+        vv, uu = np.nonzero(only[y0:y1, x0:x1])  # a few pixels (stems): gather them straight away
+    else:
+        # Most of the box is known depth: its height along the vertical is computed over the whole
+        # box without gathering, and only pixels within a hair (1 nm, far above float64 rounding)
+        # of the band are gathered and measured exactly as below.
+        zb = depth_m[y0:y1, x0:x1].astype(np.float64)
+        above_b = (((np.arange(x0, x1) - calib.cx)[None, :] * zb / calib.fx - p[0]) * -down[0]
+                   - ((np.arange(y0, y1) - calib.cy)[:, None] * zb / calib.fy - p[1]) * down[1]
+                   - (zb - p[2]) * down[2])
+        vv, uu = np.nonzero((above_b > low_m - 1e-9) & (above_b <= height_m + 1e-9))  # NaN: False
+    zk = depth_m[y0:y1, x0:x1][vv, uu].astype(np.float64)
+    known = np.isfinite(zk) & (zk > 0)
     if not known.any():
         return None
-    vv, uu = np.nonzero(known)
-    zk = z[vv, uu]
+    vv, uu, zk = vv[known], uu[known], zk[known]
     d = np.stack([(uu + x0 - calib.cx) * zk / calib.fx, (vv + y0 - calib.cy) * zk / calib.fy, zk], axis=1) - p
     above_m = -(d @ down)  # height above the point along the vertical
     # Only what stands above the lower margin can count: measure the rest no further.
@@ -230,6 +238,22 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return out
 
 
+def _inlier_counts(pts: np.ndarray, normals: np.ndarray, offsets: np.ndarray, tolerance_m: float,
+                   block: int = 16) -> np.ndarray:
+    """Per plane (unit `normals`, `offsets`), how many `pts` lie within `tolerance_m` of it.
+
+    A few planes at a time: each block of residuals stays in cache (all 200 hypotheses against
+    4000 points is a 6 MB matrix, and four passes over it cost four times these blocks)."""
+    counts = np.empty(len(normals), np.int64)
+    pts_t = np.ascontiguousarray(pts.T)
+    for k in range(0, len(normals), block):
+        residual = normals[k: k + block] @ pts_t
+        residual -= offsets[k: k + block, None]
+        np.abs(residual, out=residual)
+        counts[k: k + block] = np.count_nonzero(residual < tolerance_m, axis=1)
+    return counts
+
+
 def estimate_vertical(
     depth_m: np.ndarray,
     labels: np.ndarray,
@@ -276,7 +300,7 @@ def estimate_vertical(
     offsets = np.einsum("ij,ij->i", a[usable], normals)
     if len(normals) == 0:
         return VerticalEstimate(optical, "camera_axis", 0.0, 0.0)
-    counts = (np.abs(pts @ normals.T - offsets) < tolerance_m).sum(axis=0)
+    counts = _inlier_counts(pts, normals, offsets, tolerance_m)
     best = int(np.argmax(counts))  # the first of equals, as a sequential search keeps
     best_inliers = np.abs(pts @ normals[best] - offsets[best]) < tolerance_m
     share = float(best_inliers.mean())

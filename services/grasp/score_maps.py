@@ -12,6 +12,7 @@ from a local plane fit (`_plane_slopes`), d_edge from the leaf's hole-filled out
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -19,7 +20,7 @@ import numpy as np
 from services.grasp.config import GraspConfig
 from shared.calibration import StereoCalibration
 
-__all__ = ["ScoreMaps", "compute_score_maps", "lamina_extent"]
+__all__ = ["ScoreMaps", "compute_score_maps", "lamina_extent", "lamina_edge_distance_px"]
 
 MAP_NAMES = ("flatness", "approach_ray", "approach_normal", "edge", "accessibility", "stem", "geometric")
 
@@ -35,6 +36,7 @@ class ScoreMaps:
     maps: dict[str, np.ndarray]  # float32 (h, w) each, MAP_NAMES
     edge_mm: np.ndarray  # float32 (h, w) distance to the leaf's edge in millimetres
     inscribed_radius_mm: float  # edge_mm at the leaf's deepest point (0 for an empty mask)
+    median_depth_m: float | None = None  # of the leaf's known depth, NaN when none is known (None: not measured)
 
     @property
     def geometric(self) -> np.ndarray:
@@ -57,7 +59,7 @@ def _plane_slopes(depth_m: np.ndarray, known: np.ndarray, z_ref_m: float,
     step = max(1, int(sigma_px // 2.5))
     hs, ws = -(-h // step), -(-w // step)
     m_full = known.astype(np.float32)
-    z_full = np.where(known, depth_m - np.float32(z_ref_m), 0.0).astype(np.float32) * 1000.0  # mm
+    z_full = np.where(known, depth_m - np.float32(z_ref_m), 0.0).astype(np.float32, copy=False) * 1000.0  # mm
     if step > 1:
         m = cv2.resize(m_full, (ws, hs), interpolation=cv2.INTER_AREA).astype(np.float64)
         mz = cv2.resize(z_full, (ws, hs), interpolation=cv2.INTER_AREA).astype(np.float64)
@@ -89,6 +91,35 @@ def _plane_slopes(depth_m: np.ndarray, known: np.ndarray, z_ref_m: float,
     return slopes[0], slopes[1]
 
 
+@lru_cache(maxsize=4)
+def _camera_terms(shape: tuple[int, int], width: int, height: int, fx: float, fy: float, cx: float, cy: float,
+                  centre_share: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel of an image of `shape`, what depends on the camera alone: the length of the pixel's
+    ray (z = 1) and the accessibility term. Computed once per camera (12 MB at 1440×1080, read-only)
+    and cropped per leaf: the same arithmetic per pixel as on the crop, so the same values."""
+    h, w = shape
+    rx = ((np.arange(w, dtype=np.float32) - cx) / fx)[None, :]
+    ry = ((np.arange(h, dtype=np.float32) - cy) / fy)[:, None]
+    ray_norm = np.sqrt(rx * rx + ry * ry + 1.0)
+    centre = np.array([(width - 1) / 2, (height - 1) / 2], np.float32)
+    d_max = float(np.hypot(*centre))
+    d_centre = _hypot32(np.arange(w, dtype=np.float32)[None, :] - centre[0],
+                        np.arange(h, dtype=np.float32)[:, None] - centre[1])
+    cos_theta = 1.0 / ray_norm  # angle between the ray to p and the optical (forward) axis
+    accessibility = centre_share * (1.0 - d_centre / d_max) + (1.0 - centre_share) * cos_theta
+    ray_norm.flags.writeable = accessibility.flags.writeable = False
+    return ray_norm, accessibility
+
+
+def _hypot32(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """float32 √(x² + y²), broadcast: the squares summed and rooted in float64 and rounded once,
+    which is how glibc's hypotf computes np.hypot for float32 (the same bits:
+    tests/unit/test_grasp_fast_paths.py), vectorised instead of one libm call per pixel (5x)."""
+    x64, y64 = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    out: np.ndarray = np.sqrt(x64 * x64 + y64 * y64).astype(np.float32)
+    return out
+
+
 def lamina_extent(mask: np.ndarray) -> np.ndarray:
     """uint8 mask of the lamina the edge distance measures to: the leaf with its holes filled.
 
@@ -96,9 +127,21 @@ def lamina_extent(mask: np.ndarray) -> np.ndarray:
     not the leaf's margin, where tissue tears: measured to it, the deepest point of the leaf moves
     off the midrib. What lies on top is the approach-corridor check's business.
     """
-    flood = np.pad(mask.astype(np.uint8), 1)
-    cv2.floodFill(flood, None, (0, 0), 1)  # reaches the background from outside; holes stay 0
-    return (mask | (flood[1:-1, 1:-1] == 0)).astype(np.uint8)
+    return _padded_lamina(mask)[1:-1, 1:-1].copy()
+
+
+def _padded_lamina(mask: np.ndarray) -> np.ndarray:
+    """`lamina_extent` with a one-pixel zero border (what the edge distance transform needs)."""
+    flood = cv2.copyMakeBorder(mask.astype(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    # Marks the background reached from outside 2; the leaf stays 1 and its holes 0.
+    cv2.floodFill(flood, None, (0, 0), 2)
+    return np.not_equal(flood, 2).view(np.uint8)
+
+
+def lamina_edge_distance_px(mask: np.ndarray) -> np.ndarray:
+    """float32, per pixel of `mask`, the distance (pixels) to the outside of its lamina (0 off it)."""
+    dist: np.ndarray = cv2.distanceTransform(_padded_lamina(mask), cv2.DIST_L2, 5)[1:-1, 1:-1]
+    return dist
 
 
 def _edge_reference_mm(inscribed_radius_mm: float, config: GraspConfig) -> float:
@@ -131,36 +174,37 @@ def compute_score_maps(
     mask = labels[y0:y1, x0:x1] == leaf_id
     depth = depth_m[y0:y1, x0:x1]
     known = mask & np.isfinite(depth)
-    z_leaf = float(np.median(depth[known])) if known.any() else float(config.workspace_depth_m[0])
-    z = np.where(known, depth, np.float32(z_leaf)).astype(np.float32)  # for pixel ↔ metre scales only
+    median_m = float(np.median(depth[known])) if known.any() else float("nan")
+    z_leaf = median_m if np.isfinite(median_m) else float(config.workspace_depth_m[0])
+    z = np.where(known, depth, np.float32(z_leaf)).astype(np.float32, copy=False)  # pixel ↔ metre scales only
+    z_per_fx = z / calib.fx  # metres per pixel, for every pixel ↔ millimetre scale below
     sigma_px = max(1.0, config.surface_fit_sigma_mm * 1e-3 * calib.fx / z_leaf)
     dz_du, dz_dv = _plane_slopes(depth, known, z_leaf, sigma_px)  # metres of depth per pixel
     # F as the paper writes it: exp(-5·|grad D|) with D the metric depth map (metres, per pixel).
     # On smooth lamina that is ≈ 1 (a 20° slope at 0.27 mm per pixel: 0.9995); it falls where the
     # surface steps. Tilt itself is scored by the approach term's leaf normal (erratum).
     flatness = np.exp(-config.flatness_alpha * np.sqrt(dz_du * dz_du + dz_dv * dz_dv))
-    gx = dz_du * (calib.fx / np.maximum(z, 1e-3))  # dZ/dX, metres per metre: the surface normal's slope
-    gy = dz_dv * (calib.fy / np.maximum(z, 1e-3))
+    z_safe = np.maximum(z, 1e-3)
+    fx_over_z = calib.fx / z_safe
+    gx = dz_du * fx_over_z  # dZ/dX, metres per metre: the surface normal's slope
+    gy = dz_dv * (fx_over_z if calib.fy == calib.fx else calib.fy / z_safe)
     v = np.asarray(approach_cam, np.float32)
     v = v / np.linalg.norm(v)
-    us = (np.arange(x0, x1, dtype=np.float32) - calib.cx) / calib.fx
-    vs = (np.arange(y0, y1, dtype=np.float32) - calib.cy) / calib.fy
-    rx, ry = np.meshgrid(us, vs)
-    ray_norm = np.sqrt(rx * rx + ry * ry + 1.0)
+    # The crop's rays and pixel offsets as a row (u) and a column (v), broadcast to the crop.
+    rx = ((np.arange(x0, x1, dtype=np.float32) - calib.cx) / calib.fx)[None, :]
+    ry = ((np.arange(y0, y1, dtype=np.float32) - calib.cy) / calib.fy)[:, None]
+    ray_norm_img, accessibility_img = _camera_terms(labels.shape, calib.width, calib.height, calib.fx, calib.fy,
+                                                    calib.cx, calib.cy, config.accessibility_centre_share)
+    ray_norm = ray_norm_img[y0:y1, x0:x1]
     approach_ray = np.abs(rx * v[0] + ry * v[1] + v[2]) / ray_norm
     # |n·v| with n ∝ (dZ/dX, dZ/dY, −1), the local normal facing the camera
     approach_normal = np.abs(gx * v[0] + gy * v[1] - v[2]) / np.sqrt(gx * gx + gy * gy + 1.0)
-    edge_px = cv2.distanceTransform(np.pad(lamina_extent(mask), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
-    edge_mm = edge_px * (z / calib.fx) * 1000.0
+    edge_px = lamina_edge_distance_px(mask)
+    edge_mm = edge_px * z_per_fx * 1000.0
     inscribed_radius_mm = float(edge_mm[mask].max()) if mask.any() else 0.0
-    edge = np.minimum(1.0, edge_mm / _edge_reference_mm(inscribed_radius_mm, config))
-    centre = np.array([(calib.width - 1) / 2, (calib.height - 1) / 2], np.float32)
-    d_max = float(np.hypot(*centre))
-    px, py = np.meshgrid(np.arange(x0, x1, dtype=np.float32), np.arange(y0, y1, dtype=np.float32))
-    d_centre = np.hypot(px - centre[0], py - centre[1])
-    cos_theta = 1.0 / ray_norm  # angle between the ray to p and the optical (forward) axis
-    share = config.accessibility_centre_share
-    accessibility = share * (1.0 - d_centre / d_max) + (1.0 - share) * cos_theta
+    # min(1, ·) as a clip: the same values (no NaN here), at a third of np.minimum's cost.
+    edge = np.clip(edge_mm / _edge_reference_mm(inscribed_radius_mm, config), -np.inf, 1.0)
+    accessibility = accessibility_img[y0:y1, x0:x1].copy()  # a map of its own: clipped in place below
     stem_crop = stem_mask[y0:y1, x0:x1]
     if stem_crop.any():
         d_stem_px = cv2.distanceTransform((~stem_crop).astype(np.uint8), cv2.DIST_L2, 5)
@@ -172,8 +216,9 @@ def compute_score_maps(
             pts = np.stack([sx * 4, sy * 4], axis=1).astype(np.float32)
             cy_, cx_ = (y0 + y1) / 2, (x0 + x1) / 2
             nearest = pts[np.argmin(np.hypot(pts[:, 0] - cx_, pts[:, 1] - cy_))]
-            d_stem_px = np.hypot(px - nearest[0], py - nearest[1]).astype(np.float32)
-    d_stem_mm = d_stem_px * (z / calib.fx) * 1000.0
+            d_stem_px = _hypot32(np.arange(x0, x1, dtype=np.float32)[None, :] - nearest[0],
+                                 np.arange(y0, y1, dtype=np.float32)[:, None] - nearest[1])
+    d_stem_mm = d_stem_px * z_per_fx * 1000.0
     stem = 1.0 - np.exp(-config.stem_alpha_per_mm * d_stem_mm)
     w = config.grasp_weights
     a_share = config.approach_ray_share
@@ -195,6 +240,13 @@ def compute_score_maps(
         "stem": stem,
         "geometric": geometric,
     }
-    for name in maps:
-        maps[name] = np.where(mask, np.clip(maps[name], 0.0, 1.0), 0.0).astype(np.float32)
-    return ScoreMaps(x0, y0, mask, depth, maps, edge_mm.astype(np.float32), inscribed_radius_mm)
+    off_leaf = ~mask
+    for name, term_map in maps.items():
+        # Clipped and zeroed in place: each map is a crop-sized float32 array of its own by now.
+        out = np.asarray(term_map, np.float32)
+        if out.shape != mask.shape:
+            out = np.broadcast_to(out, mask.shape).copy()
+        np.clip(out, 0.0, 1.0, out=out)
+        np.copyto(out, np.float32(0.0), where=off_leaf)
+        maps[name] = out
+    return ScoreMaps(x0, y0, mask, depth, maps, edge_mm.astype(np.float32), inscribed_radius_mm, median_m)
