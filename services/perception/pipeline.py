@@ -11,6 +11,7 @@ from pydantic import BaseModel, Field
 
 from services.perception.depth import DepthConfig, make_depth_backend
 from services.perception.fusion import leaf_properties
+from services.perception.leaf_depth_fill import FILLED_MASK_KEY, LeafDepthFillConfig, fill_leaf_depth
 from services.perception.segmentation import SegmentationConfig
 from services.perception.segmenters import make_segmenter
 from shared.calibration import Rectifier, StereoCalibration
@@ -23,6 +24,7 @@ __all__ = ["PerceptionConfig", "Perception"]
 class PerceptionConfig(BaseModel):
     depth: DepthConfig = Field(default_factory=DepthConfig)  # type: ignore[arg-type]
     segmentation: SegmentationConfig = Field(default_factory=SegmentationConfig)  # type: ignore[arg-type]
+    fill: LeafDepthFillConfig = Field(default_factory=LeafDepthFillConfig)  # type: ignore[arg-type]
 
 
 def _check_image(name: str, img: np.ndarray) -> None:
@@ -71,6 +73,7 @@ class Perception:
         t2 = time.perf_counter()
         seg = self.segmenter.segment(left_bgr, depth_m, calib.fx)
         t3 = time.perf_counter()
+        small = depth_small = None
         if seg.labels_small is not None and seg.scale != 1.0:
             small = seg.labels_small
             depth_small = cv2.resize(depth_m, (small.shape[1], small.shape[0]), interpolation=cv2.INTER_NEAREST)
@@ -81,8 +84,28 @@ class Perception:
         else:
             leaves = leaf_properties(seg.labels, depth_m, calib)
         t4 = time.perf_counter()
-        timing.update(depth=(t2 - t1) * 1000, segmentation=(t3 - t2) * 1000, fusion=(t4 - t3) * 1000)
-        timing["total"] = (t4 - t0) * 1000
+        labels = seg.labels
+        present = int(labels.max()) if labels.size else 0
+        if len(leaves) != present:
+            # Instances without usable depth have no 3D model: they are not leaves to plan on.
+            lut = np.zeros(present + 1, np.uint16)
+            for leaf in leaves:
+                lut[leaf.id] = leaf.id
+            labels = lut[labels]
+            small = lut[small] if small is not None else None
+        t5 = time.perf_counter()
+        # The leaves' 3D models above are from measured depth only (occlusion_ratio says how much of
+        # each was measured); the fill completes the depth map the planner reads, and marks it.
+        extras: dict[str, np.ndarray] = {}
+        if self.config.fill.enabled:
+            filled = fill_leaf_depth(depth_m, labels, calib, self.config.fill, work_labels=small,
+                                     work_depth_m=depth_small, work_scale=seg.scale if small is not None else 1.0)
+            depth_m = filled.depth_m
+            extras[FILLED_MASK_KEY] = filled.filled
+        t6 = time.perf_counter()
+        timing.update(depth=(t2 - t1) * 1000, segmentation=(t3 - t2) * 1000, fusion=(t4 - t3) * 1000,
+                      depth_fill=(t6 - t5) * 1000)
+        timing["total"] = (t6 - t0) * 1000
         info = SceneInfo(
             scene_id=scene_id or uuid.uuid4().hex[:12],
             cycle_id=cycle_id,
@@ -94,12 +117,4 @@ class Perception:
             segmentation_backend=self.segmenter.name,
             timing_ms=timing,
         )
-        labels = seg.labels
-        present = int(labels.max()) if labels.size else 0
-        if len(leaves) != present:
-            # Instances without usable depth have no 3D model: they are not leaves to plan on.
-            lut = np.zeros(present + 1, np.uint16)
-            for leaf in leaves:
-                lut[leaf.id] = leaf.id
-            labels = lut[labels]
-        return LeafScene(info, depth_m, labels, seg.stem_mask, left_bgr)
+        return LeafScene(info, depth_m, labels, seg.stem_mask, left_bgr, extras)
