@@ -27,7 +27,7 @@ TWINS = {"crowded": VALIDATION_SEEDS.start + 1000, "compound": VALIDATION_SEEDS.
 
 def _without(scene: LeafScene, leaf_ids: set[int]) -> LeafScene:
     info = scene.info.model_copy(update={"leaves": [leaf for leaf in scene.leaves if leaf.id not in leaf_ids]})
-    return LeafScene(info, scene.depth_m, scene.labels, scene.stem_mask, scene.left_bgr)
+    return LeafScene(info, scene.depth_m, scene.labels, scene.stem_mask, scene.left_bgr, scene.extras)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -57,6 +57,7 @@ _OVERRIDES: dict[str, dict[str, Any]] = {
     "area_rank_400": {"graspable_area_ref_mm2": 400.0},
     "no_point_tilt": {"max_point_tilt_deg": 90.0},
     "point_tilt_20": {"max_point_tilt_deg": 20.0},
+    "grasp_on_filled": {"grasp_on_filled_depth": True},
 }
 VARIANTS: dict[str, Callable[[], GraspConfig]] = {
     name: (lambda o=overrides: GraspConfig(mode="geometric", **o)) for name, overrides in _OVERRIDES.items()

@@ -15,7 +15,12 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from shared.calibration import StereoCalibration
 
-__all__ = ["LeafProperties", "CameraPose", "SceneInfo", "LeafScene", "rotation_rpy_deg", "rpy_deg_from_rotation"]
+__all__ = ["LeafProperties", "CameraPose", "SceneInfo", "LeafScene", "rotation_rpy_deg", "rpy_deg_from_rotation",
+           "DEPTH_FILLED"]
+
+# `LeafScene.extras` key of the depth-fill mask: bool (H, W), True where `depth_m` is predicted from
+# the leaf's fitted surface (services/perception/leaf_depth_fill.py), not measured by stereo.
+DEPTH_FILLED = "depth_filled"
 
 
 def rotation_rpy_deg(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.ndarray:
@@ -129,7 +134,13 @@ class LeafScene:
     labels: np.ndarray  # uint16 (H, W), 0 background, 1..N leaf ids
     stem_mask: np.ndarray  # bool (H, W), detected stems and petioles
     left_bgr: np.ndarray | None = None  # uint8 (H, W, 3), for pictures only
+    # Further maps, by name: DEPTH_FILLED (travels on the wire with the scene when present).
     extras: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def depth_filled(self) -> np.ndarray | None:
+        """Where `depth_m` is filled, not measured (None: nothing was filled, every depth is stereo's)."""
+        return self.extras.get(DEPTH_FILLED)
 
     @property
     def leaves(self) -> list[LeafProperties]:
@@ -145,6 +156,8 @@ class LeafScene:
         """The maps as wire arrays; the image (4.7 MB at 1440×1080) only when asked and present:
         planning never needs it, and it is a third of a published scene's bytes."""
         out = {"depth_m": self.depth_m, "labels": self.labels, "stem_mask": self.stem_mask}
+        if DEPTH_FILLED in self.extras:
+            out[DEPTH_FILLED] = self.extras[DEPTH_FILLED]
         if include_image and self.left_bgr is not None:
             out["left_bgr"] = self.left_bgr
         return out

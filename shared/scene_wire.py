@@ -2,8 +2,9 @@
 and the benchmarks share.
 
 A scene on the wire is its header (`SceneInfo`) plus the maps planning needs: ``depth_m``
-(float32), ``labels`` (uint16) and ``stem_mask`` (bool), each at the calibration's size. The
-left image travels only when asked for (pictures); it is a third of a scene's bytes.
+(float32), ``labels`` (uint16) and ``stem_mask`` (bool), each at the calibration's size, and,
+when perception filled depth, ``depth_filled`` (bool: which depths are predicted, not measured).
+The left image travels only when asked for (pictures); it is a third of a scene's bytes.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from shared.errors import BadInput
-from shared.scene import LeafScene, SceneInfo
+from shared.scene import DEPTH_FILLED, LeafScene, SceneInfo
 from shared.wire import decode, encode
 
 __all__ = ["MAX_SCENE_PIXELS", "encode_scene", "decode_scene", "encode_scene_header"]
@@ -49,7 +50,14 @@ def decode_scene(payload: bytes | bytearray | memoryview, *, max_pixels: int = M
             raise BadInput(
                 f"scene {info.scene_id}: {name} is {arr.dtype} {arr.shape}, expected {np.dtype(dtype)} {(h, w)}"
             )
+    extras: dict[str, np.ndarray] = {}
+    filled = arrays.get(DEPTH_FILLED)
+    if filled is not None:
+        if filled.shape != (h, w) or filled.dtype != np.bool_:
+            raise BadInput(f"scene {info.scene_id}: {DEPTH_FILLED} is {filled.dtype} {filled.shape}, "
+                           f"expected bool {(h, w)}")
+        extras[DEPTH_FILLED] = filled
     left = arrays.get("left_bgr")
     if left is not None and left.shape != (h, w, 3):
         left = None  # only used for pictures
-    return LeafScene(info, arrays["depth_m"], arrays["labels"], arrays["stem_mask"], left)
+    return LeafScene(info, arrays["depth_m"], arrays["labels"], arrays["stem_mask"], left, extras)

@@ -19,9 +19,14 @@ __all__ = ["top_candidates", "extract_patches", "valid_depth_fractions"]
 _POOL = 4000  # best pixels considered before spacing them out
 
 
-def top_candidates(maps: ScoreMaps, count: int, separation_px: float) -> np.ndarray:
-    """(K, 2) full-image (u, v) of the best pixels, at least `separation_px` apart, best first."""
+def top_candidates(maps: ScoreMaps, count: int, separation_px: float,
+                   exclude: np.ndarray | None = None) -> np.ndarray:
+    """(K, 2) full-image (u, v) of the best pixels, at least `separation_px` apart, best first;
+    `exclude` (bool, the full image's size) marks pixels that may not be candidates."""
     score = maps.geometric
+    if exclude is not None:
+        h, w = score.shape
+        score = np.where(exclude[maps.y0 : maps.y0 + h, maps.x0 : maps.x0 + w], np.float32(0.0), score)
     flat = score.ravel()
     on_leaf = np.flatnonzero(flat > 0)
     if on_leaf.size == 0:

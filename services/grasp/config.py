@@ -123,6 +123,9 @@ class GraspConfig(BaseModel):
         "leaves with less lamina than this at least min_point_edge_mm inside their outline are skipped"))
     graspable_area_ref_mm2: float = Field(200.0, ge=0, description=(
         "leaf ranking: the weighted score times A/(A + ref), A the leaf's graspable area (0: off)"))
+    grasp_on_filled_depth: bool = Field(False, description=(
+        "let a candidate lie on a pixel whose depth perception filled from the leaf's fitted surface "
+        "(LeafScene.depth_filled) rather than measured; off: only measured (or never-filled) pixels"))
     estimate_vertical: bool = Field(True, description=(
         "without a camera pose, estimate the vertical from the ground plane (else the camera axis)"))
     no_pose_margin_mm: float = Field(5.0, ge=0, description=(

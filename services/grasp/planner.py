@@ -119,7 +119,9 @@ class GraspPlanner:
                 reasons.append(f"leaf {leaf.id}: too narrow (deepest point {maps.inscribed_radius_mm:.1f} mm "
                                f"from its margin, needs {need_mm:g} mm)")
                 continue
-            pixels = top_candidates(maps, cfg.candidates, cfg.candidate_separation_px)
+            # Depth perception filled (predicted, not measured) is no place for the fingers unless allowed.
+            pixels = top_candidates(maps, cfg.candidates, cfg.candidate_separation_px,
+                                    exclude=None if cfg.grasp_on_filled_depth else scene.depth_filled)
             if len(pixels) == 0:
                 reasons.append(f"leaf {leaf.id}: no scored pixel")
                 continue

@@ -24,10 +24,11 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from shared.calibration import StereoCalibration
+from shared.scene import DEPTH_FILLED
 
 __all__ = ["LeafDepthFillConfig", "FillResult", "LeafFit", "fit_surfaces", "fill_leaf_depth", "FILLED_MASK_KEY"]
 
-FILLED_MASK_KEY = "depth_filled"  # LeafScene.extras key: bool (H, W), True where depth was filled
+FILLED_MASK_KEY = DEPTH_FILLED  # LeafScene.extras key: bool (H, W), True where depth was filled
 
 
 class LeafDepthFillConfig(BaseModel):
@@ -86,7 +87,11 @@ def fit_surfaces(xn: np.ndarray, yn: np.ndarray, z_m: np.ndarray, valid: np.ndar
     scale = np.where(valid, 1000.0 * z_m * z_m, 0.0)
     a = _features(xn, yn)[..., :k] * scale[..., None]  # (L, P, k): rows in mm per unit of 1/z
     b = inv_z * scale
-    weights = valid.astype(np.float64)
+    # Start from the level plane at the median depth: a least-squares start would be dragged across
+    # a merged second surface, and a few Huber steps from there do not get back to the majority.
+    z_med = np.array([np.median(zr[vr]) if vr.any() else 1.0 for zr, vr in zip(z_m, valid, strict=True)])
+    r0 = np.abs(z_m - z_med[:, None]) * 1000.0
+    weights = np.where(valid, np.where(r0 <= config.huber_mm, 1.0, config.huber_mm / np.maximum(r0, 1e-12)), 0.0)
     ridge = 1e-9 * np.eye(k)  # keeps a degenerate set solvable; the spread test refuses those
     coef = np.zeros((len(a), k))
     for _ in range(config.irls_iterations):
@@ -95,6 +100,12 @@ def fit_surfaces(xn: np.ndarray, yn: np.ndarray, z_m: np.ndarray, valid: np.ndar
         coef = np.linalg.solve(awt @ a + ridge, awt @ b[..., None])[..., 0]
         r = np.abs((a @ coef[..., None])[..., 0] - b)
         weights = np.where(valid, np.where(r <= config.huber_mm, 1.0, config.huber_mm / np.maximum(r, 1e-12)), 0.0)
+    # Huber still pulls by its scale toward every gross outlier (a merged second leaf): refit on the
+    # inliers alone, least squares, so what is filled is the surface they lie on.
+    r = np.abs((a @ coef[..., None])[..., 0] - b)
+    aw = a * (valid & (r <= config.inlier_mm))[..., None]
+    awt = aw.transpose(0, 2, 1)
+    coef = np.linalg.solve(awt @ a + ridge, awt @ b[..., None])[..., 0]
     r = np.abs((a @ coef[..., None])[..., 0] - b)
     inliers = valid & (r <= config.inlier_mm)
     n_valid = np.maximum(valid.sum(axis=1), 1)
@@ -130,19 +141,23 @@ def _bounding_boxes(labels: np.ndarray, n: int) -> np.ndarray:
     return box
 
 
-def _hull_and_reach(known: np.ndarray, mm_per_px: float, reach_mm: float) -> np.ndarray:
-    """Pixels of the crop inside the convex hull of `known` or within `reach_mm` of a known pixel."""
-    # The hull of each row's outermost known pixels is the hull of them all, from far fewer points.
-    rows = np.flatnonzero(known.any(axis=1))
-    first = known[rows].argmax(axis=1)
-    last = known.shape[1] - 1 - known[rows, ::-1].argmax(axis=1)
+def _trusted_region(inliers: np.ndarray, outliers: np.ndarray, mm_per_px: float, reach_mm: float) -> np.ndarray:
+    """Pixels of the crop the fit may fill: inside the convex hull of the pixels it explains
+    (`inliers`) or within `reach_mm` of one, and nearer to one of them than to a measured pixel
+    it does not explain (`outliers`: another surface, e.g. a second leaf merged into the mask)."""
+    # The hull of each row's outermost inliers is the hull of them all, from far fewer points.
+    rows = np.flatnonzero(inliers.any(axis=1))
+    first = inliers[rows].argmax(axis=1)
+    last = inliers.shape[1] - 1 - inliers[rows, ::-1].argmax(axis=1)
     ends = np.concatenate([np.stack([first, rows], axis=1), np.stack([last, rows], axis=1)]).astype(np.int32)
-    hull = np.zeros(known.shape, np.uint8)
+    hull = np.zeros(inliers.shape, np.uint8)
     cv2.fillConvexPoly(hull, cv2.convexHull(ends), 1)
     trusted = hull.astype(bool)
+    d_in = cv2.distanceTransform((~inliers).astype(np.uint8), cv2.DIST_L2, 5)
     if reach_mm > 0:
-        dist_px = cv2.distanceTransform((~known).astype(np.uint8), cv2.DIST_L2, 5)
-        trusted |= dist_px * mm_per_px <= reach_mm
+        trusted |= d_in * mm_per_px <= reach_mm
+    if outliers.any():
+        trusted &= d_in < cv2.distanceTransform((~outliers).astype(np.uint8), cv2.DIST_L2, 5)
     return trusted
 
 
@@ -237,7 +252,17 @@ def fill_leaf_depth(
             refused[leaf_id] = f"{model[row]} fit residual {rms[row]:.1f} mm"
             continue
         x0, y0, mask, known = crops[row]
-        trusted = _hull_and_reach(known, z_med[row] * 1000.0 / wc.fx, config.max_extrapolation_mm)
+        # Every measured pixel of the leaf against the fit: the ones it does not explain bound the fill.
+        kf = np.flatnonzero(known)
+        ky, kx = np.divmod(kf, known.shape[1])
+        zk = work_depth_m[y0 : y0 + known.shape[0], x0 : x0 + known.shape[1]].ravel()[kf].astype(np.float64)
+        model_inv = _features((kx + x0 - wc.cx) / wc.fx, (ky + y0 - wc.cy) / wc.fy) @ coef[row]
+        explained = np.abs(model_inv - 1.0 / zk) * 1000.0 * zk * zk <= config.inlier_mm
+        inliers = np.zeros(known.shape, bool)
+        outliers = np.zeros(known.shape, bool)
+        inliers.ravel()[kf[explained]] = True
+        outliers.ravel()[kf[~explained]] = True
+        trusted = _trusted_region(inliers, outliers, z_med[row] * 1000.0 / wc.fx, config.max_extrapolation_mm)
         region[y0 : y0 + mask.shape[0], x0 : x0 + mask.shape[1]][mask & trusted] = leaf_id
         coefs[leaf_id] = coef[row]
         zs = z[row, : nv[row]]

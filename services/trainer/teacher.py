@@ -125,7 +125,7 @@ def _top_leaves(scene: LeafScene, planner: GraspPlanner, n: int) -> list[int]:
 def _only_leaf(scene: LeafScene, leaf_id: int) -> LeafScene:
     """The scene with only one leaf offered for selection (the maps keep every leaf for validation)."""
     info = scene.info.model_copy(update={"leaves": [scene.leaf(leaf_id)]})
-    return LeafScene(info, scene.depth_m, scene.labels, scene.stem_mask, scene.left_bgr)
+    return LeafScene(info, scene.depth_m, scene.labels, scene.stem_mask, scene.left_bgr, scene.extras)
 
 
 def build_teacher_dataset(seeds: Iterable[int], *, calibration: StereoCalibration | None = None,
