@@ -34,7 +34,7 @@ __all__ = ["main", "run_benchmark", "match_instances", "markdown_report"]
 MIN_VISIBLE_PX = 3000  # GT leaves smaller than this (full resolution) are not counted for recall
 IOU_MATCH = 0.5
 DEPTH_TOLERANCE_M = 0.01
-TIMED_STAGES = ("depth", "segmentation", "fusion", "total")
+TIMED_STAGES = ("depth", "segmentation", "fusion", "depth_fill", "total")
 # Working depth ranges for the Middlebury pairs (Aloe's nominal calibration has fx·b = 100).
 MIDDLEBURY = (("jadeplant_Q", load_jadeplant_q, 1.6, 4.0), ("aloe", load_aloe, 1.2, 25.0))
 
@@ -182,15 +182,16 @@ def machine_info() -> dict[str, Any]:
 
 
 def run_benchmark(n: int, seed: int, *, middlebury: bool = True, difficulty: str | None = None,
-                  segmentation: str | None = None,
+                  segmentation: str | None = None, perception_overrides: dict[str, Any] | None = None,
                   log: Callable[[str], None] = lambda s: print(s, file=sys.stderr)) -> dict[str, Any]:
     """`difficulty` None: easy, medium, hard in turn; else every scene at that generator level.
 
-    `segmentation` names a segmentation backend other than the default (e.g. classical, learned).
+    `segmentation` names a segmentation backend other than the default (e.g. classical, learned);
+    `perception_overrides` changes the perception config (e.g. ``{"fill": {"enabled": False}}``).
     """
     cv2.setNumThreads(2)
     machine = machine_info()
-    config = PerceptionConfig()
+    config = PerceptionConfig.model_validate(perception_overrides or {})
     if segmentation is not None:
         config.segmentation.backend = segmentation
     perception = Perception(config)
@@ -206,7 +207,8 @@ def run_benchmark(n: int, seed: int, *, middlebury: bool = True, difficulty: str
     report: dict[str, Any] = {
         "command": f"python -m bench.perception_bench --n {n} --seed {seed}"
                    + (f" --difficulty {difficulty}" if difficulty else "")
-                   + (f" --segmentation {segmentation}" if segmentation else ""),
+                   + (f" --segmentation {segmentation}" if segmentation else "")
+                   + (f" --perception '{json.dumps(perception_overrides)}'" if perception_overrides else ""),
         "machine": machine,
         "config": {
             "scenes": n, "seeds": [seed, seed + n - 1],
@@ -219,7 +221,7 @@ def run_benchmark(n: int, seed: int, *, middlebury: bool = True, difficulty: str
         "overall": summarise(results),
         "by_difficulty": {d: summarise([r for r in results if r.difficulty == d])
                           for d in ALL_DIFFICULTIES if any(r.difficulty == d for r in results)},
-        "timing_ms": {stage: _median_p90([r.timing_ms[stage] for r in results]) for stage in TIMED_STAGES},
+        "timing_ms": {stage: _median_p90([r.timing_ms.get(stage, 0.0) for r in results]) for stage in TIMED_STAGES},
         "generation_s": {"render": _median_p90([r.render_s for r in results]),
                          "world": _median_p90([r.world_s for r in results])},
         "per_scene": [vars(r) for r in results],
@@ -301,11 +303,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="every scene at this generator level (default: easy, medium, hard in turn)")
     parser.add_argument("--segmentation", choices=("classical", "learned"), default=None,
                         help="segmentation backend (default: the perception default)")
+    parser.add_argument("--perception", default="{}", metavar="JSON",
+                        help='perception config overrides, e.g. \'{"fill": {"enabled": false}}\'')
     args = parser.parse_args(argv)
     if args.n < 1:
         parser.error("--n must be at least 1")
+    try:
+        overrides = json.loads(args.perception)
+    except json.JSONDecodeError as exc:
+        parser.error(f"--perception is not JSON: {exc}")
     report = run_benchmark(args.n, args.seed, middlebury=not args.no_middlebury, difficulty=args.difficulty,
-                           segmentation=args.segmentation)
+                           segmentation=args.segmentation, perception_overrides=overrides)
     report["command"] += f" --out {args.out}"
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1))

@@ -170,11 +170,12 @@ def fill_leaf_depth(
     work_labels: np.ndarray | None = None,
     work_depth_m: np.ndarray | None = None,
     work_scale: float = 1.0,
+    in_place: bool = False,
 ) -> FillResult:
     """Fill every leaf's unknown depth (full-resolution `depth_m` in metres, NaN unknown; `labels`
     uint16) where its fit is trustworthy. Fits and trust regions are computed on `work_labels` /
     `work_depth_m` at `work_scale` when given (the segmenter's working scale) and evaluated at
-    every full-resolution pixel they cover."""
+    every full-resolution pixel they cover. `in_place` writes the fill into `depth_m` itself."""
     config = config or LeafDepthFillConfig()
     h, w = labels.shape
     filled = np.zeros((h, w), bool)
@@ -272,12 +273,21 @@ def fill_leaf_depth(
     if not fits:
         return FillResult(depth_m, filled, fits, refused)
     # The full-resolution pixels to fill: unknown, on a leaf, inside that leaf's trusted region
-    # (looked up at the working scale, which the labels were upscaled from).
-    region_full = cv2.resize(region, (w, h), interpolation=cv2.INTER_NEAREST) if region.shape != (h, w) else region
-    target = region_full == labels
-    target &= region_full > 0
-    target &= np.isnan(depth_m)
-    ys, xs = np.divmod(np.flatnonzero(target), w)
+    # (looked up at the working scale, which the labels were upscaled from), searched only inside
+    # the box around the filled leaves.
+    rh, rw = region.shape
+    bx = boxes[list(fits)]
+    fx0, fy0 = int(bx[:, 0].min() * w // rw), int(bx[:, 1].min() * h // rh)
+    fx1, fy1 = min(w, -(-int(bx[:, 2].max()) * w // rw) + 1), min(h, -(-int(bx[:, 3].max()) * h // rh) + 1)
+    ri = np.minimum(np.arange(fy0, fy1) * rh // h, rh - 1)
+    ci = np.minimum(np.arange(fx0, fx1) * rw // w, rw - 1)
+    region_crop = region[ri][:, ci]
+    target = region_crop == labels[fy0:fy1, fx0:fx1]
+    target &= region_crop > 0
+    target &= np.isnan(depth_m[fy0:fy1, fx0:fx1])
+    ys, xs = np.divmod(np.flatnonzero(target), fx1 - fx0)
+    ys += fy0
+    xs += fx0
     if len(ys) == 0:
         return FillResult(depth_m, filled, fits, refused)
     lab = labels[ys, xs].astype(np.int64)
@@ -286,7 +296,7 @@ def fill_leaf_depth(
     with np.errstate(divide="ignore"):
         zf = np.where(inv_z > 0, 1.0 / inv_z, np.nan)
     ok = (zf >= z_bounds[lab, 0]) & (zf <= z_bounds[lab, 1])
-    out = depth_m.copy()
+    out = depth_m if in_place else depth_m.copy()
     out[ys[ok], xs[ok]] = zf[ok].astype(np.float32)
     filled[ys[ok], xs[ok]] = True
     return FillResult(out, filled, fits, refused)
