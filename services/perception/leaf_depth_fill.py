@@ -89,7 +89,7 @@ def fit_surfaces(xn: np.ndarray, yn: np.ndarray, z_m: np.ndarray, valid: np.ndar
     b = inv_z * scale
     # Start from the level plane at the median depth: a least-squares start would be dragged across
     # a merged second surface, and a few Huber steps from there do not get back to the majority.
-    z_med = np.array([np.median(zr[vr]) if vr.any() else 1.0 for zr, vr in zip(z_m, valid, strict=True)])
+    z_med = np.nanmedian(np.where(valid, z_m, np.nan), axis=1)
     r0 = np.abs(z_m - z_med[:, None]) * 1000.0
     weights = np.where(valid, np.where(r0 <= config.huber_mm, 1.0, config.huber_mm / np.maximum(r0, 1e-12)), 0.0)
     ridge = 1e-9 * np.eye(k)  # keeps a degenerate set solvable; the spread test refuses those
@@ -161,6 +161,15 @@ def _trusted_region(inliers: np.ndarray, outliers: np.ndarray, mm_per_px: float,
     return trusted
 
 
+def _blocks(full: int, work: int) -> tuple[np.ndarray, np.ndarray]:
+    """For each working-scale index, the first full-resolution index that maps to it (nearest,
+    floor(i·work/full)) and how many do."""
+    owner = np.arange(full) * work // full
+    first = np.searchsorted(owner, np.arange(work))
+    count = np.diff(np.r_[first, full])
+    return first, count
+
+
 def fill_leaf_depth(
     depth_m: np.ndarray,
     labels: np.ndarray,
@@ -187,7 +196,7 @@ def fill_leaf_depth(
     wc = calib.scaled(work_scale) if work_scale != 1.0 else calib
     finite = np.isfinite(work_depth_m)
     counts = np.bincount(work_labels.ravel(), minlength=n + 1)
-    known_counts = np.bincount(work_labels[finite], minlength=n + 1)
+    known_counts = np.bincount((work_labels * finite).ravel(), minlength=n + 1)  # label 0 gets the rest
     holes = counts - known_counts
     refused: dict[int, str] = {}
     wanted = [i for i in range(1, n + 1) if holes[i] >= config.min_unknown_px]
@@ -219,7 +228,7 @@ def fill_leaf_depth(
     xn, yn, z = pts[:, 0], pts[:, 1], pts[:, 2]
     # Spread of the measured points on the leaf, in mm: a strip cannot pin down a tilt across it.
     nv = valid.sum(axis=1)
-    z_med = np.array([float(np.median(z[r, :nv[r]])) for r in range(len(wanted))])
+    z_med = np.nanmedian(np.where(valid, z, np.nan), axis=1)
     mx, my = (xn * valid).sum(axis=1) / nv, (yn * valid).sum(axis=1) / nv
     dx, dy = np.where(valid, xn - mx[:, None], 0.0), np.where(valid, yn - my[:, None], 0.0)
     cxx, cyy, cxy = (dx * dx).sum(axis=1) / nv, (dy * dy).sum(axis=1) / nv, (dx * dy).sum(axis=1) / nv
@@ -272,22 +281,22 @@ def fill_leaf_depth(
         fits[leaf_id] = LeafFit(coef[row].copy(), str(model[row]), float(rms[row]), float(share[row]))
     if not fits:
         return FillResult(depth_m, filled, fits, refused)
-    # The full-resolution pixels to fill: unknown, on a leaf, inside that leaf's trusted region
-    # (looked up at the working scale, which the labels were upscaled from), searched only inside
-    # the box around the filled leaves.
+    # The full-resolution pixels to fill: unknown, on a leaf, inside that leaf's trusted region.
+    # Found from the working scale (the labels were upscaled from it): every full-resolution pixel
+    # of each trusted working pixel at or next to an unknown one, never a whole-image pass.
     rh, rw = region.shape
-    bx = boxes[list(fits)]
-    fx0, fy0 = int(bx[:, 0].min() * w // rw), int(bx[:, 1].min() * h // rh)
-    fx1, fy1 = min(w, -(-int(bx[:, 2].max()) * w // rw) + 1), min(h, -(-int(bx[:, 3].max()) * h // rh) + 1)
-    ri = np.minimum(np.arange(fy0, fy1) * rh // h, rh - 1)
-    ci = np.minimum(np.arange(fx0, fx1) * rw // w, rw - 1)
-    region_crop = region[ri][:, ci]
-    target = region_crop == labels[fy0:fy1, fx0:fx1]
-    target &= region_crop > 0
-    target &= np.isnan(depth_m[fy0:fy1, fx0:fx1])
-    ys, xs = np.divmod(np.flatnonzero(target), fx1 - fx0)
-    ys += fy0
-    xs += fx0
+    near_unknown = cv2.dilate((~finite).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    sy, sx = np.divmod(np.flatnonzero((region > 0) & near_unknown), rw)
+    row_first, row_count = _blocks(h, rh)
+    col_first, col_count = _blocks(w, rw)
+    span = int(max(row_count.max(), col_count.max()))
+    dy, dx = (a.ravel() for a in np.mgrid[0:span, 0:span])
+    inside = (dy[None, :] < row_count[sy, None]) & (dx[None, :] < col_count[sx, None])
+    ys = (row_first[sy, None] + dy[None, :])[inside]
+    xs = (col_first[sx, None] + dx[None, :])[inside]
+    owner = np.broadcast_to(region[sy, sx][:, None], inside.shape)[inside]
+    keep = (labels[ys, xs] == owner) & np.isnan(depth_m[ys, xs])
+    ys, xs = ys[keep], xs[keep]
     if len(ys) == 0:
         return FillResult(depth_m, filled, fits, refused)
     lab = labels[ys, xs].astype(np.int64)
