@@ -1,4 +1,8 @@
-"""Perceive outputs per CONTRACTS.md (depth.npy, labels.png, scene.json) and the overlay picture."""
+"""Perceive outputs per CONTRACTS.md (depth.npy, labels.png, scene.json) and the overlay picture.
+
+depth.npy is the depth planning reads; where perception filled a leaf's stereo holes from its
+fitted surface, ``depth_filled.png`` (uint8, 255 = filled, not measured) says which pixels.
+"""
 
 from __future__ import annotations
 
@@ -61,6 +65,11 @@ def write_perceive_outputs(scene: LeafScene, out_dir: Path, *, picture: bool = F
     if not ok:
         raise OSError("cannot encode labels.png")
     (out / "labels.png").write_bytes(buf.tobytes())
+    if scene.depth_filled is not None:
+        ok, buf = cv2.imencode(".png", scene.depth_filled.astype(np.uint8) * 255)
+        if not ok:
+            raise OSError("cannot encode depth_filled.png")
+        (out / "depth_filled.png").write_bytes(buf.tobytes())
     payload = {
         "scene": scene.info.scene_id,
         "leaves": [leaf.model_dump() for leaf in scene.leaves],

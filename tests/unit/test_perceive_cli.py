@@ -74,6 +74,9 @@ def check_outputs(out: Path, shape: tuple[int, int]) -> dict[str, object]:
         assert {"centroid_m", "area_cm2", "normal", "plane_residual_mm", "occlusion_ratio",
                 "touches_border"} <= set(leaf)
     assert {"depth", "segmentation", "fusion", "total"} <= set(info["timing_ms"])
+    filled = cv2.imread(str(out / "depth_filled.png"), cv2.IMREAD_UNCHANGED)  # which depths are predicted
+    assert filled is not None and filled.dtype == np.uint8 and filled.shape == shape
+    assert np.isfinite(depth[filled > 0]).all() and (labels[filled > 0] > 0).all()
     return info
 
 
