@@ -48,7 +48,7 @@ class LeafDepthFillConfig(BaseModel):
     max_residual_mm: float = Field(2.5, gt=0, description="RMS depth residual of the inliers")
     max_extrapolation_mm: float = Field(25.0, ge=0,
                                         description="fill this far outside the measured pixels' convex hull")
-    max_fit_points: int = Field(400, ge=10)
+    max_fit_points: int = Field(200, ge=10)
     irls_iterations: int = Field(4, ge=1)
 
 
@@ -179,12 +179,15 @@ def fill_leaf_depth(
     work_labels: np.ndarray | None = None,
     work_depth_m: np.ndarray | None = None,
     work_scale: float = 1.0,
+    boxes_px: dict[int, tuple[int, int, int, int]] | None = None,
     in_place: bool = False,
 ) -> FillResult:
     """Fill every leaf's unknown depth (full-resolution `depth_m` in metres, NaN unknown; `labels`
     uint16) where its fit is trustworthy. Fits and trust regions are computed on `work_labels` /
     `work_depth_m` at `work_scale` when given (the segmenter's working scale) and evaluated at
-    every full-resolution pixel they cover. `in_place` writes the fill into `depth_m` itself."""
+    every full-resolution pixel they cover. `boxes_px` (leaf id → full-resolution x0, y0, x1, y1,
+    exclusive; e.g. `LeafProperties.bbox_px`) spares finding the leaves' boxes; leaves without
+    one are not filled. `in_place` writes the fill into `depth_m` itself."""
     config = config or LeafDepthFillConfig()
     h, w = labels.shape
     filled = np.zeros((h, w), bool)
@@ -199,14 +202,22 @@ def fill_leaf_depth(
     known_counts = np.bincount((work_labels * finite).ravel(), minlength=n + 1)  # label 0 gets the rest
     holes = counts - known_counts
     refused: dict[int, str] = {}
-    wanted = [i for i in range(1, n + 1) if holes[i] >= config.min_unknown_px]
+    wanted = [i for i in range(1, n + 1) if holes[i] >= config.min_unknown_px
+              and (boxes_px is None or i in boxes_px)]
     for i in wanted:
         if known_counts[i] < config.min_known_px:
             refused[i] = f"{known_counts[i]} measured pixels"
     wanted = [i for i in wanted if i not in refused]
     if not wanted:
         return FillResult(depth_m, filled, {}, refused)
-    boxes = _bounding_boxes(work_labels, n)
+    rh, rw = work_labels.shape
+    if boxes_px is None:
+        boxes = _bounding_boxes(work_labels, n)
+    else:  # the leaves' full-resolution boxes at the working scale, a pixel wider (rounding)
+        boxes = np.zeros((n + 1, 4), np.int64)
+        for leaf_id, (bx0, by0, bx1, by1) in boxes_px.items():
+            boxes[leaf_id] = (max(0, bx0 * rw // w - 1), max(0, by0 * rh // h - 1),
+                              min(rw, (bx1 - 1) * rw // w + 2), min(rh, (by1 - 1) * rh // h + 2))
     p = config.max_fit_points
     pts = np.zeros((len(wanted), 3, p))  # x', y', z per sampled point
     valid = np.zeros((len(wanted), p), bool)
@@ -284,7 +295,6 @@ def fill_leaf_depth(
     # The full-resolution pixels to fill: unknown, on a leaf, inside that leaf's trusted region.
     # Found from the working scale (the labels were upscaled from it): every full-resolution pixel
     # of each trusted working pixel at or next to an unknown one, never a whole-image pass.
-    rh, rw = region.shape
     near_unknown = cv2.dilate((~finite).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     sy, sx = np.divmod(np.flatnonzero((region > 0) & near_unknown), rw)
     row_first, row_count = _blocks(h, rh)

@@ -100,7 +100,7 @@ class Perception:
         if self.config.fill.enabled:
             filled = fill_leaf_depth(depth_m, labels, calib, self.config.fill, work_labels=small,
                                      work_depth_m=depth_small, work_scale=seg.scale if small is not None else 1.0,
-                                     in_place=True)  # depth_m is this call's own array
+                                     boxes_px={leaf.id: leaf.bbox_px for leaf in leaves}, in_place=True)  # depth_m is this call's own array
             depth_m = filled.depth_m
             extras[FILLED_MASK_KEY] = filled.filled
         t6 = time.perf_counter()
