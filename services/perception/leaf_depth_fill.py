@@ -9,7 +9,8 @@ coordinates is exactly affine (1/z = a·x' + b·y' + c) and a gently curved lami
 quadratic; residuals are weighted by z² so the Huber loss and the residual bound are in depth
 millimetres. A leaf is filled only when its measured pixels are many and spread out enough, the
 fit explains them (inlier share, RMS residual), and then only at its pixels inside the convex
-hull of its measured ones or within `max_extrapolation_mm` of one.
+hull of the measured pixels it explains or within `max_extrapolation_mm` of one, and nearer to
+one of those than to a measured pixel it does not explain (a second leaf merged into the mask).
 
 Filled pixels are marked (`FillResult.filled`, carried as ``LeafScene.extras["depth_filled"]``)
 so the grasp planner can tell measured depth from predicted depth.
@@ -32,6 +33,12 @@ FILLED_MASK_KEY = DEPTH_FILLED  # LeafScene.extras key: bool (H, W), True where 
 
 
 class LeafDepthFillConfig(BaseModel):
+    """Chosen on the perception-tuning scenes 25000–25005 of the compound, crowded and tilted_nopose
+    levels (never a benchmark seed): against reach 25 mm, 10 mm filled 0.3–0.4 points less of the
+    leaf pixels within 1 cm and 50 mm at most 0.1 more; plane-only 0.1–0.6 less; a 1.5 mm residual
+    bound or a 0.95 inlier share no better. On the leaf's own pixels the fill is within 1 cm
+    everywhere; what misses lies on another leaf merged into the instance by segmentation."""
+
     enabled: bool = True
     model: str = Field("auto", pattern="^(plane|quadratic|auto)$",
                        description="surface model: auto takes the quadratic only where it fits clearly better")
