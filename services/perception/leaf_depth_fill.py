@@ -36,8 +36,8 @@ class LeafDepthFillConfig(BaseModel):
     """Chosen on the perception-tuning scenes 25000–25005 of the compound, crowded and tilted_nopose
     levels (never a benchmark seed): against reach 25 mm, 10 mm filled 0.3–0.4 points less of the
     leaf pixels within 1 cm and 50 mm at most 0.1 more; plane-only 0.1–0.6 less; a 1.5 mm residual
-    bound or a 0.95 inlier share no better. On the leaf's own pixels the fill is within 1 cm
-    everywhere; what misses lies on another leaf merged into the instance by segmentation."""
+    bound or a 0.95 inlier share no better. On the leaf's own pixels < 0.05 % of the fill is off by
+    more than 1 cm; what misses lies on another leaf merged into the instance by segmentation."""
 
     enabled: bool = True
     model: str = Field("auto", pattern="^(plane|quadratic|auto)$",
