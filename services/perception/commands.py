@@ -30,11 +30,14 @@ def add_backend_args(p: argparse.ArgumentParser) -> None:
                    help="segmentation backend (default: perception's default, SegmentationConfig.backend)")
     p.add_argument("--raft-model", type=Path, help="RAFT-Stereo ONNX file (depth raft_onnx)")
     p.add_argument("--yolo-model", type=Path, help="YOLOv8-seg ONNX file (segmentation yolo_onnx)")
+    p.add_argument("--fill-depth", action="store_true",
+                   help="fill each leaf's stereo holes from its fitted surface (marked in depth_filled.png)")
 
 
 def make_perception(args: argparse.Namespace) -> Perception:
     """The pipeline with the backends `add_backend_args` parsed; a bad model file fails on first use."""
     from services.perception.depth import DepthConfig
+    from services.perception.leaf_depth_fill import LeafDepthFillConfig
     from services.perception.pipeline import Perception, PerceptionConfig
     from services.perception.segmentation import SegmentationConfig
 
@@ -42,7 +45,8 @@ def make_perception(args: argparse.Namespace) -> Perception:
     seg = SegmentationConfig(yolo_model_path=args.yolo_model)
     if args.segmentation is not None:
         seg.backend = args.segmentation
-    return Perception(PerceptionConfig(depth=depth, segmentation=seg))
+    fill = LeafDepthFillConfig(enabled=bool(getattr(args, "fill_depth", False)))
+    return Perception(PerceptionConfig(depth=depth, segmentation=seg, fill=fill))
 
 
 def cmd_perceive(args: argparse.Namespace) -> int:

@@ -10,6 +10,7 @@ from pydantic_settings import SettingsConfigDict
 
 from services.perception.cameras.configs import FilesCameraConfig, OpenCVCameraConfig, SimCameraConfig
 from services.perception.depth import DepthConfig
+from services.perception.leaf_depth_fill import LeafDepthFillConfig
 from services.perception.pipeline import PerceptionConfig
 from services.perception.segmentation import SegmentationConfig
 from shared.settings import ServiceSettings
@@ -64,6 +65,7 @@ class PerceptionSettings(ServiceSettings):
     raft_model: Path | None = None
     segmentation_backend: Literal["classical", "cascade", "learned", "yolo_onnx"] = "cascade"
     yolo_model: Path | None = None
+    fill_depth: bool = Field(default=False, description="fill each leaf's stereo holes from its fitted surface")
     publish_frames: bool = True
     max_upload_bytes: int = Field(default=32 * 1024 * 1024, ge=1024)
     max_upload_pixels: int = Field(default=16 * 1024 * 1024, ge=64 * 64)
@@ -104,4 +106,4 @@ class PerceptionSettings(ServiceSettings):
         seg = SegmentationConfig(
             backend=self.segmentation_backend, yolo_model_path=self.yolo_model, threads=self.threads
         )
-        return PerceptionConfig(depth=depth, segmentation=seg)
+        return PerceptionConfig(depth=depth, segmentation=seg, fill=LeafDepthFillConfig(enabled=self.fill_depth))

@@ -74,14 +74,19 @@ def check_outputs(out: Path, shape: tuple[int, int]) -> dict[str, object]:
         assert {"centroid_m", "area_cm2", "normal", "plane_residual_mm", "occlusion_ratio",
                 "touches_border"} <= set(leaf)
     assert {"depth", "segmentation", "fusion", "total"} <= set(info["timing_ms"])
+    if (out / "depth_filled.png").exists():  # --fill-depth: which depths are predicted, not measured
+        filled = cv2.imread(str(out / "depth_filled.png"), cv2.IMREAD_UNCHANGED)
+        assert filled is not None and filled.dtype == np.uint8 and filled.shape == shape
+        assert np.isfinite(depth[filled > 0]).all() and (labels[filled > 0] > 0).all()
     return info
 
 
 def test_perceive_single_pair_writes_the_contract_outputs(pair, small_scenes, tmp_path, capsys):
     left, right, calib = pair
-    code, out, err = run(["perceive", left, right, "--calib", calib, "--out", tmp_path / "out"], capsys)
+    code, out, err = run(["perceive", left, right, "--calib", calib, "--out", tmp_path / "out", "--fill-depth"], capsys)
     assert code == 0, err
     shape = (SMALL_CALIBRATION.height, SMALL_CALIBRATION.width)
+    assert (tmp_path / "out" / "depth_filled.png").exists()
     info = check_outputs(tmp_path / "out", shape)
     leaves = info["leaves"]
     assert isinstance(leaves, list) and len(leaves) >= 3
