@@ -54,6 +54,14 @@ _OVERRIDES: dict[str, dict[str, Any]] = {
     "area_rank_100": {"graspable_area_ref_mm2": 100.0},
     "area_rank_400": {"graspable_area_ref_mm2": 400.0},
     "no_point_tilt": {"max_point_tilt_deg": 90.0},
+    # With --model: the learned half, as the service runs it, and its fusion's weight.
+    "hybrid": {"mode": "hybrid"},
+    "hybrid_no_veto": {"mode": "hybrid", "cnn_leaf_veto": 0.0},
+    "hybrid_cap_45": {"mode": "hybrid", "cnn_cap": 0.45},
+    "hybrid_cap_60": {"mode": "hybrid", "cnn_cap": 0.6},
+    "hybrid_gain_1_cap_60": {"mode": "hybrid", "cnn_cap": 0.6, "cnn_confidence_gain": 1.0},
+    "hybrid_gain_1_cap_80": {"mode": "hybrid", "cnn_cap": 0.8, "cnn_confidence_gain": 1.0},
+    "neural": {"mode": "neural"},
     "no_finger_check": {"finger_check": False},
     "finger_margin_0": {"finger_margin_m": 0.0},
     "finger_margin_5": {"finger_margin_m": 0.005},
@@ -75,7 +83,7 @@ _OVERRIDES: dict[str, dict[str, Any]] = {
     "grasp_on_filled": {"grasp_on_filled_depth": True},
 }
 VARIANTS: dict[str, Callable[[], GraspConfig]] = {
-    name: (lambda o=overrides: GraspConfig(mode="geometric", **o)) for name, overrides in _OVERRIDES.items()
+    name: (lambda o=overrides: GraspConfig(**{"mode": "geometric", **o})) for name, overrides in _OVERRIDES.items()
 }
 
 
@@ -112,10 +120,12 @@ def _perceive_all(n: int, sets: list[str], perception_overrides: dict[str, Any])
     return out
 
 
-def _evaluate(scenes: list[_Perceived], config: GraspConfig) -> dict[str, Any]:
+def _evaluate(scenes: list[_Perceived], config: GraspConfig, cnn: Any = None) -> dict[str, Any]:
     from services.grasp.planner import GraspPlanner
 
-    planner = GraspPlanner(config)
+    if config.mode != "geometric" and cnn is None:
+        raise SystemExit(f"bench.validation: mode {config.mode} needs --model")
+    planner = GraspPlanner(config, cnn=cnn if config.mode != "geometric" else None)
     by_set: dict[str, list[bool]] = {}
     reasons: dict[str, Counter[str]] = {}
     grasp_ms: list[float] = []
@@ -145,6 +155,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--n", type=int, default=24, help="scenes per validation set")
     parser.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, of {', '.join(VARIANTS)}")
     parser.add_argument("--sets", default=",".join(BENCH_SETS), help="comma-separated validation twins of these sets")
+    parser.add_argument("--model", metavar="DIR", help="GraspPointCNN model folder for the hybrid/neural variants")
     parser.add_argument("--cache", metavar="PATH", help=(
         "keep the perceived scenes in this pickle and reuse them when it exists (same --n, --sets and "
         "--perception: the file records them); for comparing many variants over several runs"))
@@ -162,6 +173,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except json.JSONDecodeError as exc:
         print(f"bench.validation: --perception is not JSON: {exc}", file=sys.stderr)
         return 2
+    cnn = None
+    if args.model:
+        from services.grasp.cnn import GraspCNN
+
+        cnn = GraspCNN(args.model)
     t0 = time.perf_counter()
     key = {"n": args.n, "sets": sets, "perception": perception_overrides}
     scenes = None
@@ -180,7 +196,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"| variant | {' | '.join(sets)} | failures by rule | grasp ms |")
     print(f"|---|{'---|' * len(sets)}---|---|")
     for name in names:
-        r = _evaluate(scenes, VARIANTS[name]())
+        r = _evaluate(scenes, VARIANTS[name](), cnn)
         cells = [f"{r['osr'].get(s, float('nan')):.1f} ({r['n'].get(s, 0)})" for s in sets]
         fails = "; ".join(f"{s}: {d}" for s, d in r["failures"].items()) or "none"
         print(f"| {name} | {' | '.join(cells)} | {fails} | {r['grasp_ms_median']:.1f} |", flush=True)
