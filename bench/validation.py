@@ -80,6 +80,8 @@ _OVERRIDES: dict[str, dict[str, Any]] = {
     "min_area_3": {"min_leaf_area_cm2": 3.0},
     "min_area_2": {"min_leaf_area_cm2": 2.0},
     "point_tilt_20": {"max_point_tilt_deg": 20.0},
+    "point_tilt_16": {"max_point_tilt_deg": 16.0},
+    "point_tilt_14": {"max_point_tilt_deg": 14.0},
     "grasp_on_filled": {"grasp_on_filled_depth": True},
 }
 VARIANTS: dict[str, Callable[[], GraspConfig]] = {
