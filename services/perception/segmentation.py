@@ -260,7 +260,9 @@ class ClassicalSegmenter(Segmenter):
         seeds = self._seeds(core.astype(np.uint8), min_seed_px, lambda xs, ys, r: self._appearance(small, z, fx, xs, ys, r))
         n_seeds = int(seeds.max())
         if n_seeds == 0:
-            return empty
+            # No leaf the colour test sees (a purple-tinged plant on green stems): the stems found
+            # are still stems, and the planner's finger check needs them whoever finds the leaves.
+            return Segmentation(empty.labels, _upscale_labels(stem.astype(np.uint8), (w, h)).astype(bool), {})
 
         # Watershed floods by the largest neighbour difference of this image: depth dominates.
         lab = cv2.cvtColor(small, cv2.COLOR_BGR2LAB)

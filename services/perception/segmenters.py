@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 
@@ -55,7 +57,12 @@ class CascadeSegmenter(Segmenter):
         if largest_leaf_cm2(seg, depth_m, fx_px) >= self.config.cascade_min_leaf_cm2:
             return seg
         self.fallbacks += 1
-        return self.learned.segment(left_bgr, depth_m, fx_px)
+        learned = self.learned.segment(left_bgr, depth_m, fx_px)
+        # The learned model's stem map is weak (it marks almost none on compound scenes 22012 and
+        # 22020, whose rachises classical finds): keep classical's stems wherever the learned
+        # segmenter sees no leaf.
+        stems = (learned.stem_mask | seg.stem_mask) & (learned.labels == 0)
+        return replace(learned, stem_mask=stems)
 
 
 def make_segmenter(config: SegmentationConfig) -> Segmenter:
