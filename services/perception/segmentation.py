@@ -55,6 +55,16 @@ class SegmentationConfig(BaseModel):
     colour_blur_sigma_px: float = Field(1.0, ge=0, description="Gaussian blur at working scale before the colour test: "
                                         "sensor noise on dark leaves flips single pixels")
     stem_width_m: float = Field(0.007, gt=0, description="structures thinner than this are stems/petioles")
+    # A rachis between leaflets is vegetation no leaf takes but the thinness opening keeps (the disk
+    # fits across rachis and leaflet). Claiming it (2 and 8, perception-tuning scenes 25000-25005 and
+    # twins 20000-22039, GT tube pixels within 2 px): stem recall compound 0.78 -> 0.87, hard 0.53 ->
+    # 0.70, crowded 0.32 -> 0.35, but precision crowded 0.95 -> 0.79, hard 0.99 -> 0.85 (leaf rims
+    # of the stem's colour): off until a grasp validation run says the fingers gain from it.
+    stem_claim_radius: float = Field(0.0, ge=0, description=(
+        "unlabelled vegetation touching a stem, no thicker than this many stem half-widths (inscribed "
+        "radius), is stem too (0: off)"))
+    stem_claim_colour_diff: float = Field(8.0, gt=0, description="...and whose mean Lab colour is within this "
+                                          "of that stem's")
     depth_jump_rel: float = Field(0.012, gt=0, description="relative depth step between neighbours that separates leaves")
     seed_fraction: float = Field(0.15, ge=0, lt=1, description="a seed's inscribed radius is at least this share of its blob's largest")
     neck_ratio: float = Field(0.75, gt=0, le=1, description="a path narrower than this share of the smaller "
@@ -280,9 +290,52 @@ class ClassicalSegmenter(Segmenter):
             markers = _merge_fragments(markers, jump, cfg.merge_boundary_share, cfg.merge_max_step_share)
         labels, count = self._finalise(markers, depth, fx, cfg.min_leaf_area_cm2)
         labels = labels.astype(np.uint16)
+        if cfg.stem_claim_radius > 0:
+            # The watershed's one-pixel lines between leaves are unlabelled too: leave a leaf's rim alone.
+            rim = cv2.dilate((labels > 0).astype(np.uint8), _disk(1)).astype(bool)
+            stem = self._claim_unlabelled(stem, (veg > 0) & ~rim, cfg.stem_claim_radius * stem_r, lab,
+                                          cfg.stem_claim_colour_diff)
         full = _upscale_labels(labels, (w, h))
         stem_full = _upscale_labels(stem.astype(np.uint8), (w, h)).astype(bool)
         return Segmentation(full, stem_full, {i: 1.0 for i in range(1, count + 1)}, labels, cfg.scale)
+
+    @staticmethod
+    def _claim_unlabelled(stem: np.ndarray, unlabelled: np.ndarray, max_radius_px: float, lab: np.ndarray,
+                          max_colour_diff: float) -> np.ndarray:
+        """Vegetation no leaf took that touches a stem, is no thicker than `max_radius_px` (an
+        inscribed radius) and has that stem's colour (Lab distance of the means) is that stem: a
+        rachis running between leaflets survives the thinness opening beside them, and the
+        watershed leaves it to no leaf. The colour keeps out the unlabelled rims of leaves."""
+        rest = unlabelled & ~stem
+        n, comp = cv2.connectedComponents(rest.astype(np.uint8), connectivity=8)
+        if n <= 1 or not stem.any():
+            return stem
+        radius = cv2.distanceTransform(rest.astype(np.uint8), cv2.DIST_L2, 3)
+        thick = np.zeros(n, np.float32)
+        np.maximum.at(thick, comp.ravel(), radius.ravel())
+        ns, stem_comp = cv2.connectedComponents(stem.astype(np.uint8), connectivity=8)
+        # Each candidate's stem: the stem component its dilation meets most.
+        near = cv2.dilate(stem_comp.astype(np.float32), _disk(1)).astype(np.int32)
+        touch = rest & (near > 0)
+        if not touch.any():
+            return stem
+        pair = comp[touch].astype(np.int64) * ns + near[touch]
+        pairs, votes = np.unique(pair, return_counts=True)
+        owner = np.zeros(n, np.int64)
+        best = np.zeros(n, np.int64)
+        for p, v in zip(pairs, votes, strict=True):
+            c = int(p // ns)
+            if v > best[c]:
+                best[c], owner[c] = v, int(p % ns)
+        flat = lab.reshape(-1, 3).astype(np.float64)
+        cnt_c = np.maximum(np.bincount(comp.ravel(), minlength=n), 1)
+        mean_c = np.stack([np.bincount(comp.ravel(), flat[:, k], n) for k in range(3)], 1) / cnt_c[:, None]
+        cnt_s = np.maximum(np.bincount(stem_comp.ravel(), minlength=ns), 1)
+        mean_s = np.stack([np.bincount(stem_comp.ravel(), flat[:, k], ns) for k in range(3)], 1) / cnt_s[:, None]
+        diff = np.linalg.norm(mean_c - mean_s[owner], axis=1)
+        keep = (owner > 0) & (thick <= max_radius_px) & (diff <= max_colour_diff)
+        keep[0] = False
+        return stem | keep[comp]
 
     @staticmethod
     def _attached(stem: np.ndarray, leafy: np.ndarray) -> np.ndarray:

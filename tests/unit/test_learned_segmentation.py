@@ -6,6 +6,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -107,6 +108,13 @@ def test_the_cascade_asks_the_learned_segmenter_only_where_colour_finds_no_leaf(
     assert cascade.fallbacks == 1
     iou, gt_px, _ = match_instances(pair.labels, out.labels)
     assert sum(bool(iou[i, 1:].max(initial=0.0) >= IOU_MATCH) for i in range(1, len(gt_px))) >= 1
+    # Its green rachises are classical's stems (the learned stem map marks almost none), and the
+    # planner's finger check needs them: most of the true stem lies within 2 px of the stem mask,
+    # and no stem pixel is on a learned leaf.
+    assert classical.labels.max() == 0 and classical.stem_mask.any()
+    near = cv2.dilate(out.stem_mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    assert (near & pair.stem_mask).sum() / pair.stem_mask.sum() > 0.5
+    assert not (out.stem_mask & (out.labels > 0)).any()
     # Where colour finds leaves (the real tomato pair, where the learned segmenter calls wood and the
     # QR label leaves), the cascade is the classical segmenter.
     rex = DATA_DIR / "rex_tomato_pair1"

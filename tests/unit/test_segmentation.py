@@ -139,3 +139,24 @@ def test_yolo_onnx_start_up_errors(tmp_path):
     _yolo_like_model(wrong, proto_channels=16)
     with pytest.raises(ModelError, match="output1"):
         YoloOnnxSegmenter(SegmentationConfig(backend="yolo_onnx", yolo_model_path=wrong))
+
+
+def test_unlabelled_vegetation_of_a_stems_colour_is_that_stem():
+    # A stem strip, and three unlabelled strips touching its end: one of its colour and width (a
+    # rachis beside leaflets), one of its colour but as thick as a leaf, one of another colour.
+    lab = np.zeros((60, 120, 3), np.uint8)
+    lab[:] = (150, 110, 160)
+    stem = np.zeros((60, 120), bool)
+    stem[10:14, 0:30] = True
+    rest = np.zeros_like(stem)
+    rest[10:14, 30:60] = True  # the rachis, same colour
+    rest[30:60, 0:40] = True  # thick, same colour
+    stem[25:30, 10:14] = True  # a stem stub touching the thick block
+    rest[40:44, 60:120] = True
+    lab[40:44, 60:120] = (80, 140, 120)  # another colour...
+    stem[40:44, 50:60] = True  # ...touching a stem
+    out = ClassicalSegmenter._claim_unlabelled(stem, rest, 4.0, lab, 8.0)
+    assert out[10:14, 30:60].all()
+    assert not out[35:60, 0:40].any()
+    assert not out[40:44, 61:120].any()
+    assert (out & ~rest == stem).all()
