@@ -56,10 +56,11 @@ class SegmentationConfig(BaseModel):
                                         "sensor noise on dark leaves flips single pixels")
     stem_width_m: float = Field(0.007, gt=0, description="structures thinner than this are stems/petioles")
     # A rachis between leaflets is vegetation no leaf takes but the thinness opening keeps (the disk
-    # fits across rachis and leaflet). Claiming it (2 and 8, perception-tuning scenes 25000-25005 and
-    # twins 20000-22039, GT tube pixels within 2 px): stem recall compound 0.78 -> 0.87, hard 0.53 ->
-    # 0.70, crowded 0.32 -> 0.35, but precision crowded 0.95 -> 0.79, hard 0.99 -> 0.85 (leaf rims
-    # of the stem's colour): off until a grasp validation run says the fingers gain from it.
+    # fits across rachis and leaflet). Claiming it (radius 2, colour 8; perception-tuning scenes
+    # 25000-25005 and 21 twins 20000-22039; GT tube pixels within 2 px), recall/precision:
+    # compound 0.78/0.98 -> 0.87/0.96, hard 0.53/0.99 -> 0.70/0.94, easy 0.85 -> 0.91, medium 0.72 ->
+    # 0.76, crowded 0.32/0.95 -> 0.34/0.92; compound twins 0.81/0.98 -> 0.84/0.96. Off until grasp
+    # validation on every twin says the fingers gain from it (issue 10).
     stem_claim_radius: float = Field(0.0, ge=0, description=(
         "unlabelled vegetation touching a stem, no thicker than this many stem half-widths (inscribed "
         "radius), is stem too (0: off)"))
@@ -307,33 +308,34 @@ class ClassicalSegmenter(Segmenter):
         rachis running between leaflets survives the thinness opening beside them, and the
         watershed leaves it to no leaf. The colour keeps out the unlabelled rims of leaves."""
         rest = unlabelled & ~stem
-        n, comp = cv2.connectedComponents(rest.astype(np.uint8), connectivity=8)
-        if n <= 1 or not stem.any():
+        # One- and two-pixel lines are the light gaps between overlapping leaves, not a tube.
+        rest_u8 = cv2.morphologyEx(rest.astype(np.uint8), cv2.MORPH_OPEN, _disk(1))
+        if not rest_u8.any() or not stem.any():
             return stem
-        radius = cv2.distanceTransform(rest.astype(np.uint8), cv2.DIST_L2, 3)
-        thick = np.zeros(n, np.float32)
-        np.maximum.at(thick, comp.ravel(), radius.ravel())
+        n, comp = cv2.connectedComponents(rest_u8, connectivity=8)
         ns, stem_comp = cv2.connectedComponents(stem.astype(np.uint8), connectivity=8)
-        # Each candidate's stem: the stem component its dilation meets most.
+        # Each candidate's stem: the stem component its neighbouring pixels meet most.
         near = cv2.dilate(stem_comp.astype(np.float32), _disk(1)).astype(np.int32)
-        touch = rest & (near > 0)
+        touch = (comp > 0) & (near > 0)
         if not touch.any():
             return stem
-        pair = comp[touch].astype(np.int64) * ns + near[touch]
-        pairs, votes = np.unique(pair, return_counts=True)
+        pairs, votes = np.unique(comp[touch].astype(np.int64) * ns + near[touch], return_counts=True)
+        order = np.argsort(votes, kind="stable")  # the most votes written last wins
         owner = np.zeros(n, np.int64)
-        best = np.zeros(n, np.int64)
-        for p, v in zip(pairs, votes, strict=True):
-            c = int(p // ns)
-            if v > best[c]:
-                best[c], owner[c] = v, int(p % ns)
-        flat = lab.reshape(-1, 3).astype(np.float64)
-        cnt_c = np.maximum(np.bincount(comp.ravel(), minlength=n), 1)
-        mean_c = np.stack([np.bincount(comp.ravel(), flat[:, k], n) for k in range(3)], 1) / cnt_c[:, None]
-        cnt_s = np.maximum(np.bincount(stem_comp.ravel(), minlength=ns), 1)
-        mean_s = np.stack([np.bincount(stem_comp.ravel(), flat[:, k], ns) for k in range(3)], 1) / cnt_s[:, None]
-        diff = np.linalg.norm(mean_c - mean_s[owner], axis=1)
-        keep = (owner > 0) & (thick <= max_radius_px) & (diff <= max_colour_diff)
+        owner[pairs[order] // ns] = pairs[order] % ns
+        too_thick = cv2.distanceTransform(rest_u8, cv2.DIST_L2, 3) > max_radius_px
+        owner[np.unique(comp[too_thick])] = 0
+        owner[0] = 0
+        cand = owner[comp] > 0
+        if not cand.any():
+            return stem
+        c_ids, s_ids = comp[cand], stem_comp[stem]
+        c_lab, s_lab = lab[cand].astype(np.float64), lab[stem].astype(np.float64)
+        mean_c = np.stack([np.bincount(c_ids, c_lab[:, k], n) for k in range(3)], 1)
+        mean_c /= np.maximum(np.bincount(c_ids, minlength=n), 1)[:, None]
+        mean_s = np.stack([np.bincount(s_ids, s_lab[:, k], ns) for k in range(3)], 1)
+        mean_s /= np.maximum(np.bincount(s_ids, minlength=ns), 1)[:, None]
+        keep = (owner > 0) & (np.linalg.norm(mean_c - mean_s[owner], axis=1) <= max_colour_diff)
         keep[0] = False
         return stem | keep[comp]
 
