@@ -59,8 +59,9 @@ class SegmentationConfig(BaseModel):
     # fits across rachis and leaflet). Claiming it (radius 2, colour 8; perception-tuning scenes
     # 25000-25005 and 21 twins 20000-22039; GT tube pixels within 2 px), recall/precision:
     # compound 0.78/0.98 -> 0.87/0.96, hard 0.53/0.99 -> 0.70/0.94, easy 0.85 -> 0.91, medium 0.72 ->
-    # 0.76, crowded 0.32/0.95 -> 0.34/0.92; compound twins 0.81/0.98 -> 0.84/0.96. Off until grasp
-    # validation on every twin says the fingers gain from it (issue 10).
+    # 0.76, crowded 0.32/0.95 -> 0.34/0.92; compound twins 0.81/0.98 -> 0.84/0.96. Grasping on the
+    # compound twin (bench.validation --n 40) is unchanged, 75.0 %: the rachis beside the fingers on
+    # 22039 is inside a leaflet's label, not unlabelled. Off until it helps somewhere (issue 10).
     stem_claim_radius: float = Field(0.0, ge=0, description=(
         "unlabelled vegetation touching a stem, no thicker than this many stem half-widths (inscribed "
         "radius), is stem too (0: off)"))
@@ -331,10 +332,10 @@ class ClassicalSegmenter(Segmenter):
             return stem
         c_ids, s_ids = comp[cand], stem_comp[stem]
         c_lab, s_lab = lab[cand].astype(np.float64), lab[stem].astype(np.float64)
-        mean_c = np.stack([np.bincount(c_ids, c_lab[:, k], n) for k in range(3)], 1)
-        mean_c /= np.maximum(np.bincount(c_ids, minlength=n), 1)[:, None]
-        mean_s = np.stack([np.bincount(s_ids, s_lab[:, k], ns) for k in range(3)], 1)
-        mean_s /= np.maximum(np.bincount(s_ids, minlength=ns), 1)[:, None]
+        mean_c = (np.stack([np.bincount(c_ids, c_lab[:, k], n) for k in range(3)], 1)
+                  / np.maximum(np.bincount(c_ids, minlength=n), 1)[:, None])
+        mean_s = (np.stack([np.bincount(s_ids, s_lab[:, k], ns) for k in range(3)], 1)
+                  / np.maximum(np.bincount(s_ids, minlength=ns), 1)[:, None])
         keep = (owner > 0) & (np.linalg.norm(mean_c - mean_s[owner], axis=1) <= max_colour_diff)
         keep[0] = False
         return stem | keep[comp]
