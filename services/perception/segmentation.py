@@ -55,6 +55,18 @@ class SegmentationConfig(BaseModel):
     colour_blur_sigma_px: float = Field(1.0, ge=0, description="Gaussian blur at working scale before the colour test: "
                                         "sensor noise on dark leaves flips single pixels")
     stem_width_m: float = Field(0.007, gt=0, description="structures thinner than this are stems/petioles")
+    # A rachis between leaflets is vegetation no leaf takes but the thinness opening keeps (the disk
+    # fits across rachis and leaflet). Claiming it (radius 2, colour 8; perception-tuning scenes
+    # 25000-25005 and 21 twins 20000-22039; GT tube pixels within 2 px), recall/precision:
+    # compound 0.78/0.98 -> 0.87/0.96, hard 0.53/0.99 -> 0.70/0.94, easy 0.85 -> 0.91, medium 0.72 ->
+    # 0.76, crowded 0.32/0.95 -> 0.34/0.92; compound twins 0.81/0.98 -> 0.84/0.96. Grasping on the
+    # compound twin (bench.validation --n 40) is unchanged, 75.0 %: the rachis beside the fingers on
+    # 22039 is inside a leaflet's label, not unlabelled. Off until it helps somewhere (issue 10).
+    stem_claim_radius: float = Field(0.0, ge=0, description=(
+        "unlabelled vegetation touching a stem, no thicker than this many stem half-widths (inscribed "
+        "radius), is stem too (0: off)"))
+    stem_claim_colour_diff: float = Field(8.0, gt=0, description="...and whose mean Lab colour is within this "
+                                          "of that stem's")
     depth_jump_rel: float = Field(0.012, gt=0, description="relative depth step between neighbours that separates leaves")
     seed_fraction: float = Field(0.15, ge=0, lt=1, description="a seed's inscribed radius is at least this share of its blob's largest")
     neck_ratio: float = Field(0.75, gt=0, le=1, description="a path narrower than this share of the smaller "
@@ -260,7 +272,9 @@ class ClassicalSegmenter(Segmenter):
         seeds = self._seeds(core.astype(np.uint8), min_seed_px, lambda xs, ys, r: self._appearance(small, z, fx, xs, ys, r))
         n_seeds = int(seeds.max())
         if n_seeds == 0:
-            return empty
+            # No leaf the colour test sees (a purple-tinged plant on green stems): the stems found
+            # are still stems, and the planner's finger check needs them whoever finds the leaves.
+            return Segmentation(empty.labels, _upscale_labels(stem.astype(np.uint8), (w, h)).astype(bool), {})
 
         # Watershed floods by the largest neighbour difference of this image: depth dominates.
         lab = cv2.cvtColor(small, cv2.COLOR_BGR2LAB)
@@ -278,9 +292,53 @@ class ClassicalSegmenter(Segmenter):
             markers = _merge_fragments(markers, jump, cfg.merge_boundary_share, cfg.merge_max_step_share)
         labels, count = self._finalise(markers, depth, fx, cfg.min_leaf_area_cm2)
         labels = labels.astype(np.uint16)
+        if cfg.stem_claim_radius > 0:
+            # The watershed's one-pixel lines between leaves are unlabelled too: leave a leaf's rim alone.
+            rim = cv2.dilate((labels > 0).astype(np.uint8), _disk(1)).astype(bool)
+            stem = self._claim_unlabelled(stem, (veg > 0) & ~rim, cfg.stem_claim_radius * stem_r, lab,
+                                          cfg.stem_claim_colour_diff)
         full = _upscale_labels(labels, (w, h))
         stem_full = _upscale_labels(stem.astype(np.uint8), (w, h)).astype(bool)
         return Segmentation(full, stem_full, {i: 1.0 for i in range(1, count + 1)}, labels, cfg.scale)
+
+    @staticmethod
+    def _claim_unlabelled(stem: np.ndarray, unlabelled: np.ndarray, max_radius_px: float, lab: np.ndarray,
+                          max_colour_diff: float) -> np.ndarray:
+        """Vegetation no leaf took that touches a stem, is no thicker than `max_radius_px` (an
+        inscribed radius) and has that stem's colour (Lab distance of the means) is that stem: a
+        rachis running between leaflets survives the thinness opening beside them, and the
+        watershed leaves it to no leaf. The colour keeps out the unlabelled rims of leaves."""
+        rest = unlabelled & ~stem
+        # One- and two-pixel lines are the light gaps between overlapping leaves, not a tube.
+        rest_u8 = cv2.morphologyEx(rest.astype(np.uint8), cv2.MORPH_OPEN, _disk(1))
+        if not rest_u8.any() or not stem.any():
+            return stem
+        n, comp = cv2.connectedComponents(rest_u8, connectivity=8)
+        ns, stem_comp = cv2.connectedComponents(stem.astype(np.uint8), connectivity=8)
+        # Each candidate's stem: the stem component its neighbouring pixels meet most.
+        near = cv2.dilate(stem_comp.astype(np.float32), _disk(1)).astype(np.int32)
+        touch = (comp > 0) & (near > 0)
+        if not touch.any():
+            return stem
+        pairs, votes = np.unique(comp[touch].astype(np.int64) * ns + near[touch], return_counts=True)
+        order = np.argsort(votes, kind="stable")  # the most votes written last wins
+        owner = np.zeros(n, np.int64)
+        owner[pairs[order] // ns] = pairs[order] % ns
+        too_thick = cv2.distanceTransform(rest_u8, cv2.DIST_L2, 3) > max_radius_px
+        owner[np.unique(comp[too_thick])] = 0
+        owner[0] = 0
+        cand = owner[comp] > 0
+        if not cand.any():
+            return stem
+        c_ids, s_ids = comp[cand], stem_comp[stem]
+        c_lab, s_lab = lab[cand].astype(np.float64), lab[stem].astype(np.float64)
+        mean_c = (np.stack([np.bincount(c_ids, c_lab[:, k], n) for k in range(3)], 1)
+                  / np.maximum(np.bincount(c_ids, minlength=n), 1)[:, None])
+        mean_s = (np.stack([np.bincount(s_ids, s_lab[:, k], ns) for k in range(3)], 1)
+                  / np.maximum(np.bincount(s_ids, minlength=ns), 1)[:, None])
+        keep = (owner > 0) & (np.linalg.norm(mean_c - mean_s[owner], axis=1) <= max_colour_diff)
+        keep[0] = False
+        return stem | keep[comp]
 
     @staticmethod
     def _attached(stem: np.ndarray, leafy: np.ndarray) -> np.ndarray:
