@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import pickle
 import sys
 import time
 from collections import Counter
@@ -39,7 +38,6 @@ MAX_PLANTS = 100
 _GENERATOR = {"compound": ("compound", True), "crowded": ("crowded", True), "mixed": (None, True),
               "tilted-without-pose": ("tilted_nopose", False)}
 DEFAULT_VETOES = (0.0, 0.3, 0.4, 0.5, 0.6, 0.7)
-_CACHE_VERSION = 1
 
 _WORKER: dict[str, Any] = {}
 
@@ -57,29 +55,12 @@ def _init(threads: int) -> None:
 
 def _world(seed: int, level: str, cache: Path | None) -> Any:
     """The plant as perception saw it plus its physics (a GateWorld), from `cache` when made before."""
-    from services.sim.physics_truth import physics_truth_from_scene
-    from services.sim.scenes import DEFAULT_CALIBRATION, generate_scene
-    from services.trainer.fleet_gate import GateWorld
+    from services.sim.scenes import DEFAULT_CALIBRATION
+    from services.trainer.fleet_gate import make_world
 
-    calib = DEFAULT_CALIBRATION.scaled(SCALE)
-    path = None if cache is None else cache / f"{seed}_{level}_{calib.width}_v{_CACHE_VERSION}.pkl"
-    if path is not None and path.exists():
-        with open(path, "rb") as fh:  # a local pickle this bench wrote itself
-            world: Any = pickle.load(fh)
-        return world
     difficulty, pose_reported = _GENERATOR[level]
-    generated = generate_scene(seed, difficulty, calib)
-    scene = _WORKER["perception"].perceive(generated.pair.left_bgr, generated.pair.right_bgr, generated.calibration,
-                                           scene_id=generated.name, plant_id=generated.name,
-                                           camera_pose=generated.camera_pose if pose_reported else None)
-    world = GateWorld(generated.name, level, scene, physics_truth_from_scene(generated))
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".tmp{os.getpid()}")
-        with open(tmp, "wb") as fh:
-            pickle.dump(world, fh, protocol=pickle.HIGHEST_PROTOCOL)
-        tmp.replace(path)
-    return world
+    return make_world(seed, _WORKER["perception"], DEFAULT_CALIBRATION.scaled(SCALE), cache, level=level,
+                      difficulty=difficulty, pose_reported=pose_reported)
 
 
 def _key(veto: float) -> str:

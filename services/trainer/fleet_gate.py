@@ -13,6 +13,7 @@ decision carries every number, and the caller records it in the registry.
 
 from __future__ import annotations
 
+import os
 import pickle
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -47,6 +48,7 @@ __all__ = ["LEVELS", "GateWorld", "ReleaseDecision", "ScoreCache", "decide_relea
 
 LEVELS = ("compound", "crowded")  # the plants learning has to get right (issue 11), in turn by seed
 _CACHE_VERSION = 2  # of the pickled worlds: 2 since PhysicsTruth moved to services.sim.physics_truth
+_AS_LEVEL: Any = object()  # make_world's default difficulty: the level's own name
 
 
 def level_of(seed: int) -> str:
@@ -63,11 +65,14 @@ class GateWorld:
     physics: PhysicsTruth
 
 
-def make_world(seed: int, perception: Any, calibration_: StereoCalibration, cache: Path | None = None) -> GateWorld:
+def make_world(seed: int, perception: Any, calibration_: StereoCalibration, cache: Path | None = None, *,
+               level: str | None = None, difficulty: Any = _AS_LEVEL, pose_reported: bool = True) -> GateWorld:
     """Render (the scene generator at `calibration_`'s resolution), perceive and sample the world's
     surfaces; with `cache`, a world made before (same seed, level, resolution) is read back (a
-    local pickle this code wrote itself, never a download)."""
-    level = level_of(seed)
+    local pickle this code wrote itself, never a download). `level` names the world (default
+    `level_of(seed)`); `difficulty` is the generator's (default the level's name; None: by seed);
+    `pose_reported`: whether perception is given the camera pose."""
+    level = level_of(seed) if level is None else level
     path = None if cache is None else cache / f"{seed}_{level}_{calibration_.width}_v{_CACHE_VERSION}.pkl"
     if path is not None and path.exists():
         with open(path, "rb") as fh:
@@ -75,13 +80,14 @@ def make_world(seed: int, perception: Any, calibration_: StereoCalibration, cach
         return world
     from services.sim.scenes import generate_scene
 
-    generated = generate_scene(seed, level, calibration_)
+    generated = generate_scene(seed, level if difficulty is _AS_LEVEL else difficulty, calibration_)
     scene = perception.perceive(generated.pair.left_bgr, generated.pair.right_bgr, generated.calibration,
-                                scene_id=generated.name, plant_id=generated.name, camera_pose=generated.camera_pose)
+                                scene_id=generated.name, plant_id=generated.name,
+                                camera_pose=generated.camera_pose if pose_reported else None)
     world = GateWorld(generated.name, level, scene, physics_truth_from_scene(generated))
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".tmp{id(world)}")
+        tmp = path.with_suffix(f".tmp{os.getpid()}")  # world workers are processes
         with open(tmp, "wb") as fh:
             pickle.dump(world, fh, protocol=pickle.HIGHEST_PROTOCOL)
         tmp.replace(path)
