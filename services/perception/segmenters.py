@@ -19,8 +19,9 @@ from services.perception.segmentation import (
 __all__ = ["CascadeSegmenter", "make_segmenter", "largest_leaf_cm2"]
 
 
-def largest_leaf_cm2(seg: Segmentation, depth_m: np.ndarray, fx_px: float) -> float:
-    """The largest instance's area in cm², each pixel at its instance's median depth (0 when none)."""
+def largest_leaf_cm2(seg: Segmentation, depth_m: np.ndarray, fx_px: float, enough_cm2: float = np.inf) -> float:
+    """The largest instance's area in cm², each pixel at its instance's median depth (0 when none);
+    instances are measured largest first and the search stops at one of `enough_cm2`."""
     labels = seg.labels_small if seg.labels_small is not None else seg.labels
     n = int(labels.max()) if labels.size else 0
     if n == 0:
@@ -31,10 +32,14 @@ def largest_leaf_cm2(seg: Segmentation, depth_m: np.ndarray, fx_px: float) -> fl
     known = np.isfinite(depth_m) & (labels > 0)
     counts = np.bincount(labels.ravel(), minlength=n + 1)
     best = 0.0
-    for leaf_id in np.nonzero(counts[1:])[0] + 1:
+    for leaf_id in np.argsort(-counts[1:], kind="stable") + 1:
+        if counts[leaf_id] == 0:
+            break
         z = depth_m[known & (labels == leaf_id)]
         if z.size:
             best = max(best, float(counts[leaf_id]) * (float(np.median(z)) * 100.0 / fx) ** 2)
+            if best >= enough_cm2:  # the common case: the largest leaf decides it on its own
+                break
     return best
 
 
@@ -54,7 +59,8 @@ class CascadeSegmenter(Segmenter):
 
     def segment(self, left_bgr: np.ndarray, depth_m: np.ndarray, fx_px: float) -> Segmentation:
         seg = self.classical.segment(left_bgr, depth_m, fx_px)
-        if largest_leaf_cm2(seg, depth_m, fx_px) >= self.config.cascade_min_leaf_cm2:
+        need_cm2 = self.config.cascade_min_leaf_cm2
+        if largest_leaf_cm2(seg, depth_m, fx_px, enough_cm2=need_cm2) >= need_cm2:
             return seg
         self.fallbacks += 1
         learned = self.learned.segment(left_bgr, depth_m, fx_px)
