@@ -254,6 +254,20 @@ def _inlier_counts(pts: np.ndarray, normals: np.ndarray, offsets: np.ndarray, to
     return counts
 
 
+def _distinct_triples(rng: np.random.Generator, n: int, count: int) -> np.ndarray:
+    """`count` rows of three distinct indices in [0, n), each row uniform over the n(n-1)(n-2)
+    ordered triples: the second and third draw from the indices the earlier ones left, shifted past
+    them. One vectorised draw (200 `Generator.choice` calls cost 4-5 ms a plan)."""
+    first = rng.integers(0, n, count)
+    second = rng.integers(0, n - 1, count)
+    second += second >= first
+    low, high = np.minimum(first, second), np.maximum(first, second)
+    third = rng.integers(0, n - 2, count)
+    third += third >= low
+    third += third >= high
+    return np.stack([first, second, third], axis=1)
+
+
 def estimate_vertical(
     depth_m: np.ndarray,
     labels: np.ndarray,
@@ -291,7 +305,7 @@ def estimate_vertical(
     if len(pts) > samples:
         pts = pts[rng.choice(len(pts), samples, replace=False)]
     # Every hypothesis at once: one plane per random triple, all residuals in one product.
-    triples = np.array([rng.choice(len(pts), 3, replace=False) for _ in range(iterations)])
+    triples = _distinct_triples(rng, len(pts), iterations)
     a, b, c = pts[triples[:, 0]], pts[triples[:, 1]], pts[triples[:, 2]]
     normals = np.cross(b - a, c - a)
     norms = np.linalg.norm(normals, axis=1)
@@ -300,16 +314,23 @@ def estimate_vertical(
     offsets = np.einsum("ij,ij->i", a[usable], normals)
     if len(normals) == 0:
         return VerticalEstimate(optical, "camera_axis", 0.0, 0.0)
-    counts = _inlier_counts(pts, normals, offsets, tolerance_m)
-    best = int(np.argmax(counts))  # the first of equals, as a sequential search keeps
+    # Preemptive scoring: every hypothesis against a spread eighth of the points, then the best 16
+    # against all of them (a fifth of the residuals; the winner is refitted on its inliers below).
+    rough = _inlier_counts(pts[::8], normals, offsets, tolerance_m)
+    finalists = np.sort(np.argsort(-rough, kind="stable")[:16])
+    counts = _inlier_counts(pts, normals[finalists], offsets[finalists], tolerance_m)
+    best = int(finalists[int(np.argmax(counts))])  # the first of equals, as a sequential search keeps
     best_inliers = np.abs(pts @ normals[best] - offsets[best]) < tolerance_m
     share = float(best_inliers.mean())
     if share < min_inlier_share:
         return VerticalEstimate(optical, "camera_axis", 0.0, share)
-    # Least-squares refit on the inliers: the normal is the smallest principal axis.
+    # Least-squares refit on the inliers: the normal is the smallest principal axis (the
+    # eigenvector of the 3 x 3 scatter matrix with the least eigenvalue: the SVD's vt[2], without
+    # decomposing the N x 3 matrix).
     q = pts[best_inliers]
-    _, _, vt = np.linalg.svd(q - q.mean(axis=0), full_matrices=False)
-    n = vt[2]
+    centred = q - q.mean(axis=0)
+    _, vectors = np.linalg.eigh(centred.T @ centred)
+    n = vectors[:, 0]
     down = _unit(n if n[2] > 0 else -n)  # the ground lies away from the camera: down points +z-ish
     tilt = float(np.degrees(np.arccos(np.clip(down[2], -1.0, 1.0))))
     if tilt > max_tilt_deg:

@@ -13,7 +13,14 @@ import pytest
 
 from services.grasp.candidates import extract_patches, top_candidates
 from services.grasp.config import GraspConfig
-from services.grasp.corridor import CorridorCheck, CorridorRule, _inlier_counts, _project, check_corridor
+from services.grasp.corridor import (
+    CorridorCheck,
+    CorridorRule,
+    _distinct_triples,
+    _inlier_counts,
+    _project,
+    check_corridor,
+)
 from services.grasp.leaf_selection import graspable_area_mm2
 from services.grasp.score_maps import (
     MAP_NAMES,
@@ -137,6 +144,17 @@ def test_inlier_counts_in_blocks_are_the_one_product() -> None:
     expected = (np.abs(pts @ normals.T - offsets) < 0.006).sum(axis=0)
     assert np.array_equal(_inlier_counts(pts, normals, offsets, 0.006), expected)
     assert np.array_equal(_inlier_counts(pts, normals, offsets, 0.006, block=1), expected)
+
+
+def test_ransac_triples_are_distinct_and_uniform() -> None:
+    """The vectorised sampler: three different indices per row, each ordered triple equally likely
+    (n = 5: 60 triples, 60 000 rows, every count within 5 standard deviations of 1000)."""
+    rows = _distinct_triples(np.random.default_rng(7), 5, 60_000)
+    assert rows.min() >= 0 and rows.max() <= 4
+    assert np.all((rows[:, 0] != rows[:, 1]) & (rows[:, 0] != rows[:, 2]) & (rows[:, 1] != rows[:, 2]))
+    _, counts = np.unique(rows[:, 0] * 25 + rows[:, 1] * 5 + rows[:, 2], return_counts=True)
+    assert len(counts) == 60
+    assert np.all(np.abs(counts - 1000) < 5 * np.sqrt(1000))
 
 
 def _reference_corridor(point_m: np.ndarray, down_cam: np.ndarray, depth_m: np.ndarray, labels: np.ndarray,
