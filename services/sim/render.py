@@ -108,6 +108,15 @@ def _splat(cam_xyz: np.ndarray, calib: StereoCalibration, u_offset_px: float) ->
     return buf
 
 
+def _normal_f32(rng: np.random.Generator, sigma: float, shape: tuple[int, ...]) -> np.ndarray:
+    """`rng.normal(0.0, sigma, shape).astype(np.float32)`, the same numbers and the same draws:
+    numpy's normal is `0.0 + sigma * standard_normal`, and adding 0.0 changes no product (a -0.0
+    would become 0.0, which no sum with it can tell apart); one pass fewer, no float64 result kept."""
+    out = np.empty(shape, np.float32)
+    np.multiply(rng.standard_normal(shape), sigma, out=out, casting="same_kind")
+    return out
+
+
 def _noise_texture(rng: np.random.Generator, size: int, octaves: tuple[tuple[int, float], ...]) -> np.ndarray:
     tex = np.zeros((size, size), np.float32)
     for cells, amp in octaves:
@@ -121,32 +130,41 @@ _GROUND_RES = 2048
 
 
 def _ground_textures(world: PlantWorld) -> tuple[np.ndarray, np.ndarray]:
-    """World-XY albedo textures (BGR float32) for the pot soil and for the ground around the pot."""
+    """World-XY albedo textures (BGR float32) for the pot soil and for the ground around the pot.
+
+    Built one colour plane at a time and interleaved at the end: the same float32 sums, element for
+    element, as filling a BGR image and adding each (2-D) noise layer across its channels, at a
+    fraction of the cost (a broadcast over the last axis of three runs numpy's slowest loops)."""
     rng = np.random.default_rng(world.seed ^ 0x5EED)
     fine = ((16, 14.0), (64, 10.0), (256, 12.0), (1024, 14.0))
-    soil = np.empty((_GROUND_RES, _GROUND_RES, 3), np.float32)
-    soil[:] = world.soil_colour_bgr
-    soil += _noise_texture(rng, _GROUND_RES, fine)[..., None]
+    noise = _noise_texture(rng, _GROUND_RES, fine)
     # Perlite specks: small bright blobs that real potting soil is full of.
     specks: np.ndarray = (rng.random((_GROUND_RES // 4, _GROUND_RES // 4)) > 0.985).astype(np.float32)
     specks = cv2.resize(specks, (_GROUND_RES, _GROUND_RES), interpolation=cv2.INTER_LINEAR)
-    soil += 150.0 * specks[..., None]
-    ground = np.empty_like(soil)
+    specks *= 150.0
+    soil = [np.add(np.add(np.float32(c), noise), specks) for c in world.soil_colour_bgr]
     if world.background in _WIDE_GROUNDS:
-        return np.clip(soil, 0, 255), np.clip(_WIDE_GROUNDS[world.background](rng, soil), 0, 255)
+        soil_bgr = cv2.merge(soil)
+        return np.clip(soil_bgr, 0, 255), np.clip(_WIDE_GROUNDS[world.background](rng, soil_bgr), 0, 255)
     if world.background == "tray":
-        ground[:] = (34.0, 34.0, 38.0)
         coords = (np.arange(_GROUND_RES) / _GROUND_RES) * _GROUND_EXTENT_M
         cell = 0.045
         wall = (np.abs(((coords / cell) % 1.0) - 0.5) > 0.42).astype(np.float32)
         walls = np.maximum(wall[None, :], wall[:, None])
-        cell_soil = soil * 0.8
-        ground = walls[..., None] * (ground + 12.0) + (1 - walls[..., None]) * cell_soil
-        ground += _noise_texture(rng, _GROUND_RES, ((512, 6.0),))[..., None]
+        cells = 1 - walls
+        cell_noise = _noise_texture(rng, _GROUND_RES, ((512, 6.0),))
+        ground = []
+        for soil_c, wall_c in zip(soil, (34.0, 34.0, 38.0), strict=True):
+            plane = walls * (np.float32(wall_c) + 12.0)
+            plane += cells * (soil_c * 0.8)
+            plane += cell_noise
+            ground.append(plane)
     else:
-        ground[:] = soil * 0.85
-        ground += _noise_texture(rng, _GROUND_RES, ((128, 8.0), (1024, 10.0)))[..., None]
-    return np.clip(soil, 0, 255), np.clip(ground, 0, 255)
+        ground_noise = _noise_texture(rng, _GROUND_RES, ((128, 8.0), (1024, 10.0)))
+        ground = [np.add(soil_c * 0.85, ground_noise) for soil_c in soil]
+    for plane in (*soil, *ground):
+        np.clip(plane, 0, 255, out=plane)
+    return cv2.merge(soil), cv2.merge(ground)
 
 
 def _shadow_map(world: PlantWorld, pts: SurfacePoints, plane_z: float) -> np.ndarray:
@@ -203,6 +221,31 @@ def _camera_rays(
     return rays, rays_w, ray_dz
 
 
+def _pot_window(world: PlantWorld, calib: StereoCalibration, cam: CameraExtrinsics, u_offset_px: float,
+                baseline_x_m: float) -> tuple[slice, slice] | None:
+    """The image box that holds every pixel whose ray meets the soil plane within the pot's rim
+    (None: no such pixel). The rim's square projects to a convex quadrilateral around the rim's
+    ellipse; two pixels of margin keep float32 ray round-off (far below a pixel) out of it."""
+    h, w = calib.height, calib.width
+    reach = world.pot_radius_m + 0.008
+    origin = (cam.centre_m + cam.rotation[:, 0] * baseline_x_m).astype(np.float64)
+    corners = np.array([[x, y, 0.0] for x in (-reach, reach) for y in (-reach, reach)])
+    c = (corners - origin) @ cam.rotation.astype(np.float64)
+    if (c[:, 2] <= 1e-3).any():
+        return slice(0, h), slice(0, w)
+    u = calib.fx * c[:, 0] / c[:, 2] + calib.cx + u_offset_px
+    v = calib.fy * c[:, 1] / c[:, 2] + calib.cy
+    c0, c1 = max(int(np.floor(u.min())) - 2, 0), min(int(np.ceil(u.max())) + 3, w)
+    r0, r1 = max(int(np.floor(v.min())) - 2, 0), min(int(np.ceil(v.max())) + 3, h)
+    return None if c0 >= c1 or r0 >= r1 else (slice(r0, r1), slice(c0, c1))
+
+
+def _times_planes(image: np.ndarray, plane: np.ndarray) -> np.ndarray:
+    """`image * plane[..., None]` (float32, the same products) without numpy's slow broadcast over a
+    last axis of three."""
+    return cv2.multiply(image, cv2.merge([plane] * image.shape[2]))
+
+
 def _background(
     world: PlantWorld, calib: StereoCalibration, cam: CameraExtrinsics, u_offset_px: float, baseline_x_m: float,
     textures: tuple[np.ndarray, np.ndarray], shadows: tuple[np.ndarray, np.ndarray], *, want_points: bool = True,
@@ -210,35 +253,49 @@ def _background(
     """Per-pixel background colour, camera depth and (when `want_points`) camera-frame point for one camera.
 
     Only the x and y of the hit points are formed (the texture look-up needs no more); each is the
-    same float32 arithmetic as the full point, so the result is too."""
+    same float32 arithmetic as the full point, so the result is too. Every pixel sees the ground
+    plane except those inside the pot's rim, which see the soil plane: the soil plane, its texture
+    and its shadow are formed only inside the image box that can hold them (`_pot_window`), and the
+    selections between the two are made there only (each pixel's value is the one a whole-image
+    selection gives)."""
     rays, rays_w, ray_dz = _camera_rays(calib, cam.rotation, u_offset_px)
     origin = cam.centre_m + cam.rotation[:, 0] * baseline_x_m
-
-    def hit(plane_z: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        t = (plane_z - origin[2]) / ray_dz
-        return t, origin[0] + rays_w[..., 0] * t, origin[1] + rays_w[..., 1] * t
-
-    t_soil, x_soil, y_soil = hit(0.0)
-    r_soil = np.hypot(x_soil, y_soil)
-    t_ground, x_ground, y_ground = hit(-world.pot_height_m if world.floor_z_m is None else world.floor_z_m)
-    in_pot = r_soil <= world.pot_radius_m
-    on_rim = (~in_pot) & (r_soil <= world.pot_radius_m + 0.008)
-    use_top = in_pot | on_rim
-    t = np.where(use_top, t_soil, t_ground)
     scale = _GROUND_RES / _GROUND_EXTENT_M
-    mx = ((np.where(use_top, x_soil, x_ground) + _GROUND_EXTENT_M / 2) * scale).astype(np.float32)
-    my = ((np.where(use_top, y_soil, y_ground) + _GROUND_EXTENT_M / 2) * scale).astype(np.float32)
-    soil_col = cv2.remap(textures[0], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-    ground_col = cv2.remap(textures[1], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-    sh_soil = cv2.remap(shadows[0], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    sh_ground = cv2.remap(shadows[1], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    colour = np.where(in_pot[..., None], soil_col, ground_col)
-    colour = np.where(on_rim[..., None], np.float32(28.0) + 0.2 * ground_col, colour)
-    shadow = np.where(use_top, sh_soil, sh_ground)
-    colour = colour * (1.0 - shadow[..., None]) * 0.9
-    depth = t.astype(np.float32)  # camera rays have unit z, so the ray parameter is the depth
-    cam_pts = rays * depth[..., None] if want_points else None
-    return colour.astype(np.float32), depth, cam_pts
+
+    def hit(plane_z: float, win: tuple[slice, slice] | tuple[()] = ()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        rw, dz = rays_w[win], ray_dz[win]
+        t = (plane_z - origin[2]) / dz
+        return t, origin[0] + rw[..., 0] * t, origin[1] + rw[..., 1] * t
+
+    t, x_ground, y_ground = hit(-world.pot_height_m if world.floor_z_m is None else world.floor_z_m)
+    mx = ((x_ground + _GROUND_EXTENT_M / 2) * scale).astype(np.float32, copy=False)
+    my = ((y_ground + _GROUND_EXTENT_M / 2) * scale).astype(np.float32, copy=False)
+    win = _pot_window(world, calib, cam, u_offset_px, baseline_x_m)
+    if win is not None:
+        t_soil, x_soil, y_soil = hit(0.0, win)
+        r_soil = np.hypot(x_soil, y_soil)
+        in_pot = r_soil <= world.pot_radius_m
+        on_rim = (~in_pot) & (r_soil <= world.pot_radius_m + 0.008)
+        use_top = in_pot | on_rim
+        np.copyto(t[win], t_soil, where=use_top)
+        np.copyto(mx[win], ((x_soil + _GROUND_EXTENT_M / 2) * scale).astype(np.float32, copy=False), where=use_top)
+        np.copyto(my[win], ((y_soil + _GROUND_EXTENT_M / 2) * scale).astype(np.float32, copy=False), where=use_top)
+    colour = cv2.remap(textures[1], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    shadow = cv2.remap(shadows[1], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    if win is not None:
+        mx_w, my_w = mx[win], my[win]
+        soil_col = cv2.remap(textures[0], mx_w, my_w, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        sh_soil = cv2.remap(shadows[0], mx_w, my_w, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        ground_col = colour[win]
+        top = np.where(in_pot[..., None], soil_col, ground_col)
+        top = np.where(on_rim[..., None], np.float32(28.0) + 0.2 * ground_col, top)
+        colour[win] = top
+        np.copyto(shadow[win], sh_soil, where=use_top)
+    colour = _times_planes(colour, 1.0 - shadow)
+    colour *= 0.9
+    depth = t.astype(np.float32, copy=False)  # camera rays have unit z, so the ray parameter is the depth
+    cam_pts = _times_planes(rays, depth) if want_points else None
+    return colour, depth, cam_pts
 
 
 @dataclass
@@ -297,9 +354,9 @@ class WorldRenderCache:
         if hit is None:
             world = self.world
             rng = np.random.default_rng(world.seed ^ 0xC0FFEE)
-            left = rng.normal(0.0, world.noise_sigma, (h, w, 3)).astype(np.float32)
+            left = _normal_f32(rng, world.noise_sigma, (h, w, 3))
             gain_right = world.gain * float(rng.uniform(0.98, 1.02))
-            right = rng.normal(0.0, world.noise_sigma, (h, w, 3)).astype(np.float32)
+            right = _normal_f32(rng, world.noise_sigma, (h, w, 3))
             hit = ((world.gain * 1.0, gain_right), (left, right))
             self._noise[(h, w)] = hit
         return hit
