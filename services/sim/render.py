@@ -92,28 +92,49 @@ def world_points(world: PlantWorld, camera: CameraExtrinsics, fx: float) -> Surf
     return SurfacePoints(*(np.concatenate([getattr(p, f) for p in parts]) for f in SurfacePoints.__dataclass_fields__))
 
 
-def _splat(cam_xyz: np.ndarray, calib: StereoCalibration, u_offset_px: float) -> np.ndarray:
-    """Per pixel, the packed key (depth | point index) of the nearest point; _EMPTY if none."""
+def _splat_pair(cam_xyz: np.ndarray, calib: StereoCalibration,
+                sides: tuple[tuple[float, float], ...]) -> list[np.ndarray]:
+    """Per camera (its shift along camera x and its u offset), per pixel, the packed key (depth |
+    point index) of the nearest point; _EMPTY if none.
+
+    The cameras differ in x only, so a point's depth, row and key are formed once: each the same
+    float32 arithmetic as on the camera's own shifted points (y - 0 and z - 0 are y and z)."""
     z = cam_xyz[:, 2]
     ok = z > 0.02
-    idx = np.nonzero(ok)[0]
-    z = z[ok]
-    u = np.rint(calib.fx * cam_xyz[ok, 0] / z + calib.cx + u_offset_px).astype(np.int64)
-    v = np.rint(calib.fy * cam_xyz[ok, 1] / z + calib.cy).astype(np.int64)
-    inb = (u >= 0) & (u < calib.width) & (v >= 0) & (v < calib.height)
-    flat = v[inb] * calib.width + u[inb]
-    key = (np.rint(z[inb] / _DEPTH_QUANTUM_M).astype(np.int64) << _INDEX_BITS) | idx[inb]
-    buf = np.full(calib.width * calib.height, _EMPTY, np.int64)
-    np.minimum.at(buf, flat, key)
-    return buf
+    if ok.all():  # the common case: no copies
+        idx = np.arange(len(z))
+        x, y = cam_xyz[:, 0], cam_xyz[:, 1]
+    else:
+        idx = np.nonzero(ok)[0]
+        z, x, y = z[ok], cam_xyz[ok, 0], cam_xyz[ok, 1]
+    v = np.rint(calib.fy * y / z + calib.cy).astype(np.int64)
+    v_in = (v >= 0) & (v < calib.height)
+    key = (np.rint(z / _DEPTH_QUANTUM_M).astype(np.int64) << _INDEX_BITS) | idx
+    row = v * calib.width
+    bufs = []
+    for shift_m, u_offset_px in sides:
+        x_side = x - np.float32(shift_m)
+        u = np.rint(calib.fx * x_side / z + calib.cx + u_offset_px).astype(np.int64)
+        inb = v_in & (u >= 0) & (u < calib.width)
+        buf = np.full(calib.width * calib.height, _EMPTY, np.int64)
+        np.minimum.at(buf, row[inb] + u[inb], key[inb])
+        bufs.append(buf)
+    return bufs
 
 
-def _normal_f32(rng: np.random.Generator, sigma: float, shape: tuple[int, ...]) -> np.ndarray:
-    """`rng.normal(0.0, sigma, shape).astype(np.float32)`, the same numbers and the same draws:
-    numpy's normal is `0.0 + sigma * standard_normal`, and adding 0.0 changes no product (a -0.0
-    would become 0.0, which no sum with it can tell apart); one pass fewer, no float64 result kept."""
-    out = np.empty(shape, np.float32)
-    np.multiply(rng.standard_normal(shape), sigma, out=out, casting="same_kind")
+_NOISE_ROWS = 64  # rows of noise drawn at a time
+
+
+def _normal_planes(rng: np.random.Generator, sigma: float, h: int, w: int) -> np.ndarray:
+    """`rng.normal(0.0, sigma, (h, w, 3)).astype(np.float32)` as B, G, R planes, (3, h, w): the same
+    numbers from the same draws. numpy's normal is `0.0 + sigma * standard_normal` (adding 0.0 changes
+    no product; a -0.0 would become 0.0, which no sum with it can tell apart), and standard normals
+    drawn a block of rows at a time continue one stream; the blocks keep the float64 draws small."""
+    out = np.empty((3, h, w), np.float32)
+    for r0 in range(0, h, _NOISE_ROWS):
+        block = rng.standard_normal((min(_NOISE_ROWS, h - r0), w, 3))
+        for c in range(3):
+            np.multiply(block[..., c], sigma, out=out[c, r0:r0 + block.shape[0]], casting="same_kind")
     return out
 
 
@@ -129,12 +150,16 @@ _GROUND_EXTENT_M = 1.0  # textures cover ±0.5 m around the pot
 _GROUND_RES = 2048
 
 
-def _ground_textures(world: PlantWorld) -> tuple[np.ndarray, np.ndarray]:
-    """World-XY albedo textures (BGR float32) for the pot soil and for the ground around the pot.
+_Planes = tuple[np.ndarray, np.ndarray, np.ndarray]  # one (H, W) float32 array per colour, B, G, R
 
-    Built one colour plane at a time and interleaved at the end: the same float32 sums, element for
-    element, as filling a BGR image and adding each (2-D) noise layer across its channels, at a
-    fraction of the cost (a broadcast over the last axis of three runs numpy's slowest loops)."""
+
+def _ground_textures(world: PlantWorld) -> tuple[_Planes, _Planes]:
+    """World-XY albedo textures for the pot soil and for the ground around the pot, as B, G, R planes.
+
+    Built and kept one colour plane at a time: the same float32 sums, element for element, as filling
+    a BGR image and adding each (2-D) noise layer across its channels, at a fraction of the cost (a
+    broadcast over a last axis of three runs numpy's slowest loops, and a 48 MB BGR texture is past
+    the size the allocator recycles, so every one is fresh memory to fault in)."""
     rng = np.random.default_rng(world.seed ^ 0x5EED)
     fine = ((16, 14.0), (64, 10.0), (256, 12.0), (1024, 14.0))
     noise = _noise_texture(rng, _GROUND_RES, fine)
@@ -145,7 +170,10 @@ def _ground_textures(world: PlantWorld) -> tuple[np.ndarray, np.ndarray]:
     soil = [np.add(np.add(np.float32(c), noise), specks) for c in world.soil_colour_bgr]
     if world.background in _WIDE_GROUNDS:
         soil_bgr = cv2.merge(soil)
-        return np.clip(soil_bgr, 0, 255), np.clip(_WIDE_GROUNDS[world.background](rng, soil_bgr), 0, 255)
+        wide = np.clip(_WIDE_GROUNDS[world.background](rng, soil_bgr), 0, 255)
+        for plane in soil:
+            np.clip(plane, 0, 255, out=plane)
+        return _as_planes(soil), _as_planes(cv2.split(wide))
     if world.background == "tray":
         coords = (np.arange(_GROUND_RES) / _GROUND_RES) * _GROUND_EXTENT_M
         cell = 0.045
@@ -164,7 +192,18 @@ def _ground_textures(world: PlantWorld) -> tuple[np.ndarray, np.ndarray]:
         ground = [np.add(soil_c * 0.85, ground_noise) for soil_c in soil]
     for plane in (*soil, *ground):
         np.clip(plane, 0, 255, out=plane)
-    return cv2.merge(soil), cv2.merge(ground)
+    return _as_planes(soil), _as_planes(ground)
+
+
+def _as_planes(planes: list[np.ndarray] | tuple[np.ndarray, ...]) -> _Planes:
+    b, g, r = planes
+    return b, g, r
+
+
+def _sample_planes(planes: _Planes, mx: np.ndarray, my: np.ndarray, border: int = cv2.BORDER_REFLECT) -> np.ndarray:
+    """`_sample` of the BGR image these planes make, (…, 3): the bilinear look-up is per channel, so
+    looking up each plane gives the same values (checked bit for bit in the tests)."""
+    return cv2.merge([cv2.remap(plane, mx, my, cv2.INTER_LINEAR, borderMode=border) for plane in planes])
 
 
 def _shadow_map(world: PlantWorld, pts: SurfacePoints, plane_z: float) -> np.ndarray:
@@ -248,9 +287,10 @@ def _times_planes(image: np.ndarray, plane: np.ndarray) -> np.ndarray:
 
 def _background(
     world: PlantWorld, calib: StereoCalibration, cam: CameraExtrinsics, u_offset_px: float, baseline_x_m: float,
-    textures: tuple[np.ndarray, np.ndarray], shadows: tuple[np.ndarray, np.ndarray], *, want_points: bool = True,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Per-pixel background colour, camera depth and (when `want_points`) camera-frame point for one camera.
+    textures: tuple[_Planes, _Planes], shadows: tuple[np.ndarray, np.ndarray], *, want_points: bool = True,
+) -> tuple[list[np.ndarray], np.ndarray, np.ndarray | None]:
+    """Per-pixel background colour (B, G, R planes), camera depth and (when `want_points`) camera-frame
+    point for one camera.
 
     Only the x and y of the hit points are formed (the texture look-up needs no more); each is the
     same float32 arithmetic as the full point, so the result is too. Every pixel sees the ground
@@ -280,19 +320,21 @@ def _background(
         np.copyto(t[win], t_soil, where=use_top)
         np.copyto(mx[win], ((x_soil + _GROUND_EXTENT_M / 2) * scale).astype(np.float32, copy=False), where=use_top)
         np.copyto(my[win], ((y_soil + _GROUND_EXTENT_M / 2) * scale).astype(np.float32, copy=False), where=use_top)
-    colour = cv2.remap(textures[1], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    colour = [cv2.remap(plane, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT) for plane in textures[1]]
     shadow = cv2.remap(shadows[1], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     if win is not None:
         mx_w, my_w = mx[win], my[win]
-        soil_col = cv2.remap(textures[0], mx_w, my_w, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
         sh_soil = cv2.remap(shadows[0], mx_w, my_w, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        ground_col = colour[win]
-        top = np.where(in_pot[..., None], soil_col, ground_col)
-        top = np.where(on_rim[..., None], np.float32(28.0) + 0.2 * ground_col, top)
-        colour[win] = top
+        for plane, soil_plane in zip(colour, textures[0], strict=True):
+            soil_col = cv2.remap(soil_plane, mx_w, my_w, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+            ground_col = plane[win]
+            top = np.where(in_pot, soil_col, ground_col)
+            plane[win] = np.where(on_rim, np.float32(28.0) + 0.2 * ground_col, top)
         np.copyto(shadow[win], sh_soil, where=use_top)
-    colour = _times_planes(colour, 1.0 - shadow)
-    colour *= 0.9
+    lit = 1.0 - shadow
+    for plane in colour:
+        plane *= lit
+        plane *= 0.9
     depth = t.astype(np.float32, copy=False)  # camera rays have unit z, so the ray parameter is the depth
     cam_pts = _times_planes(rays, depth) if want_points else None
     return colour, depth, cam_pts
@@ -303,7 +345,7 @@ class _SurfaceLayers:
     """What a render needs of the plant's surface at one sample spacing (one camera height)."""
 
     pts: SurfacePoints
-    shaded: np.ndarray  # (N, 3) BGR after Lambert, canopy and leaf-on-leaf shadow terms
+    shaded: np.ndarray  # (3, N) B, G, R planes after Lambert, canopy and leaf-on-leaf shadow terms
     shadows: tuple[np.ndarray, np.ndarray]  # ground shadow factors on the soil and ground planes
     furniture: _Furniture | None
     normals_by_rotation: dict[tuple[str, bytes], np.ndarray] = field(default_factory=dict)
@@ -323,7 +365,7 @@ class WorldRenderCache:
         self.world = world
         self.heights_kept = heights_kept
         self.lock = threading.Lock()
-        self._textures: tuple[np.ndarray, np.ndarray] | None = None
+        self._textures: tuple[_Planes, _Planes] | None = None
         self._noise: dict[tuple[int, int], tuple[tuple[float, float], tuple[np.ndarray, np.ndarray]]] = {}
         self._layers: OrderedDict[tuple[float, float], _SurfaceLayers] = OrderedDict()
         self._last: tuple[tuple[object, ...], RenderedPair] | None = None
@@ -343,20 +385,21 @@ class WorldRenderCache:
         with self.lock:
             return self._last is not None and self._last[0] == _pose_key(calib, camera)
 
-    def textures(self) -> tuple[np.ndarray, np.ndarray]:
+    def textures(self) -> tuple[_Planes, _Planes]:
         if self._textures is None:
             self._textures = _ground_textures(self.world)
         return self._textures
 
     def noise(self, h: int, w: int) -> tuple[tuple[float, float], tuple[np.ndarray, np.ndarray]]:
-        """Per camera: the sensor gain and the noise field, drawn in the order a render always drew them."""
+        """Per camera: the sensor gain and the noise field (B, G, R planes, (3, H, W)), drawn in the
+        order a render always drew them."""
         hit = self._noise.get((h, w))
         if hit is None:
             world = self.world
             rng = np.random.default_rng(world.seed ^ 0xC0FFEE)
-            left = _normal_f32(rng, world.noise_sigma, (h, w, 3))
+            left = _normal_planes(rng, world.noise_sigma, h, w)
             gain_right = world.gain * float(rng.uniform(0.98, 1.02))
-            right = _normal_f32(rng, world.noise_sigma, (h, w, 3))
+            right = _normal_planes(rng, world.noise_sigma, h, w)
             hit = ((world.gain * 1.0, gain_right), (left, right))
             self._noise[(h, w)] = hit
         return hit
@@ -391,7 +434,7 @@ class WorldRenderCache:
         if world.leaf_shadow_strength > 0:
             shaded *= (1.0 - world.leaf_shadow_strength * _leaf_shadows(world, pts))[:, None]
         furniture = _Furniture(world, pts, textures) if (world.solids or world.pots) else None
-        layers = _SurfaceLayers(pts, shaded, shadows, furniture)
+        layers = _SurfaceLayers(pts, np.ascontiguousarray(shaded.T), shadows, furniture)
         self._layers[key] = layers
         while len(self._layers) > self.heights_kept:
             self._layers.popitem(last=False)
@@ -450,68 +493,86 @@ def _pose_key(calib: StereoCalibration, cam: CameraExtrinsics) -> tuple[object, 
 
 
 def _render(world: PlantWorld, calib: StereoCalibration, cam: CameraExtrinsics, cache: WorldRenderCache) -> RenderedPair:
+    """Both cameras' images and the left camera's ground truth.
+
+    Pixels are addressed by their flat index: a foreground pixel takes its winning point's value and
+    every other pixel keeps the background's (the selection np.where would make, without a
+    whole-image pass per field), and images are composed one colour plane at a time (per pixel and
+    channel the same float32 operations as on the BGR image; lens blur is per channel too)."""
     surface = cache.surface(cam, calib.fx)
     pts, shaded, shadows, furniture = surface.pts, surface.shaded, surface.shadows, surface.furniture
     textures = cache.textures()
     cam_xyz = cam.to_camera(pts.xyz)
     h, w = calib.height, calib.width
-    images: list[np.ndarray] = []
+    sides = ((0.0, 0.0), (calib.baseline_m, calib.doffs_px))
+    bufs = _splat_pair(cam_xyz, calib, sides)
+    gains, noise = cache.noise(h, w)
+    temp = np.asarray(world.colour_temperature_bgr, np.float32)
+    out: list[np.ndarray] = []
     gt: dict[str, np.ndarray] = {}
-    for side, (shift_m, u_off) in enumerate(((0.0, 0.0), (calib.baseline_m, calib.doffs_px))):
+    for side, ((shift_m, u_off), buf) in enumerate(zip(sides, bufs, strict=True)):
         left = side == 0  # the ground truth is the left camera's: the right one needs its colours only
-        xyz_side = cam_xyz - np.array([shift_m, 0.0, 0.0], np.float32)
-        buf = _splat(xyz_side, calib, u_off)
         bg_col, bg_depth, bg_pts = _background(world, calib, cam, u_off, shift_m, textures, shadows, want_points=left)
         bg_normal = None
         if furniture is not None:
-            bg_col, bg_depth, bg_pts, bg_normal = furniture.cast(calib, cam, u_off, shift_m, bg_col, bg_depth, bg_pts)
-        has = buf != _EMPTY
-        winner = np.where(has, buf & _INDEX_MASK, 0).reshape(h, w)
-        pt_depth = np.where(has, (buf >> _INDEX_BITS) * _DEPTH_QUANTUM_M, np.inf).reshape(h, w)
-        fg = (pt_depth < bg_depth).astype(bool)
-        # Below, a foreground pixel takes its winning point's value and every other pixel keeps the
-        # background's: the same selection as np.where, without gathering points for the background.
-        won = winner[fg]
-        img = bg_col
+            bgr, bg_depth, bg_pts, bg_normal = furniture.cast(calib, cam, u_off, shift_m, cv2.merge(bg_col), bg_depth,
+                                                              bg_pts)
+            bg_col = list(cv2.split(bgr))
+        has = np.flatnonzero(buf != _EMPTY)
+        keys = buf[has]
+        near = (keys >> _INDEX_BITS) * _DEPTH_QUANTUM_M < bg_depth.reshape(-1)[has]
+        fg = has[near]  # flat indices of the pixels a plant point wins, ascending (row-major)
+        won = keys[near] & _INDEX_MASK
+        spec = None
         if world.specular_strength > 0:
-            eye = cam.centre_m + cam.rotation[:, 0] * shift_m
-            img[fg] = shaded[won] + _specular(world, pts, winner, fg, eye)[fg]
-        else:
-            img[fg] = shaded[won]
-        images.append(img)
+            spec = _specular(world, pts, won, cam.centre_m + cam.rotation[:, 0] * shift_m)
+        planes = []
+        for c, plane in enumerate(bg_col):
+            value = np.take(shaded[c], won)
+            _flat(plane)[fg] = value if spec is None else value + spec
+            # Lens blur, then sensor: gain, white balance, shot-like noise; the right sensor differs slightly.
+            img = cv2.GaussianBlur(plane, (0, 0), world.blur_sigma_px)
+            img *= gains[side]
+            img *= temp[c]
+            img += noise[side][c]
+            np.clip(img, 0, 255, out=img)
+            planes.append(img.astype(np.uint8))
+        out.append(cv2.merge(planes))
         if left:
             assert bg_pts is not None
-            depth = bg_depth.astype(np.float32, copy=True)
-            depth[fg] = cam_xyz[won, 2]
+            depth = bg_depth.astype(np.float32, copy=False)  # our own array (the background's or furniture's)
+            _flat(depth)[fg] = np.take(cam_xyz[:, 2], won)
+            instance = np.take(pts.instance, won).astype(np.uint16)
             labels = np.zeros((h, w), np.uint16)
-            labels[fg] = pts.instance[won]
+            _flat(labels)[fg] = instance
             stem = np.zeros((h, w), bool)
-            stem[fg] = pts.kind[won] == KIND_STEM
-            n_won = cache.normals_in(cam.rotation, surface)[won]
+            _flat(stem)[fg] = np.take(pts.kind, won) == KIND_STEM
+            n_won = np.take(cache.normals_in(cam.rotation, surface), won, axis=0)
             n_won = np.where((n_won[..., 2:3] > 0), -n_won, n_won)  # face the camera
-            normals = np.empty((h, w, 3), np.float32)
-            normals[:] = np.array([0, 0, -1], np.float32) if bg_normal is None else bg_normal
-            normals[fg] = n_won
-            on_leaf = labels > 0
-            leaf_won = winner[on_leaf]
+            if bg_normal is None:
+                normals = np.zeros((h, w, 3), np.float32)
+                normals[..., 2] = -1.0
+            else:
+                normals = bg_normal.astype(np.float32, copy=False)
+            _flat(normals, 3)[fg] = n_won
+            on_leaf = instance > 0
+            leaf_px, leaf_won = fg[on_leaf], won[on_leaf]
             edge = np.full((h, w), np.nan, np.float32)
-            edge[on_leaf] = pts.edge_mm[leaf_won]
+            _flat(edge)[leaf_px] = np.take(pts.edge_mm, leaf_won)
             midrib = np.full((h, w), np.nan, np.float32)
-            midrib[on_leaf] = pts.midrib_mm[leaf_won]
-            points = bg_pts.astype(np.float32, copy=True)
-            points[fg] = cam_xyz[won]
+            _flat(midrib)[leaf_px] = np.take(pts.midrib_mm, leaf_won)
+            points = bg_pts.astype(np.float32, copy=False)  # our own array too
+            _flat(points, 3)[fg] = np.take(cam_xyz, won, axis=0)
             gt.update(depth=depth, labels=labels, stem=stem, normals=normals, edge=edge, midrib=midrib, points=points)
-    gains, noise = cache.noise(h, w)
-    temp = np.asarray(world.colour_temperature_bgr, np.float32)
-    out = []
-    for side, img in enumerate(images):
-        # Lens blur, then sensor: gain, white balance, shot-like noise; the right sensor differs slightly.
-        img = cv2.GaussianBlur(img, (0, 0), world.blur_sigma_px)
-        img = img * gains[side] * temp
-        img = img + noise[side]
-        out.append(np.clip(img, 0, 255).astype(np.uint8))
     return RenderedPair(out[0], out[1], gt["depth"], gt["labels"], gt["stem"], gt["normals"], gt["edge"], gt["midrib"],
                         gt["points"])
+
+
+def _flat(image: np.ndarray, channels: int = 0) -> np.ndarray:
+    """A flat view of a C-contiguous image, (H·W,) or (H·W, channels): writing into it writes the image."""
+    if not image.flags.c_contiguous:
+        raise ValueError("a flat view needs a C-contiguous image")
+    return image.reshape(-1, channels) if channels else image.reshape(-1)
 
 
 # ---- the wider levels: grounds, furniture, leaf shadows, highlights ------------------------------
@@ -582,10 +643,10 @@ class _Furniture:
     small labels cost little.
     """
 
-    def __init__(self, world: PlantWorld, pts: SurfacePoints, textures: tuple[np.ndarray, np.ndarray]) -> None:
+    def __init__(self, world: PlantWorld, pts: SurfacePoints, textures: tuple[_Planes, _Planes]) -> None:
         self.world = world
         self.light = np.asarray(world.light_dir, np.float32)
-        self.soil_tex = textures[0]
+        self.soil_tex = textures[0]  # B, G, R planes
         ground_z = -world.pot_height_m
         rng = np.random.default_rng(world.seed ^ 0xF0_7E)
         # (centre x, y, outer radius, bottom z, top z, soil radius, BGR)
@@ -667,7 +728,7 @@ class _Furniture:
             r = np.hypot(p[..., 0] - cx, p[..., 1] - cy)
             disc_hit = (r <= outer) & (t > 0) & (t < depth[win])
             mx, my = _world_uv(p)
-            soil = _sample(self.soil_tex, mx, my)
+            soil = _sample_planes(self.soil_tex, mx, my)
             shadow = _sample(self.pot_shadows[top], mx, my, cv2.BORDER_CONSTANT)
             col = np.where((r <= radius)[..., None], soil * (1.0 - shadow[..., None]), np.asarray(pot_bgr) * 1.1)
             up = np.zeros_like(d)
@@ -745,10 +806,10 @@ def _leaf_shadows(world: PlantWorld, pts: SurfacePoints, cell_m: float = 0.0015)
     return (grid[flat] > toward + tolerance).astype(np.float32)
 
 
-def _specular(world: PlantWorld, pts: SurfacePoints, winner: np.ndarray, fg: np.ndarray, eye_m: np.ndarray) -> np.ndarray:
-    """Blinn-Phong highlight of the visible leaf points as seen from `eye_m`, BGR (view dependent, so
-    the two cameras see it at different places, as on a waxy real leaf)."""
-    idx = winner[fg]
+def _specular(world: PlantWorld, pts: SurfacePoints, won: np.ndarray, eye_m: np.ndarray) -> np.ndarray:
+    """Blinn-Phong highlight of the visible points `won` as seen from `eye_m`, one value for all three
+    channels (view dependent, so the two cameras see it at different places, as on a waxy real leaf)."""
+    idx = won
     xyz, normal = pts.xyz[idx], pts.normal[idx]
     view = eye_m[None, :] - xyz
     view /= np.linalg.norm(view, axis=1, keepdims=True)
@@ -760,6 +821,4 @@ def _specular(world: PlantWorld, pts: SurfacePoints, winner: np.ndarray, fg: np.
     lit = (normal @ light) > 0
     strength = np.where(lit & (pts.kind[idx] == KIND_LEAF),
                         np.clip(np.einsum("ij,ij->i", normal, half), 0.0, 1.0) ** world.specular_exponent, 0.0)
-    out = np.zeros((*winner.shape, 3), np.float32)
-    out[fg] = (255.0 * world.specular_strength * strength)[:, None]
-    return out
+    return (255.0 * world.specular_strength * strength).astype(np.float32, copy=False)
