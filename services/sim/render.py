@@ -20,6 +20,7 @@ import contextlib
 import os
 import threading
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -153,46 +154,168 @@ _GROUND_RES = 2048
 _Planes = tuple[np.ndarray, np.ndarray, np.ndarray]  # one (H, W) float32 array per colour, B, G, R
 
 
-def _ground_textures(world: PlantWorld) -> tuple[_Planes, _Planes]:
-    """World-XY albedo textures for the pot soil and for the ground around the pot, as B, G, R planes.
+_TILE = 128  # texels: lazily built textures are built a block of these at a time
+_FINE_SOIL = ((16, 14.0), (64, 10.0), (256, 12.0), (1024, 14.0))  # (noise cells, amplitude) octaves
+_Box = tuple[int, int, int, int]  # texel columns x0:x1 and rows y0:y1
 
-    Built and kept one colour plane at a time: the same float32 sums, element for element, as filling
-    a BGR image and adding each (2-D) noise layer across its channels, at a fraction of the cost (a
-    broadcast over a last axis of three runs numpy's slowest loops, and a 48 MB BGR texture is past
-    the size the allocator recycles, so every one is fresh memory to fault in)."""
-    rng = np.random.default_rng(world.seed ^ 0x5EED)
-    fine = ((16, 14.0), (64, 10.0), (256, 12.0), (1024, 14.0))
-    noise = _noise_texture(rng, _GROUND_RES, fine)
-    # Perlite specks: small bright blobs that real potting soil is full of.
-    specks: np.ndarray = (rng.random((_GROUND_RES // 4, _GROUND_RES // 4)) > 0.985).astype(np.float32)
-    specks = cv2.resize(specks, (_GROUND_RES, _GROUND_RES), interpolation=cv2.INTER_LINEAR)
-    specks *= 150.0
-    soil = [np.add(np.add(np.float32(c), noise), specks) for c in world.soil_colour_bgr]
-    if world.background in _WIDE_GROUNDS:
-        soil_bgr = cv2.merge(soil)
-        wide = np.clip(_WIDE_GROUNDS[world.background](rng, soil_bgr), 0, 255)
-        for plane in soil:
+
+def _resize_region(grid: np.ndarray, box: _Box, interpolation: int) -> np.ndarray:
+    """`cv2.resize(grid, (_GROUND_RES, _GROUND_RES), interpolation)[y0:y1, x0:x1]` without the rest.
+
+    The texture grid is a whole multiple of the noise grid, so a crop of the noise grid with three
+    cells of margin (the cubic kernel reaches two) resizes to the same texels, bit for bit (checked
+    in the tests for every grid size used)."""
+    cells = grid.shape[0]
+    k = _GROUND_RES // cells
+    x0, x1, y0, y1 = box
+    s0x, s1x = max(x0 // k - 3, 0), min(-(-x1 // k) + 3, cells)
+    s0y, s1y = max(y0 // k - 3, 0), min(-(-y1 // k) + 3, cells)
+    out = cv2.resize(grid[s0y:s1y, s0x:s1x], ((s1x - s0x) * k, (s1y - s0y) * k), interpolation=interpolation)
+    return out[y0 - s0y * k:y1 - s0y * k, x0 - s0x * k:x1 - s0x * k]
+
+
+def _noise_region(octaves: list[tuple[np.ndarray, float]], box: _Box) -> np.ndarray:
+    """`_noise_texture` over a texel box, from its octaves' noise grids (drawn beforehand, in order)."""
+    x0, x1, y0, y1 = box
+    tex = np.zeros((y1 - y0, x1 - x0), np.float32)
+    for grid, amp in octaves:
+        tex += amp * _resize_region(grid, box, cv2.INTER_CUBIC)
+    return tex
+
+
+def _draw_octaves(rng: np.random.Generator, octaves: tuple[tuple[int, float], ...]) -> list[tuple[np.ndarray, float]]:
+    return [(rng.standard_normal((cells, cells)).astype(np.float32), amp) for cells, amp in octaves]
+
+
+_MapPair = tuple[np.ndarray, np.ndarray]  # float32 texel coordinates (x, y) of a look-up, any shape
+_COVER_MARGIN = 32  # texels (16 mm) built beyond what a render needs: a nearby pose then needs no rebuild
+
+
+class _LazyPlanes:
+    """float32 planes over a box of the world-XY texture grid, built where renders look them up
+    (`cover`): what no camera sees is never built. `build(box)` gives each plane's values over a
+    texel box, the values a whole-grid build has there; a cover beyond the box builds the box that
+    holds both anew. Planes built whole at once pass `built`."""
+
+    def __init__(self, build: Callable[[_Box], list[np.ndarray]] | None = None,
+                 built: tuple[np.ndarray, ...] | None = None) -> None:
+        self._build = build
+        self.box: _Box | None = None
+        self.planes: tuple[np.ndarray, ...] = ()
+        if built is not None:
+            self.box, self.planes = (0, _GROUND_RES, 0, _GROUND_RES), built
+
+    def cover(self, maps: list[_MapPair]) -> None:
+        """Build every texel a bilinear look-up at these coordinates can read (remap rounds a
+        coordinate to 1/32 texel and reads the texel after it; two texels of margin hold both).
+        Coordinates outside the grid (border reflection can read anywhere) or NaN build it whole."""
+        lo_x = min(float(mx.min()) for mx, _ in maps)
+        hi_x = max(float(mx.max()) for mx, _ in maps)
+        lo_y = min(float(my.min()) for _, my in maps)
+        hi_y = max(float(my.max()) for _, my in maps)
+        if not (lo_x >= 0 and lo_y >= 0 and hi_x <= _GROUND_RES - 1 and hi_y <= _GROUND_RES - 1):
+            self.cover_all()
+            return
+        need = (int(lo_x) - 2, int(hi_x) + 3, int(lo_y) - 2, int(hi_y) + 3)
+        if self.box is not None:
+            x0, x1, y0, y1 = self.box
+            if x0 <= need[0] and need[1] <= x1 and y0 <= need[2] and need[3] <= y1:
+                return
+            need = (min(need[0], x0), max(need[1], x1), min(need[2], y0), max(need[3], y1))
+        m = _COVER_MARGIN
+        self._make((max(need[0] - m, 0), min(need[1] + m, _GROUND_RES), max(need[2] - m, 0), min(need[3] + m, _GROUND_RES)))
+
+    def cover_all(self) -> None:
+        if self.box != (0, _GROUND_RES, 0, _GROUND_RES):
+            self._make((0, _GROUND_RES, 0, _GROUND_RES))
+
+    def _make(self, box: _Box) -> None:
+        assert self._build is not None
+        self.planes = tuple(self._build(box))
+        self.box = box
+
+    def sample(self, index: int, mx: np.ndarray, my: np.ndarray, border: int) -> np.ndarray:
+        """`cv2.remap` of whole-grid plane `index` at (mx, my), from the box (covered beforehand).
+
+        The box's origin is a whole texel: coordinates less it are exact in float32, and remap's
+        fixed-point position (round(32 x)) moves by 32 times it, so every tap and weight is the one
+        on the whole grid; taps past the grid's edge are at the box's edge too (the box ends there)."""
+        assert self.box is not None
+        x0, _, y0, _ = self.box
+        if x0 or y0:
+            mx, my = mx - np.float32(x0), my - np.float32(y0)
+        return cv2.remap(self.planes[index], mx, my, cv2.INTER_LINEAR, borderMode=border)
+
+
+class _GroundTextures(_LazyPlanes):
+    """World-XY albedo textures for the pot soil and for the ground around the pot, B, G, R planes each.
+
+    Built one colour plane at a time: the same float32 sums, element for element, as filling a BGR
+    image and adding each (2-D) noise layer across its channels, at a fraction of the cost (a
+    broadcast over a last axis of three runs numpy's slowest loops). The noise grids are drawn up
+    front in the order the whole-grid build drew them; the soil and tray grounds are then built
+    only where a camera looks (`cover`), the wider levels' grounds whole."""
+
+    def __init__(self, world: PlantWorld) -> None:
+        rng = np.random.default_rng(world.seed ^ 0x5EED)
+        self.world = world
+        self._fine = _draw_octaves(rng, _FINE_SOIL)
+        # Perlite specks: small bright blobs that real potting soil is full of.
+        self._specks = (rng.random((_GROUND_RES // 4, _GROUND_RES // 4)) > 0.985).astype(np.float32)
+        if world.background in _WIDE_GROUNDS:
+            soil = self._soil((0, _GROUND_RES, 0, _GROUND_RES))
+            wide = np.clip(_WIDE_GROUNDS[world.background](rng, cv2.merge(soil)), 0, 255)
+            for plane in soil:
+                np.clip(plane, 0, 255, out=plane)
+            super().__init__(built=(*soil, *cv2.split(wide)))
+            return
+        self._ground = _draw_octaves(rng, ((512, 6.0),) if world.background == "tray" else ((128, 8.0), (1024, 10.0)))
+        super().__init__(build=self._region)
+
+    @property
+    def soil(self) -> _Planes:
+        """The whole soil texture's planes (after `cover_all`)."""
+        assert self.box == (0, _GROUND_RES, 0, _GROUND_RES)
+        return _as_planes(self.planes[:3])
+
+    def sample_soil(self, mx: np.ndarray, my: np.ndarray) -> list[np.ndarray]:
+        return [self.sample(i, mx, my, cv2.BORDER_REFLECT) for i in range(3)]
+
+    def sample_ground(self, mx: np.ndarray, my: np.ndarray) -> list[np.ndarray]:
+        return [self.sample(i, mx, my, cv2.BORDER_REFLECT) for i in range(3, 6)]
+
+    def _soil(self, box: _Box) -> list[np.ndarray]:
+        noise = _noise_region(self._fine, box)
+        specks = _resize_region(self._specks, box, cv2.INTER_LINEAR)
+        specks *= 150.0
+        return [np.add(np.add(np.float32(c), noise), specks) for c in self.world.soil_colour_bgr]
+
+    def _region(self, box: _Box) -> list[np.ndarray]:
+        soil = self._soil(box)
+        if self.world.background == "tray":
+            x0, x1, y0, y1 = box
+            coords = (np.arange(_GROUND_RES) / _GROUND_RES) * _GROUND_EXTENT_M
+            cell = 0.045
+            wall = (np.abs(((coords / cell) % 1.0) - 0.5) > 0.42).astype(np.float32)
+            walls = np.maximum(wall[None, x0:x1], wall[y0:y1, None])
+            cells = 1 - walls
+            cell_noise = _noise_region(self._ground, box)
+            ground = []
+            for soil_c, wall_c in zip(soil, (34.0, 34.0, 38.0), strict=True):
+                plane = walls * (np.float32(wall_c) + 12.0)
+                plane += cells * (soil_c * 0.8)
+                plane += cell_noise
+                ground.append(plane)
+        else:
+            ground_noise = _noise_region(self._ground, box)
+            ground = [np.add(soil_c * 0.85, ground_noise) for soil_c in soil]
+        for plane in (*soil, *ground):
             np.clip(plane, 0, 255, out=plane)
-        return _as_planes(soil), _as_planes(cv2.split(wide))
-    if world.background == "tray":
-        coords = (np.arange(_GROUND_RES) / _GROUND_RES) * _GROUND_EXTENT_M
-        cell = 0.045
-        wall = (np.abs(((coords / cell) % 1.0) - 0.5) > 0.42).astype(np.float32)
-        walls = np.maximum(wall[None, :], wall[:, None])
-        cells = 1 - walls
-        cell_noise = _noise_texture(rng, _GROUND_RES, ((512, 6.0),))
-        ground = []
-        for soil_c, wall_c in zip(soil, (34.0, 34.0, 38.0), strict=True):
-            plane = walls * (np.float32(wall_c) + 12.0)
-            plane += cells * (soil_c * 0.8)
-            plane += cell_noise
-            ground.append(plane)
-    else:
-        ground_noise = _noise_texture(rng, _GROUND_RES, ((128, 8.0), (1024, 10.0)))
-        ground = [np.add(soil_c * 0.85, ground_noise) for soil_c in soil]
-    for plane in (*soil, *ground):
-        np.clip(plane, 0, 255, out=plane)
-    return _as_planes(soil), _as_planes(ground)
+        return [*soil, *ground]
+
+
+def _ground_textures(world: PlantWorld) -> _GroundTextures:
+    return _GroundTextures(world)
 
 
 def _as_planes(planes: list[np.ndarray] | tuple[np.ndarray, ...]) -> _Planes:
@@ -208,6 +331,12 @@ def _sample_planes(planes: _Planes, mx: np.ndarray, my: np.ndarray, border: int 
 
 def _shadow_map(world: PlantWorld, pts: SurfacePoints, plane_z: float) -> np.ndarray:
     """Ground shadow darkening factor in [0, 1] over the world-XY texture grid."""
+    occ = cv2.resize(_occupancy(world, pts, plane_z), (_GROUND_RES, _GROUND_RES), interpolation=cv2.INTER_LINEAR)
+    return np.clip(occ, 0, 1) * world.shadow_strength
+
+
+def _occupancy(world: PlantWorld, pts: SurfacePoints, plane_z: float) -> np.ndarray:
+    """The plant's blurred shadow occupancy on the plane z = `plane_z`, a quarter of the texture grid."""
     light = np.asarray(world.light_dir, np.float32)
     sub = pts.xyz[:: 7]
     above = sub[:, 2] > plane_z
@@ -220,9 +349,17 @@ def _shadow_map(world: PlantWorld, pts: SurfacePoints, plane_z: float) -> np.nda
     iy = np.clip(((sy / _GROUND_EXTENT_M + 0.5) * res).astype(np.int32), 0, res - 1)
     occ: np.ndarray = np.zeros((res, res), np.float32)
     occ[iy, ix] = 1.0
-    occ = cv2.GaussianBlur(cv2.dilate(occ, np.ones((3, 3), np.uint8)), (0, 0), 3.0)
-    occ = cv2.resize(occ, (_GROUND_RES, _GROUND_RES), interpolation=cv2.INTER_LINEAR)
-    return np.clip(occ, 0, 1) * world.shadow_strength
+    return cv2.GaussianBlur(cv2.dilate(occ, np.ones((3, 3), np.uint8)), (0, 0), 3.0)
+
+
+def _shadow_planes(world: PlantWorld, pts: SurfacePoints, plane_z: float) -> _LazyPlanes:
+    """`_shadow_map`, built where renders look it up (its blurred occupancy grid now, the rest lazily)."""
+    occ = _occupancy(world, pts, plane_z)
+
+    def build(box: _Box) -> list[np.ndarray]:
+        return [np.clip(_resize_region(occ, box, cv2.INTER_LINEAR), 0, 1) * world.shadow_strength]
+
+    return _LazyPlanes(build=build)
 
 
 _RAYS_KEPT = 4  # two cameras × two rotations: a gantry's wrist poses repeat
@@ -285,20 +422,27 @@ def _times_planes(image: np.ndarray, plane: np.ndarray) -> np.ndarray:
     return cv2.multiply(image, cv2.merge([plane] * image.shape[2]))
 
 
-def _background(
-    world: PlantWorld, calib: StereoCalibration, cam: CameraExtrinsics, u_offset_px: float, baseline_x_m: float,
-    textures: tuple[_Planes, _Planes], shadows: tuple[np.ndarray, np.ndarray], *, want_points: bool = True,
-) -> tuple[list[np.ndarray], np.ndarray, np.ndarray | None]:
-    """Per-pixel background colour (B, G, R planes), camera depth and (when `want_points`) camera-frame
-    point for one camera.
+@dataclass
+class _GroundHits:
+    """Where one camera's pixel rays meet the ground (or, inside the pot's rim, the soil)."""
 
-    Only the x and y of the hit points are formed (the texture look-up needs no more); each is the
+    depth: np.ndarray  # (H, W) float32 ray parameter = camera depth (the rays have unit z)
+    mx: np.ndarray  # (H, W) float32 texel coordinates of the hit
+    my: np.ndarray
+    win: tuple[slice, slice] | None  # the image box that can see the soil (`_pot_window`)
+    in_pot: np.ndarray | None  # over `win`: the soil inside the pot, the rim, either
+    on_rim: np.ndarray | None
+    use_top: np.ndarray | None
+
+
+def _ground_hits(world: PlantWorld, calib: StereoCalibration, cam: CameraExtrinsics, u_offset_px: float,
+                 baseline_x_m: float) -> _GroundHits:
+    """Only the x and y of the hit points are formed (the texture look-up needs no more); each is the
     same float32 arithmetic as the full point, so the result is too. Every pixel sees the ground
-    plane except those inside the pot's rim, which see the soil plane: the soil plane, its texture
-    and its shadow are formed only inside the image box that can hold them (`_pot_window`), and the
-    selections between the two are made there only (each pixel's value is the one a whole-image
-    selection gives)."""
-    rays, rays_w, ray_dz = _camera_rays(calib, cam.rotation, u_offset_px)
+    plane except those inside the pot's rim, which see the soil plane: the soil plane is met only
+    inside the image box that can hold them (`_pot_window`), and the selections between the two are
+    made there only (each pixel's value is the one a whole-image selection gives)."""
+    _, rays_w, ray_dz = _camera_rays(calib, cam.rotation, u_offset_px)
     origin = cam.centre_m + cam.rotation[:, 0] * baseline_x_m
     scale = _GROUND_RES / _GROUND_EXTENT_M
 
@@ -311,6 +455,7 @@ def _background(
     mx = ((x_ground + _GROUND_EXTENT_M / 2) * scale).astype(np.float32, copy=False)
     my = ((y_ground + _GROUND_EXTENT_M / 2) * scale).astype(np.float32, copy=False)
     win = _pot_window(world, calib, cam, u_offset_px, baseline_x_m)
+    in_pot = on_rim = use_top = None
     if win is not None:
         t_soil, x_soil, y_soil = hit(0.0, win)
         r_soil = np.hypot(x_soil, y_soil)
@@ -320,24 +465,44 @@ def _background(
         np.copyto(t[win], t_soil, where=use_top)
         np.copyto(mx[win], ((x_soil + _GROUND_EXTENT_M / 2) * scale).astype(np.float32, copy=False), where=use_top)
         np.copyto(my[win], ((y_soil + _GROUND_EXTENT_M / 2) * scale).astype(np.float32, copy=False), where=use_top)
-    colour = [cv2.remap(plane, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT) for plane in textures[1]]
-    shadow = cv2.remap(shadows[1], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    return _GroundHits(t.astype(np.float32, copy=False), mx, my, win, in_pot, on_rim, use_top)
+
+
+def _cover_background(hits: list[_GroundHits], textures: _GroundTextures,
+                      shadows: tuple[_LazyPlanes, _LazyPlanes]) -> None:
+    """Build what the cameras' ground look-ups read, for all cameras at once (their boxes overlap)."""
+    maps = [(h.mx, h.my) for h in hits]
+    textures.cover(maps)  # both textures: the soil coordinates are among these
+    shadows[1].cover(maps)
+    soil = [(h.mx[h.win], h.my[h.win]) for h in hits if h.win is not None]
+    if soil:
+        shadows[0].cover(soil)
+
+
+def _background(
+    calib: StereoCalibration, cam: CameraExtrinsics, u_offset_px: float, hits: _GroundHits,
+    textures: _GroundTextures, shadows: tuple[_LazyPlanes, _LazyPlanes], *, want_points: bool = True,
+) -> tuple[list[np.ndarray], np.ndarray, np.ndarray | None]:
+    """Per-pixel background colour (B, G, R planes), camera depth and (when `want_points`) camera-frame
+    point for one camera, from its ground hits (covered by `_cover_background`)."""
+    mx, my, win = hits.mx, hits.my, hits.win
+    colour = textures.sample_ground(mx, my)
+    shadow = shadows[1].sample(0, mx, my, cv2.BORDER_CONSTANT)
     if win is not None:
+        assert hits.in_pot is not None and hits.on_rim is not None and hits.use_top is not None
         mx_w, my_w = mx[win], my[win]
-        sh_soil = cv2.remap(shadows[0], mx_w, my_w, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        for plane, soil_plane in zip(colour, textures[0], strict=True):
-            soil_col = cv2.remap(soil_plane, mx_w, my_w, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        sh_soil = shadows[0].sample(0, mx_w, my_w, cv2.BORDER_CONSTANT)
+        for plane, soil_col in zip(colour, textures.sample_soil(mx_w, my_w), strict=True):
             ground_col = plane[win]
-            top = np.where(in_pot, soil_col, ground_col)
-            plane[win] = np.where(on_rim, np.float32(28.0) + 0.2 * ground_col, top)
-        np.copyto(shadow[win], sh_soil, where=use_top)
+            top = np.where(hits.in_pot, soil_col, ground_col)
+            plane[win] = np.where(hits.on_rim, np.float32(28.0) + 0.2 * ground_col, top)
+        np.copyto(shadow[win], sh_soil, where=hits.use_top)
     lit = 1.0 - shadow
     for plane in colour:
         plane *= lit
         plane *= 0.9
-    depth = t.astype(np.float32, copy=False)  # camera rays have unit z, so the ray parameter is the depth
-    cam_pts = _times_planes(rays, depth) if want_points else None
-    return colour, depth, cam_pts
+    cam_pts = _times_planes(_camera_rays(calib, cam.rotation, u_offset_px)[0], hits.depth) if want_points else None
+    return colour, hits.depth, cam_pts
 
 
 @dataclass
@@ -346,7 +511,7 @@ class _SurfaceLayers:
 
     pts: SurfacePoints
     shaded: np.ndarray  # (3, N) B, G, R planes after Lambert, canopy and leaf-on-leaf shadow terms
-    shadows: tuple[np.ndarray, np.ndarray]  # ground shadow factors on the soil and ground planes
+    shadows: tuple[_LazyPlanes, _LazyPlanes]  # ground shadow factors on the soil and ground planes
     furniture: _Furniture | None
     normals_by_rotation: dict[tuple[str, bytes], np.ndarray] = field(default_factory=dict)
 
@@ -365,7 +530,7 @@ class WorldRenderCache:
         self.world = world
         self.heights_kept = heights_kept
         self.lock = threading.Lock()
-        self._textures: tuple[_Planes, _Planes] | None = None
+        self._textures: _GroundTextures | None = None
         self._noise: dict[tuple[int, int], tuple[tuple[float, float], tuple[np.ndarray, np.ndarray]]] = {}
         self._layers: OrderedDict[tuple[float, float], _SurfaceLayers] = OrderedDict()
         self._last: tuple[tuple[object, ...], RenderedPair] | None = None
@@ -385,7 +550,7 @@ class WorldRenderCache:
         with self.lock:
             return self._last is not None and self._last[0] == _pose_key(calib, camera)
 
-    def textures(self) -> tuple[_Planes, _Planes]:
+    def textures(self) -> _GroundTextures:
         if self._textures is None:
             self._textures = _ground_textures(self.world)
         return self._textures
@@ -429,8 +594,8 @@ class WorldRenderCache:
         canopy = 0.72 + 0.28 * np.clip(pts.xyz[:, 2] / max(stem_top, 1e-3), 0, 1)
         shaded = pts.colour * (lambert * canopy)[:, None]
         textures = self.textures()
-        shadows = (_shadow_map(world, pts, 0.0),
-                   _shadow_map(world, pts, -world.pot_height_m if world.floor_z_m is None else world.floor_z_m))
+        shadows = (_shadow_planes(world, pts, 0.0),
+                   _shadow_planes(world, pts, -world.pot_height_m if world.floor_z_m is None else world.floor_z_m))
         if world.leaf_shadow_strength > 0:
             shaded *= (1.0 - world.leaf_shadow_strength * _leaf_shadows(world, pts))[:, None]
         furniture = _Furniture(world, pts, textures) if (world.solids or world.pots) else None
@@ -506,13 +671,15 @@ def _render(world: PlantWorld, calib: StereoCalibration, cam: CameraExtrinsics, 
     h, w = calib.height, calib.width
     sides = ((0.0, 0.0), (calib.baseline_m, calib.doffs_px))
     bufs = _splat_pair(cam_xyz, calib, sides)
+    hits = [_ground_hits(world, calib, cam, u_off, shift_m) for shift_m, u_off in sides]
+    _cover_background(hits, textures, shadows)
     gains, noise = cache.noise(h, w)
     temp = np.asarray(world.colour_temperature_bgr, np.float32)
     out: list[np.ndarray] = []
     gt: dict[str, np.ndarray] = {}
-    for side, ((shift_m, u_off), buf) in enumerate(zip(sides, bufs, strict=True)):
+    for side, ((shift_m, u_off), buf, side_hits) in enumerate(zip(sides, bufs, hits, strict=True)):
         left = side == 0  # the ground truth is the left camera's: the right one needs its colours only
-        bg_col, bg_depth, bg_pts = _background(world, calib, cam, u_off, shift_m, textures, shadows, want_points=left)
+        bg_col, bg_depth, bg_pts = _background(calib, cam, u_off, side_hits, textures, shadows, want_points=left)
         bg_normal = None
         if furniture is not None:
             bgr, bg_depth, bg_pts, bg_normal = furniture.cast(calib, cam, u_off, shift_m, cv2.merge(bg_col), bg_depth,
@@ -643,10 +810,11 @@ class _Furniture:
     small labels cost little.
     """
 
-    def __init__(self, world: PlantWorld, pts: SurfacePoints, textures: tuple[_Planes, _Planes]) -> None:
+    def __init__(self, world: PlantWorld, pts: SurfacePoints, textures: _GroundTextures) -> None:
         self.world = world
         self.light = np.asarray(world.light_dir, np.float32)
-        self.soil_tex = textures[0]  # B, G, R planes
+        textures.cover_all()  # the neighbours' pots sample the soil texture anywhere
+        self.soil_tex = textures.soil
         ground_z = -world.pot_height_m
         rng = np.random.default_rng(world.seed ^ 0xF0_7E)
         # (centre x, y, outer radius, bottom z, top z, soil radius, BGR)
