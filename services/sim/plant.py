@@ -144,15 +144,19 @@ def _half_width_profile(shape: str, s: np.ndarray) -> np.ndarray:
 
 
 def _leaf_texture(spec: LeafSpec, size: tuple[int, int]) -> np.ndarray:
-    """A leaf-space albedo texture (rows across the leaf, cols along it), BGR float32."""
+    """A leaf-space albedo texture (rows across the leaf, cols along it), BGR float32.
+
+    Built one colour plane at a time (the same float32 sums per element as on the BGR image, without
+    numpy's slow broadcasts over a last axis of three) and interleaved at the end."""
     rng = np.random.default_rng(spec.texture_seed)
     h, w = size
-    tex = np.empty((h, w, 3), np.float32)
-    tex[:] = spec.colour_bgr
+    planes = [np.full((h, w), c, np.float32) for c in spec.colour_bgr]
     # Mottling at several scales: the fine scale gives stereo matching its texture.
     for cells, amp in ((6, 16.0), (24, 10.0), (96, 9.0), (320, 7.0)):
         noise = rng.standard_normal((max(2, cells * h // w), cells)).astype(np.float32)
-        tex += amp * cv2.resize(noise, (w, h), interpolation=cv2.INTER_CUBIC)[..., None]
+        layer = amp * cv2.resize(noise, (w, h), interpolation=cv2.INTER_CUBIC)
+        for plane in planes:
+            plane += layer
     ys = np.linspace(-1.0, 1.0, h, dtype=np.float32)[:, None]
     xs = np.linspace(0.0, 1.0, w, dtype=np.float32)[None, :]
     midrib = np.exp(-((ys / 0.035) ** 2)) * (1.0 - 0.6 * xs)
@@ -160,10 +164,12 @@ def _leaf_texture(spec: LeafSpec, size: tuple[int, int]) -> np.ndarray:
     phase = (xs - 0.9 * np.abs(ys)) * 9.0
     veins = np.exp(-((phase - np.round(phase)) ** 2) / 0.004) * (np.abs(ys) < 0.9)
     light = 45.0 * midrib + 18.0 * veins
-    tex[..., 0] += 0.4 * light
-    tex[..., 1] += light
-    tex[..., 2] += 0.7 * light
-    return np.clip(tex, 0.0, 255.0)
+    planes[0] += 0.4 * light
+    planes[1] += light
+    planes[2] += 0.7 * light
+    for plane in planes:
+        np.clip(plane, 0.0, 255.0, out=plane)
+    return cv2.merge(planes)
 
 
 def _rotation(azimuth: float, elevation: float, roll: float) -> np.ndarray:
@@ -225,8 +231,10 @@ def sample_leaf(spec: LeafSpec, spacing_m: float, *, colour: bool = True) -> Sur
     dzdx = -2.0 * spec.droop_per_m * lx
     dzdy = 2.0 * spec.cup_per_m * ly
     local = np.stack([lx, ly, lz], axis=1)
-    nloc = np.stack([-dzdx, -dzdy, np.ones_like(lx)], axis=1)
-    nloc /= np.linalg.norm(nloc, axis=1, keepdims=True)
+    # The unit normal of (-dzdx, -dzdy, 1): the same float32 sum of squares as np.linalg.norm's
+    # (in order) and the same quotients, without its passes over an (N, 3) array.
+    norm = np.sqrt(dzdx * dzdx + dzdy * dzdy + np.float32(1.0))
+    nloc = np.stack([-dzdx / norm, -dzdy / norm, np.float32(1.0) / norm], axis=1)
     rot = _rotation(spec.azimuth_rad, spec.elevation_rad, spec.roll_rad)
     xyz = local @ rot.T + np.asarray(spec.base_m, np.float32)
     normal = nloc @ rot.T
@@ -235,17 +243,17 @@ def sample_leaf(spec: LeafSpec, spacing_m: float, *, colour: bool = True) -> Sur
         tex = _leaf_texture(spec, (256, 512))
         tu = np.clip((lx / spec.length_m) * 511.0, 0, 511).astype(np.int32)
         tv = np.clip((ly / half_span * 0.5 + 0.5) * 255.0, 0, 255).astype(np.int32)
-        albedo = tex[tv, tu]
+        albedo = np.take(tex.reshape(-1, 3), tv * 512 + tu, axis=0)  # tex[tv, tu], as one gather
     else:
         albedo = np.zeros((count, 3), np.float32)
     return SurfacePoints(
-        xyz=xyz.astype(np.float32),
-        normal=normal.astype(np.float32),
-        colour=albedo.astype(np.float32),
+        xyz=xyz.astype(np.float32, copy=False),
+        normal=normal.astype(np.float32, copy=False),
+        colour=albedo.astype(np.float32, copy=False),
         instance=np.full(count, spec.instance_id, np.int32),
         kind=np.full(count, KIND_LEAF, np.uint8),
-        edge_mm=(edge_px[iy, ix] * spacing_m * 1000.0).astype(np.float32),
-        midrib_mm=(np.abs(ly) * 1000.0).astype(np.float32),
+        edge_mm=(edge_px[inside] * spacing_m * 1000.0).astype(np.float32, copy=False),  # edge_px[iy, ix]
+        midrib_mm=(np.abs(ly) * 1000.0).astype(np.float32, copy=False),
     )
 
 

@@ -114,11 +114,17 @@ def _splat_pair(cam_xyz: np.ndarray, calib: StereoCalibration,
     row = v * calib.width
     bufs = []
     for shift_m, u_offset_px in sides:
-        x_side = x - np.float32(shift_m)
-        u = np.rint(calib.fx * x_side / z + calib.cx + u_offset_px).astype(np.int64)
+        x_side = x - np.float32(shift_m) if shift_m else x  # x - 0 is x
+        u_f = calib.fx * x_side / z + calib.cx
+        if u_offset_px:
+            u_f += u_offset_px
+        u = np.rint(u_f).astype(np.int64)  # (+ 0.0 could only turn a -0.0 into 0.0: the same integer)
         inb = v_in & (u >= 0) & (u < calib.width)
         buf = np.full(calib.width * calib.height, _EMPTY, np.int64)
-        np.minimum.at(buf, row[inb] + u[inb], key[inb])
+        if inb.all():
+            np.minimum.at(buf, row + u, key)
+        else:
+            np.minimum.at(buf, row[inb] + u[inb], key[inb])
         bufs.append(buf)
     return bufs
 
@@ -126,16 +132,15 @@ def _splat_pair(cam_xyz: np.ndarray, calib: StereoCalibration,
 _NOISE_ROWS = 64  # rows of noise drawn at a time
 
 
-def _normal_planes(rng: np.random.Generator, sigma: float, h: int, w: int) -> np.ndarray:
-    """`rng.normal(0.0, sigma, (h, w, 3)).astype(np.float32)` as B, G, R planes, (3, h, w): the same
-    numbers from the same draws. numpy's normal is `0.0 + sigma * standard_normal` (adding 0.0 changes
-    no product; a -0.0 would become 0.0, which no sum with it can tell apart), and standard normals
-    drawn a block of rows at a time continue one stream; the blocks keep the float64 draws small."""
-    out = np.empty((3, h, w), np.float32)
-    for r0 in range(0, h, _NOISE_ROWS):
-        block = rng.standard_normal((min(_NOISE_ROWS, h - r0), w, 3))
-        for c in range(3):
-            np.multiply(block[..., c], sigma, out=out[c, r0:r0 + block.shape[0]], casting="same_kind")
+def _normal_f32(rng: np.random.Generator, sigma: float, shape: tuple[int, int, int]) -> np.ndarray:
+    """`rng.normal(0.0, sigma, shape).astype(np.float32)`: the same numbers from the same draws.
+    numpy's normal is `0.0 + sigma * standard_normal` (adding 0.0 changes no product; a -0.0 would
+    become 0.0, which no sum with it can tell apart), and standard normals drawn a block of rows at
+    a time continue one stream; the blocks keep the float64 draws small (and out of fresh memory)."""
+    out = np.empty(shape, np.float32)
+    for r0 in range(0, shape[0], _NOISE_ROWS):
+        block = rng.standard_normal((min(_NOISE_ROWS, shape[0] - r0), *shape[1:]))
+        np.multiply(block, sigma, out=out[r0:r0 + block.shape[0]], casting="same_kind")
     return out
 
 
@@ -234,17 +239,24 @@ class _LazyPlanes:
         self.planes = tuple(self._build(box))
         self.box = box
 
-    def sample(self, index: int, mx: np.ndarray, my: np.ndarray, border: int) -> np.ndarray:
-        """`cv2.remap` of whole-grid plane `index` at (mx, my), from the box (covered beforehand).
+    def sample(self, indices: range, mx: np.ndarray, my: np.ndarray, border: int,
+               local: dict[tuple[int, int], _MapPair] | None = None) -> list[np.ndarray]:
+        """`cv2.remap` of whole-grid planes `indices` at (mx, my), from the box (covered beforehand).
 
         The box's origin is a whole texel: coordinates less it are exact in float32, and remap's
         fixed-point position (round(32 x)) moves by 32 times it, so every tap and weight is the one
-        on the whole grid; taps past the grid's edge are at the box's edge too (the box ends there)."""
+        on the whole grid; taps past the grid's edge are at the box's edge too (the box ends there).
+        `local` keeps the shifted coordinates by origin for other look-ups at the same (mx, my)."""
         assert self.box is not None
         x0, _, y0, _ = self.box
         if x0 or y0:
-            mx, my = mx - np.float32(x0), my - np.float32(y0)
-        return cv2.remap(self.planes[index], mx, my, cv2.INTER_LINEAR, borderMode=border)
+            shifted = None if local is None else local.get((x0, y0))
+            if shifted is None:
+                shifted = (mx - np.float32(x0), my - np.float32(y0))
+                if local is not None:
+                    local[(x0, y0)] = shifted
+            mx, my = shifted
+        return [cv2.remap(self.planes[i], mx, my, cv2.INTER_LINEAR, borderMode=border) for i in indices]
 
 
 class _GroundTextures(_LazyPlanes):
@@ -278,11 +290,13 @@ class _GroundTextures(_LazyPlanes):
         assert self.box == (0, _GROUND_RES, 0, _GROUND_RES)
         return _as_planes(self.planes[:3])
 
-    def sample_soil(self, mx: np.ndarray, my: np.ndarray) -> list[np.ndarray]:
-        return [self.sample(i, mx, my, cv2.BORDER_REFLECT) for i in range(3)]
+    def sample_soil(self, mx: np.ndarray, my: np.ndarray,
+                    local: dict[tuple[int, int], _MapPair] | None = None) -> list[np.ndarray]:
+        return self.sample(range(3), mx, my, cv2.BORDER_REFLECT, local)
 
-    def sample_ground(self, mx: np.ndarray, my: np.ndarray) -> list[np.ndarray]:
-        return [self.sample(i, mx, my, cv2.BORDER_REFLECT) for i in range(3, 6)]
+    def sample_ground(self, mx: np.ndarray, my: np.ndarray,
+                      local: dict[tuple[int, int], _MapPair] | None = None) -> list[np.ndarray]:
+        return self.sample(range(3, 6), mx, my, cv2.BORDER_REFLECT, local)
 
     def _soil(self, box: _Box) -> list[np.ndarray]:
         noise = _noise_region(self._fine, box)
@@ -416,12 +430,6 @@ def _pot_window(world: PlantWorld, calib: StereoCalibration, cam: CameraExtrinsi
     return None if c0 >= c1 or r0 >= r1 else (slice(r0, r1), slice(c0, c1))
 
 
-def _times_planes(image: np.ndarray, plane: np.ndarray) -> np.ndarray:
-    """`image * plane[..., None]` (float32, the same products) without numpy's slow broadcast over a
-    last axis of three."""
-    return cv2.multiply(image, cv2.merge([plane] * image.shape[2]))
-
-
 @dataclass
 class _GroundHits:
     """Where one camera's pixel rays meet the ground (or, inside the pot's rim, the soil)."""
@@ -486,13 +494,15 @@ def _background(
     """Per-pixel background colour (B, G, R planes), camera depth and (when `want_points`) camera-frame
     point for one camera, from its ground hits (covered by `_cover_background`)."""
     mx, my, win = hits.mx, hits.my, hits.win
-    colour = textures.sample_ground(mx, my)
-    shadow = shadows[1].sample(0, mx, my, cv2.BORDER_CONSTANT)
+    local: dict[tuple[int, int], _MapPair] = {}
+    colour = textures.sample_ground(mx, my, local)
+    (shadow,) = shadows[1].sample(range(1), mx, my, cv2.BORDER_CONSTANT, local)
     if win is not None:
         assert hits.in_pot is not None and hits.on_rim is not None and hits.use_top is not None
         mx_w, my_w = mx[win], my[win]
-        sh_soil = shadows[0].sample(0, mx_w, my_w, cv2.BORDER_CONSTANT)
-        for plane, soil_col in zip(colour, textures.sample_soil(mx_w, my_w), strict=True):
+        local_w: dict[tuple[int, int], _MapPair] = {}
+        (sh_soil,) = shadows[0].sample(range(1), mx_w, my_w, cv2.BORDER_CONSTANT, local_w)
+        for plane, soil_col in zip(colour, textures.sample_soil(mx_w, my_w, local_w), strict=True):
             ground_col = plane[win]
             top = np.where(hits.in_pot, soil_col, ground_col)
             plane[win] = np.where(hits.on_rim, np.float32(28.0) + 0.2 * ground_col, top)
@@ -501,7 +511,13 @@ def _background(
     for plane in colour:
         plane *= lit
         plane *= 0.9
-    cam_pts = _times_planes(_camera_rays(calib, cam.rotation, u_offset_px)[0], hits.depth) if want_points else None
+    cam_pts = None
+    if want_points:
+        # rays * depth[..., None]: a ray is (u, v, 1) with u by column and v by row, so each product
+        # is a row or column broadcast, and the z is the depth itself (1 · d = d)
+        rays = _camera_rays(calib, cam.rotation, u_offset_px)[0]
+        depth = hits.depth
+        cam_pts = cv2.merge([rays[0, :, 0][None, :] * depth, rays[:, 0, 1][:, None] * depth, depth])
     return colour, hits.depth, cam_pts
 
 
@@ -556,15 +572,14 @@ class WorldRenderCache:
         return self._textures
 
     def noise(self, h: int, w: int) -> tuple[tuple[float, float], tuple[np.ndarray, np.ndarray]]:
-        """Per camera: the sensor gain and the noise field (B, G, R planes, (3, H, W)), drawn in the
-        order a render always drew them."""
+        """Per camera: the sensor gain and the noise field, drawn in the order a render always drew them."""
         hit = self._noise.get((h, w))
         if hit is None:
             world = self.world
             rng = np.random.default_rng(world.seed ^ 0xC0FFEE)
-            left = _normal_planes(rng, world.noise_sigma, h, w)
+            left = _normal_f32(rng, world.noise_sigma, (h, w, 3))
             gain_right = world.gain * float(rng.uniform(0.98, 1.02))
-            right = _normal_planes(rng, world.noise_sigma, h, w)
+            right = _normal_f32(rng, world.noise_sigma, (h, w, 3))
             hit = ((world.gain * 1.0, gain_right), (left, right))
             self._noise[(h, w)] = hit
         return hit
@@ -701,10 +716,11 @@ def _render(world: PlantWorld, calib: StereoCalibration, cam: CameraExtrinsics, 
             img = cv2.GaussianBlur(plane, (0, 0), world.blur_sigma_px)
             img *= gains[side]
             img *= temp[c]
-            img += noise[side][c]
-            np.clip(img, 0, 255, out=img)
-            planes.append(img.astype(np.uint8))
-        out.append(cv2.merge(planes))
+            planes.append(img)
+        img = cv2.merge(planes)
+        img += noise[side]
+        np.clip(img, 0, 255, out=img)
+        out.append(img.astype(np.uint8))
         if left:
             assert bg_pts is not None
             depth = bg_depth.astype(np.float32, copy=False)  # our own array (the background's or furniture's)
