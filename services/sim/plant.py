@@ -272,9 +272,12 @@ def sample_tube(spec: TubeSpec, spacing_m: float, seed: int) -> SurfacePoints:
     side /= np.linalg.norm(side, axis=1, keepdims=True)
     up = np.cross(tangent, side)
     ang = np.linspace(0, 2 * np.pi, n_a, endpoint=False, dtype=np.float32)
-    ca, sa = np.cos(ang)[None, :, None], np.sin(ang)[None, :, None]
-    normal = (ca * side[:, None, :] + sa * up[:, None, :]).reshape(-1, 3)
-    xyz = (centre[:, None, :] + spec.radius_m * (ca * side[:, None, :] + sa * up[:, None, :])).reshape(-1, 3)
+    ca, sa = np.cos(ang)[None, :], np.sin(ang)[None, :]
+    # Ring k of the tube at angle a: cos a · side + sin a · up, one coordinate at a time ((n_t, n_a)
+    # each: the same float32 products and sums as broadcasting over a last axis of three, faster).
+    ring = [ca * side[:, k:k + 1] + sa * up[:, k:k + 1] for k in range(3)]
+    normal = cv2.merge(ring).reshape(-1, 3)
+    xyz = cv2.merge([centre[:, k:k + 1] + spec.radius_m * ring[k] for k in range(3)]).reshape(-1, 3)
     rng = np.random.default_rng(seed)
     colour = np.asarray(spec.colour_bgr, np.float32)[None, :] + rng.normal(0, 8.0, (len(xyz), 1)).astype(
         np.float32

@@ -55,7 +55,7 @@ class CameraExtrinsics:
     centre_m: np.ndarray  # (3,)
 
     def to_camera(self, xyz_world: np.ndarray) -> np.ndarray:
-        return ((xyz_world - self.centre_m) @ self.rotation).astype(np.float32)
+        return ((xyz_world - self.centre_m) @ self.rotation).astype(np.float32, copy=False)
 
 
 @dataclass
@@ -607,14 +607,15 @@ class WorldRenderCache:
         stem_top = world.tubes[0].end_m[2]  # tube 0 is the main stem
         lambert = 0.45 + 0.65 * np.abs(pts.normal @ light)
         canopy = 0.72 + 0.28 * np.clip(pts.xyz[:, 2] / max(stem_top, 1e-3), 0, 1)
-        shaded = pts.colour * (lambert * canopy)[:, None]
+        # B, G, R planes (3, N): the same products as colour * factor[:, None], by contiguous rows
+        shaded = pts.colour.T * (lambert * canopy)[None, :]
         textures = self.textures()
         shadows = (_shadow_planes(world, pts, 0.0),
                    _shadow_planes(world, pts, -world.pot_height_m if world.floor_z_m is None else world.floor_z_m))
         if world.leaf_shadow_strength > 0:
-            shaded *= (1.0 - world.leaf_shadow_strength * _leaf_shadows(world, pts))[:, None]
+            shaded *= (1.0 - world.leaf_shadow_strength * _leaf_shadows(world, pts))[None, :]
         furniture = _Furniture(world, pts, textures) if (world.solids or world.pots) else None
-        layers = _SurfaceLayers(pts, np.ascontiguousarray(shaded.T), shadows, furniture)
+        layers = _SurfaceLayers(pts, shaded, shadows, furniture)
         self._layers[key] = layers
         while len(self._layers) > self.heights_kept:
             self._layers.popitem(last=False)
