@@ -17,6 +17,7 @@ for bit the render without it (`tests/unit/test_sim_render_cache.py`).
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import threading
 from collections import OrderedDict
@@ -58,17 +59,71 @@ class CameraExtrinsics:
         return ((xyz_world - self.centre_m) @ self.rotation).astype(np.float32, copy=False)
 
 
-@dataclass
+_LAZY_FIELDS = ("stem_mask", "normals", "edge_mm", "midrib_mm", "points_cam_m")
+
+
 class RenderedPair:
+    """A rendered pair and the left camera's per-pixel ground truth.
+
+    The images, depth and labels (what the sim service sends) are formed with the pair; the rest of
+    the ground truth (`_LAZY_FIELDS`) on first access, all of it at once, from what the render kept
+    for it (the same arrays either way: `tests/unit/test_sim_render_cache.py`). A read-only pair's
+    late fields are read-only too. Thread-safe."""
+
+    FIELDS = ("left_bgr", "right_bgr", "depth_m", "labels", *_LAZY_FIELDS)
+
     left_bgr: np.ndarray  # uint8 (H, W, 3)
     right_bgr: np.ndarray
     depth_m: np.ndarray  # float32 (H, W): true depth of the visible surface (background too)
     labels: np.ndarray  # uint16 (H, W): leaf instance of the visible surface, 0 otherwise
-    stem_mask: np.ndarray  # bool (H, W): stems, petioles, rachises
-    normals: np.ndarray  # float32 (H, W, 3): camera-frame unit normal of the visible surface
-    edge_mm: np.ndarray  # float32 (H, W): distance to the visible leaf's true outline (mm), NaN off leaves
-    midrib_mm: np.ndarray  # float32 (H, W): distance across the visible leaf to its midrib (mm), NaN off leaves
-    points_cam_m: np.ndarray  # float32 (H, W, 3): camera-frame point of the visible surface
+
+    def __init__(self, left_bgr: np.ndarray, right_bgr: np.ndarray, depth_m: np.ndarray, labels: np.ndarray,
+                 stem_mask: np.ndarray | None = None, normals: np.ndarray | None = None,
+                 edge_mm: np.ndarray | None = None, midrib_mm: np.ndarray | None = None,
+                 points_cam_m: np.ndarray | None = None, *,
+                 later: Callable[[], dict[str, np.ndarray]] | None = None) -> None:
+        self.left_bgr, self.right_bgr, self.depth_m, self.labels = left_bgr, right_bgr, depth_m, labels
+        given = {"stem_mask": stem_mask, "normals": normals, "edge_mm": edge_mm, "midrib_mm": midrib_mm,
+                 "points_cam_m": points_cam_m}
+        self._late: dict[str, np.ndarray] = {k: v for k, v in given.items() if v is not None}
+        if later is None and len(self._late) != len(_LAZY_FIELDS):
+            raise ValueError("a RenderedPair needs every field or a `later` that forms the missing ones")
+        self._later = later if len(self._late) != len(_LAZY_FIELDS) else None
+        self._read_only = False
+        self._lock = threading.Lock()
+
+    def _field(self, name: str) -> np.ndarray:
+        if self._later is not None:
+            with self._lock:
+                if self._later is not None:
+                    for key, array in self._later().items():
+                        self._late.setdefault(key, array)
+                        if self._read_only:
+                            self._late[key].flags.writeable = False
+                    self._later = None
+        return self._late[name]
+
+    stem_mask = property(lambda self: self._field("stem_mask"), doc="bool (H, W): stems, petioles, rachises")
+    normals = property(lambda self: self._field("normals"),
+                       doc="float32 (H, W, 3): camera-frame unit normal of the visible surface")
+    edge_mm = property(lambda self: self._field("edge_mm"),
+                       doc="float32 (H, W): distance to the visible leaf's true outline (mm), NaN off leaves")
+    midrib_mm = property(lambda self: self._field("midrib_mm"),
+                         doc="float32 (H, W): distance across the visible leaf to its midrib (mm), NaN off leaves")
+    points_cam_m = property(lambda self: self._field("points_cam_m"),
+                            doc="float32 (H, W, 3): camera-frame point of the visible surface")
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every field by name (forming the late ones)."""
+        return {name: getattr(self, name) for name in self.FIELDS}
+
+    def set_read_only(self) -> None:
+        """Make every array read-only, the late ones too once formed."""
+        with self._lock:
+            self._read_only = True
+            for array in (self.left_bgr, self.right_bgr, self.depth_m, self.labels, *self._late.values()):
+                if array.flags.writeable:
+                    array.flags.writeable = False
 
 
 def camera_for_world(world: PlantWorld) -> CameraExtrinsics:
@@ -511,14 +566,16 @@ def _background(
     for plane in colour:
         plane *= lit
         plane *= 0.9
-    cam_pts = None
-    if want_points:
-        # rays * depth[..., None]: a ray is (u, v, 1) with u by column and v by row, so each product
-        # is a row or column broadcast, and the z is the depth itself (1 · d = d)
-        rays = _camera_rays(calib, cam.rotation, u_offset_px)[0]
-        depth = hits.depth
-        cam_pts = cv2.merge([rays[0, :, 0][None, :] * depth, rays[:, 0, 1][:, None] * depth, depth])
+    cam_pts = _background_points(calib, cam, u_offset_px, hits.depth) if want_points else None
     return colour, hits.depth, cam_pts
+
+
+def _background_points(calib: StereoCalibration, cam: CameraExtrinsics, u_offset_px: float,
+                       depth: np.ndarray) -> np.ndarray:
+    """The camera-frame points `rays * depth[..., None]`: a ray is (u, v, 1) with u by column and v by
+    row, so each product is a row or column broadcast, and the z is the depth itself (1 · d = d)."""
+    rays = _camera_rays(calib, cam.rotation, u_offset_px)[0]
+    return cv2.merge([rays[0, :, 0][None, :] * depth, rays[:, 0, 1][:, None] * depth, depth])
 
 
 @dataclass
@@ -555,9 +612,7 @@ class WorldRenderCache:
         """Keep `pair`, rendered elsewhere of this same world from `camera` (a read-ahead in another
         process: the world is deterministic in its seed), as the last pair; a repeat of that pose
         then returns it."""
-        for array in vars(pair).values():
-            if array.flags.writeable:
-                array.flags.writeable = False
+        pair.set_read_only()
         with self.lock:
             self._last = (_pose_key(calib, camera), pair)
 
@@ -627,10 +682,14 @@ def render_pair(world: PlantWorld, calib: StereoCalibration, camera: CameraExtri
     """Render the rectified pair the calibrated rig sees from `camera` (default: the imaging pose).
 
     With `cache` (made for this same world) the per-world parts are reused and the pair, the same
-    either way, is read-only: a repeat of the cache's last pose returns that same pair."""
+    either way, is read-only: a repeat of the cache's last pose returns that same pair, and its
+    ground truth beyond depth and labels is formed on first access (`RenderedPair`). Without one,
+    every field is formed now (a pair kept long must not keep the render's working arrays)."""
     cam = camera or camera_for_world(world)
     if cache is None:
-        return _render(world, calib, cam, WorldRenderCache(world))  # the caller's own, writable pair
+        pair = _render(world, calib, cam, WorldRenderCache(world))  # the caller's own, writable pair
+        pair.arrays()
+        return pair
     if cache.world is not world:
         raise ValueError("a WorldRenderCache renders only the world it was made for")
     key = _pose_key(calib, cam)
@@ -638,8 +697,7 @@ def render_pair(world: PlantWorld, calib: StereoCalibration, camera: CameraExtri
         if cache._last is not None and cache._last[0] == key:
             return cache._last[1]
         pair = _render(world, calib, cam, cache)
-        for array in vars(pair).values():
-            array.flags.writeable = False
+        pair.set_read_only()
         cache._last = (key, pair)
         return pair
 
@@ -652,7 +710,7 @@ def render_seeded(seed: int, difficulty: str, calib: StereoCalibration, rotation
     hold the receiving process's GIL for a long while)."""
     pair = render_pair(generate_world(seed, difficulty), calib, CameraExtrinsics(rotation, centre_m))
     files = {}
-    for name, array in vars(pair).items():
+    for name, array in pair.arrays().items():
         path = os.path.join(out_dir, f"{name}.npy")
         np.save(path, array)
         files[name] = path
@@ -693,9 +751,13 @@ def _render(world: PlantWorld, calib: StereoCalibration, cam: CameraExtrinsics, 
     temp = np.asarray(world.colour_temperature_bgr, np.float32)
     out: list[np.ndarray] = []
     gt: dict[str, np.ndarray] = {}
+    later = None
     for side, ((shift_m, u_off), buf, side_hits) in enumerate(zip(sides, bufs, hits, strict=True)):
         left = side == 0  # the ground truth is the left camera's: the right one needs its colours only
-        bg_col, bg_depth, bg_pts = _background(calib, cam, u_off, side_hits, textures, shadows, want_points=left)
+        # The left camera's background points are formed with its late ground truth, except that the
+        # furniture replaces some of them.
+        bg_col, bg_depth, bg_pts = _background(calib, cam, u_off, side_hits, textures, shadows,
+                                               want_points=left and furniture is not None)
         bg_normal = None
         if furniture is not None:
             bgr, bg_depth, bg_pts, bg_normal = furniture.cast(calib, cam, u_off, shift_m, cv2.merge(bg_col), bg_depth,
@@ -715,7 +777,7 @@ def _render(world: PlantWorld, calib: StereoCalibration, cam: CameraExtrinsics, 
             _flat(plane)[fg] = value if spec is None else value + spec
             # Lens blur, then sensor: gain, white balance, shot-like noise; the right sensor differs slightly.
             img = cv2.GaussianBlur(plane, (0, 0), world.blur_sigma_px)
-            img *= gains[side]
+            np.multiply(img, gains[side], out=img)
             img *= temp[c]
             planes.append(img)
         img = cv2.merge(planes)
@@ -723,33 +785,47 @@ def _render(world: PlantWorld, calib: StereoCalibration, cam: CameraExtrinsics, 
         np.clip(img, 0, 255, out=img)
         out.append(img.astype(np.uint8))
         if left:
-            assert bg_pts is not None
-            depth = bg_depth.astype(np.float32, copy=False)  # our own array (the background's or furniture's)
+            depth = bg_depth.astype(np.float32, copy=True)
             _flat(depth)[fg] = np.take(cam_xyz[:, 2], won)
             instance = np.take(pts.instance, won).astype(np.uint16)
             labels = np.zeros((h, w), np.uint16)
             _flat(labels)[fg] = instance
-            stem = np.zeros((h, w), bool)
-            _flat(stem)[fg] = np.take(pts.kind, won) == KIND_STEM
-            n_won = np.take(cache.normals_in(cam.rotation, surface), won, axis=0)
-            n_won = np.where((n_won[..., 2:3] > 0), -n_won, n_won)  # face the camera
-            if bg_normal is None:
-                normals = np.zeros((h, w, 3), np.float32)
-                normals[..., 2] = -1.0
-            else:
-                normals = bg_normal.astype(np.float32, copy=False)
-            _flat(normals, 3)[fg] = n_won
-            on_leaf = instance > 0
-            leaf_px, leaf_won = fg[on_leaf], won[on_leaf]
-            edge = np.full((h, w), np.nan, np.float32)
-            _flat(edge)[leaf_px] = np.take(pts.edge_mm, leaf_won)
-            midrib = np.full((h, w), np.nan, np.float32)
-            _flat(midrib)[leaf_px] = np.take(pts.midrib_mm, leaf_won)
-            points = bg_pts.astype(np.float32, copy=False)  # our own array too
-            _flat(points, 3)[fg] = np.take(cam_xyz, won, axis=0)
-            gt.update(depth=depth, labels=labels, stem=stem, normals=normals, edge=edge, midrib=midrib, points=points)
-    return RenderedPair(out[0], out[1], gt["depth"], gt["labels"], gt["stem"], gt["normals"], gt["edge"], gt["midrib"],
-                        gt["points"])
+            later = functools.partial(_late_truth, calib, cam, cache, surface, cam_xyz, fg, won, instance,
+                                      bg_depth, bg_pts, bg_normal)
+            gt.update(depth=depth, labels=labels)
+    return RenderedPair(out[0], out[1], gt["depth"], gt["labels"], later=later)
+
+
+def _late_truth(calib: StereoCalibration, cam: CameraExtrinsics, cache: WorldRenderCache, surface: _SurfaceLayers,
+                cam_xyz: np.ndarray, fg: np.ndarray, won: np.ndarray, instance: np.ndarray, bg_depth: np.ndarray,
+                bg_pts: np.ndarray | None, bg_normal: np.ndarray | None) -> dict[str, np.ndarray]:
+    """The left camera's ground truth beyond depth and labels (`RenderedPair`'s late fields).
+
+    `fg`/`won`: the flat indices of the pixels a plant point wins and those points; `bg_*`: the
+    background's depth, camera points (None: formed here from the depth) and normals (None: -z)."""
+    h, w = calib.height, calib.width
+    pts = surface.pts
+    stem = np.zeros((h, w), bool)
+    _flat(stem)[fg] = np.take(pts.kind, won) == KIND_STEM
+    with cache.lock:  # formed late, possibly while another render of this world runs
+        n_cam = cache.normals_in(cam.rotation, surface)
+    n_won = np.take(n_cam, won, axis=0)
+    n_won = np.where((n_won[..., 2:3] > 0), -n_won, n_won)  # face the camera
+    if bg_normal is None:
+        normals = np.zeros((h, w, 3), np.float32)
+        normals[..., 2] = -1.0
+    else:
+        normals = bg_normal.astype(np.float32, copy=False)  # the furniture's own array
+    _flat(normals, 3)[fg] = n_won
+    on_leaf = instance > 0
+    leaf_px, leaf_won = fg[on_leaf], won[on_leaf]
+    edge = np.full((h, w), np.nan, np.float32)
+    _flat(edge)[leaf_px] = np.take(pts.edge_mm, leaf_won)
+    midrib = np.full((h, w), np.nan, np.float32)
+    _flat(midrib)[leaf_px] = np.take(pts.midrib_mm, leaf_won)
+    points = _background_points(calib, cam, 0.0, bg_depth) if bg_pts is None else bg_pts.astype(np.float32, copy=False)
+    _flat(points, 3)[fg] = np.take(cam_xyz, won, axis=0)
+    return {"stem_mask": stem, "normals": normals, "edge_mm": edge, "midrib_mm": midrib, "points_cam_m": points}
 
 
 def _flat(image: np.ndarray, channels: int = 0) -> np.ndarray:
