@@ -12,6 +12,11 @@ with the camera's height (the sample spacing follows it) and the camera rays onl
 calibration and the camera's rotation. A `WorldRenderCache` keeps them, so a gantry imaging a
 plant again (or a retry) pays only for what its pose changes; a render through the cache is bit
 for bit the render without it (`tests/unit/test_sim_render_cache.py`).
+
+A cold render is kept cheap without changing a bit of it (`tests/unit/test_sim_render_speed.py`):
+images are composed per colour plane and by flat pixel index, the ground textures and shadows are
+built only over the texel box the cameras look up, the soil plane is met only inside the pot's
+image box, and the ground truth the sim service never sends is formed on first access.
 """
 
 from __future__ import annotations
@@ -596,7 +601,8 @@ class WorldRenderCache:
     depend on the camera's height through the sample spacing, so the last `heights_kept` of them
     are kept; the last rendered pair is kept for a repeat of the same pose. Thread-safe: a render
     holds the cache's lock, so a warm-up and a capture of the same world never both compute.
-    About 0.2–0.4 GB per world at 1440×1080 (textures 2×48 MB, the surface samples, the noise).
+    About 0.2–0.3 GB per world at 1440×1080 (the textures over the box seen, ~50 MB at the imaging
+    height; the surface samples; the noise, 37 MB).
     """
 
     def __init__(self, world: PlantWorld, *, heights_kept: int = 2) -> None:
