@@ -28,6 +28,7 @@ import threading
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
@@ -121,6 +122,14 @@ class RenderedPair:
     def arrays(self) -> dict[str, np.ndarray]:
         """Every field by name (forming the late ones)."""
         return {name: getattr(self, name) for name in self.FIELDS}
+
+    def __getstate__(self) -> dict[str, object]:  # pickles as its arrays (the late ones formed)
+        return {"arrays": self.arrays(), "read_only": self._read_only}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(**state["arrays"])  # type: ignore[misc]
+        if state["read_only"]:
+            self.set_read_only()
 
     def set_read_only(self) -> None:
         """Make every array read-only, the late ones too once formed."""

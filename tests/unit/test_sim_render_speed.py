@@ -6,6 +6,7 @@ plain computation it replaces."""
 from __future__ import annotations
 
 import hashlib
+import pickle
 
 import cv2
 import numpy as np
@@ -93,7 +94,7 @@ def test_per_plane_look_ups_and_blur_are_the_bgr_ones() -> None:
     image = (rng.random((300, 400, 3)) * 255).astype(np.float32)
     mx = (rng.random((120, 160)) * 420 - 10).astype(np.float32)
     my = (rng.random((120, 160)) * 320 - 10).astype(np.float32)
-    planes = R._as_planes(cv2.split(image))
+    planes = R._as_planes(tuple(np.ascontiguousarray(image[..., c]) for c in range(3)))
     for border in (cv2.BORDER_REFLECT, cv2.BORDER_CONSTANT):
         bgr = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=border)
         assert np.array_equal(R._sample_planes(planes, mx, my, border), bgr)
@@ -119,3 +120,7 @@ def test_an_uncached_pair_forms_every_field_and_a_cached_one_only_when_asked() -
     for name in FIELDS:
         assert np.array_equal(getattr(pair, name), getattr(own, name), equal_nan=True), name
     assert pair._later is None
+    again = pickle.loads(pickle.dumps(render_pair(world, SMALL, camera_for_world(world), cache=WorldRenderCache(world))))
+    for name in FIELDS:
+        assert np.array_equal(getattr(again, name), getattr(own, name), equal_nan=True), name
+        assert not getattr(again, name).flags.writeable, name
