@@ -22,14 +22,14 @@ from typing import Protocol
 import zenoh
 
 from services.motion.config import MotionSettings
+from services.motion.gantry_claim import DuplicateGantry, GantryClaim, claim_gantry, new_rank
 from services.motion.outbox import OutcomeOutbox
 from services.motion.schemas import EstopResult, MotionStatus
 from shared.budget import LearnedBudget
 from shared.errors import BadInput, DependencyUnavailable, LeafGraspError
 from shared.messages import EstopDeviceStatus, EstopReport, EstopRequest
 from shared.wire import decode, encode
-from shared.zenoh_io.keys import Topic, alive_key
-from shared.zenoh_io.liveliness import alive_keys
+from shared.zenoh_io.keys import Topic
 from shared.zenoh_io.node import ZenohNode
 from shared.zenoh_io.query import get_one
 
@@ -40,14 +40,6 @@ log = logging.getLogger(__name__)
 STATE_PERIOD_S = 0.2
 _IDLE_RECHECK_S = 2.0
 _BACKOFF_INITIAL_S, _BACKOFF_MAX_S = 0.2, 5.0
-_DUPLICATE_CHECK_S = 1.0  # liveliness get round trip is ~1 ms here; a second is generous
-
-
-class DuplicateGantry(LeafGraspError):
-    """Two motion services claim one gantry id."""
-
-    code = "duplicate_gantry"
-    http_status = 409
 
 
 class MotionControl(Protocol):
@@ -68,6 +60,9 @@ class MotionNode:
         self.control = control
         self.outbox = outbox
         self.gantry_id = settings.gantry_id
+        # Taken once per process: a reconnect must not move this instance behind a newer one.
+        self.rank = new_rank()
+        self.claim: GantryClaim | None = None
         self.node = ZenohNode(
             service="motion", gantry_id=settings.gantry_id, endpoint=settings.zenoh_connect,
             declare=self._declare, log=log, http_url=settings.advertised_http_url(),
@@ -89,6 +84,9 @@ class MotionNode:
 
     async def stop(self) -> None:
         await self.node.stop()
+        claim, self.claim = self.claim, None
+        if claim is not None:
+            claim.release()  # after the alive token (the node's stop): nobody sees a gap between them
 
     async def _declare(self, node: ZenohNode) -> None:
         await self._refuse_duplicate(node)
@@ -138,26 +136,18 @@ class MotionNode:
         return self.node.put(self.node.key(Topic.MOTION_ESTOP_RESULT), encode(report))
 
     async def _refuse_duplicate(self, node: ZenohNode) -> None:
-        """Before this node declares anything: another motion service alive under our gantry id
-        means two processes would drive one gantry's key space (e-stops, plans, outcomes). Refuse:
-        tell the service (it exits 2) and raise so that nothing is declared."""
+        """Before this node declares anything: another motion service alive (or starting) under
+        our gantry id means two processes would drive one gantry's key space (e-stops, plans,
+        outcomes). `claim_gantry` settles it even for two that start at the same instant; the
+        loser tells the service (it exits 2) and raises so that nothing is declared."""
         session = node.session
         assert session is not None
-        key = alive_key(self.gantry_id, "motion")
         try:
-            alive = await alive_keys(session, key, timeout_s=_DUPLICATE_CHECK_S)
-        except zenoh.ZError as exc:
-            log.warning("duplicate gantry id check failed (%s); going on", exc)
-            return
-        if key in alive:
-            message = (
-                f"another motion service is already alive as gantry {self.gantry_id!r} "
-                f"(liveliness token {key}); refusing to start a second one: give this gantry "
-                "its own LEAFGRASP_GANTRY_ID or stop the other service"
-            )
-            log.critical("%s", message)
-            self.control.refuse_start(message)
-            raise DuplicateGantry(message)
+            self.claim = await claim_gantry(session, self.gantry_id, self.rank)
+        except DuplicateGantry as exc:
+            log.critical("%s", exc.message)
+            self.control.refuse_start(exc.message)
+            raise
 
     async def _publish_state(self) -> None:
         key = self.node.key(Topic.MOTION_STATE)

@@ -31,6 +31,7 @@ from shared.zenoh_io.keys import (
     Topic,
     alive_key,
     alive_pattern,
+    claim_pattern,
     every_gantry,
     http_key,
     key_for,
@@ -127,8 +128,11 @@ def _gantry_grants(service: str, gantry_id: str) -> list[Grant]:
             Grant(P, k(Topic.MOTION_ESTOP_RESULT)),
             Grant(P, k(Topic.MOTION_STATE)),
             Grant(P, k(Topic.MOTION_OUTCOME)),
-            # Before declaring anything: is another motion service alive under this gantry id?
+            # Before declaring anything: is another motion service alive under this gantry id, or
+            # starting under it now? (its own claim staked first, then everyone's read: `gantry_claim`)
             Grant(Role.WATCH, alive_key(gantry_id, "motion")),
+            Grant(Role.TOKEN, claim_pattern(gantry_id, "motion")),
+            Grant(Role.WATCH, claim_pattern(gantry_id, "motion")),
             Grant(Q, k(Topic.PERCEPTION_CAPTURE)),
             Grant(Q, k(Topic.GRASP_PLAN_REQUEST)),
             Grant(Q, k(Topic.GRASP_OUTCOME)),

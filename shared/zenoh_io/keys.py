@@ -1,7 +1,8 @@
 """The Zenoh key space (DESIGN.md "Zenoh key space"): every key LeafGrasp uses is built here.
 
 Per-gantry keys live under ``leafgrasp/<gantry_id>/`` (`Topic`), site-wide ones under
-``leafgrasp/site/`` (`SiteTopic`); liveliness tokens under ``leafgrasp/<gantry_id>/alive/<service>``.
+``leafgrasp/site/`` (`SiteTopic`); liveliness tokens under ``leafgrasp/<gantry_id>/alive/<service>``,
+and the claims a starting service stakes on its gantry id under ``leafgrasp/<gantry_id>/claim/<service>/<rank>``.
 No other module spells a key.
 """
 
@@ -18,6 +19,8 @@ __all__ = [
     "Topic",
     "alive_key",
     "alive_pattern",
+    "claim_key",
+    "claim_pattern",
     "has_wildcard",
     "key_for",
     "parse_alive_key",
@@ -90,6 +93,17 @@ def alive_pattern(gantry_id: str | None = None, service: str | None = None) -> s
     every service or only of `service`."""
     gantry = "*" if gantry_id is None else _check_gantry(gantry_id)
     return f"{ROOT}/{gantry}/alive/{'*' if service is None else _check_path(service)}"
+
+
+def claim_key(gantry_id: str, service: str, rank: str) -> str:
+    """The liveliness token one starting instance of `service` stakes on `gantry_id`:
+    ``leafgrasp/<g>/claim/<service>/<rank>`` (`rank`: a plain chunk that orders the instances)."""
+    return key_for(gantry_id, f"claim/{_check_path(service)}/{_check_path(rank)}")
+
+
+def claim_pattern(gantry_id: str, service: str) -> str:
+    """Every instance's claim on `gantry_id` for `service`: ``leafgrasp/<g>/claim/<service>/*``."""
+    return f"{ROOT}/{_check_gantry(gantry_id)}/claim/{_check_path(service)}/*"
 
 
 def http_key(gantry_id: str | None, service: str) -> str:
