@@ -116,8 +116,12 @@ async def test_a_refused_outcome_is_dead_lettered_and_holds_back_no_other(
                 # Confirmed rows are gone from the file, the dead letter stays.
                 rows = svc.outbox._db.execute("SELECT outcome_id FROM outbox").fetchall()  # type: ignore[union-attr]
                 assert rows == [("poison",)]
-                await asyncio.sleep(0)  # let the deliverer settle before stop
-                assert refused == svc.outbox.max_refusals  # type: ignore[union-attr]  # never sent again
+                # Never sent again: an outcome emitted now is delivered by a pass of the deliverer
+                # over the whole outbox, which must skip the dead letter.
+                assert svc.outbox is not None
+                await svc.outbox.emit(_outcome("good-3"))
+                await async_wait_for(lambda: "good-3" in stored, 15.0, what="a later outcome delivered")
+                assert refused == svc.outbox.max_refusals
     finally:
         stand_in.close()
 

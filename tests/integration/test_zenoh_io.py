@@ -171,12 +171,15 @@ async def test_closed_subscriber_ends_iteration(zenoh_session: OpenSession) -> N
     sub = AsyncSubscriber(zenoh_session(), key_for("g1", "test/none"))
     seen: list[zenoh.Sample] = []
 
+    consuming = asyncio.Event()
+
     async def consume() -> None:
+        consuming.set()  # no await between this and the iteration's wait: it waits when we wake
         async for sample in sub:
             seen.append(sample)
 
     task = asyncio.create_task(consume(), name="consume")
-    await asyncio.sleep(0)  # let it start waiting
+    await consuming.wait()
     sub.close()
     await asyncio.wait_for(task, 5)
     assert seen == []

@@ -16,6 +16,7 @@ from services.ops.config import OpsSettings
 from services.ops.relay import parse_sse
 from shared.http import running_server
 from shared.zenoh_io.access import credentials_path, generate_credentials
+from tests.support.wait import async_wait_for
 
 pytestmark = pytest.mark.anyio
 
@@ -98,9 +99,12 @@ async def test_page_and_vendored_scripts_are_served(ops) -> None:  # noqa: ANN00
     assert not any(p.startswith("/ui/") for p in spec["paths"])  # page fragments are not the API
 
 
-async def _read_events(client: httpx.AsyncClient, last_id: int | None, until_id: int) -> list[tuple[int, str]]:
+async def _read_events(
+    client: httpx.AsyncClient, last_id: int | None, until_id: int, got: list[tuple[int, str]] | None = None
+) -> list[tuple[int, str]]:
+    """The events read (also appended to `got` as they come, for a caller that waits on them)."""
     headers = {} if last_id is None else {"Last-Event-ID": str(last_id)}
-    got: list[tuple[int, str]] = []
+    got = [] if got is None else got
     async with client.stream("GET", "/v1/events", headers=headers) as reply:
         assert reply.status_code == 200 and reply.headers["content-type"].startswith("text/event-stream")
         async for event in parse_sse(reply.aiter_lines()):
@@ -116,8 +120,10 @@ async def test_the_merged_stream_resumes_after_the_last_event_id(ops) -> None:  
     hub = service.view.events
     published = [hub.publish("cycle", {"gantry_id": "g1", "n": i}).id for i in range(5)]
     # A client that saw up to the second event gets exactly the rest, in order, then live ones.
-    reader = asyncio.create_task(_read_events(client, published[1], published[-1] + 1))
-    await asyncio.sleep(0)
+    seen: list[tuple[int, str]] = []
+    reader = asyncio.create_task(_read_events(client, published[1], published[-1] + 1, seen))
+    # The replay read first: the next event is then published while the client is connected (live).
+    await async_wait_for(lambda: len(seen) >= 3 or reader.done(), 10.0, "the replayed events read")
     late = hub.publish("job", {"gantry_id": "g2"}).id
     got = await asyncio.wait_for(reader, 10)
     assert [i for i, _ in got] == [*published[2:], late]
