@@ -335,7 +335,7 @@ class SimTwin:
             return  # read ahead already (this view was a retry)
         if self._reader_pool is None:
             self._reader_pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                                    initializer=_reader_init)
+                                                    initializer=_reader_init, initargs=(os.getpid(),))
         started = time.perf_counter()
         out_dir = tempfile.mkdtemp(prefix="leafgrasp-read-ahead-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
         future = self._reader_pool.submit(render_seeded, nxt.seed, nxt.world.difficulty, calib,
@@ -406,11 +406,28 @@ class SimTwin:
 _READ_AHEAD_WAIT_S = 120.0  # a stuck worker must not hold a view for ever (its caller's wait ends first)
 
 
-def _reader_init() -> None:
-    """The read-ahead process: below the cycle's own processes, one thread (the sim's budget)."""
+_PARENT_CHECK_S = 0.5
+
+
+def _reader_init(sim_pid: int) -> None:
+    """The read-ahead process: below the cycle's own processes, one thread (the sim's budget), and
+    gone within `_PARENT_CHECK_S` of the sim (`sim_pid`: given, not read here, since a sim that
+    ended while this process was still importing is no longer its parent by now)."""
     with contextlib.suppress(OSError):
         os.nice(10)
     apply_thread_budget(1)
+    threading.Thread(target=_exit_with_parent, args=(sim_pid,), name="read-ahead parent watch",
+                     daemon=True).start()
+
+
+def _exit_with_parent(parent_pid: int) -> None:
+    # A pool worker holds both ends of its own task queue, so it never sees the sim go: a sim that
+    # ends before its pool's manager thread has told the worker (SIGKILL, or uvicorn re-raising
+    # SIGTERM at exit) left it waiting for ever, an orphan holding ~200 MB and the sim's stdout
+    # (a supervisor's log pipe, which then never reached end of file).
+    while os.getppid() == parent_pid:
+        time.sleep(_PARENT_CHECK_S)
+    os._exit(0)
 
 
 def encode_view(view: CameraView, *, include_truth: bool = False) -> bytes:

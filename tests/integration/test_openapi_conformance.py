@@ -113,12 +113,6 @@ def _run_operation(
     return sent
 
 
-# Once in three full-suite runs the garbage collector finds a file (mode 'rb') left open by one of
-# ~700 generated requests while this test runs, and the suite's warnings-as-errors turns that into a
-# failure after every schemathesis check has passed. Which route leaks it is not found yet (a
-# multipart spool or a static file response are the suspects): tolerated here, listed in the closing
-# note as work to do, so that it does not fail the conformance verdict this test gives.
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_schemathesis_finds_no_undocumented_status_and_no_500_on_any_service(
     tmp_path: Path, zenoh_router: str, small_scenes: list[Any]
 ) -> None:
