@@ -27,7 +27,7 @@ from services.sim.outcome import find_target, tool_pose_local
 from shared.errors import BadInput, Conflict, DependencyUnavailable, DeviceTimeout
 from shared.machine import kinematics as kin
 from shared.plan import Grasp, GraspPlan, GraspScores
-from shared.protocols.grbl import FEED_HOLD, MachineState
+from shared.protocols.grbl import FEED_HOLD, STATUS_QUERY, MachineState
 from shared.scene import CameraPose
 from tests.support.wait import async_wait_for
 
@@ -267,8 +267,12 @@ async def test_estop_mid_job_holds_the_gantry_and_drops_torque_fast(twin: SimTwi
         behind = await svc.jobs.get(queued.job_id)
         assert behind.status == "failed" and "e-stop" in (behind.reason or "")
         await async_wait_for(lambda: twin.gantry.state == MachineState.HOLD, 2.0, "gantry held")
-        position = twin.gantry.position()
-        await asyncio.sleep(0.2)
+        position, held_at = twin.gantry.position(), time.monotonic()
+
+        def reports_while_held() -> int:  # the driver's status polls the emulator answered since
+            return sum(t > held_at for t in twin.gantry.snapshot_stats().realtime_at.get(STATUS_QUERY[0], []))
+
+        await async_wait_for(lambda: reports_while_held() >= 2, 5.0, "two status reports while held")
         assert twin.gantry.position() == position  # it stays where it stopped
         assert twin.servo.read_field("torque_enable") == 0
         assert svc.state().estopped
