@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, Field
 
+from services.perception.leaflet_split import NotchSplitParams, split_at_notches
 from shared.errors import ModelError
 from shared.onnx_session import open_onnx_session
 
@@ -83,6 +84,14 @@ class SegmentationConfig(BaseModel):
                                         "are one leaf (0: off)")
     merge_max_step_share: float = Field(0.15, ge=0, le=1, description="...at most this share of that boundary "
                                         "may be a depth step")
+    notch_split: bool = Field(False, description=(
+        "split an instance where its outline pinches in from two sides (overlapping leaflets of a "
+        "compound leaf, level and alike: services/perception/leaflet_split.py)"))
+    notch_close_m: float = Field(0.003, ge=0, description="notch split: closing radius over the serration teeth")
+    notch_min_depth_m: float = Field(0.0025, gt=0, description="notch split: a notch at least this deep counts")
+    notch_max_cut_ratio: float = Field(2.5, gt=0, description="notch split: the cut at most this share of the "
+                                       "two notches' summed depth")
+    notch_min_piece_cm2: float = Field(1.5, gt=0, description="notch split: both pieces at least this large")
     learned_model_dir: Path | None = Field(None, description="learned backend: folder with model.onnx and "
                                            "manifest.json (None: the shipped leaf_seg_model)")
     learned_leaf_logit: float = Field(0.0, description="learned backend: leaf where the leaf logit is above this")
@@ -290,6 +299,8 @@ class ClassicalSegmenter(Segmenter):
         markers[~leafy] = 0
         if cfg.merge_boundary_share > 0:
             markers = _merge_fragments(markers, jump, cfg.merge_boundary_share, cfg.merge_max_step_share)
+        if cfg.notch_split:
+            markers = self._split_notches(markers, depth, fx, typical_z)
         labels, count = self._finalise(markers, depth, fx, cfg.min_leaf_area_cm2)
         labels = labels.astype(np.uint16)
         if cfg.stem_claim_radius > 0:
@@ -300,6 +311,35 @@ class ClassicalSegmenter(Segmenter):
         full = _upscale_labels(labels, (w, h))
         stem_full = _upscale_labels(stem.astype(np.uint8), (w, h)).astype(bool)
         return Segmentation(full, stem_full, {i: 1.0 for i in range(1, count + 1)}, labels, cfg.scale)
+
+    def _split_notches(self, markers: np.ndarray, depth: np.ndarray, fx: float, typical_z: float) -> np.ndarray:
+        """Each instance split at its notches, lengths scaled by its own median depth."""
+        cfg = self.config
+        ids = markers.ravel()
+        n = int(ids.max()) + 1
+        if n <= 1:
+            return markers
+        known = np.isfinite(depth).ravel() & (ids > 0)
+        counts = np.bincount(ids, minlength=n)
+        params: dict[int, NotchSplitParams] = {}
+        z_by_id = np.full(n, typical_z)
+        if known.any():
+            # The median per instance, by sorting once on (id, depth).
+            kid, kz = ids[known], depth.ravel()[known]
+            order = np.lexsort((kz, kid))
+            kid, kz = kid[order], kz[order]
+            first = np.searchsorted(kid, np.arange(n), side="left")
+            last = np.searchsorted(kid, np.arange(n), side="right")
+            have = last > first
+            z_by_id[have] = kz[(first[have] + last[have] - 1) // 2]
+        for leaf_id in range(1, n):
+            px_per_m = fx / max(float(z_by_id[leaf_id]), 1e-3)
+            min_piece = int(cfg.notch_min_piece_cm2 * 1e-4 * px_per_m**2)
+            if counts[leaf_id] < 2 * min_piece:
+                continue
+            params[leaf_id] = NotchSplitParams(cfg.notch_close_m * px_per_m, cfg.notch_min_depth_m * px_per_m,
+                                               cfg.notch_max_cut_ratio, min_piece)
+        return split_at_notches(markers, params)
 
     @staticmethod
     def _claim_unlabelled(stem: np.ndarray, unlabelled: np.ndarray, max_radius_px: float, lab: np.ndarray,
