@@ -84,13 +84,23 @@ class SegmentationConfig(BaseModel):
                                         "are one leaf (0: off)")
     merge_max_step_share: float = Field(0.15, ge=0, le=1, description="...at most this share of that boundary "
                                         "may be a depth step")
+    # Overlapping leaflets of a compound leaf, level and alike, make one instance (the compound twin's
+    # blocked grasps, issue 10). Values chosen on perception-tuning scenes 25000-25011 (compound) and
+    # 25000-25005 (crowded, tilted_nopose): compound recall 0.716 -> 0.741 at the same precision,
+    # crowded 0.743 -> 0.754, tilted_nopose unchanged. Off: on the validation twins it loses a scene on
+    # compound and one on crowded (BENCHMARKS.md, "Leaflets of one compound leaf").
     notch_split: bool = Field(False, description=(
         "split an instance where its outline pinches in from two sides (overlapping leaflets of a "
-        "compound leaf, level and alike: services/perception/leaflet_split.py)"))
+        "compound leaf: services/perception/leaflet_split.py)"))
     notch_close_m: float = Field(0.003, ge=0, description="notch split: closing radius over the serration teeth")
-    notch_min_depth_m: float = Field(0.0025, gt=0, description="notch split: a notch at least this deep counts")
-    notch_max_cut_ratio: float = Field(2.5, gt=0, description="notch split: the cut at most this share of the "
+    notch_min_depth_m: float = Field(0.0015, gt=0, description="notch split: a notch at least this deep counts")
+    notch_max_cut_ratio: float = Field(4.0, gt=0, description="notch split: the cut at most this many times the "
                                        "two notches' summed depth")
+    notch_max_cut_m: float = Field(0.025, gt=0, description="notch split: no cut longer than this (about the widest "
+                                   "leaflet: a longer cut runs across a simple leaf or a texture fragment)")
+    notch_min_piece_solidity: float = Field(0.9, ge=0, le=1, description="notch split: both pieces at least this "
+                                            "convex (area over hull area, teeth closed over): leaflet-shaped, "
+                                            "not a fragment of a textured leaf")
     notch_min_piece_cm2: float = Field(1.5, gt=0, description="notch split: both pieces at least this large")
     learned_model_dir: Path | None = Field(None, description="learned backend: folder with model.onnx and "
                                            "manifest.json (None: the shipped leaf_seg_model)")
@@ -313,32 +323,29 @@ class ClassicalSegmenter(Segmenter):
         return Segmentation(full, stem_full, {i: 1.0 for i in range(1, count + 1)}, labels, cfg.scale)
 
     def _split_notches(self, markers: np.ndarray, depth: np.ndarray, fx: float, typical_z: float) -> np.ndarray:
-        """Each instance split at its notches, lengths scaled by its own median depth."""
+        """Each instance split at its notches, lengths scaled by its own mean depth."""
         cfg = self.config
         ids = markers.ravel()
         n = int(ids.max()) + 1
         if n <= 1:
             return markers
-        known = np.isfinite(depth).ravel() & (ids > 0)
+        z = depth.ravel()
+        known = np.isfinite(z)
         counts = np.bincount(ids, minlength=n)
+        # Each instance's mean depth scales its lengths (as _finalise measures its area).
+        zsum = np.bincount(ids[known], weights=z[known], minlength=n)
+        zcnt = np.bincount(ids[known], minlength=n)
+        z_by_id = np.where(zcnt > 0, zsum / np.maximum(zcnt, 1), typical_z)
         params: dict[int, NotchSplitParams] = {}
-        z_by_id = np.full(n, typical_z)
-        if known.any():
-            # The median per instance, by sorting once on (id, depth).
-            kid, kz = ids[known], depth.ravel()[known]
-            order = np.lexsort((kz, kid))
-            kid, kz = kid[order], kz[order]
-            first = np.searchsorted(kid, np.arange(n), side="left")
-            last = np.searchsorted(kid, np.arange(n), side="right")
-            have = last > first
-            z_by_id[have] = kz[(first[have] + last[have] - 1) // 2]
         for leaf_id in range(1, n):
             px_per_m = fx / max(float(z_by_id[leaf_id]), 1e-3)
             min_piece = int(cfg.notch_min_piece_cm2 * 1e-4 * px_per_m**2)
             if counts[leaf_id] < 2 * min_piece:
                 continue
             params[leaf_id] = NotchSplitParams(cfg.notch_close_m * px_per_m, cfg.notch_min_depth_m * px_per_m,
-                                               cfg.notch_max_cut_ratio, min_piece)
+                                               cfg.notch_max_cut_ratio, min_piece,
+                                               max_cut_px=cfg.notch_max_cut_m * px_per_m,
+                                               min_piece_solidity=cfg.notch_min_piece_solidity)
         return split_at_notches(markers, params)
 
     @staticmethod

@@ -73,3 +73,48 @@ def test_a_wide_neck_is_no_notch_and_other_instances_are_kept():
     assert (out[0:10, 0:10] == 1).all()
     # Instances it is not asked about stay whole.
     assert (split_at_notches(labels, {1: PARAMS}) == labels).all()
+
+
+def test_no_cut_longer_than_a_leaflet_and_no_ragged_pieces():
+    from dataclasses import replace
+
+    mask = two_discs_and_a_neck(16)
+    # The neck's cut is 16 px long: a cap below it leaves the instance whole.
+    assert (split_at_notches(mask, {1: replace(PARAMS, max_cut_px=12.0)}) == mask).all()
+    assert len(np.unique(split_at_notches(mask, {1: replace(PARAMS, max_cut_px=40.0)}))) == 3
+    # A disc and a ragged blob (a texture fragment of a leaf: a comb of 6-px teeth no closing fills)
+    # joined by a neck: the ragged piece is not leaf-shaped, so with the solidity test it stays whole.
+    ragged = mask.copy()
+    ragged[:, 125:] = 0
+    ragged[20:100, 130:210] = 1
+    for x in range(136, 210, 14):
+        ragged[20:80, x : x + 7] = 0
+    assert len(np.unique(split_at_notches(ragged, {1: PARAMS}))) == 3
+    out = split_at_notches(ragged, {1: replace(PARAMS, min_piece_solidity=0.9)})
+    assert (out == ragged).all()
+
+
+def test_the_classical_segmenter_splits_two_level_leaflets_only_when_asked():
+    from services.perception.segmentation import ClassicalSegmenter, SegmentationConfig
+
+    # Two same-coloured ovate leaflets side by side, crossing at their bases, on soil, all at 0.3 m:
+    # no depth step and no neck the seeds see, only the notches of their union.
+    h, w = 540, 720
+    img = np.empty((h, w, 3), np.uint8)
+    img[:] = (40, 60, 90)
+    a, b = np.zeros((h, w), np.uint8), np.zeros((h, w), np.uint8)
+    cv2.ellipse(a, (330, 300), (110, 42), -55, 0, 360, 1, -1)
+    cv2.ellipse(b, (390, 300), (110, 42), 55, 0, 360, 1, -1)
+    img[(a | b) > 0] = (60, 150, 70)
+    depth = np.full((h, w), 0.3, np.float32)
+    fx = 1300.0  # the generator's camera: 1.7 px a mm at the working scale
+    plain = ClassicalSegmenter(SegmentationConfig(backend="classical")).segment(img, depth, fx)
+    split = ClassicalSegmenter(SegmentationConfig(backend="classical", notch_split=True)).segment(img, depth, fx)
+    assert int(plain.labels.max()) == 1
+    assert int(split.labels.max()) == 2
+    # What only one leaflet covers is mostly one instance, and the two are different instances.
+    only_a = split.labels[(a > 0) & (b == 0)]
+    only_b = split.labels[(b > 0) & (a == 0)]
+    id_a, id_b = np.bincount(only_a).argmax(), np.bincount(only_b).argmax()
+    assert id_a > 0 and id_b > 0 and id_a != id_b
+    assert (only_a == id_a).mean() > 0.85 and (only_b == id_b).mean() > 0.85
