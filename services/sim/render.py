@@ -485,17 +485,26 @@ def _pot_window(world: PlantWorld, calib: StereoCalibration, cam: CameraExtrinsi
     """The image box that holds every pixel whose ray meets the soil plane within the pot's rim
     (None: no such pixel). The rim's square projects to a convex quadrilateral around the rim's
     ellipse; two pixels of margin keep float32 ray round-off (far below a pixel) out of it."""
-    h, w = calib.height, calib.width
     reach = world.pot_radius_m + 0.008
     origin = (cam.centre_m + cam.rotation[:, 0] * baseline_x_m).astype(np.float64)
     corners = np.array([[x, y, 0.0] for x in (-reach, reach) for y in (-reach, reach)])
-    c = (corners - origin) @ cam.rotation.astype(np.float64)
-    if (c[:, 2] <= 1e-3).any():
+    return _image_box(corners, origin, cam.rotation.astype(np.float64), calib, u_offset_px,
+                      near_m=1e-3, margin_px=2)
+
+
+def _image_box(corners: np.ndarray, origin: np.ndarray, rot: np.ndarray, calib: StereoCalibration,
+               u_offset_px: float, *, near_m: float, margin_px: int) -> tuple[slice, slice] | None:
+    """The image box (rows, columns) around the projections of world `corners` seen from `origin`
+    with camera rotation `rot`, `margin_px` wider on each side; the whole image when a corner lies
+    within `near_m` of the camera plane or behind it, None when the box misses the image."""
+    h, w = calib.height, calib.width
+    c = (corners - origin) @ rot
+    if (c[:, 2] <= near_m).any():
         return slice(0, h), slice(0, w)
     u = calib.fx * c[:, 0] / c[:, 2] + calib.cx + u_offset_px
     v = calib.fy * c[:, 1] / c[:, 2] + calib.cy
-    c0, c1 = max(int(np.floor(u.min())) - 2, 0), min(int(np.ceil(u.max())) + 3, w)
-    r0, r1 = max(int(np.floor(v.min())) - 2, 0), min(int(np.ceil(v.max())) + 3, h)
+    c0, c1 = max(int(np.floor(u.min())) - margin_px, 0), min(int(np.ceil(u.max())) + margin_px + 1, w)
+    r0, r1 = max(int(np.floor(v.min())) - margin_px, 0), min(int(np.ceil(v.max())) + margin_px + 1, h)
     return None if c0 >= c1 or r0 >= r1 else (slice(r0, r1), slice(c0, c1))
 
 
@@ -955,14 +964,7 @@ class _Furniture:
 
         def roi(lo: np.ndarray, hi: np.ndarray) -> tuple[slice, slice] | None:
             corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-            c = (corners - origin) @ rot
-            if (c[:, 2] <= 0.02).any():
-                return slice(0, h), slice(0, w)
-            u = calib.fx * c[:, 0] / c[:, 2] + calib.cx + u_offset_px
-            v = calib.fy * c[:, 1] / c[:, 2] + calib.cy
-            c0, c1 = max(int(np.floor(u.min())) - 1, 0), min(int(np.ceil(u.max())) + 2, w)
-            r0, r1 = max(int(np.floor(v.min())) - 1, 0), min(int(np.ceil(v.max())) + 2, h)
-            return None if c0 >= c1 or r0 >= r1 else (slice(r0, r1), slice(c0, c1))
+            return _image_box(corners, origin, rot, calib, u_offset_px, near_m=0.02, margin_px=1)
 
         def rays(win: tuple[slice, slice]) -> tuple[np.ndarray, np.ndarray]:
             cam_rays = np.empty((win[0].stop - win[0].start, win[1].stop - win[1].start, 3))
