@@ -25,6 +25,7 @@ import zenoh
 from services.motion.gantry_claim import DuplicateGantry, GantryClaim, claim_gantry, new_rank
 from shared.zenoh_io.keys import alive_key, claim_pattern
 from tests.integration.conftest import REPO_ROOT, RouterProcess, free_port
+from tests.support.procs import stop_processes
 from tests.support.wait import async_wait_for, wait_for
 
 pytestmark = pytest.mark.timeout(240)
@@ -158,15 +159,7 @@ def test_two_motion_processes_started_together_leave_one_running(tmp_path: Path)
     finally:
         if router.proc is not None and router.proc.poll() is None:
             os.kill(router.proc.pid, signal.SIGCONT)
-        for p in procs:
-            if p.poll() is None:
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
+        stop_processes(procs)
         router.kill()
 
 

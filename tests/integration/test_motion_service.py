@@ -32,6 +32,7 @@ from shared.zenoh_io.keys import Topic, alive_key, alive_pattern, key_for
 from shared.zenoh_io.liveliness import Discovery
 from shared.zenoh_io.pubsub import AsyncSubscriber
 from shared.zenoh_io.query import QueryRequest, declare_queryable
+from tests.support.procs import stop_processes
 from tests.support.wait import async_wait_for
 from tests.unit.test_motion_jobs import (
     FAST,
@@ -426,14 +427,8 @@ def test_python_m_services_sim_and_motion_start_from_the_environment(tmp_path: P
             assert r.status_code == 200 and r.json()["homed"], r.text
             assert http.get(f"http://127.0.0.1:{sim_port}/v1/world").json()["gantry"]["homed"]
     finally:
-        for p in reversed(procs):
-            p.send_signal(signal.SIGTERM)
+        stop_processes(procs)
         for p in procs:
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
             if p.stderr is not None:
                 p.stderr.close()
     # uvicorn re-raises SIGTERM after its graceful shutdown, so -15 is a clean exit here.
