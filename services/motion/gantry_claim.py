@@ -34,6 +34,7 @@ import zenoh
 
 from shared.errors import LeafGraspError
 from shared.zenoh_io.keys import alive_key, claim_key, claim_pattern
+from shared.zenoh_io.liveliness import alive_keys
 
 __all__ = ["DuplicateGantry", "GantryClaim", "claim_gantry", "new_rank"]
 
@@ -80,14 +81,6 @@ class GantryClaim:
             log.debug("claim %s not undeclared: %s", self.key, exc)
 
 
-async def _alive(session: zenoh.Session, key: str) -> list[str]:
-    def run() -> list[str]:
-        replies = session.liveliness().get(key, timeout=QUERY_TIMEOUT_S)
-        return sorted({str(r.ok.key_expr) for r in replies if r.ok is not None})
-
-    return await asyncio.to_thread(run)
-
-
 async def claim_gantry(
     session: zenoh.Session, gantry_id: str, rank: str, *, settle_s: float = SETTLE_S, poll_s: float = POLL_S
 ) -> GantryClaim:
@@ -101,8 +94,8 @@ async def claim_gantry(
         while True:
             problem: str | None = None
             try:
-                alive = await _alive(session, alive_key(gantry_id, SERVICE))
-                claims = await _alive(session, claim_pattern(gantry_id, SERVICE))
+                alive = await alive_keys(session, alive_key(gantry_id, SERVICE), timeout_s=QUERY_TIMEOUT_S)
+                claims = await alive_keys(session, claim_pattern(gantry_id, SERVICE), timeout_s=QUERY_TIMEOUT_S)
             except zenoh.ZError as exc:
                 problem = f"liveliness query failed: {exc}"
             else:
