@@ -26,8 +26,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from services.sim.greenhouse import Greenhouse, GreenhouseConfig
 from services.sim.scenes import DEFAULT_CALIBRATION
 from shared.machine import kinematics as kin
@@ -35,13 +33,6 @@ from shared.machine.limits import MachinePose
 from shared.threads import apply_thread_budget
 
 __all__ = ["main", "run_benchmark"]
-
-
-def _imaging_pose(cal: kin.MotionCalibration, x_m: float, y_m: float, z_m: float, height_m: float) -> MachinePose:
-    """The machine pose that puts the camera `height_m` above (x, y, z) (as motion's job runner does)."""
-    c0 = kin.camera_pose_in_gantry(cal, MachinePose(0.0, 0.0, 0.0))[:3, 3]
-    mm = (np.array([x_m, y_m, z_m + height_m]) - c0) * 1000.0
-    return MachinePose(float(mm[0]), float(mm[1]), float(mm[2]))
 
 
 def _timed(call: object) -> tuple[float, float]:
@@ -57,7 +48,7 @@ def run_benchmark(plants: int, height_m: float, difficulty: str = "mixed", scale
     cal = greenhouse.motion_calibration
     rows: dict[str, list[tuple[float, float]]] = {"cold": [], "warm": [], "repeat": []}
     for plant in greenhouse.bed()[:plants]:
-        pose = _imaging_pose(cal, plant.x_m, plant.y_m, plant.z_m, height_m)
+        pose = kin.imaging_pose(cal, plant.x_m, plant.y_m, plant.z_m, height_m)
         moved = MachinePose(pose.x_mm + 7.0, pose.y_mm - 5.0, pose.z_mm)
         rows["cold"].append(_timed(lambda pose=pose: greenhouse.render(pose)))
         rows["warm"].append(_timed(lambda moved=moved: greenhouse.render(moved)))

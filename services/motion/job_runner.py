@@ -127,10 +127,7 @@ class DeviceGate:
 
 def imaging_pose(cal: kin.MotionCalibration, plant: BedPlant, height_m: float) -> MachinePose:
     """The machine pose that puts the camera `height_m` above the plant's soil centre (yaw 0)."""
-    c0 = kin.camera_pose_in_gantry(cal, MachinePose(0.0, 0.0, 0.0))[:3, 3]
-    target = np.array([plant.x_m, plant.y_m, plant.z_m + height_m])
-    mm = (target - c0) * 1000.0
-    return MachinePose(float(mm[0]), float(mm[1]), float(mm[2]))
+    return kin.imaging_pose(cal, plant.x_m, plant.y_m, plant.z_m, height_m)
 
 
 def camera_pose_message(cal: kin.MotionCalibration, machine: MachinePose) -> CameraPose:

@@ -12,16 +12,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import multiprocessing
 import os
 import secrets
-import shutil
-import tempfile
 import threading
 import time
 import uuid
 from collections.abc import Callable
-from concurrent.futures import Future, ProcessPoolExecutor
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated, Literal
@@ -36,12 +32,11 @@ from services.sim.config import SimSettings
 from services.sim.grbl_emulator import GrblEmulator, GrblEmulatorConfig
 from services.sim.greenhouse import CameraView, Greenhouse, GreenhouseConfig, machine_pose_from_axes
 from services.sim.outcome import GraspAttempt, GraspWorld, OutcomeConfig, WorldXM430
-from services.sim.render import load_pair, render_seeded
+from services.sim.read_ahead import ReadAhead
 from shared.errors import DependencyUnavailable
 from shared.http import new_registry, require_token, service_app
 from shared.machine.bed import BedPlant
 from shared.messages import StereoFrameInfo
-from shared.threads import apply_thread_budget
 from shared.wire import EncodedImage, encode
 
 __all__ = [
@@ -189,9 +184,17 @@ class SimTwin:
         self._started = False
         self._warm_stop = threading.Event()
         self._warmers: list[threading.Thread] = []
-        self._reader_pool: ProcessPoolExecutor | None = None
-        self._pending: tuple[str, Future[dict[str, str]], Callable[[Future[dict[str, str]]], None]] | None = None
+        self.read_ahead = self._new_read_ahead()
+        self.gantry.on_heading(self._gantry_heading)
         self._replug_timers: dict[str, threading.Timer] = {}
+
+    def _new_read_ahead(self) -> ReadAhead | None:
+        cfg = self.settings
+        return ReadAhead(self.greenhouse, imaging_height_m=cfg.imaging_height_m) if cfg.read_ahead else None
+
+    def _gantry_heading(self, target: dict[str, float], homing: bool) -> None:
+        if self.read_ahead is not None:
+            self.read_ahead.gantry_heading(target, homing=homing)
 
     def start(self) -> SimTwin:
         if self._started:
@@ -228,9 +231,9 @@ class SimTwin:
             timer.cancel()
         self._replug_timers = {}
         self._join_warmers()
-        pool, self._reader_pool = self._reader_pool, None
-        if pool is not None:
-            pool.shutdown(wait=False, cancel_futures=True)
+        if self.read_ahead is not None:
+            self.read_ahead.close()
+            self.read_ahead = self._new_read_ahead()  # idle until used: a restarted twin reads ahead again
         for link, target in self._links:
             _unlink_if_ours(link, target)
         self._links = []
@@ -306,72 +309,16 @@ class SimTwin:
         """The stereo pair at the gantry's current pose (blocking, CPU heavy on a plant's first view)."""
         started = time.perf_counter()
         position = self.gantry.position()
-        if self._pending is not None:
-            self._wait_read_ahead(self.greenhouse.plant_in_view(
+        if self.read_ahead is not None and self.read_ahead.busy:
+            self.read_ahead.wait_for(self.greenhouse.plant_in_view(
                 self.greenhouse.camera_pose_g(machine_pose_from_axes(position))).plant_id)
         view = self.greenhouse.render(position)
-        self.metrics.renders.observe(time.perf_counter() - started)
-        if self.settings.read_ahead:
-            self._read_ahead(view)
+        elapsed_s = time.perf_counter() - started
+        self.metrics.renders.observe(elapsed_s)
+        log.info("sim camera: %s pair in %.3f s", view.plant.plant_id, elapsed_s)
+        if self.read_ahead is not None:
+            self.read_ahead.after_view(view)
         return view
-
-    def _read_ahead(self, view: CameraView) -> None:
-        """Render the next plant of the bed from the same height and wrist pose while the gantry
-        works on this one: a job visiting the bed in order then finds each plant's pair ready (its
-        first view costs a full render otherwise). It runs in a worker process at low priority,
-        not a thread: a render thread here held the GIL long enough that the XM430 emulator's
-        status packets missed the gripper's 50 ms reply timeout (measured in the load runs)."""
-        nxt = self.greenhouse.next_plant(view.plant)
-        if nxt is None or self._pending is not None:
-            return
-        pose = self.greenhouse.pose_over(view.machine, view.plant, nxt)
-        cam_g = self.greenhouse.camera_pose_g(pose)
-        if self.greenhouse.plant_in_view(cam_g).plant_id != nxt.plant_id:
-            return
-        camera = self.greenhouse.extrinsics(cam_g, nxt)
-        calib = self.greenhouse.calibration
-        cache = self.greenhouse.render_cache(nxt)
-        if cache.has_pose(calib, camera):
-            return  # read ahead already (this view was a retry)
-        if self._reader_pool is None:
-            self._reader_pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                                    initializer=_reader_init, initargs=(os.getpid(),))
-        started = time.perf_counter()
-        out_dir = tempfile.mkdtemp(prefix="leafgrasp-read-ahead-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
-        future = self._reader_pool.submit(render_seeded, nxt.seed, nxt.world.difficulty, calib,
-                                          camera.rotation, camera.centre_m, out_dir)
-        stored = threading.Lock()
-
-        def finish(f: Future[dict[str, str]]) -> None:
-            """Store the pair once (from the pool's callback or from a view that waited for it)."""
-            if not stored.acquire(blocking=False):
-                return
-            if self._pending is not None and self._pending[1] is f:
-                self._pending = None
-            try:
-                if f.cancelled():
-                    return
-                exc = f.exception()
-                if exc is not None:  # an optimisation: the real view renders anyway
-                    log.warning("sim read-ahead of %s failed: %r", nxt.plant_id, exc)
-                    return
-                cache.offer(calib, camera, load_pair(f.result()))
-            finally:
-                shutil.rmtree(out_dir, ignore_errors=True)
-            log.info("sim read-ahead: %s ready in %.2f s", nxt.plant_id, time.perf_counter() - started)
-
-        self._pending = (nxt.plant_id, future, finish)
-        future.add_done_callback(finish)
-
-    def _wait_read_ahead(self, plant_id: str) -> None:
-        """A view of the plant being read ahead waits for that render rather than doing it twice."""
-        pending = self._pending
-        if pending is not None and pending[0] == plant_id:
-            _, future, finish = pending
-            with contextlib.suppress(Exception):  # failed, cancelled or stuck: the view renders itself
-                future.result(timeout=_READ_AHEAD_WAIT_S)
-            if future.done():
-                finish(future)
 
     def world_state(self, *, attempts_limit: int = 200) -> WorldState:
         """Emulator states and the grasp log (blocking: asks the emulator threads)."""
@@ -401,33 +348,6 @@ class SimTwin:
         self._warm_in_background()
         log.info("sim bed reset: seed %d, %d grasp attempt(s) cleared", seed, cleared)
         return ResetResult(bed_seed=seed, attempts_cleared=cleared)
-
-
-_READ_AHEAD_WAIT_S = 120.0  # a stuck worker must not hold a view for ever (its caller's wait ends first)
-
-
-_PARENT_CHECK_S = 0.5
-
-
-def _reader_init(sim_pid: int) -> None:
-    """The read-ahead process: below the cycle's own processes, one thread (the sim's budget), and
-    gone within `_PARENT_CHECK_S` of the sim (`sim_pid`: given, not read here, since a sim that
-    ended while this process was still importing is no longer its parent by now)."""
-    with contextlib.suppress(OSError):
-        os.nice(10)
-    apply_thread_budget(1)
-    threading.Thread(target=_exit_with_parent, args=(sim_pid,), name="read-ahead parent watch",
-                     daemon=True).start()
-
-
-def _exit_with_parent(parent_pid: int) -> None:
-    # A pool worker holds both ends of its own task queue, so it never sees the sim go: a sim that
-    # ends before its pool's manager thread has told the worker (SIGKILL, or uvicorn re-raising
-    # SIGTERM at exit) left it waiting for ever, an orphan holding ~200 MB and the sim's stdout
-    # (a supervisor's log pipe, which then never reached end of file).
-    while os.getppid() == parent_pid:
-        time.sleep(_PARENT_CHECK_S)
-    os._exit(0)
 
 
 def encode_view(view: CameraView, *, include_truth: bool = False) -> bytes:

@@ -17,7 +17,7 @@ import math
 import re
 import time
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Self
 
@@ -117,6 +117,7 @@ class GrblEmulator(PtyEmulator):
         self._resets = 0
         self._drop_oks = 0
         self._status_muted = False
+        self._heading_listeners: list[Callable[[dict[str, float], bool], None]] = []
         self._power_on(first=True)
 
     def start(self) -> Self:
@@ -124,6 +125,20 @@ class GrblEmulator(PtyEmulator):
             super().start()
             self._call(self._send_banner)
         return self
+
+    def on_heading(self, listener: Callable[[dict[str, float], bool], None]) -> None:
+        """Call `listener(target, homing)` for each move the planner accepts (its end position, by
+        axis letter) and each homing cycle started (the home position): on the emulator's thread,
+        so it must return at once (the sim's camera reads ahead the view there)."""
+        self._call(lambda: self._heading_listeners.append(listener))
+
+    def _tell_heading(self, target: list[float], *, homing: bool) -> None:
+        axes = dict(zip(self._axes, target, strict=True))
+        for listener in self._heading_listeners:
+            try:
+                listener(axes, homing)
+            except Exception:  # a listener's bug must not stop the controller
+                log.exception("grbl emulator: heading listener failed")
 
     # ---- test hooks (each runs on the emulator thread) -------------------------------------
 
@@ -518,6 +533,7 @@ class GrblEmulator(PtyEmulator):
                 return
             self._state = MachineState.HOME
             self._homing_until = now + self.config.homing_duration_s
+            self._tell_heading([self.config.home_position.get(a, 0.0) for a in self._axes], homing=True)
         elif line == "$X":
             if state == MachineState.ALARM:
                 self._state = MachineState.IDLE
@@ -591,6 +607,7 @@ class GrblEmulator(PtyEmulator):
             self._start_block(block, now)
         else:
             self._planner.append(block)
+        self._tell_heading(target, homing=False)
 
     def _gcode(self, line: str, now: float) -> None:
         words = self._words(line)

@@ -7,6 +7,7 @@ addresses and paths differ between a laptop and a compose network).
 
 from __future__ import annotations
 
+import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -116,9 +117,12 @@ def _gantry_env(layout: StackLayout, index: int) -> dict[str, dict[str, str]]:
     def creds(service: str) -> dict[str, str]:
         return {"LEAFGRASP_ZENOH_CREDENTIALS": str(layout.zenoh_credentials(service, gid))}
 
+    # The sim's camera reads ahead the views motion will take: from motion's imaging height.
+    imaging_height = {**os.environ, **layout.extra_env}.get("LEAFGRASP_MOTION_IMAGING_HEIGHT_M")
+    sim_extra = {} if imaging_height is None else {"LEAFGRASP_SIM_IMAGING_HEIGHT_M": imaging_height}
     return {
         "sim": {**common, "LEAFGRASP_SIM_HTTP_PORT": str(ports.sim), "LEAFGRASP_SIM_GANTRY_LINK": gantry_link,
-                "LEAFGRASP_SIM_GRIPPER_LINK": gripper_link, "LEAFGRASP_SIM_BED_SEED": str(index)},
+                "LEAFGRASP_SIM_GRIPPER_LINK": gripper_link, "LEAFGRASP_SIM_BED_SEED": str(index), **sim_extra},
         "perception": {**common, "LEAFGRASP_PERCEPTION_HTTP_PORT": str(ports.perception),
                        "LEAFGRASP_PERCEPTION_CAMERA": "sim",
                        "LEAFGRASP_PERCEPTION_SIM_URL": f"http://{layout.host}:{ports.sim}", **creds("perception")},

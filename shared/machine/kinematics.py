@@ -40,6 +40,7 @@ __all__ = [
     "wrist_rotation",
     "tool_pose_in_gantry",
     "camera_pose_in_gantry",
+    "imaging_pose",
     "machine_pose_for_tool",
     "transform_point",
     "grasp_targets",
@@ -160,6 +161,14 @@ def camera_pose_in_gantry(cal: MotionCalibration, machine: MachinePose) -> np.nd
     """4×4 pose of the camera in G when the machine is at `machine` (the imaging pose)."""
     pose: np.ndarray = tool_pose_in_gantry(cal, machine) @ cal.camera_to_tool.as_matrix()
     return pose
+
+
+def imaging_pose(cal: MotionCalibration, x_m: float, y_m: float, soil_z_m: float, height_m: float) -> MachinePose:
+    """The machine pose that puts the camera `height_m` above the soil point (x, y, soil_z), yaw 0:
+    where a job images a plant from (motion's job runner; the sim reads ahead the same pose)."""
+    c0 = camera_pose_in_gantry(cal, MachinePose(0.0, 0.0, 0.0))[:3, 3]
+    mm = (np.array([x_m, y_m, soil_z_m + height_m]) - c0) * 1000.0
+    return MachinePose(float(mm[0]), float(mm[1]), float(mm[2]))
 
 
 def transform_point(pose: np.ndarray, point: Sequence[float] | np.ndarray) -> np.ndarray:

@@ -3,8 +3,11 @@ read-ahead of the next plant makes that plant's view a cache hit."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
+import serial
 
 from services.sim.greenhouse import Greenhouse, GreenhouseConfig
 from services.sim.plant import generate_world
@@ -58,9 +61,8 @@ def test_a_repeated_pose_is_the_same_read_only_pair_and_a_cache_keeps_to_its_wor
 def _imaging_pose(greenhouse: Greenhouse, plant_id: str, height_m: float) -> MachinePose:
     """As motion's job runner computes it, each axis then as the controller reports it (3 decimals)."""
     plant = greenhouse.plant(plant_id)
-    c0 = kin.camera_pose_in_gantry(greenhouse.motion_calibration, MachinePose(0.0, 0.0, 0.0))[:3, 3]
-    mm = (np.array([plant.x_m, plant.y_m, plant.z_m + height_m]) - c0) * 1000.0
-    return MachinePose(*(float(f"{v:.3f}") for v in mm))
+    pose = kin.imaging_pose(greenhouse.motion_calibration, plant.x_m, plant.y_m, plant.z_m, height_m)
+    return MachinePose(*(float(f"{v:.3f}") for v in (pose.x_mm, pose.y_mm, pose.z_mm)))
 
 
 def test_a_read_ahead_of_the_next_plant_is_the_view_a_job_then_takes() -> None:
@@ -93,7 +95,7 @@ def test_the_twin_reads_the_next_plant_ahead_in_another_process_and_its_next_vie
         assert nxt is not None
         cache = twin.greenhouse.render_cache(nxt)
         wait_for(lambda: cache._last is not None, 120.0, f"the read-ahead of {nxt.plant_id}")
-        assert twin._pending is None
+        assert twin.read_ahead is not None and not twin.read_ahead.busy
         predicted = twin.greenhouse.pose_over(first.machine, first.plant, nxt)
         view = twin.greenhouse.render(predicted)
         assert view.plant.plant_id == nxt.plant_id
@@ -101,3 +103,54 @@ def test_the_twin_reads_the_next_plant_ahead_in_another_process_and_its_next_vie
         # ... and bit for bit what this process renders of that world from that pose
         _same(view.pair, render_pair(nxt.world, twin.greenhouse.calibration,
                                      twin.greenhouse.extrinsics(view.camera_pose_g, nxt)))
+
+
+def _send(ser: serial.Serial, line: str) -> None:
+    """One line to the controller, and its `ok` (status and banner lines skipped)."""
+    ser.write(line.encode() + b"\n")
+    deadline = time.monotonic() + 30.0
+    while time.monotonic() < deadline:
+        reply = ser.readline().strip()
+        if reply == b"ok":
+            return
+        assert not reply.startswith((b"error", b"ALARM")), (line, reply)
+    raise AssertionError(f"no ok for {line!r}")
+
+
+def test_homing_and_a_move_to_a_plant_read_its_view_ahead_and_the_capture_there_is_that_pair(tmp_path) -> None:
+    from services.sim.app import SimTwin
+    from services.sim.config import SimSettings
+    from tests.support.wait import wait_for
+
+    settings = SimSettings(data_dir=tmp_path, homing_duration_s=0.05, render_scale=0.25, imaging_height_m=0.5)
+    with SimTwin(settings) as twin, serial.Serial(twin.gantry.port, timeout=0.1) as ser:
+        gh, read_ahead = twin.greenhouse, twin.read_ahead
+        assert read_ahead is not None
+        first = gh.plant("A01")
+        _send(ser, "$H")  # a job starts by homing: the bed's first plant, from the imaging height
+        home_view = _imaging_pose(gh, "A01", 0.5)
+        wait_for(lambda: gh.render_cache(first).has_pose(gh.calibration, _extrinsics(gh, home_view)), 120.0,
+                 "the read-ahead of A01 on homing")
+        # a move the controller accepts, to another plant's imaging pose: read ahead while it travels
+        target = _imaging_pose(gh, "A03", 0.5)
+        _send(ser, f"G90 G1 X{target.x_mm:.3f} Y{target.y_mm:.3f} Z{target.z_mm:.3f} F30000")
+        third = gh.plant("A03")
+        wait_for(lambda: gh.render_cache(third).has_pose(gh.calibration, _extrinsics(gh, target)), 120.0,
+                 "the read-ahead of A03 on the move there")
+        ready = gh.render_cache(third)._last
+        wait_for(lambda: twin.gantry.state.value == "Idle", 30.0, "the move's end")
+        view = twin.render_current()
+        assert view.plant.plant_id == "A03" and ready is not None and view.pair is ready[1]
+        # the grasp's moves over the plant just imaged, and moves to other heights, are not imaging moves
+        def axes(pose: MachinePose) -> dict[str, float]:
+            return {"X": pose.x_mm, "Y": pose.y_mm, "Z": pose.z_mm, "A": 0.0}
+
+        nxt = _imaging_pose(gh, "A04", 0.5)
+        assert read_ahead.imaging_view(axes(nxt)) == (gh.plant("A04"), nxt)
+        assert read_ahead.imaging_view(axes(_imaging_pose(gh, "A04", 0.3))) is None
+        assert read_ahead.imaging_view(axes(MachinePose(target.x_mm + 20.0, target.y_mm, target.z_mm))) is None
+
+
+def _extrinsics(gh: Greenhouse, machine: MachinePose) -> CameraExtrinsics:
+    cam_g = gh.camera_pose_g(machine)
+    return gh.extrinsics(cam_g, gh.plant_in_view(cam_g))
