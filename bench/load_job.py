@@ -1,9 +1,9 @@
 """One `leafgrasp up` and a 4-plant job over HTTP (the load runs of BENCHMARKS.md "Reliability — load").
 
-    python -m bench.load_job RUNROOT       # prints one JSON line: readiness, the job, its cycles
+    python -m bench.load_job RUNROOT [A03,B02,A01]   # prints one JSON line: readiness, the job, its cycles
 
 Starts the stack as a user would, waits for perception, grasp and motion to be ready, submits
-``POST /v1/jobs`` for the bed's first four plants, polls it to its end, reads perception's frame
+``POST /v1/jobs`` for the bed's first four plants (or the plants given, in that order), polls it to its end, reads perception's frame
 budget, and stops the stack with Ctrl-C's signal. Run it beside a CPU hog (`bench/load_runs.sh`).
 """
 
@@ -46,7 +46,8 @@ def main(argv: list[str] | None = None) -> int:
                 time.sleep(0.5)
             result["ready_s"] = round(time.monotonic() - started, 1)
             bed = client.get("http://127.0.0.1:8103/v1/bed").json()["plants"]
-            job = client.post("http://127.0.0.1:8103/v1/jobs", json={"plants": [p["plant_id"] for p in bed[:4]]}).json()
+            plants = args[1].split(",") if len(args) > 1 else [p["plant_id"] for p in bed[:4]]
+            job = client.post("http://127.0.0.1:8103/v1/jobs", json={"plants": plants}).json()
             submitted = time.monotonic()
             while job["status"] not in ("done", "failed", "cancelled") and time.monotonic() - submitted < _JOB_S:
                 time.sleep(1.0)

@@ -6,9 +6,12 @@ the pair is rendered in a low-priority worker process while the gantry is still 
 
 - **after each view**, the bed's next plant from the same height and wrist pose (a job visiting
   the bed in order);
-- **on each move the controller accepts** whose end puts the camera over another plant at a height
-  views are taken from (the imaging height a job images from, `imaging_height_m`, or one a view
-  was captured at), that pose — the move's G-code target, exactly where the emulator will stop;
+- **on each move the controller accepts** whose end puts the camera where views are taken from,
+  relative to another plant than the one imaged last (straight above its soil centre at
+  `imaging_height_m`, a job's imaging pose, or where a view was captured relative to its plant),
+  that pose: the move's G-code target, exactly where the emulator will stop. A job streams its
+  paths as many short segments, so only a segment ending at such a station counts: a render of a
+  pose passed on the way would take the worker's one slot and the cache's last pair for nothing;
 - **on homing**, the bed's first plant from `imaging_height_m` (a job starts by homing).
 
 One render at a time: a prediction made while another is being rendered is dropped (the capture
@@ -30,6 +33,8 @@ import time
 from collections.abc import Callable, Mapping
 from concurrent.futures import Future, ProcessPoolExecutor
 
+import numpy as np
+
 from services.sim.greenhouse import CameraView, Greenhouse, SimPlant, machine_pose_from_axes
 from services.sim.render import load_pair, render_seeded
 from shared.machine.kinematics import imaging_pose
@@ -43,8 +48,13 @@ log = logging.getLogger(__name__)
 
 _WAIT_S = 120.0  # a stuck worker must not hold a view for ever (its caller's wait ends first)
 _PARENT_CHECK_S = 0.5
-_HEIGHT_MATCH_M = 0.0005  # a move ending within this of a view height is an imaging move
-_HEIGHTS_KEPT = 8
+_STATION_MATCH_M = 0.0005  # a move ending within this of a station (and at its wrist angles) is an imaging move
+_STATION_MATCH_DEG = 0.01
+_STATIONS_KEPT = 8
+
+# Where views are taken from, relative to a plant: the camera's offset from its soil centre (m) and
+# the wrist's angles (A, B, C, degrees).
+_Station = tuple[float, float, float, float, float, float]
 
 _Files = dict[str, str]
 
@@ -67,7 +77,7 @@ class ReadAhead:
         self._pool: ProcessPoolExecutor | None = None
         self._pending: _Pending | None = None
         self._last_plant_id: str | None = None  # the plant of the last view captured
-        self._view_heights_m: list[float] = [] if imaging_height_m is None else [imaging_height_m]
+        self._stations: list[_Station] = [] if imaging_height_m is None else [(0.0, 0.0, imaging_height_m, 0.0, 0.0, 0.0)]
         self._heading: tuple[dict[str, float], bool] | None = None
         self._heading_ready = threading.Condition(self._lock)
         self._heading_thread: threading.Thread | None = None
@@ -77,11 +87,11 @@ class ReadAhead:
 
     def after_view(self, view: CameraView) -> None:
         """The bed's next plant, from where this view was taken (offset by the bed's spacing)."""
-        height_m = float(view.camera_pose_g[2, 3]) - view.plant.z_m
+        station = _station(view.camera_pose_g, view.plant, view.machine)
         with self._lock:
             self._last_plant_id = view.plant.plant_id
-            if all(abs(height_m - h) > _HEIGHT_MATCH_M for h in self._view_heights_m):
-                self._view_heights_m = [*self._view_heights_m, height_m][-_HEIGHTS_KEPT:]
+            if not any(_same_station(station, s) for s in self._stations):
+                self._stations = [*self._stations, station][-_STATIONS_KEPT:]
         nxt = self.greenhouse.next_plant(view.plant)
         if nxt is not None:
             self._start(nxt, self.greenhouse.pose_over(view.machine, view.plant, nxt), "next in the bed")
@@ -131,18 +141,18 @@ class ReadAhead:
             self._start(seen[0], seen[1], "the gantry's target")
 
     def imaging_view(self, target: Mapping[str, float]) -> tuple[SimPlant, MachinePose] | None:
-        """The plant and pose a move to `target` will image, if it is an imaging move: the camera
-        over another plant than the one imaged last (a move over that one is the grasp's approach or
-        retreat), at a height views are taken from."""
+        """The plant and pose a move to `target` will image, if it is an imaging move: the camera at
+        a station of another plant than the one imaged last (a move over that one is the grasp's
+        approach or retreat)."""
         gh = self.greenhouse
         pose = machine_pose_from_axes(target)
         cam_g = gh.camera_pose_g(pose)
         plant = gh.plant_in_view(cam_g)
-        height_m = float(cam_g[2, 3]) - plant.z_m
+        station = _station(cam_g, plant, pose)
         with self._lock:
-            heights = list(self._view_heights_m)
+            stations = list(self._stations)
             last = self._last_plant_id
-        if plant.plant_id != last and any(abs(height_m - h) <= _HEIGHT_MATCH_M for h in heights):
+        if plant.plant_id != last and any(_same_station(station, s) for s in stations):
             return plant, pose
         return None
 
@@ -224,6 +234,16 @@ class ReadAhead:
             with contextlib.suppress(Exception):
                 process.terminate()
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _station(camera_pose_g: np.ndarray, plant: SimPlant, machine: MachinePose) -> _Station:
+    x, y, z = (float(v) for v in camera_pose_g[:3, 3])
+    return (x - plant.x_m, y - plant.y_m, z - plant.z_m, machine.a_deg, machine.b_deg, machine.c_deg)
+
+
+def _same_station(a: _Station, b: _Station) -> bool:
+    return all(abs(u - v) <= _STATION_MATCH_M for u, v in zip(a[:3], b[:3], strict=True)) and all(
+        abs(u - v) <= _STATION_MATCH_DEG for u, v in zip(a[3:], b[3:], strict=True))
 
 
 def _worker_init(sim_pid: int) -> None:

@@ -148,6 +148,11 @@ def test_homing_and_a_move_to_a_plant_read_its_view_ahead_and_the_capture_there_
         nxt = _imaging_pose(gh, "A04", 0.5)
         assert read_ahead.imaging_view(axes(nxt)) == (gh.plant("A04"), nxt)
         assert read_ahead.imaging_view(axes(_imaging_pose(gh, "A04", 0.3))) is None
+        # ... nor the segments a path to A04 is streamed in (the imaging height, off its centre or
+        # with the wrist still turning): rendering those would take the worker and the cache's last pair
+        for segment in (axes(MachinePose(nxt.x_mm - 60.0, nxt.y_mm + 7.0, nxt.z_mm)), {**axes(nxt), "A": -3.9}):
+            assert gh.plant_in_view(gh.camera_pose_g(MachinePose.from_axes(segment))).plant_id == "A04"
+            assert read_ahead.imaging_view(segment) is None
         assert read_ahead.imaging_view(axes(MachinePose(target.x_mm + 20.0, target.y_mm, target.z_mm))) is None
 
 
