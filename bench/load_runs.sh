@@ -9,13 +9,13 @@ out=${OUT:-runs/load}
 mkdir -p "$out"
 wrap=()
 if [ "${NETNS:-0}" = 1 ]; then wrap=(unshare -n sh -c 'ip link set lo up && exec "$@"' sh); fi
-for i in 1 2 3 4 5; do
+for i in $(seq 1 "${RUNS:-5}"); do
   python3 -c 'while True: pass' & hog=$!
   "${wrap[@]}" ./scripts/demo.sh --root "$out/demo_stack_$i" --out "$out/demo_$i" > "$out/demo_$i.log" 2>&1; rc=$?
   kill "$hog"; wait "$hog" 2>/dev/null
   echo "demo $i rc=$rc: $(grep -E '^job .*: ' "$out/demo_$i.log" | tail -1)" >> "$out/summary.txt"
 done
-for i in 1 2 3 4 5; do
+for i in $(seq 1 "${RUNS:-5}"); do
   python3 -c 'while True: pass' & hog=$!
   "${wrap[@]}" .venv/bin/python -m bench.load_job "$out/up_$i" >> "$out/up.jsonl" 2> "$out/up_$i.err"; rc=$?
   kill "$hog"; wait "$hog" 2>/dev/null

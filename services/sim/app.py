@@ -209,6 +209,8 @@ class SimTwin:
             self._links.append((link, target))
         self._started = True
         self._warm_in_background()
+        if self.read_ahead is not None:
+            self.read_ahead.first_in_bed("at start")
         log.info("sim twin: gantry on %s, gripper on %s", *(str(link) for link, _ in self._links))
         return self
 
@@ -346,6 +348,8 @@ class SimTwin:
         seed = self.greenhouse.reset(bed_seed)
         self.world.clear()
         self._warm_in_background()
+        if self.read_ahead is not None:
+            self.read_ahead.first_in_bed("after a bed reset")
         log.info("sim bed reset: seed %d, %d grasp attempt(s) cleared", seed, cleared)
         return ResetResult(bed_seed=seed, attempts_cleared=cleared)
 

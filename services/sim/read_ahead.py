@@ -12,7 +12,9 @@ the pair is rendered in a low-priority worker process while the gantry is still 
   that pose: the move's G-code target, exactly where the emulator will stop. A job streams its
   paths as many short segments, so only a segment ending at such a station counts: a render of a
   pose passed on the way would take the worker's one slot and the cache's last pair for nothing;
-- **on homing**, the bed's first plant from `imaging_height_m` (a job starts by homing).
+- **at the twin's start, after a bed reset and on homing**, the bed's first plant from
+  `imaging_height_m` (a job starts with it, by homing; under load the worker's start and one render
+  take longer than homing and the first travel, so waiting for the homing was too late).
 
 One render at a time: a prediction made while another is being rendered is dropped (the capture
 then renders it itself, as without a read-ahead). A view of a plant being read ahead waits for
@@ -123,18 +125,22 @@ class ReadAhead:
             except Exception:  # an optimisation: the capture renders anyway
                 log.exception("sim read-ahead: could not judge the gantry's target %s", target)
 
-    def _predict_from_heading(self, target: dict[str, float], homing: bool) -> None:
+    def first_in_bed(self, why: str) -> None:
+        """The bed's first plant, from the imaging height."""
         gh = self.greenhouse
+        plants = gh.plants()
+        if self.imaging_height_m is None or not plants:
+            return
+        order = {p.plant_id: i for i, p in enumerate(gh.config.bed.plants)}
+        first = min(plants, key=lambda p: order.get(p.plant_id, len(order)))
+        pose = imaging_pose(gh.motion_calibration, first.x_m, first.y_m, first.z_m, self.imaging_height_m)
+        # as the controller will hold it: each axis to the 3 decimals motion sends
+        pose = MachinePose(*(float(format_number(v)) for v in (pose.x_mm, pose.y_mm, pose.z_mm)))
+        self._start(first, pose, f"first in the bed, {why}")
+
+    def _predict_from_heading(self, target: dict[str, float], homing: bool) -> None:
         if homing:
-            plants = gh.plants()
-            if self.imaging_height_m is None or not plants:
-                return
-            order = {p.plant_id: i for i, p in enumerate(gh.config.bed.plants)}
-            first = min(plants, key=lambda p: order.get(p.plant_id, len(order)))
-            pose = imaging_pose(gh.motion_calibration, first.x_m, first.y_m, first.z_m, self.imaging_height_m)
-            # as the controller will hold it: each axis to the 3 decimals motion sends
-            pose = MachinePose(*(float(format_number(v)) for v in (pose.x_mm, pose.y_mm, pose.z_mm)))
-            self._start(first, pose, "first in the bed, on homing")
+            self.first_in_bed("on homing")
             return
         seen = self.imaging_view(target)
         if seen is not None:

@@ -117,7 +117,8 @@ def _send(ser: serial.Serial, line: str) -> None:
     raise AssertionError(f"no ok for {line!r}")
 
 
-def test_homing_and_a_move_to_a_plant_read_its_view_ahead_and_the_capture_there_is_that_pair(tmp_path) -> None:
+def test_the_start_a_bed_reset_and_a_move_to_a_plant_read_its_view_ahead_and_the_capture_there_is_that_pair(
+        tmp_path) -> None:
     from services.sim.app import SimTwin
     from services.sim.config import SimSettings
     from tests.support.wait import wait_for
@@ -126,11 +127,16 @@ def test_homing_and_a_move_to_a_plant_read_its_view_ahead_and_the_capture_there_
     with SimTwin(settings) as twin, serial.Serial(twin.gantry.port, timeout=0.1) as ser:
         gh, read_ahead = twin.greenhouse, twin.read_ahead
         assert read_ahead is not None
-        first = gh.plant("A01")
-        _send(ser, "$H")  # a job starts by homing: the bed's first plant, from the imaging height
-        home_view = _imaging_pose(gh, "A01", 0.5)
-        wait_for(lambda: gh.render_cache(first).has_pose(gh.calibration, _extrinsics(gh, home_view)), 120.0,
-                 "the read-ahead of A01 on homing")
+
+        def first_view_ready() -> bool:  # the bed's first plant from the imaging height
+            return gh.render_cache(gh.plant("A01")).has_pose(gh.calibration, _extrinsics(gh, _imaging_pose(gh, "A01", 0.5)))
+
+        wait_for(first_view_ready, 120.0, "the read-ahead of A01 at the twin's start")
+        old_world = gh.plant("A01").world
+        twin.reset(bed_seed=11)  # new plants: their first view is read ahead again
+        assert gh.plant("A01").world is not old_world and not first_view_ready()
+        wait_for(first_view_ready, 120.0, "the read-ahead of the new A01 after the reset")
+        _send(ser, "$H")  # a job starts by homing (the view is ready: nothing more to render)
         # a move the controller accepts, to another plant's imaging pose: read ahead while it travels
         target = _imaging_pose(gh, "A03", 0.5)
         _send(ser, f"G90 G1 X{target.x_mm:.3f} Y{target.y_mm:.3f} Z{target.z_mm:.3f} F30000")
