@@ -35,8 +35,8 @@ import numpy as np
 
 from shared.calibration import StereoCalibration
 
-__all__ = ["CorridorRule", "CorridorCheck", "FingerRule", "VerticalEstimate", "check_corridor", "check_fingers",
-           "closing_axis", "estimate_vertical"]
+__all__ = ["CorridorRule", "CorridorCheck", "Descent", "FingerRule", "VerticalEstimate", "check_corridor",
+           "check_fingers", "closing_axis", "estimate_vertical", "finger_low_m"]
 
 VerticalSource = Literal["pose", "ground_plane", "camera_axis"]
 
@@ -102,57 +102,134 @@ class _Above:
     labels: np.ndarray  # (N,) each pixel's leaf label
 
 
-def _points_above(point_m: np.ndarray, down_cam: np.ndarray, depth_m: np.ndarray, labels: np.ndarray,
-                  calib: StereoCalibration, radius_m: float, height_m: float, low_m: float,
-                  only: np.ndarray | None) -> tuple[_Above, np.ndarray] | None:
-    """Every pixel the depth map knows within `radius_m` of the vertical through the point and
-    between `low_m` and `height_m` above it; with the unit vertical. None when there is none."""
-    down = np.asarray(down_cam, np.float64)
-    down = down / np.linalg.norm(down)
-    p = np.asarray(point_m, np.float64)
-    # The cylinder's image bounds: its axis from the point up to the approach height, widened by
-    # the radius at the nearest depth along it.
-    axis = np.array([p - down * t for t in np.linspace(0.0, height_m, 9)])
-    axis = axis[axis[:, 2] > 0.02]
-    if len(axis) == 0:
-        return None
-    uv = _project(axis, calib)
-    r_px = radius_m * calib.fx / float(axis[:, 2].min())
-    h, w = depth_m.shape
-    x0 = int(max(0, np.floor(uv[:, 0].min() - r_px)))
-    x1 = int(min(w, np.ceil(uv[:, 0].max() + r_px) + 1))
-    y0 = int(max(0, np.floor(uv[:, 1].min() - r_px)))
-    y1 = int(min(h, np.ceil(uv[:, 1].max() + r_px) + 1))
-    if x0 >= x1 or y0 >= y1:
-        return None
-    if only is not None:
-        vv, uu = np.nonzero(only[y0:y1, x0:x1])  # a few pixels (stems): gather them straight away
-    else:
+_Box = tuple[int, int, int, int]  # x0, x1, y0, y1: the image's columns [x0, x1), rows [y0, y1)
+
+
+def _nonzero(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """np.nonzero of a 2D mask (rows, then columns, in row-major order) from one flat pass: a third
+    of np.nonzero's time on a strided crop, the same int64 indices."""
+    flat = np.flatnonzero(mask)
+    rows, cols = np.divmod(flat, mask.shape[1])
+    return rows, cols
+
+
+class Descent:
+    """The vertical line from a point up to the approach height, and what its checks share.
+
+    Each check (`check_corridor`, `check_fingers`, each with and without `only`) looks at the
+    known depth in a box around this line's image, the box as wide as its radius. Built once per
+    candidate, the line's projection is computed once, and after `reserve(radius, low)` the height
+    band over the widest box is too: a narrower check's box lies inside it (the same line, a smaller
+    radius), and its band is a slice of the wide one (the heights are per-pixel arithmetic, so
+    equal bits wherever the box is cut). Pixels are gathered from each check's own box in the same
+    row-major order as before, so everything measured on them is what it was without the cache.
+    """
+
+    def __init__(self, point_m: np.ndarray, down_cam: np.ndarray, depth_m: np.ndarray, calib: StereoCalibration,
+                 height_m: float) -> None:
+        down = np.asarray(down_cam, np.float64)
+        self.down = down / np.linalg.norm(down)
+        self.p = np.asarray(point_m, np.float64)
+        self.depth_m, self.calib, self.height_m = depth_m, calib, height_m
+        # The cylinder's image bounds: its axis from the point up to the approach height, widened
+        # by the radius at the nearest depth along it.
+        axis = np.array([self.p - self.down * t for t in np.linspace(0.0, height_m, 9)])
+        axis = axis[axis[:, 2] > 0.02]
+        self._uv = _project(axis, calib) if len(axis) else None
+        self._z_near_m = float(axis[:, 2].min()) if len(axis) else 0.0
+        self._bands: list[tuple[_Box, float, np.ndarray]] = []  # (box, low, band mask over it)
+        self._masks: list[tuple[np.ndarray, _Box, np.ndarray, np.ndarray]] = []  # (only, box, rows, cols)
+
+    def box(self, radius_m: float) -> _Box | None:
+        """The image box that holds the cylinder of `radius_m` around the line; None off the image."""
+        if self._uv is None:
+            return None
+        uv, calib = self._uv, self.calib
+        r_px = radius_m * calib.fx / self._z_near_m
+        h, w = self.depth_m.shape
+        x0 = int(max(0, np.floor(uv[:, 0].min() - r_px)))
+        x1 = int(min(w, np.ceil(uv[:, 0].max() + r_px) + 1))
+        y0 = int(max(0, np.floor(uv[:, 1].min() - r_px)))
+        y1 = int(min(h, np.ceil(uv[:, 1].max() + r_px) + 1))
+        if x0 >= x1 or y0 >= y1:
+            return None
+        return x0, x1, y0, y1
+
+    def reserve(self, radius_m: float, low_m: float) -> None:
+        """Compute the height band for `low_m` over the box of `radius_m` now, for the checks to slice."""
+        box = self.box(radius_m)
+        if box is not None:
+            self._band(box, low_m)
+
+    def _band(self, box: _Box, low_m: float) -> np.ndarray:
+        """Bool over `box`: the known-depth pixels whose height above the point lies within a hair
+        (1 nm, far above float64 rounding) of (low_m, height_m]."""
+        x0, x1, y0, y1 = box
+        for (bx0, bx1, by0, by1), low, band in self._bands:
+            if low == low_m and bx0 <= x0 and x1 <= bx1 and by0 <= y0 and y1 <= by1:
+                return band[y0 - by0: y1 - by0, x0 - bx0: x1 - bx0]
+        calib, p, down = self.calib, self.p, self.down
         # Most of the box is known depth: its height along the vertical is computed over the whole
-        # box without gathering, and only pixels within a hair (1 nm, far above float64 rounding)
-        # of the band are gathered and measured exactly as below.
-        zb = depth_m[y0:y1, x0:x1].astype(np.float64)
+        # box without gathering; only the band is gathered and measured exactly (`gather`).
+        zb = self.depth_m[y0:y1, x0:x1].astype(np.float64)
         above_b = (((np.arange(x0, x1) - calib.cx)[None, :] * zb / calib.fx - p[0]) * -down[0]
                    - ((np.arange(y0, y1) - calib.cy)[:, None] * zb / calib.fy - p[1]) * down[1]
                    - (zb - p[2]) * down[2])
-        vv, uu = np.nonzero((above_b > low_m - 1e-9) & (above_b <= height_m + 1e-9))  # NaN: False
-    zk = depth_m[y0:y1, x0:x1][vv, uu].astype(np.float64)
-    known = np.isfinite(zk) & (zk > 0)
-    if not known.any():
-        return None
-    vv, uu, zk = vv[known], uu[known], zk[known]
-    d = np.stack([(uu + x0 - calib.cx) * zk / calib.fx, (vv + y0 - calib.cy) * zk / calib.fy, zk], axis=1) - p
-    above_m = -(d @ down)  # height above the point along the vertical
-    # Only what stands above the lower margin can count: measure the rest no further.
-    keep = (above_m > low_m) & (above_m <= height_m)
-    if not keep.any():
-        return None
-    d, above_m = d[keep], above_m[keep]
-    radial2_m2 = np.einsum("ij,ij->i", d, d) - above_m * above_m
-    inside = radial2_m2 <= radius_m * radius_m
-    if not inside.any():
-        return None
-    return _Above(d[inside], above_m[inside], zk[keep][inside], labels[y0:y1, x0:x1][vv, uu][keep][inside]), down
+        band = (above_b > low_m - 1e-9) & (above_b <= self.height_m + 1e-9)  # NaN: False
+        self._bands.append((box, low_m, band))
+        return band
+
+    def _pixels_of(self, only: np.ndarray, box: _Box) -> tuple[np.ndarray, np.ndarray]:
+        """Row and column (in `box`) of every set pixel of `only` in `box`, in row-major order."""
+        x0, x1, y0, y1 = box
+        for mask, (bx0, bx1, by0, by1), rows, cols in self._masks:
+            if mask is only and bx0 <= x0 and x1 <= bx1 and by0 <= y0 and y1 <= by1:
+                # Row-major order in the wide box, kept to the narrow one, is its row-major order.
+                rows, cols = rows + (by0 - y0), cols + (bx0 - x0)
+                sel = (rows >= 0) & (rows < y1 - y0) & (cols >= 0) & (cols < x1 - x0)
+                return rows[sel], cols[sel]
+        rows, cols = _nonzero(only[y0:y1, x0:x1])  # a few pixels (stems): gathered straight away
+        self._masks.append((only, box, rows, cols))
+        return rows, cols
+
+    def gather(self, labels: np.ndarray, radius_m: float, low_m: float,
+               only: np.ndarray | None) -> _Above | None:
+        """Every pixel the depth map knows within `radius_m` of the line and between `low_m` and
+        the line's height above the point (only those set in `only` when given). None when none."""
+        box = self.box(radius_m)
+        if box is None:
+            return None
+        x0, x1, y0, y1 = box
+        calib, p, down, height_m = self.calib, self.p, self.down, self.height_m
+        vv, uu = self._pixels_of(only, box) if only is not None else _nonzero(self._band(box, low_m))
+        zk = self.depth_m[y0:y1, x0:x1][vv, uu].astype(np.float64)
+        known = np.isfinite(zk) & (zk > 0)
+        if not known.any():
+            return None
+        vv, uu, zk = vv[known], uu[known], zk[known]
+        d = np.stack([(uu + x0 - calib.cx) * zk / calib.fx, (vv + y0 - calib.cy) * zk / calib.fy, zk], axis=1) - p
+        above_m = -(d @ down)  # height above the point along the vertical
+        # Only what stands above the lower margin can count: measure the rest no further.
+        keep = (above_m > low_m) & (above_m <= height_m)
+        if not keep.any():
+            return None
+        d, above_m = d[keep], above_m[keep]
+        radial2_m2 = np.einsum("ij,ij->i", d, d) - above_m * above_m
+        inside = radial2_m2 <= radius_m * radius_m
+        if not inside.any():
+            return None
+        idx = np.flatnonzero(keep)[inside]  # into the known pixels: the same picks as [keep][inside]
+        return _Above(d[inside], above_m[inside], zk[idx], labels[y0:y1, x0:x1][vv[idx], uu[idx]])
+
+
+def _descent(point_m: np.ndarray, down_cam: np.ndarray, depth_m: np.ndarray, calib: StereoCalibration,
+             height_m: float, descent: Descent | None) -> Descent:
+    """`descent` when it is this point's, vertical and height (validate_point shares one), else a new one."""
+    if (descent is not None and descent.depth_m is depth_m and descent.height_m == height_m
+            and np.array_equal(descent.p, np.asarray(point_m, np.float64))
+            and np.array_equal(descent.down, np.asarray(down_cam, np.float64) / np.linalg.norm(down_cam))):
+        return descent
+    return Descent(point_m, down_cam, depth_m, calib, height_m)
 
 
 def _area_mm2(z_m: np.ndarray, calib: StereoCalibration) -> float:
@@ -169,19 +246,25 @@ def check_corridor(
     calib: StereoCalibration,
     rule: CorridorRule,
     only: np.ndarray | None = None,
+    descent: Descent | None = None,
 ) -> CorridorCheck:
     """What the depth map sees inside the descent corridor above `point_m` (camera frame);
-    `only` (bool, image-sized) restricts it to those pixels (the stem mask, say)."""
-    found = _points_above(np.asarray(point_m, np.float64), down_cam, depth_m, labels, calib, rule.radius_m,
-                          rule.height_m, min(rule.other_margin_m, rule.own_margin_m), only)
-    if found is None:
+    `only` (bool, image-sized) restricts it to those pixels (the stem mask, say). `descent`: the
+    point's `Descent`, shared with its other checks (the same result, less work)."""
+    line = _descent(point_m, down_cam, depth_m, calib, rule.height_m, descent)
+    pts = line.gather(labels, rule.radius_m, min(rule.other_margin_m, rule.own_margin_m), only)
+    if pts is None:
         return CorridorCheck(0.0, 0.0)
-    pts, _ = found
     own = pts.labels == leaf_id
     hit = pts.above_m > np.where(own, rule.own_margin_m, rule.other_margin_m)
     if not hit.any():
         return CorridorCheck(0.0, 0.0)
     return CorridorCheck(_area_mm2(pts.z_m[hit], calib), float(pts.above_m[hit].max()))
+
+
+def finger_low_m(rule: FingerRule) -> float:
+    """The lowest height above the point at which anything under a finger can count."""
+    return rule.margin_m if rule.own_margin_m is None else min(rule.margin_m, rule.own_margin_m)
 
 
 def closing_axis(down_cam: np.ndarray, midrib_angle_rad: float) -> np.ndarray:
@@ -205,18 +288,19 @@ def check_fingers(
     calib: StereoCalibration,
     rule: FingerRule,
     only: np.ndarray | None = None,
+    descent: Descent | None = None,
 ) -> CorridorCheck:
     """What the depth map sees on the two fingers' paths down beside the point: surfaces other than
     the target leaf's higher than the point by `rule.margin_m` (a neighbouring leaflet there is met
     before the lamina is in the slot: it is pushed onto the target and shoves it out as the pads
     close), and the target's own above `rule.own_margin_m` when set (a leaflet the segmentation
-    merged into the target looks like its own lamina). `only` restricts it to those pixels."""
-    low = rule.margin_m if rule.own_margin_m is None else min(rule.margin_m, rule.own_margin_m)
-    found = _points_above(np.asarray(point_m, np.float64), down_cam, depth_m, labels, calib, rule.reach_m,
-                          rule.height_m, low, only)
-    if found is None:
+    merged into the target looks like its own lamina). `only` restricts it to those pixels;
+    `descent` as for `check_corridor`."""
+    line = _descent(point_m, down_cam, depth_m, calib, rule.height_m, descent)
+    pts = line.gather(labels, rule.reach_m, finger_low_m(rule), only)
+    if pts is None:
         return CorridorCheck(0.0, 0.0)
-    pts, down = found
+    down = line.down
     closing = np.asarray(closing_cam, np.float64)
     across = np.cross(down, closing)
     x = np.abs(pts.d @ closing)

@@ -8,7 +8,15 @@ from dataclasses import replace
 import numpy as np
 
 from services.grasp.config import GraspConfig
-from services.grasp.corridor import CorridorRule, FingerRule, check_corridor, check_fingers, closing_axis
+from services.grasp.corridor import (
+    CorridorRule,
+    Descent,
+    FingerRule,
+    check_corridor,
+    check_fingers,
+    closing_axis,
+    finger_low_m,
+)
 from shared.calibration import StereoCalibration
 
 __all__ = ["validate_point", "corridor_rule", "finger_rule"]
@@ -62,14 +70,23 @@ def validate_point(
         return "point outside the reachable workspace"
     down = np.array([0.0, 0.0, 1.0]) if down_cam is None else np.asarray(down_cam, np.float64)
     rule = corridor_rule(config, extra_margin_mm)
-    corridor = check_corridor(point_m, down, depth_m, labels, leaf_id, calib, rule)
+    # Every check below looks along the same vertical line: one Descent holds its image box, the
+    # height band over the widest box (the fingers' when they are checked; the corridor's box lies
+    # inside it) and the stem pixels there, and each check slices them (the same results).
+    line = Descent(point_m, down, depth_m, calib, rule.height_m)
+    fingers = finger_rule(config, extra_margin_mm)
+    finger_check = config.finger_check and midrib_angle_rad is not None
+    low_m = min(rule.other_margin_m, rule.own_margin_m)
+    line.reserve(max(rule.radius_m, fingers.reach_m) if finger_check and finger_low_m(fingers) == low_m
+                 else rule.radius_m, low_m)
+    corridor = check_corridor(point_m, down, depth_m, labels, leaf_id, calib, rule, descent=line)
     if corridor.blocked(rule):
         return (f"approach corridor blocked ({corridor.blocked_mm2:.0f} mm² of surface up to "
                 f"{corridor.highest_m * 1000:.0f} mm above the point)")
-    if config.finger_check and midrib_angle_rad is not None:
-        fingers = finger_rule(config, extra_margin_mm)
+    if finger_check:
+        assert midrib_angle_rad is not None
         closing = closing_axis(down, midrib_angle_rad)
-        under = check_fingers(point_m, down, closing, depth_m, labels, leaf_id, calib, fingers)
+        under = check_fingers(point_m, down, closing, depth_m, labels, leaf_id, calib, fingers, descent=line)
         if under.blocked(fingers):
             return (f"a finger's path blocked ({under.blocked_mm2:.0f} mm² of another surface up to "
                     f"{under.highest_m * 1000:.0f} mm above the point)")
@@ -77,12 +94,13 @@ def validate_point(
             stem_rule = replace(fingers, margin_m=-config.finger_stem_below_mm / 1000.0, own_margin_m=None,
                                 max_blocked_mm2=0.0)
             if check_fingers(point_m, down, closing, depth_m, labels, -1, calib, stem_rule,
-                             only=stem_mask).blocked_mm2 > 0:
+                             only=stem_mask, descent=line).blocked_mm2 > 0:
                 return "a stem under a finger's path"
     clearance_mm = config.stem_clearance_mm + extra_margin_mm
     stems = check_corridor(point_m, down, depth_m, labels, -1, calib,
                            CorridorRule(clearance_mm / 1000.0, config.corridor_height_m,
-                                        -config.stem_below_point_mm / 1000.0, 0.0, 0.0), only=stem_mask)
+                                        -config.stem_below_point_mm / 1000.0, 0.0, 0.0), only=stem_mask,
+                           descent=line)
     if stems.blocked_mm2 > 0 and clearance_mm > 0:
         return f"a stem within {clearance_mm:g} mm of the descent"
     return None

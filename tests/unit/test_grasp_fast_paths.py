@@ -16,10 +16,15 @@ from services.grasp.config import GraspConfig
 from services.grasp.corridor import (
     CorridorCheck,
     CorridorRule,
+    Descent,
+    FingerRule,
     _distinct_triples,
     _inlier_counts,
+    _nonzero,
     _project,
     check_corridor,
+    check_fingers,
+    closing_axis,
 )
 from services.grasp.leaf_selection import graspable_area_mm2
 from services.grasp.score_maps import (
@@ -206,6 +211,62 @@ def test_the_corridor_check_is_the_gather_everything_version() -> None:
             _reference_corridor(point, down, depth, labels, -1, stem_rule, only=stem)
         blocked += got.blocked(rule)
     assert 0 < blocked < 40  # the draws both block and clear
+
+
+def test_one_descent_shared_by_a_points_checks_gives_each_checks_own_result() -> None:
+    """validate_point's four checks share one Descent (the widest box's height band and stem
+    pixels, sliced per check): each must measure what it measures alone, and what the plain
+    gather-everything version measures."""
+    rng = np.random.default_rng(8)
+    depth, labels = _blobby_leaf(rng)
+    stem = np.zeros(depth.shape, bool)
+    stem[236:244, 150:330] = True
+    stem[150:330, 300:304] = True
+    depth[stem] -= 0.02
+    corridor = CorridorRule(radius_m=0.015, height_m=0.15, other_margin_m=0.005, own_margin_m=0.012,
+                            max_blocked_mm2=14)
+    fingers = FingerRule(half_opening_m=0.015, thickness_m=0.004, half_width_m=0.005, error_m=0.002,
+                         margin_m=0.005, height_m=0.15, max_blocked_mm2=9.0)
+    stem_fingers = FingerRule(0.015, 0.004, 0.005, 0.002, -0.005, 0.15, 0.0)
+    stems = CorridorRule(0.012, 0.15, -0.012, 0.0, 0.0)
+    seen = {"corridor": 0, "fingers": 0, "stem fingers": 0, "stems": 0}
+    for k in range(60):
+        u, v = int(rng.integers(180, 460)), int(rng.integers(140, 340))
+        z = float(np.nan_to_num(depth[v, u], nan=0.4))
+        point = np.array([(u - CAL.cx) * z / CAL.fx, (v - CAL.cy) * z / CAL.fy, z])
+        down = np.array([rng.normal(0, 0.08), rng.normal(0, 0.08), 1.0])
+        closing = closing_axis(down, float(rng.uniform(-np.pi, np.pi)))
+        line = Descent(point, down, depth, CAL, 0.15)
+        if k % 3:  # reserved as validate_point does (every third not: each check cuts its own box)
+            line.reserve(max(corridor.radius_m, fingers.reach_m), 0.005)
+        shared = {
+            "corridor": check_corridor(point, down, depth, labels, 1, CAL, corridor, descent=line),
+            "fingers": check_fingers(point, down, closing, depth, labels, 1, CAL, fingers, descent=line),
+            "stem fingers": check_fingers(point, down, closing, depth, labels, -1, CAL, stem_fingers, only=stem,
+                                          descent=line),
+            "stems": check_corridor(point, down, depth, labels, -1, CAL, stems, only=stem, descent=line),
+        }
+        alone = {
+            "corridor": check_corridor(point, down, depth, labels, 1, CAL, corridor),
+            "fingers": check_fingers(point, down, closing, depth, labels, 1, CAL, fingers),
+            "stem fingers": check_fingers(point, down, closing, depth, labels, -1, CAL, stem_fingers, only=stem),
+            "stems": check_corridor(point, down, depth, labels, -1, CAL, stems, only=stem),
+        }
+        assert shared == alone
+        assert shared["corridor"] == _reference_corridor(point, down, depth, labels, 1, corridor)
+        assert shared["stems"] == _reference_corridor(point, down, depth, labels, -1, stems, only=stem)
+        for name, check in shared.items():
+            seen[name] += check.blocked_mm2 > 0
+    assert all(0 < n < 60 for n in seen.values()), seen  # every check both finds something and not
+
+
+def test_flat_nonzero_is_numpys_on_strided_crops() -> None:
+    rng = np.random.default_rng(9)
+    image = rng.random((480, 640)) < 0.05
+    for crop in (image[100:300, 200:520], image[0:1, :], image[5:5, 3:9], image[:, 639:], image):
+        rows, cols = _nonzero(crop)
+        ref_rows, ref_cols = np.nonzero(crop)
+        assert rows.dtype == ref_rows.dtype and np.array_equal(rows, ref_rows) and np.array_equal(cols, ref_cols)
 
 
 def test_graspable_area_subsamples_before_comparing_labels() -> None:
