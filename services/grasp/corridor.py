@@ -163,19 +163,15 @@ class Descent:
 
     def _band(self, box: _Box, low_m: float) -> np.ndarray:
         """Bool over `box`: the known-depth pixels whose height above the point lies within a hair
-        (1 nm, far above float64 rounding) of (low_m, height_m]."""
+        (1 nm, far above float64 rounding) of (low_m, height_m]. Most of the box is known depth:
+        its height is computed over the whole box without gathering; only the band is gathered and
+        measured again (`gather`)."""
         x0, x1, y0, y1 = box
         for (bx0, bx1, by0, by1), low, band in self._bands:
             if low == low_m and bx0 <= x0 and x1 <= bx1 and by0 <= y0 and y1 <= by1:
                 return band[y0 - by0: y1 - by0, x0 - bx0: x1 - bx0]
-        calib, p, down = self.calib, self.p, self.down
-        # Most of the box is known depth: its height along the vertical is computed over the whole
-        # box without gathering; only the band is gathered and measured exactly (`gather`).
-        zb = self.depth_m[y0:y1, x0:x1].astype(np.float64)
-        above_b = (((np.arange(x0, x1) - calib.cx)[None, :] * zb / calib.fx - p[0]) * -down[0]
-                   - ((np.arange(y0, y1) - calib.cy)[:, None] * zb / calib.fy - p[1]) * down[1]
-                   - (zb - p[2]) * down[2])
-        band = (above_b > low_m - 1e-9) & (above_b <= self.height_m + 1e-9)  # NaN: False
+        band = _height_band(self.depth_m[y0:y1, x0:x1], x0, y0, self.calib, self.p, self.down,
+                            low_m - 1e-9, self.height_m + 1e-9)
         self._bands.append((box, low_m, band))
         return band
 
@@ -209,17 +205,63 @@ class Descent:
         vv, uu, zk = vv[known], uu[known], zk[known]
         d = np.stack([(uu + x0 - calib.cx) * zk / calib.fx, (vv + y0 - calib.cy) * zk / calib.fy, zk], axis=1) - p
         above_m = -(d @ down)  # height above the point along the vertical
-        # Only what stands above the lower margin can count: measure the rest no further.
-        keep = (above_m > low_m) & (above_m <= height_m)
-        if not keep.any():
-            return None
-        d, above_m = d[keep], above_m[keep]
+        # Only what stands above the lower margin and inside the radius counts. Both tests on every
+        # gathered point at once (einsum's row sums are the same bits on any subset of rows), then
+        # one gather of the hits: the same values as narrowing the arrays twice.
         radial2_m2 = np.einsum("ij,ij->i", d, d) - above_m * above_m
-        inside = radial2_m2 <= radius_m * radius_m
-        if not inside.any():
+        idx = np.flatnonzero((above_m > low_m) & (above_m <= height_m) & (radial2_m2 <= radius_m * radius_m))
+        if not idx.size:
             return None
-        idx = np.flatnonzero(keep)[inside]  # into the known pixels: the same picks as [keep][inside]
-        return _Above(d[inside], above_m[inside], zk[idx], labels[y0:y1, x0:x1][vv[idx], uu[idx]])
+        return _Above(d[idx], above_m[idx], zk[idx], labels[y0:y1, x0:x1][vv[idx], uu[idx]])
+
+
+def _exact_heights(z_m: np.ndarray, u: np.ndarray, v: np.ndarray, calib: StereoCalibration, p: np.ndarray,
+                   down: np.ndarray) -> np.ndarray:
+    """Height above `p` along unit `down` of the pixels (u, v) at depths `z_m`: the corridor's own
+    arithmetic, operation for operation (every pixel's bits are the same in any array shape)."""
+    z = np.asarray(z_m, np.float64)
+    out: np.ndarray = (((u - calib.cx) * z / calib.fx - p[0]) * -down[0]
+                       - ((v - calib.cy) * z / calib.fy - p[1]) * down[1]
+                       - (z - p[2]) * down[2])
+    return out
+
+
+def _height_band(z_box: np.ndarray, x0: int, y0: int, calib: StereoCalibration, p: np.ndarray, down: np.ndarray,
+                 lo_m: float, hi_m: float) -> np.ndarray:
+    """Bool over `z_box` (the depth of the box at column x0, row y0): lo_m < height <= hi_m, the
+    height as `_exact_heights` computes it (NaN depth: False).
+
+    The height is linear in depth along each pixel's ray: c - z·g(u, v) with c = down·p and g the
+    ray's component along the vertical, separable in u and v. That form costs 6 passes over the box
+    where the exact one costs 14, and differs from it by rounding alone: under 1e-14·(1 + |z| + |p|)
+    · (1 + |ray|) metres. Every pixel whose cheap height lies within `tol` (1e-9 times that
+    scale, five orders above it) of either limit is measured the exact way, so the mask is the exact
+    one: exact ties are real (a terrace of equal depth under the camera axis sits at one height).
+    """
+    us = np.arange(x0, x0 + z_box.shape[1]) - calib.cx
+    vs = np.arange(y0, y0 + z_box.shape[0]) - calib.cy
+    z_big = max(float(np.fmax.reduce(z_box, axis=None)), -float(np.fmin.reduce(z_box, axis=None)))
+    ray_big = 1.0 + max(abs(us[0]), abs(us[-1])) / calib.fx + max(abs(vs[0]), abs(vs[-1])) / calib.fy
+    tol = 1e-9 * (1.0 + z_big + float(np.abs(p).sum())) * ray_big
+    if not np.isfinite(tol):  # no known depth at all (or an infinite one): the exact form everywhere
+        heights = _exact_heights(z_box, np.arange(x0, x0 + z_box.shape[1])[None, :],
+                                 np.arange(y0, y0 + z_box.shape[0])[:, None], calib, p, down)
+        exact: np.ndarray = (heights > lo_m) & (heights <= hi_m)
+        return exact
+    c = float(p[0] * down[0] + p[1] * down[1] + p[2] * down[2])
+    # lo < c - z·g <= hi  <=>  |z·g - mid| < half, away from the limits
+    mid, half = c - (lo_m + hi_m) / 2, (hi_m - lo_m) / 2
+    s = np.add.outer(down[1] * vs / calib.fy, down[2] + down[0] * us / calib.fx)
+    np.multiply(s, z_box, out=s)
+    s -= mid
+    np.abs(s, out=s)
+    band: np.ndarray = s < half - tol
+    near_limit = (s <= half + tol) ^ band
+    if near_limit.any():
+        rows, cols = _nonzero(near_limit)
+        heights = _exact_heights(z_box[rows, cols], cols + x0, rows + y0, calib, p, down)
+        band[rows, cols] = (heights > lo_m) & (heights <= hi_m)
+    return band
 
 
 def _descent(point_m: np.ndarray, down_cam: np.ndarray, depth_m: np.ndarray, calib: StereoCalibration,

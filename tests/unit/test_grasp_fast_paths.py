@@ -19,6 +19,8 @@ from services.grasp.corridor import (
     Descent,
     FingerRule,
     _distinct_triples,
+    _exact_heights,
+    _height_band,
     _inlier_counts,
     _nonzero,
     _project,
@@ -258,6 +260,49 @@ def test_one_descent_shared_by_a_points_checks_gives_each_checks_own_result() ->
         for name, check in shared.items():
             seen[name] += check.blocked_mm2 > 0
     assert all(0 < n < 60 for n in seen.values()), seen  # every check both finds something and not
+
+
+def _plain_band(z_box: np.ndarray, x0: int, y0: int, p: np.ndarray, down: np.ndarray, lo: float,
+                hi: float) -> np.ndarray:
+    """The corridor's height band as it was computed: the exact heights over the whole box."""
+    zb = z_box.astype(np.float64)
+    above = (((np.arange(x0, x0 + zb.shape[1]) - CAL.cx)[None, :] * zb / CAL.fx - p[0]) * -down[0]
+             - ((np.arange(y0, y0 + zb.shape[0]) - CAL.cy)[:, None] * zb / CAL.fy - p[1]) * down[1]
+             - (zb - p[2]) * down[2])
+    return (above > lo) & (above <= hi)
+
+
+def test_the_cheap_height_band_is_the_exact_one_even_at_its_limits() -> None:
+    """The band from c - z·g (exact heights only near the limits) against the exact heights
+    everywhere: random boxes, limits set exactly on (and one ulp beside) a pixel's height, a
+    depth terrace under the camera axis (every pixel at the point's height: ties), no depth."""
+    rng = np.random.default_rng(10)
+    depth, _ = _blobby_leaf(rng)
+    terrace = np.round(depth * 200) / 200  # SGBM-like steps of equal depth
+    exact_hits = 0
+    for k in range(120):
+        z_map = terrace if k % 2 else depth
+        u, v = int(rng.integers(150, 490)), int(rng.integers(120, 360))
+        z = float(np.nan_to_num(z_map[v, u], nan=0.4))
+        p = np.array([(u - CAL.cx) * z / CAL.fx, (v - CAL.cy) * z / CAL.fy, z])
+        down = np.array([0.0, 0.0, 1.0]) if k % 3 == 0 else np.array([rng.normal(0, 0.1), rng.normal(0, 0.1), 1.0])
+        down /= np.linalg.norm(down)
+        x0, y0 = u - int(rng.integers(20, 140)), v - int(rng.integers(20, 120))
+        z_box = z_map[y0: v + 90, x0: u + 110]
+        lo, hi = [-1e-9, 0.005 - 1e-9, -0.012 - 1e-9][k % 3], 0.15 + 1e-9
+        if k % 4 == 1:  # a limit exactly on some pixel's height, or one ulp beside it
+            heights = _exact_heights(z_box, np.arange(x0, x0 + z_box.shape[1])[None, :],
+                                     np.arange(y0, y0 + z_box.shape[0])[:, None], CAL, p, down)
+            lo = float(rng.choice(heights[np.isfinite(heights)]))
+            lo = [lo, float(np.nextafter(lo, 1.0)), float(np.nextafter(lo, -1.0))][k % 3]
+        got = _height_band(z_box, x0, y0, CAL, p, down, lo, hi)
+        want = _plain_band(z_box, x0, y0, p, down, lo, hi)
+        assert got.dtype == bool and np.array_equal(got, want)
+        exact_hits += int(np.count_nonzero(got))
+    assert exact_hits > 0
+    nothing = np.full((30, 40), np.nan, np.float32)
+    assert not _height_band(nothing, 10, 10, CAL, np.array([0.0, 0.0, 0.4]), np.array([0.0, 0.0, 1.0]),
+                            -1e-9, 0.15).any()
 
 
 def test_flat_nonzero_is_numpys_on_strided_crops() -> None:
