@@ -33,6 +33,7 @@ from typing import Literal
 
 import numpy as np
 
+from services.grasp.masks import nonzero_2d
 from shared.calibration import StereoCalibration
 
 __all__ = ["CorridorRule", "CorridorCheck", "Descent", "FingerRule", "VerticalEstimate", "check_corridor",
@@ -103,14 +104,6 @@ class _Above:
 
 
 _Box = tuple[int, int, int, int]  # x0, x1, y0, y1: the image's columns [x0, x1), rows [y0, y1)
-
-
-def _nonzero(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """np.nonzero of a 2D mask (rows, then columns, in row-major order) from one flat pass: a third
-    of np.nonzero's time on a strided crop, the same int64 indices."""
-    flat = np.flatnonzero(mask)
-    rows, cols = np.divmod(flat, mask.shape[1])
-    return rows, cols
 
 
 class Descent:
@@ -184,7 +177,7 @@ class Descent:
                 rows, cols = rows + (by0 - y0), cols + (bx0 - x0)
                 sel = (rows >= 0) & (rows < y1 - y0) & (cols >= 0) & (cols < x1 - x0)
                 return rows[sel], cols[sel]
-        rows, cols = _nonzero(only[y0:y1, x0:x1])  # a few pixels (stems): gathered straight away
+        rows, cols = nonzero_2d(only[y0:y1, x0:x1])  # a few pixels (stems): gathered straight away
         self._masks.append((only, box, rows, cols))
         return rows, cols
 
@@ -197,7 +190,7 @@ class Descent:
             return None
         x0, x1, y0, y1 = box
         calib, p, down, height_m = self.calib, self.p, self.down, self.height_m
-        vv, uu = self._pixels_of(only, box) if only is not None else _nonzero(self._band(box, low_m))
+        vv, uu = self._pixels_of(only, box) if only is not None else nonzero_2d(self._band(box, low_m))
         zk = self.depth_m[y0:y1, x0:x1][vv, uu].astype(np.float64)
         known = np.isfinite(zk) & (zk > 0)
         if not known.any():
@@ -258,7 +251,7 @@ def _height_band(z_box: np.ndarray, x0: int, y0: int, calib: StereoCalibration, 
     band: np.ndarray = s < half - tol
     near_limit = (s <= half + tol) ^ band
     if near_limit.any():
-        rows, cols = _nonzero(near_limit)
+        rows, cols = nonzero_2d(near_limit)
         heights = _exact_heights(z_box[rows, cols], cols + x0, rows + y0, calib, p, down)
         band[rows, cols] = (heights > lo_m) & (heights <= hi_m)
     return band
@@ -424,7 +417,7 @@ def estimate_vertical(
     if ground.sum() < 200:
         return fallback
     far = ground & (z >= np.quantile(z[ground], 1.0 - far_share))
-    vv, uu = np.nonzero(far)
+    vv, uu = nonzero_2d(far)
     zk = z[vv, uu].astype(np.float64)
     pts = np.stack([(uu * step - calib.cx) * zk / calib.fx, (vv * step - calib.cy) * zk / calib.fy, zk], axis=1)
     rng = np.random.default_rng(seed)

@@ -53,13 +53,15 @@ def score_leaves(leaves: list[LeafProperties], calib: StereoCalibration, config:
 
 def pareto_front(scores: list[LeafScore]) -> list[int]:
     """Ids of leaves no other leaf beats on all three objectives (the weighted-sum pick is among them)."""
+    if not scores:
+        return []
     objs = np.array([[s.clutter, s.distance, s.visibility] for s in scores])
-    front = []
-    for i, s in enumerate(scores):
-        dominated = np.any(np.all(objs >= objs[i], axis=1) & np.any(objs > objs[i], axis=1))
-        if not dominated:
-            front.append(s.leaf.id)
-    return sorted(front)
+    # Every pair at once: [j, i] says leaf j is at least as good as leaf i on every objective and
+    # better on one (the per-leaf loop's test, for all leaves in one broadcast).
+    at_least = np.all(objs[:, None, :] >= objs[None, :, :], axis=2)
+    better = np.any(objs[:, None, :] > objs[None, :, :], axis=2)
+    dominated = np.any(at_least & better, axis=0)
+    return sorted(s.leaf.id for s, d in zip(scores, dominated, strict=True) if not d)
 
 
 def graspable_area_mm2(labels: np.ndarray, leaf: LeafProperties, calib: StereoCalibration, margin_mm: float,

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from services.grasp.config import GraspConfig
+from services.grasp.masks import nonzero_2d
 from shared.calibration import StereoCalibration
 
 __all__ = ["ScoreMaps", "compute_score_maps", "lamina_extent", "lamina_edge_distance_px"]
@@ -212,7 +213,7 @@ def compute_score_maps(
         # No stem in the crop: measure to the nearest stem pixel anywhere (or treat it as far away).
         d_stem_px = np.full(mask.shape, 1e4, np.float32)
         if stem_mask.any():
-            sy, sx = np.nonzero(stem_mask[:: 4, :: 4])
+            sy, sx = nonzero_2d(stem_mask[:: 4, :: 4])
             pts = np.stack([sx * 4, sy * 4], axis=1).astype(np.float32)
             cy_, cx_ = (y0 + y1) / 2, (x0 + x1) / 2
             nearest = pts[np.argmin(np.hypot(pts[:, 0] - cx_, pts[:, 1] - cy_))]

@@ -22,13 +22,13 @@ from services.grasp.corridor import (
     _exact_heights,
     _height_band,
     _inlier_counts,
-    _nonzero,
     _project,
     check_corridor,
     check_fingers,
     closing_axis,
 )
-from services.grasp.leaf_selection import graspable_area_mm2
+from services.grasp.leaf_selection import graspable_area_mm2, pareto_front
+from services.grasp.masks import nonzero_2d
 from services.grasp.score_maps import (
     MAP_NAMES,
     ScoreMaps,
@@ -305,11 +305,40 @@ def test_the_cheap_height_band_is_the_exact_one_even_at_its_limits() -> None:
                             -1e-9, 0.15).any()
 
 
+def test_pareto_front_in_one_broadcast_is_the_per_leaf_loop() -> None:
+    """Ties, exact duplicates, NaN objectives and a single leaf: the same front as the loop."""
+    from services.grasp.leaf_selection import LeafScore
+
+    def reference(scores: list[LeafScore]) -> list[int]:
+        objs = np.array([[s.clutter, s.distance, s.visibility] for s in scores])
+        front = []
+        for i, s in enumerate(scores):
+            dominated = np.any(np.all(objs >= objs[i], axis=1) & np.any(objs > objs[i], axis=1))
+            if not dominated:
+                front.append(s.leaf.id)
+        return sorted(front)
+
+    rng = np.random.default_rng(11)
+    leaf = LeafProperties(id=1, pixels=1, valid_depth_pixels=1, centroid_px=(0.0, 0.0), centroid_m=(0.0, 0.0, 0.4),
+                          mean_distance_m=0.4, area_cm2=10.0, normal=(0, 0, -1), plane_residual_mm=0.1,
+                          occlusion_ratio=0.0, touches_border=False, clearance_px=1.0, extent_px=1.0,
+                          axis_angle_rad=0.0, bbox_px=(0, 0, 1, 1))
+    sizes = [1, 2, 5, 13, 40]
+    for trial in range(60):
+        n = sizes[trial % len(sizes)]
+        objs = np.round(rng.random((n, 3)) * 4) / 4  # coarse: many ties and duplicates
+        if trial % 7 == 3:
+            objs[rng.integers(0, n)] = np.nan
+        scores = [LeafScore(leaf.model_copy(update={"id": i + 1}), *map(float, o), 0.0) for i, o in enumerate(objs)]
+        assert pareto_front(scores) == reference(scores)
+    assert pareto_front([]) == []
+
+
 def test_flat_nonzero_is_numpys_on_strided_crops() -> None:
     rng = np.random.default_rng(9)
     image = rng.random((480, 640)) < 0.05
     for crop in (image[100:300, 200:520], image[0:1, :], image[5:5, 3:9], image[:, 639:], image):
-        rows, cols = _nonzero(crop)
+        rows, cols = nonzero_2d(crop)
         ref_rows, ref_cols = np.nonzero(crop)
         assert rows.dtype == ref_rows.dtype and np.array_equal(rows, ref_rows) and np.array_equal(cols, ref_cols)
 
