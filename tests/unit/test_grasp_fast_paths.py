@@ -329,7 +329,8 @@ def test_pareto_front_in_one_broadcast_is_the_per_leaf_loop() -> None:
         objs = np.round(rng.random((n, 3)) * 4) / 4  # coarse: many ties and duplicates
         if trial % 7 == 3:
             objs[rng.integers(0, n)] = np.nan
-        scores = [LeafScore(leaf.model_copy(update={"id": i + 1}), *map(float, o), 0.0) for i, o in enumerate(objs)]
+        scores = [LeafScore(leaf.model_copy(update={"id": i + 1}), float(o[0]), float(o[1]), float(o[2]), 0.0)
+                  for i, o in enumerate(objs)]
         assert pareto_front(scores) == reference(scores)
     assert pareto_front([]) == []
 
