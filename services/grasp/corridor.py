@@ -28,6 +28,7 @@ the camera axis stands in, and the planner widens its margins (`VerticalEstimate
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -111,11 +112,12 @@ class Descent:
 
     Each check (`check_corridor`, `check_fingers`, each with and without `only`) looks at the
     known depth in a box around this line's image, the box as wide as its radius. Built once per
-    candidate, the line's projection is computed once, and after `reserve(radius, low)` the height
-    band over the widest box is too: a narrower check's box lies inside it (the same line, a smaller
-    radius), and its band is a slice of the wide one (the heights are per-pixel arithmetic, so
-    equal bits wherever the box is cut). Pixels are gathered from each check's own box in the same
-    row-major order as before, so everything measured on them is what it was without the cache.
+    candidate, the line's projection is computed once, and after `reserve(radius, low)` the pixels
+    in the height band over the widest box are too: a narrower check's box lies inside it (the
+    same line, a smaller radius), and its pixels are the wide box's kept to it (the heights are
+    per-pixel arithmetic, so equal bits wherever the box is cut; row-major order in the wide box
+    kept to the narrow one is the narrow one's row-major order). The stem pixels of `only` are
+    shared the same way. So every check gathers the same points in the same order as alone.
     """
 
     def __init__(self, point_m: np.ndarray, down_cam: np.ndarray, depth_m: np.ndarray, calib: StereoCalibration,
@@ -125,60 +127,61 @@ class Descent:
         self.p = np.asarray(point_m, np.float64)
         self.depth_m, self.calib, self.height_m = depth_m, calib, height_m
         # The cylinder's image bounds: its axis from the point up to the approach height, widened
-        # by the radius at the nearest depth along it.
-        axis = np.array([self.p - self.down * t for t in np.linspace(0.0, height_m, 9)])
+        # by the radius at the nearest depth along it (p - down·t per sample, as a broadcast).
+        axis = self.p[None, :] - self.down[None, :] * np.linspace(0.0, height_m, 9)[:, None]
         axis = axis[axis[:, 2] > 0.02]
-        self._uv = _project(axis, calib) if len(axis) else None
-        self._z_near_m = float(axis[:, 2].min()) if len(axis) else 0.0
-        self._bands: list[tuple[_Box, float, np.ndarray]] = []  # (box, low, band mask over it)
-        self._masks: list[tuple[np.ndarray, _Box, np.ndarray, np.ndarray]] = []  # (only, box, rows, cols)
+        self._bounds: tuple[float, float, float, float, float] | None = None
+        if len(axis):
+            uv = _project(axis, calib)
+            self._bounds = (float(uv[:, 0].min()), float(uv[:, 0].max()), float(uv[:, 1].min()),
+                            float(uv[:, 1].max()), float(axis[:, 2].min()))
+        # (what, box, rows, cols): what is ("band", low_m) or the `only` mask itself
+        self._pixels: list[tuple[object, _Box, np.ndarray, np.ndarray]] = []
 
     def box(self, radius_m: float) -> _Box | None:
         """The image box that holds the cylinder of `radius_m` around the line; None off the image."""
-        if self._uv is None:
+        if self._bounds is None:
             return None
-        uv, calib = self._uv, self.calib
-        r_px = radius_m * calib.fx / self._z_near_m
+        u_min, u_max, v_min, v_max, z_near_m = self._bounds
+        r_px = radius_m * self.calib.fx / z_near_m
         h, w = self.depth_m.shape
-        x0 = int(max(0, np.floor(uv[:, 0].min() - r_px)))
-        x1 = int(min(w, np.ceil(uv[:, 0].max() + r_px) + 1))
-        y0 = int(max(0, np.floor(uv[:, 1].min() - r_px)))
-        y1 = int(min(h, np.ceil(uv[:, 1].max() + r_px) + 1))
+        x0 = int(max(0, math.floor(u_min - r_px)))
+        x1 = int(min(w, math.ceil(u_max + r_px) + 1))
+        y0 = int(max(0, math.floor(v_min - r_px)))
+        y1 = int(min(h, math.ceil(v_max + r_px) + 1))
         if x0 >= x1 or y0 >= y1:
             return None
         return x0, x1, y0, y1
 
     def reserve(self, radius_m: float, low_m: float) -> None:
-        """Compute the height band for `low_m` over the box of `radius_m` now, for the checks to slice."""
+        """Find the height band's pixels for `low_m` over the box of `radius_m` now, for the checks."""
         box = self.box(radius_m)
         if box is not None:
-            self._band(box, low_m)
+            self._find(("band", low_m), box, None)
 
-    def _band(self, box: _Box, low_m: float) -> np.ndarray:
-        """Bool over `box`: the known-depth pixels whose height above the point lies within a hair
-        (1 nm, far above float64 rounding) of (low_m, height_m]. Most of the box is known depth:
-        its height is computed over the whole box without gathering; only the band is gathered and
-        measured again (`gather`)."""
+    def _find(self, what: object, box: _Box, only: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Row and column (in `box`) of every pixel of `what` in `box`, in row-major order: the
+        height band's (`what` = ("band", low_m)) or the set pixels of `only` (`what` is `only`)."""
         x0, x1, y0, y1 = box
-        for (bx0, bx1, by0, by1), low, band in self._bands:
-            if low == low_m and bx0 <= x0 and x1 <= bx1 and by0 <= y0 and y1 <= by1:
-                return band[y0 - by0: y1 - by0, x0 - bx0: x1 - bx0]
-        band = _height_band(self.depth_m[y0:y1, x0:x1], x0, y0, self.calib, self.p, self.down,
-                            low_m - 1e-9, self.height_m + 1e-9)
-        self._bands.append((box, low_m, band))
-        return band
-
-    def _pixels_of(self, only: np.ndarray, box: _Box) -> tuple[np.ndarray, np.ndarray]:
-        """Row and column (in `box`) of every set pixel of `only` in `box`, in row-major order."""
-        x0, x1, y0, y1 = box
-        for mask, (bx0, bx1, by0, by1), rows, cols in self._masks:
-            if mask is only and bx0 <= x0 and x1 <= bx1 and by0 <= y0 and y1 <= by1:
-                # Row-major order in the wide box, kept to the narrow one, is its row-major order.
+        for seen, (bx0, bx1, by0, by1), rows, cols in self._pixels:
+            same = seen is what or (isinstance(seen, tuple) and isinstance(what, tuple) and seen == what)
+            if same and bx0 <= x0 and x1 <= bx1 and by0 <= y0 and y1 <= by1:
+                if (bx0, bx1, by0, by1) == box:
+                    return rows, cols
                 rows, cols = rows + (by0 - y0), cols + (bx0 - x0)
                 sel = (rows >= 0) & (rows < y1 - y0) & (cols >= 0) & (cols < x1 - x0)
                 return rows[sel], cols[sel]
-        rows, cols = nonzero_2d(only[y0:y1, x0:x1])  # a few pixels (stems): gathered straight away
-        self._masks.append((only, box, rows, cols))
+        if only is not None:
+            mask = only[y0:y1, x0:x1]  # a few pixels (stems)
+        else:
+            assert isinstance(what, tuple)
+            # Most of the box is known depth: its height is computed over the whole box without
+            # gathering; only the band's pixels are gathered and measured again (`gather`), so a
+            # hair (1 nm, far above float64 rounding) is added to each limit.
+            mask = _height_band(self.depth_m[y0:y1, x0:x1], x0, y0, self.calib, self.p, self.down,
+                                what[1] - 1e-9, self.height_m + 1e-9)
+        rows, cols = nonzero_2d(mask)
+        self._pixels.append((what, box, rows, cols))
         return rows, cols
 
     def gather(self, labels: np.ndarray, radius_m: float, low_m: float,
@@ -190,12 +193,13 @@ class Descent:
             return None
         x0, x1, y0, y1 = box
         calib, p, down, height_m = self.calib, self.p, self.down, self.height_m
-        vv, uu = self._pixels_of(only, box) if only is not None else nonzero_2d(self._band(box, low_m))
+        vv, uu = self._find(only if only is not None else ("band", low_m), box, only)
         zk = self.depth_m[y0:y1, x0:x1][vv, uu].astype(np.float64)
         known = np.isfinite(zk) & (zk > 0)
-        if not known.any():
-            return None
-        vv, uu, zk = vv[known], uu[known], zk[known]
+        if not known.all():  # (in the band all are finite; a non-positive depth is dropped here)
+            if not known.any():
+                return None
+            vv, uu, zk = vv[known], uu[known], zk[known]
         d = np.stack([(uu + x0 - calib.cx) * zk / calib.fx, (vv + y0 - calib.cy) * zk / calib.fy, zk], axis=1) - p
         above_m = -(d @ down)  # height above the point along the vertical
         # Only what stands above the lower margin and inside the radius counts. Both tests on every
@@ -222,29 +226,35 @@ def _exact_heights(z_m: np.ndarray, u: np.ndarray, v: np.ndarray, calib: StereoC
 def _height_band(z_box: np.ndarray, x0: int, y0: int, calib: StereoCalibration, p: np.ndarray, down: np.ndarray,
                  lo_m: float, hi_m: float) -> np.ndarray:
     """Bool over `z_box` (the depth of the box at column x0, row y0): lo_m < height <= hi_m, the
-    height as `_exact_heights` computes it (NaN depth: False).
+    height as `_exact_heights` computes it (NaN and infinite depth: False).
 
-    The height is linear in depth along each pixel's ray: c - z·g(u, v) with c = down·p and g the
-    ray's component along the vertical, separable in u and v. That form costs 6 passes over the box
-    where the exact one costs 14, and differs from it by rounding alone: under 1e-14·(1 + |z| + |p|)
-    · (1 + |ray|) metres. Every pixel whose cheap height lies within `tol` (1e-9 times that
-    scale, five orders above it) of either limit is measured the exact way, so the mask is the exact
-    one: exact ties are real (a terrace of equal depth under the camera axis sits at one height).
+    The height is linear in depth along each pixel's ray: c - z·g(u, v) with c = down·p and
+    g = down·ray the ray's component along the vertical, separable in u and v. That form costs 6
+    passes over the box where the exact one costs 14, and differs from it by rounding alone: under
+    5e-15·(|z|·G + P) metres, G = 1 + max |ray| - 1 bounding |g|'s terms, P = |p|₁ + |lo| + |hi| + 1.
+    A pixel can be near a limit only where |z| <= Z = (|c| + max(|lo|, |hi|) + 1) / g_min (with
+    g_min > 0, the least g over the box: every ray meets the vertical going down); farther from a
+    limit than tol = 1e-9·(Z·G + P), five orders above that rounding, the cheap height decides, and
+    every pixel within tol of either limit is measured the exact way. So the mask is the exact one
+    (exact ties are real: a terrace of equal depth under the camera axis sits at one height).
     """
     us = np.arange(x0, x0 + z_box.shape[1]) - calib.cx
     vs = np.arange(y0, y0 + z_box.shape[0]) - calib.cy
-    z_big = max(float(np.fmax.reduce(z_box, axis=None)), -float(np.fmin.reduce(z_box, axis=None)))
-    ray_big = 1.0 + max(abs(us[0]), abs(us[-1])) / calib.fx + max(abs(vs[0]), abs(vs[-1])) / calib.fy
-    tol = 1e-9 * (1.0 + z_big + float(np.abs(p).sum())) * ray_big
-    if not np.isfinite(tol):  # no known depth at all (or an infinite one): the exact form everywhere
+    g_u = down[2] + down[0] * us / calib.fx
+    g_v = down[1] * vs / calib.fy
+    g_min = float(g_u.min()) + float(g_v.min()) - 1e-12
+    if g_min < 1e-6:  # a ray level with the vertical (not a camera looking down): exact everywhere
         heights = _exact_heights(z_box, np.arange(x0, x0 + z_box.shape[1])[None, :],
                                  np.arange(y0, y0 + z_box.shape[0])[:, None], calib, p, down)
         exact: np.ndarray = (heights > lo_m) & (heights <= hi_m)
         return exact
     c = float(p[0] * down[0] + p[1] * down[1] + p[2] * down[2])
+    ray_big = 1.0 + max(abs(us[0]), abs(us[-1])) / calib.fx + max(abs(vs[0]), abs(vs[-1])) / calib.fy
+    z_near = (abs(c) + max(abs(lo_m), abs(hi_m)) + 1.0) / g_min
+    tol = 1e-9 * (z_near * ray_big + float(np.abs(p).sum()) + abs(lo_m) + abs(hi_m) + 1.0)
     # lo < c - z·g <= hi  <=>  |z·g - mid| < half, away from the limits
     mid, half = c - (lo_m + hi_m) / 2, (hi_m - lo_m) / 2
-    s = np.add.outer(down[1] * vs / calib.fy, down[2] + down[0] * us / calib.fx)
+    s = np.add.outer(g_v, g_u)
     np.multiply(s, z_box, out=s)
     s -= mid
     np.abs(s, out=s)
