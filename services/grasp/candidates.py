@@ -11,7 +11,7 @@ import numpy as np
 
 from services.grasp.score_maps import MAP_NAMES, ScoreMaps
 from shared.calibration import StereoCalibration
-from shared.patch_spec import PATCH_CHANNELS, PATCH_SIZE_PX, encode_relative_depth
+from shared.patch_spec import DEPTH_SCALE_M, PATCH_CHANNELS, PATCH_SIZE_PX
 from shared.scene import LeafScene
 
 __all__ = ["top_candidates", "extract_patches", "valid_depth_fractions"]
@@ -80,7 +80,9 @@ def extract_patches(maps: ScoreMaps, pixels: np.ndarray, calib: StereoCalibratio
     flat = rows * w + cols  # into each contiguous crop-sized map
     off_crop = not inside.all()
     out = np.empty((n, len(PATCH_CHANNELS), PATCH_SIZE_PX, PATCH_SIZE_PX), np.float32)
-    out[:, 0] = maps.depth_m[rows, cols]  # a view into the scene's depth: indexed in 2D
+    # The depth is a view into the scene's: one contiguous copy of the crop and a flat take cost
+    # less than indexing the view in 2D (the same values).
+    out[:, 0] = np.ascontiguousarray(maps.depth_m).ravel().take(flat)
     out[:, 1] = np.ascontiguousarray(maps.mask).ravel().take(flat)
     for c, name in enumerate(MAP_NAMES, start=2):
         out[:, c] = np.ascontiguousarray(maps.maps[name]).ravel().take(flat)
@@ -90,8 +92,18 @@ def extract_patches(maps: ScoreMaps, pixels: np.ndarray, calib: StereoCalibratio
     # Every patch's depth relative to its own centre, in one call (the offset taken in float64,
     # as encode_relative_depth takes it).
     rel = out[:, 0].astype(np.float64) - z_c.astype(np.float64)[:, None, None]
-    out[:, 0] = encode_relative_depth(rel, 0.0)
+    out[:, 0] = _encode_offsets(rel)
     return out
+
+def _encode_offsets(rel_m: np.ndarray) -> np.ndarray:
+    """encode_relative_depth(rel_m, 0.0) in place on a float64 array of its own: (x - 0.0) is x,
+    bit for bit (-0.0 and NaN included), and the clip and NaN -> 0 write into the same buffer
+    (tests/unit/test_grasp_fast_paths.py holds it to encode_relative_depth)."""
+    rel_m /= DEPTH_SCALE_M
+    np.clip(rel_m, -1.0, 1.0, out=rel_m)
+    np.copyto(rel_m, 0.0, where=np.isnan(rel_m))
+    return rel_m.astype(np.float32)
+
 
 # The patch layout is the model's contract: fail at import, not with silently shuffled channels.
 assert ("depth", "mask", *MAP_NAMES) == PATCH_CHANNELS, "patch channels and score maps disagree"

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from services.grasp.candidates import extract_patches, top_candidates
+from services.grasp.candidates import _encode_offsets, extract_patches, top_candidates
 from services.grasp.config import GraspConfig
 from services.grasp.corridor import (
     CorridorCheck,
@@ -128,6 +128,14 @@ def test_candidates_and_patches_are_the_plain_versions_bit_for_bit(seed: int) ->
     got = extract_patches(maps, pixels, CAL, 0.04)
     assert got.dtype == np.float32 and got.shape == (len(pixels), len(PATCH_CHANNELS), 32, 32)
     assert got.tobytes() == _reference_patches(maps, pixels, 0.04).tobytes()
+
+
+def test_patch_depth_encoding_in_place_is_encode_relative_depth() -> None:
+    rng = np.random.default_rng(12)
+    rel = rng.normal(0, 0.03, (4, 32, 32))
+    rel[0, 0, :6] = [np.nan, -0.0, 0.0, np.inf, -np.inf, 1e300]
+    rel[1, 3, :3] = [0.02, -0.02, np.nextafter(0.02, 1.0)]  # at and beyond the clip
+    assert _encode_offsets(rel.copy()).tobytes() == encode_relative_depth(rel, 0.0).tobytes()
 
 
 def test_lamina_and_its_edge_distance_are_the_padded_flood_fill() -> None:
