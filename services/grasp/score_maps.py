@@ -88,7 +88,7 @@ def _plane_slopes(depth_m: np.ndarray, known: np.ndarray, z_ref_m: float,
         coarse = (np.where(ok, numerator / det, 0.0) / (1000.0 * step)).astype(np.float32)
         full = cv2.resize(coarse, (ws * step, hs * step), interpolation=cv2.INTER_LINEAR)[:h, :w] if step > 1 \
             else coarse
-        slopes.append(np.ascontiguousarray(full, dtype=np.float32))
+        slopes.append(full)  # a view (the padded tail cut off): the callers' arithmetic is per pixel
     return slopes[0], slopes[1]
 
 
@@ -202,13 +202,15 @@ def compute_score_maps(
     approach_normal = np.abs(gx * v[0] + gy * v[1] - v[2]) / np.sqrt(gx * gx + gy * gy + 1.0)
     edge_px = lamina_edge_distance_px(mask)
     edge_mm = edge_px * z_per_fx * 1000.0
-    inscribed_radius_mm = float(edge_mm[mask].max()) if mask.any() else 0.0
+    # The largest on the leaf, without gathering the leaf's pixels first (the same maximum).
+    inscribed_radius_mm = float(np.max(edge_mm, where=mask, initial=-np.inf)) if mask.any() else 0.0
     # min(1, ·) as a clip: the same values (no NaN here), at a third of np.minimum's cost.
     edge = np.clip(edge_mm / _edge_reference_mm(inscribed_radius_mm, config), -np.inf, 1.0)
-    accessibility = accessibility_img[y0:y1, x0:x1].copy()  # a map of its own: clipped in place below
+    # A map of its own, clipped as it is copied out of the cached image (copy-then-clip's values).
+    accessibility = np.clip(accessibility_img[y0:y1, x0:x1], 0.0, 1.0)
     stem_crop = stem_mask[y0:y1, x0:x1]
     if stem_crop.any():
-        d_stem_px = cv2.distanceTransform((~stem_crop).astype(np.uint8), cv2.DIST_L2, 5)
+        d_stem_px = cv2.distanceTransform(np.logical_not(stem_crop).view(np.uint8), cv2.DIST_L2, 5)
     else:
         # No stem in the crop: measure to the nearest stem pixel anywhere (or treat it as far away).
         d_stem_px = np.full(mask.shape, 1e4, np.float32)
@@ -250,4 +252,6 @@ def compute_score_maps(
         np.clip(out, 0.0, 1.0, out=out)
         np.copyto(out, np.float32(0.0), where=off_leaf)
         maps[name] = out
-    return ScoreMaps(x0, y0, mask, depth, maps, edge_mm.astype(np.float32), inscribed_radius_mm, median_m)
+    # edge_mm is float32 already and nothing writes to it: returned as it is, not copied.
+    return ScoreMaps(x0, y0, mask, depth, maps, edge_mm.astype(np.float32, copy=False), inscribed_radius_mm,
+                     median_m)
