@@ -308,6 +308,12 @@ def test_the_cheap_height_band_is_the_exact_one_even_at_its_limits() -> None:
         assert got.dtype == bool and np.array_equal(got, want)
         exact_hits += int(np.count_nonzero(got))
     assert exact_hits > 0
+    # A vertical level with some of the box's rays (g <= 0 there): the exact heights everywhere.
+    p = np.array([0.0, 0.0, 0.4])
+    for down in (np.array([1.0, 0.0, 0.0]), np.array([0.0, -0.9, 0.1]) / np.hypot(0.9, 0.1)):
+        z_box = depth[100:300, 200:450]
+        got = _height_band(z_box, 200, 100, CAL, p, down, -0.05, 0.15)
+        assert np.array_equal(got, _plain_band(z_box, 200, 100, p, down, -0.05, 0.15)) and got.any()
     nothing = np.full((30, 40), np.nan, np.float32)
     assert not _height_band(nothing, 10, 10, CAL, np.array([0.0, 0.0, 0.4]), np.array([0.0, 0.0, 1.0]),
                             -1e-9, 0.15).any()
