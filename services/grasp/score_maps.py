@@ -133,7 +133,9 @@ def lamina_extent(mask: np.ndarray) -> np.ndarray:
 
 def _padded_lamina(mask: np.ndarray) -> np.ndarray:
     """`lamina_extent` with a one-pixel zero border (what the edge distance transform needs)."""
-    flood = cv2.copyMakeBorder(mask.astype(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    # A bool mask is read as the uint8 0/1 that astype would copy it to (a view: no pass over it).
+    src = np.ascontiguousarray(mask).view(np.uint8) if mask.dtype == np.bool_ else mask.astype(np.uint8)
+    flood = cv2.copyMakeBorder(src, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
     # Marks the background reached from outside 2; the leaf stays 1 and its holes 0.
     cv2.floodFill(flood, None, (0, 0), 2)
     return np.not_equal(flood, 2).view(np.uint8)
