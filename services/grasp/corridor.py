@@ -28,7 +28,6 @@ the camera axis stands in, and the planner widens its margins (`VerticalEstimate
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -145,10 +144,10 @@ class Descent:
         u_min, u_max, v_min, v_max, z_near_m = self._bounds
         r_px = radius_m * self.calib.fx / z_near_m
         h, w = self.depth_m.shape
-        x0 = int(max(0, math.floor(u_min - r_px)))
-        x1 = int(min(w, math.ceil(u_max + r_px) + 1))
-        y0 = int(max(0, math.floor(v_min - r_px)))
-        y1 = int(min(h, math.ceil(v_max + r_px) + 1))
+        x0 = int(max(0, np.floor(u_min - r_px)))  # np.floor, not math's: NaN bounds give the whole image
+        x1 = int(min(w, np.ceil(u_max + r_px) + 1))
+        y0 = int(max(0, np.floor(v_min - r_px)))
+        y1 = int(min(h, np.ceil(v_max + r_px) + 1))
         if x0 >= x1 or y0 >= y1:
             return None
         return x0, x1, y0, y1
