@@ -66,17 +66,21 @@ def _plane_slopes(depth_m: np.ndarray, known: np.ndarray, z_ref_m: float,
         mz = cv2.resize(z_full, (ws, hs), interpolation=cv2.INTER_AREA).astype(np.float64)
     else:
         m, mz = m_full.astype(np.float64), z_full.astype(np.float64)
-    u, v = np.meshgrid(np.arange(ws, dtype=np.float64) - ws / 2, np.arange(hs, dtype=np.float64) - hs / 2)
+    # The coarse pixel offsets as a row and a column, broadcast (each product is per pixel, so the
+    # same values as on meshgrids), and m·u, m·v formed once for the moments that share them.
+    u = (np.arange(ws, dtype=np.float64) - ws / 2)[None, :]
+    v = (np.arange(hs, dtype=np.float64) - hs / 2)[:, None]
     sigma = sigma_px / step
 
     def blur(a: np.ndarray) -> np.ndarray:
         return cv2.GaussianBlur(a, (0, 0), sigma)
 
+    m_u, m_v = m * u, m * v
     s1 = np.maximum(blur(m), 1e-9)
-    mu, mv, mean_z = blur(m * u) / s1, blur(m * v) / s1, blur(mz) / s1
-    cuu = blur(m * u * u) / s1 - mu * mu
-    cvv = blur(m * v * v) / s1 - mv * mv
-    cuv = blur(m * u * v) / s1 - mu * mv
+    mu, mv, mean_z = blur(m_u) / s1, blur(m_v) / s1, blur(mz) / s1
+    cuu = blur(m_u * u) / s1 - mu * mu
+    cvv = blur(m_v * v) / s1 - mv * mv
+    cuv = blur(m_u * v) / s1 - mu * mv
     cuz = blur(mz * u) / s1 - mu * mean_z
     cvz = blur(mz * v) / s1 - mv * mean_z
     det = cuu * cvv - cuv * cuv

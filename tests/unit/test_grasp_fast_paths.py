@@ -32,7 +32,9 @@ from services.grasp.masks import nonzero_2d
 from services.grasp.score_maps import (
     MAP_NAMES,
     ScoreMaps,
+    _camera_terms,
     _hypot32,
+    _plane_slopes,
     compute_score_maps,
     lamina_edge_distance_px,
     lamina_extent,
@@ -136,6 +138,74 @@ def test_patch_depth_encoding_in_place_is_encode_relative_depth() -> None:
     rel[0, 0, :6] = [np.nan, -0.0, 0.0, np.inf, -np.inf, 1e300]
     rel[1, 3, :3] = [0.02, -0.02, np.nextafter(0.02, 1.0)]  # at and beyond the clip
     assert _encode_offsets(rel.copy()).tobytes() == encode_relative_depth(rel, 0.0).tobytes()
+
+
+def _reference_plane_slopes(depth_m: np.ndarray, known: np.ndarray, z_ref_m: float,
+                            sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """The slope fit as it was written: meshgrids, every moment's product formed on its own, copies."""
+    h, w = known.shape
+    step = max(1, int(sigma_px // 2.5))
+    hs, ws = -(-h // step), -(-w // step)
+    m_full = known.astype(np.float32)
+    z_full = np.where(known, depth_m - np.float32(z_ref_m), 0.0).astype(np.float32, copy=False) * 1000.0
+    if step > 1:
+        m = cv2.resize(m_full, (ws, hs), interpolation=cv2.INTER_AREA).astype(np.float64)
+        mz = cv2.resize(z_full, (ws, hs), interpolation=cv2.INTER_AREA).astype(np.float64)
+    else:
+        m, mz = m_full.astype(np.float64), z_full.astype(np.float64)
+    u, v = np.meshgrid(np.arange(ws, dtype=np.float64) - ws / 2, np.arange(hs, dtype=np.float64) - hs / 2)
+
+    def blur(a: np.ndarray) -> np.ndarray:
+        return cv2.GaussianBlur(a, (0, 0), sigma_px / step)
+
+    s1 = np.maximum(blur(m), 1e-9)
+    mu, mv, mean_z = blur(m * u) / s1, blur(m * v) / s1, blur(mz) / s1
+    cuu = blur(m * u * u) / s1 - mu * mu
+    cvv = blur(m * v * v) / s1 - mv * mv
+    cuv = blur(m * u * v) / s1 - mu * mv
+    cuz = blur(mz * u) / s1 - mu * mean_z
+    cvz = blur(mz * v) / s1 - mv * mean_z
+    det = cuu * cvv - cuv * cuv
+    ok = (det > 1e-6) & (s1 > 1e-3)
+    det = np.where(ok, det, 1.0)
+    slopes = []
+    for numerator in (cvv * cuz - cuv * cvz, cuu * cvz - cuv * cuz):
+        coarse = (np.where(ok, numerator / det, 0.0) / (1000.0 * step)).astype(np.float32)
+        full = cv2.resize(coarse, (ws * step, hs * step), interpolation=cv2.INTER_LINEAR)[:h, :w] if step > 1 \
+            else coarse
+        slopes.append(np.ascontiguousarray(full, dtype=np.float32))
+    return slopes[0], slopes[1]
+
+
+@pytest.mark.parametrize("sigma_px", [1.0, 5.2, 7.5, 12.3])
+def test_plane_slopes_broadcast_are_the_meshgrid_version(sigma_px: float) -> None:
+    rng = np.random.default_rng(13)
+    depth, labels = _blobby_leaf(rng)
+    crop = (slice(101, 372), slice(143, 498))  # sides not multiples of the coarse step
+    known = (labels[crop] == 1) & np.isfinite(depth[crop])
+    got = _plane_slopes(depth[crop], known, 0.4, sigma_px)
+    want = _reference_plane_slopes(depth[crop], known, 0.4, sigma_px)
+    for g, r in zip(got, want, strict=True):
+        assert g.dtype == np.float32 and g.shape == known.shape and g.tobytes() == r.tobytes()
+
+
+def test_score_maps_radius_and_accessibility_are_the_plain_ones() -> None:
+    """The inscribed radius as a masked max is the max over the gathered leaf pixels, and the
+    accessibility map clipped as it is copied is the copy clipped (zero off the leaf)."""
+    rng = np.random.default_rng(14)
+    depth, labels = _blobby_leaf(rng)
+    stem = np.zeros(depth.shape, bool)
+    stem[230:250, 100:500] = True
+    for leaf_id, bbox in ((1, (170, 130, 471, 351)), (2, (380, 170, 461, 231))):
+        maps = compute_score_maps(depth, labels, stem, leaf_id, bbox, CAL, np.array([0.05, 0.0, 1.0]), GraspConfig())
+        assert maps.inscribed_radius_mm == float(maps.edge_mm[maps.mask].max()) > 0
+        h, w = maps.mask.shape
+        _, acc = _camera_terms(labels.shape, CAL.width, CAL.height, CAL.fx, CAL.fy, CAL.cx, CAL.cy,
+                               GraspConfig().accessibility_centre_share)
+        want = acc[maps.y0: maps.y0 + h, maps.x0: maps.x0 + w].copy()
+        np.clip(want, 0.0, 1.0, out=want)
+        want[~maps.mask] = 0.0
+        assert maps.maps["accessibility"].tobytes() == want.tobytes()
 
 
 def test_lamina_and_its_edge_distance_are_the_padded_flood_fill() -> None:
