@@ -190,11 +190,18 @@ def compute_score_maps(
     # F as the paper writes it: exp(-5·|grad D|) with D the metric depth map (metres, per pixel).
     # On smooth lamina that is ≈ 1 (a 20° slope at 0.27 mm per pixel: 0.9995); it falls where the
     # surface steps. Tilt itself is scored by the approach term's leaf normal (erratum).
-    flatness = np.exp(-config.flatness_alpha * np.sqrt(dz_du * dz_du + dz_dv * dz_dv))
+    # Each formula below is written as in-place steps in its own order of operations (the same
+    # bits as the one-line expression; fewer crop-sized temporaries).
+    flatness = dz_du * dz_du
+    flatness += dz_dv * dz_dv
+    np.sqrt(flatness, out=flatness)
+    flatness *= -config.flatness_alpha
+    np.exp(flatness, out=flatness)
     z_safe = np.maximum(z, 1e-3)
-    fx_over_z = calib.fx / z_safe
+    fy_over_z = None if calib.fy == calib.fx else calib.fy / z_safe
+    fx_over_z = np.divide(calib.fx, z_safe, out=z_safe)
     gx = dz_du * fx_over_z  # dZ/dX, metres per metre: the surface normal's slope
-    gy = dz_dv * (fx_over_z if calib.fy == calib.fx else calib.fy / z_safe)
+    gy = dz_dv * (fx_over_z if fy_over_z is None else fy_over_z)
     v = np.asarray(approach_cam, np.float32)
     v = v / np.linalg.norm(v)
     # The crop's rays and pixel offsets as a row (u) and a column (v), broadcast to the crop.
@@ -203,15 +210,28 @@ def compute_score_maps(
     ray_norm_img, accessibility_img = _camera_terms(labels.shape, calib.width, calib.height, calib.fx, calib.fy,
                                                     calib.cx, calib.cy, config.accessibility_centre_share)
     ray_norm = ray_norm_img[y0:y1, x0:x1]
-    approach_ray = np.abs(rx * v[0] + ry * v[1] + v[2]) / ray_norm
+    approach_ray = rx * v[0] + ry * v[1]
+    approach_ray += v[2]
+    np.abs(approach_ray, out=approach_ray)
+    approach_ray /= ray_norm
     # |n·v| with n ∝ (dZ/dX, dZ/dY, −1), the local normal facing the camera
-    approach_normal = np.abs(gx * v[0] + gy * v[1] - v[2]) / np.sqrt(gx * gx + gy * gy + 1.0)
+    approach_normal = gx * v[0]
+    approach_normal += gy * v[1]
+    approach_normal -= v[2]
+    np.abs(approach_normal, out=approach_normal)
+    normal_len = gx * gx
+    normal_len += gy * gy
+    normal_len += 1.0
+    np.sqrt(normal_len, out=normal_len)
+    approach_normal /= normal_len
     edge_px = lamina_edge_distance_px(mask)
-    edge_mm = edge_px * z_per_fx * 1000.0
+    edge_mm = edge_px * z_per_fx
+    edge_mm *= 1000.0
     # The largest on the leaf, without gathering the leaf's pixels first (the same maximum).
     inscribed_radius_mm = float(np.max(edge_mm, where=mask, initial=-np.inf)) if mask.any() else 0.0
     # min(1, ·) as a clip: the same values (no NaN here), at a third of np.minimum's cost.
-    edge = np.clip(edge_mm / _edge_reference_mm(inscribed_radius_mm, config), -np.inf, 1.0)
+    edge = edge_mm / _edge_reference_mm(inscribed_radius_mm, config)
+    np.clip(edge, -np.inf, 1.0, out=edge)
     # A map of its own, clipped as it is copied out of the cached image (copy-then-clip's values).
     accessibility = np.clip(accessibility_img[y0:y1, x0:x1], 0.0, 1.0)
     stem_crop = stem_mask[y0:y1, x0:x1]
@@ -227,19 +247,26 @@ def compute_score_maps(
             nearest = pts[np.argmin(np.hypot(pts[:, 0] - cx_, pts[:, 1] - cy_))]
             d_stem_px = _hypot32(np.arange(x0, x1, dtype=np.float32)[None, :] - nearest[0],
                                  np.arange(y0, y1, dtype=np.float32)[:, None] - nearest[1])
-    d_stem_mm = d_stem_px * z_per_fx * 1000.0
-    stem = 1.0 - np.exp(-config.stem_alpha_per_mm * d_stem_mm)
+    stem = d_stem_px * z_per_fx  # d_stem_mm, then the stem term in place
+    stem *= 1000.0
+    stem *= -config.stem_alpha_per_mm
+    np.exp(stem, out=stem)
+    np.subtract(1.0, stem, out=stem)
     w = config.grasp_weights
     a_share = config.approach_ray_share
-    approach = a_share * approach_ray + (1.0 - a_share) * approach_normal
+    approach = approach_ray * a_share
+    approach += approach_normal * (1.0 - a_share)
     weighted = [(w.flatness, "flatness", flatness), (w.approach, "approach", approach), (w.edge, "edge", edge),
                 (w.accessibility, "accessibility", accessibility)]
     active = [(weight, term_map) for weight, name, term_map in weighted if config.uses(name) and weight > 0]
     # Divided by the active weights' sum so S_CV stays in [0, 1] whatever the weights (the paper's sum
     # to 1); clipping instead would flatten every pixel above 1 into one plateau.
     weight_sum = sum(weight for weight, _ in active)
-    terms = sum((weight * term_map for weight, term_map in active), np.zeros_like(edge)) / max(weight_sum, 1e-9)
-    geometric = terms * (stem if config.uses("stem") else 1.0)
+    geometric = np.zeros_like(edge)
+    for weight, term_map in active:
+        geometric += weight * term_map
+    geometric /= max(weight_sum, 1e-9)
+    geometric *= stem if config.uses("stem") else 1.0
     maps = {
         "flatness": flatness,
         "approach_ray": approach_ray,

@@ -33,6 +33,7 @@ from services.grasp.score_maps import (
     MAP_NAMES,
     ScoreMaps,
     _camera_terms,
+    _edge_reference_mm,
     _hypot32,
     _plane_slopes,
     compute_score_maps,
@@ -187,6 +188,128 @@ def test_plane_slopes_broadcast_are_the_meshgrid_version(sigma_px: float) -> Non
     want = _reference_plane_slopes(depth[crop], known, 0.4, sigma_px)
     for g, r in zip(got, want, strict=True):
         assert g.dtype == np.float32 and g.shape == known.shape and g.tobytes() == r.tobytes()
+
+
+def _reference_score_maps(
+    depth_m: np.ndarray,
+    labels: np.ndarray,
+    stem_mask: np.ndarray,
+    leaf_id: int,
+    bbox: tuple[int, int, int, int],
+    calib: StereoCalibration,
+    approach_cam: np.ndarray,
+    config: GraspConfig,
+    margin_px: int = 24,
+) -> ScoreMaps:
+    """compute_score_maps as it was written before the in-place rewrite (main at b83a1e5)."""
+    h_img, w_img = labels.shape
+    x0, y0 = max(0, bbox[0] - margin_px), max(0, bbox[1] - margin_px)
+    x1, y1 = min(w_img, bbox[2] + margin_px), min(h_img, bbox[3] + margin_px)
+    mask = labels[y0:y1, x0:x1] == leaf_id
+    depth = depth_m[y0:y1, x0:x1]
+    known = mask & np.isfinite(depth)
+    median_m = float(np.median(depth[known])) if known.any() else float("nan")
+    z_leaf = median_m if np.isfinite(median_m) else float(config.workspace_depth_m[0])
+    z = np.where(known, depth, np.float32(z_leaf)).astype(np.float32, copy=False)  # pixel ↔ metre scales only
+    z_per_fx = z / calib.fx  # metres per pixel, for every pixel ↔ millimetre scale below
+    sigma_px = max(1.0, config.surface_fit_sigma_mm * 1e-3 * calib.fx / z_leaf)
+    dz_du, dz_dv = _reference_plane_slopes(depth, known, z_leaf, sigma_px)  # metres of depth per pixel
+    # F as the paper writes it: exp(-5·|grad D|) with D the metric depth map (metres, per pixel).
+    # On smooth lamina that is ≈ 1 (a 20° slope at 0.27 mm per pixel: 0.9995); it falls where the
+    # surface steps. Tilt itself is scored by the approach term's leaf normal (erratum).
+    flatness = np.exp(-config.flatness_alpha * np.sqrt(dz_du * dz_du + dz_dv * dz_dv))
+    z_safe = np.maximum(z, 1e-3)
+    fx_over_z = calib.fx / z_safe
+    gx = dz_du * fx_over_z  # dZ/dX, metres per metre: the surface normal's slope
+    gy = dz_dv * (fx_over_z if calib.fy == calib.fx else calib.fy / z_safe)
+    v = np.asarray(approach_cam, np.float32)
+    v = v / np.linalg.norm(v)
+    # The crop's rays and pixel offsets as a row (u) and a column (v), broadcast to the crop.
+    rx = ((np.arange(x0, x1, dtype=np.float32) - calib.cx) / calib.fx)[None, :]
+    ry = ((np.arange(y0, y1, dtype=np.float32) - calib.cy) / calib.fy)[:, None]
+    ray_norm_img, accessibility_img = _camera_terms(labels.shape, calib.width, calib.height, calib.fx, calib.fy,
+                                                    calib.cx, calib.cy, config.accessibility_centre_share)
+    ray_norm = ray_norm_img[y0:y1, x0:x1]
+    approach_ray = np.abs(rx * v[0] + ry * v[1] + v[2]) / ray_norm
+    # |n·v| with n ∝ (dZ/dX, dZ/dY, −1), the local normal facing the camera
+    approach_normal = np.abs(gx * v[0] + gy * v[1] - v[2]) / np.sqrt(gx * gx + gy * gy + 1.0)
+    edge_px = lamina_edge_distance_px(mask)
+    edge_mm = edge_px * z_per_fx * 1000.0
+    inscribed_radius_mm = float(edge_mm[mask].max()) if mask.any() else 0.0
+    # min(1, ·) as a clip: the same values (no NaN here), at a third of np.minimum's cost.
+    edge = np.clip(edge_mm / _edge_reference_mm(inscribed_radius_mm, config), -np.inf, 1.0)
+    accessibility = accessibility_img[y0:y1, x0:x1].copy()  # a map of its own: clipped in place below
+    stem_crop = stem_mask[y0:y1, x0:x1]
+    if stem_crop.any():
+        d_stem_px = cv2.distanceTransform((~stem_crop).astype(np.uint8), cv2.DIST_L2, 5)
+    else:
+        # No stem in the crop: measure to the nearest stem pixel anywhere (or treat it as far away).
+        d_stem_px = np.full(mask.shape, 1e4, np.float32)
+        if stem_mask.any():
+            sy, sx = np.nonzero(stem_mask[:: 4, :: 4])
+            pts = np.stack([sx * 4, sy * 4], axis=1).astype(np.float32)
+            cy_, cx_ = (y0 + y1) / 2, (x0 + x1) / 2
+            nearest = pts[np.argmin(np.hypot(pts[:, 0] - cx_, pts[:, 1] - cy_))]
+            d_stem_px = _hypot32(np.arange(x0, x1, dtype=np.float32)[None, :] - nearest[0],
+                                 np.arange(y0, y1, dtype=np.float32)[:, None] - nearest[1])
+    d_stem_mm = d_stem_px * z_per_fx * 1000.0
+    stem = 1.0 - np.exp(-config.stem_alpha_per_mm * d_stem_mm)
+    w = config.grasp_weights
+    a_share = config.approach_ray_share
+    approach = a_share * approach_ray + (1.0 - a_share) * approach_normal
+    weighted = [(w.flatness, "flatness", flatness), (w.approach, "approach", approach), (w.edge, "edge", edge),
+                (w.accessibility, "accessibility", accessibility)]
+    active = [(weight, term_map) for weight, name, term_map in weighted if config.uses(name) and weight > 0]
+    # Divided by the active weights' sum so S_CV stays in [0, 1] whatever the weights (the paper's sum
+    # to 1); clipping instead would flatten every pixel above 1 into one plateau.
+    weight_sum = sum(weight for weight, _ in active)
+    terms = sum((weight * term_map for weight, term_map in active), np.zeros_like(edge)) / max(weight_sum, 1e-9)
+    geometric = terms * (stem if config.uses("stem") else 1.0)
+    maps = {
+        "flatness": flatness,
+        "approach_ray": approach_ray,
+        "approach_normal": approach_normal,
+        "edge": edge,
+        "accessibility": accessibility,
+        "stem": stem,
+        "geometric": geometric,
+    }
+    off_leaf = ~mask
+    for name, term_map in maps.items():
+        # Clipped and zeroed in place: each map is a crop-sized float32 array of its own by now.
+        out = np.asarray(term_map, np.float32)
+        if out.shape != mask.shape:
+            out = np.broadcast_to(out, mask.shape).copy()
+        np.clip(out, 0.0, 1.0, out=out)
+        np.copyto(out, np.float32(0.0), where=off_leaf)
+        maps[name] = out
+    return ScoreMaps(x0, y0, mask, depth, maps, edge_mm.astype(np.float32), inscribed_radius_mm, median_m)
+
+
+@pytest.mark.parametrize("case", ["stems in the crop", "a far stem", "no stem", "fy != fx", "ablated"])
+def test_score_maps_in_place_are_the_expression_version_bit_for_bit(case: str) -> None:
+    rng = np.random.default_rng(15)
+    depth, labels = _blobby_leaf(rng)
+    depth[200:210, 250:260] = -0.1  # invalid (negative) depth on the leaf: -0.0 edges off it
+    stem = np.zeros(depth.shape, bool)
+    if case in ("stems in the crop", "fy != fx", "ablated"):
+        stem[230:250, 100:500] = True
+    elif case == "a far stem":
+        stem[5:20, 600:630] = True
+    calib = CAL if case != "fy != fx" else StereoCalibration(width=640, height=480, fx=600.0, fy=590.0, cx=319.5,
+                                                           cy=239.5, baseline_m=0.08)
+    config = GraspConfig() if case != "ablated" else GraspConfig(without=["flatness"])
+    for leaf_id, bbox in ((1, (170, 130, 471, 351)), (2, (380, 170, 461, 231))):
+        with np.errstate(over="ignore"):  # the negative depth's stem term overflows in both
+            got = compute_score_maps(depth, labels, stem, leaf_id, bbox, calib, np.array([0.05, -0.03, 1.0]), config)
+            want = _reference_score_maps(depth, labels, stem, leaf_id, bbox, calib, np.array([0.05, -0.03, 1.0]),
+                                         config)
+        assert (got.x0, got.y0, got.inscribed_radius_mm, got.median_depth_m) == \
+            (want.x0, want.y0, want.inscribed_radius_mm, want.median_depth_m)
+        assert got.mask.tobytes() == want.mask.tobytes() and got.edge_mm.tobytes() == want.edge_mm.tobytes()
+        assert sorted(got.maps) == sorted(want.maps)
+        for name in want.maps:
+            assert got.maps[name].dtype == np.float32 and got.maps[name].tobytes() == want.maps[name].tobytes(), name
 
 
 def test_score_maps_radius_and_accessibility_are_the_plain_ones() -> None:
