@@ -82,10 +82,12 @@ def extract_patches(maps: ScoreMaps, pixels: np.ndarray, calib: StereoCalibratio
     out = np.empty((n, len(PATCH_CHANNELS), PATCH_SIZE_PX, PATCH_SIZE_PX), np.float32)
     # The depth is a view into the scene's: one contiguous copy of the crop and a flat take cost
     # less than indexing the view in 2D (the same values).
-    out[:, 0] = np.ascontiguousarray(maps.depth_m).ravel().take(flat)
+    # The float32 channels are taken straight into their slot (mode "clip" is unbuffered; every
+    # index is in range already, clipped above, so it clips nothing); the bool mask is converted.
+    np.take(np.ascontiguousarray(maps.depth_m, np.float32).ravel(), flat, out=out[:, 0], mode="clip")
     out[:, 1] = np.ascontiguousarray(maps.mask).ravel().take(flat)
     for c, name in enumerate(MAP_NAMES, start=2):
-        out[:, c] = np.ascontiguousarray(maps.maps[name]).ravel().take(flat)
+        np.take(np.ascontiguousarray(maps.maps[name], np.float32).ravel(), flat, out=out[:, c], mode="clip")
     if off_crop:
         out[:, 0][~inside] = np.nan
         out[:, 1:][np.broadcast_to(~inside[:, None], out[:, 1:].shape)] = 0.0
@@ -94,6 +96,7 @@ def extract_patches(maps: ScoreMaps, pixels: np.ndarray, calib: StereoCalibratio
     rel = out[:, 0].astype(np.float64) - z_c.astype(np.float64)[:, None, None]
     out[:, 0] = _encode_offsets(rel)
     return out
+
 
 def _encode_offsets(rel_m: np.ndarray) -> np.ndarray:
     """encode_relative_depth(rel_m, 0.0) in place on a float64 array of its own: (x - 0.0) is x,
