@@ -33,10 +33,11 @@ from typing import Literal
 
 import numpy as np
 
+from services.grasp.masks import nonzero_2d
 from shared.calibration import StereoCalibration
 
-__all__ = ["CorridorRule", "CorridorCheck", "FingerRule", "VerticalEstimate", "check_corridor", "check_fingers",
-           "closing_axis", "estimate_vertical"]
+__all__ = ["CorridorRule", "CorridorCheck", "Descent", "FingerRule", "VerticalEstimate", "check_corridor",
+           "check_fingers", "closing_axis", "estimate_vertical", "finger_low_m"]
 
 VerticalSource = Literal["pose", "ground_plane", "camera_axis"]
 
@@ -102,57 +103,177 @@ class _Above:
     labels: np.ndarray  # (N,) each pixel's leaf label
 
 
-def _points_above(point_m: np.ndarray, down_cam: np.ndarray, depth_m: np.ndarray, labels: np.ndarray,
-                  calib: StereoCalibration, radius_m: float, height_m: float, low_m: float,
-                  only: np.ndarray | None) -> tuple[_Above, np.ndarray] | None:
-    """Every pixel the depth map knows within `radius_m` of the vertical through the point and
-    between `low_m` and `height_m` above it; with the unit vertical. None when there is none."""
-    down = np.asarray(down_cam, np.float64)
-    down = down / np.linalg.norm(down)
-    p = np.asarray(point_m, np.float64)
-    # The cylinder's image bounds: its axis from the point up to the approach height, widened by
-    # the radius at the nearest depth along it.
-    axis = np.array([p - down * t for t in np.linspace(0.0, height_m, 9)])
-    axis = axis[axis[:, 2] > 0.02]
-    if len(axis) == 0:
-        return None
-    uv = _project(axis, calib)
-    r_px = radius_m * calib.fx / float(axis[:, 2].min())
-    h, w = depth_m.shape
-    x0 = int(max(0, np.floor(uv[:, 0].min() - r_px)))
-    x1 = int(min(w, np.ceil(uv[:, 0].max() + r_px) + 1))
-    y0 = int(max(0, np.floor(uv[:, 1].min() - r_px)))
-    y1 = int(min(h, np.ceil(uv[:, 1].max() + r_px) + 1))
-    if x0 >= x1 or y0 >= y1:
-        return None
-    if only is not None:
-        vv, uu = np.nonzero(only[y0:y1, x0:x1])  # a few pixels (stems): gather them straight away
-    else:
-        # Most of the box is known depth: its height along the vertical is computed over the whole
-        # box without gathering, and only pixels within a hair (1 nm, far above float64 rounding)
-        # of the band are gathered and measured exactly as below.
-        zb = depth_m[y0:y1, x0:x1].astype(np.float64)
-        above_b = (((np.arange(x0, x1) - calib.cx)[None, :] * zb / calib.fx - p[0]) * -down[0]
-                   - ((np.arange(y0, y1) - calib.cy)[:, None] * zb / calib.fy - p[1]) * down[1]
-                   - (zb - p[2]) * down[2])
-        vv, uu = np.nonzero((above_b > low_m - 1e-9) & (above_b <= height_m + 1e-9))  # NaN: False
-    zk = depth_m[y0:y1, x0:x1][vv, uu].astype(np.float64)
-    known = np.isfinite(zk) & (zk > 0)
-    if not known.any():
-        return None
-    vv, uu, zk = vv[known], uu[known], zk[known]
-    d = np.stack([(uu + x0 - calib.cx) * zk / calib.fx, (vv + y0 - calib.cy) * zk / calib.fy, zk], axis=1) - p
-    above_m = -(d @ down)  # height above the point along the vertical
-    # Only what stands above the lower margin can count: measure the rest no further.
-    keep = (above_m > low_m) & (above_m <= height_m)
-    if not keep.any():
-        return None
-    d, above_m = d[keep], above_m[keep]
-    radial2_m2 = np.einsum("ij,ij->i", d, d) - above_m * above_m
-    inside = radial2_m2 <= radius_m * radius_m
-    if not inside.any():
-        return None
-    return _Above(d[inside], above_m[inside], zk[keep][inside], labels[y0:y1, x0:x1][vv, uu][keep][inside]), down
+_Box = tuple[int, int, int, int]  # x0, x1, y0, y1: the image's columns [x0, x1), rows [y0, y1)
+
+
+class Descent:
+    """The vertical line from a point up to the approach height, and what its checks share.
+
+    Each check (`check_corridor`, `check_fingers`, each with and without `only`) looks at the
+    known depth in a box around this line's image, the box as wide as its radius. Built once per
+    candidate, the line's projection is computed once, and after `reserve(radius, low)` the pixels
+    in the height band over the widest box are too: a narrower check's box lies inside it (the
+    same line, a smaller radius), and its pixels are the wide box's kept to it (the heights are
+    per-pixel arithmetic, so equal bits wherever the box is cut; row-major order in the wide box
+    kept to the narrow one is the narrow one's row-major order). The stem pixels of `only` are
+    shared the same way. So every check gathers the same points in the same order as alone.
+    """
+
+    def __init__(self, point_m: np.ndarray, down_cam: np.ndarray, depth_m: np.ndarray, calib: StereoCalibration,
+                 height_m: float) -> None:
+        down = np.asarray(down_cam, np.float64)
+        self.down = down / np.linalg.norm(down)
+        self.p = np.asarray(point_m, np.float64)
+        self.depth_m, self.calib, self.height_m = depth_m, calib, height_m
+        # The cylinder's image bounds: its axis from the point up to the approach height, widened
+        # by the radius at the nearest depth along it (p - down·t per sample, as a broadcast).
+        axis = self.p[None, :] - self.down[None, :] * np.linspace(0.0, height_m, 9)[:, None]
+        axis = axis[axis[:, 2] > 0.02]
+        self._bounds: tuple[float, float, float, float, float] | None = None
+        if len(axis):
+            uv = _project(axis, calib)
+            self._bounds = (float(uv[:, 0].min()), float(uv[:, 0].max()), float(uv[:, 1].min()),
+                            float(uv[:, 1].max()), float(axis[:, 2].min()))
+        # (what, box, rows, cols): what is ("band", low_m) or the `only` mask itself
+        self._pixels: list[tuple[object, _Box, np.ndarray, np.ndarray]] = []
+
+    def box(self, radius_m: float) -> _Box | None:
+        """The image box that holds the cylinder of `radius_m` around the line; None off the image."""
+        if self._bounds is None:
+            return None
+        u_min, u_max, v_min, v_max, z_near_m = self._bounds
+        r_px = radius_m * self.calib.fx / z_near_m
+        h, w = self.depth_m.shape
+        x0 = int(max(0, np.floor(u_min - r_px)))  # np.floor, not math's: NaN bounds give the whole image
+        x1 = int(min(w, np.ceil(u_max + r_px) + 1))
+        y0 = int(max(0, np.floor(v_min - r_px)))
+        y1 = int(min(h, np.ceil(v_max + r_px) + 1))
+        if x0 >= x1 or y0 >= y1:
+            return None
+        return x0, x1, y0, y1
+
+    def reserve(self, radius_m: float, low_m: float) -> None:
+        """Find the height band's pixels for `low_m` over the box of `radius_m` now, for the checks."""
+        box = self.box(radius_m)
+        if box is not None:
+            self._find(("band", low_m), box, None)
+
+    def _find(self, what: object, box: _Box, only: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Row and column (in `box`) of every pixel of `what` in `box`, in row-major order: the
+        height band's (`what` = ("band", low_m)) or the set pixels of `only` (`what` is `only`)."""
+        x0, x1, y0, y1 = box
+        for seen, (bx0, bx1, by0, by1), rows, cols in self._pixels:
+            same = seen is what or (isinstance(seen, tuple) and isinstance(what, tuple) and seen == what)
+            if same and bx0 <= x0 and x1 <= bx1 and by0 <= y0 and y1 <= by1:
+                if (bx0, bx1, by0, by1) == box:
+                    return rows, cols
+                rows, cols = rows + (by0 - y0), cols + (bx0 - x0)
+                sel = (rows >= 0) & (rows < y1 - y0) & (cols >= 0) & (cols < x1 - x0)
+                return rows[sel], cols[sel]
+        if only is not None:
+            mask = only[y0:y1, x0:x1]  # a few pixels (stems)
+        else:
+            assert isinstance(what, tuple)
+            # Most of the box is known depth: its height is computed over the whole box without
+            # gathering; only the band's pixels are gathered and measured again (`gather`), so a
+            # hair (1 nm, far above float64 rounding) is added to each limit.
+            mask = _height_band(self.depth_m[y0:y1, x0:x1], x0, y0, self.calib, self.p, self.down,
+                                what[1] - 1e-9, self.height_m + 1e-9)
+        rows, cols = nonzero_2d(mask)
+        self._pixels.append((what, box, rows, cols))
+        return rows, cols
+
+    def gather(self, labels: np.ndarray, radius_m: float, low_m: float,
+               only: np.ndarray | None) -> _Above | None:
+        """Every pixel the depth map knows within `radius_m` of the line and between `low_m` and
+        the line's height above the point (only those set in `only` when given). None when none."""
+        box = self.box(radius_m)
+        if box is None:
+            return None
+        x0, x1, y0, y1 = box
+        calib, p, down, height_m = self.calib, self.p, self.down, self.height_m
+        vv, uu = self._find(only if only is not None else ("band", low_m), box, only)
+        zk = self.depth_m[y0:y1, x0:x1][vv, uu].astype(np.float64)
+        known = np.isfinite(zk) & (zk > 0)
+        if not known.all():  # (in the band all are finite; a non-positive depth is dropped here)
+            if not known.any():
+                return None
+            vv, uu, zk = vv[known], uu[known], zk[known]
+        d = np.stack([(uu + x0 - calib.cx) * zk / calib.fx, (vv + y0 - calib.cy) * zk / calib.fy, zk], axis=1) - p
+        above_m = -(d @ down)  # height above the point along the vertical
+        # Only what stands above the lower margin and inside the radius counts. Both tests on every
+        # gathered point at once (einsum's row sums are the same bits on any subset of rows), then
+        # one gather of the hits: the same values as narrowing the arrays twice.
+        radial2_m2 = np.einsum("ij,ij->i", d, d) - above_m * above_m
+        idx = np.flatnonzero((above_m > low_m) & (above_m <= height_m) & (radial2_m2 <= radius_m * radius_m))
+        if not idx.size:
+            return None
+        return _Above(d[idx], above_m[idx], zk[idx], labels[y0:y1, x0:x1][vv[idx], uu[idx]])
+
+
+def _exact_heights(z_m: np.ndarray, u: np.ndarray, v: np.ndarray, calib: StereoCalibration, p: np.ndarray,
+                   down: np.ndarray) -> np.ndarray:
+    """Height above `p` along unit `down` of the pixels (u, v) at depths `z_m`: the corridor's own
+    arithmetic, operation for operation (every pixel's bits are the same in any array shape)."""
+    z = np.asarray(z_m, np.float64)
+    out: np.ndarray = (((u - calib.cx) * z / calib.fx - p[0]) * -down[0]
+                       - ((v - calib.cy) * z / calib.fy - p[1]) * down[1]
+                       - (z - p[2]) * down[2])
+    return out
+
+
+def _height_band(z_box: np.ndarray, x0: int, y0: int, calib: StereoCalibration, p: np.ndarray, down: np.ndarray,
+                 lo_m: float, hi_m: float) -> np.ndarray:
+    """Bool over `z_box` (the depth of the box at column x0, row y0): lo_m < height <= hi_m, the
+    height as `_exact_heights` computes it (NaN and infinite depth: False).
+
+    The height is linear in depth along each pixel's ray: c - z·g(u, v) with c = down·p and
+    g = down·ray the ray's component along the vertical, separable in u and v. That form costs 6
+    passes over the box where the exact one costs 14, and differs from it by rounding alone: under
+    5e-15·(|z|·G + P) metres, G = 1 + max |ray| - 1 bounding |g|'s terms, P = |p|₁ + |lo| + |hi| + 1.
+    A pixel can be near a limit only where |z| <= Z = (|c| + max(|lo|, |hi|) + 1) / g_min (with
+    g_min > 0, the least g over the box: every ray meets the vertical going down); farther from a
+    limit than tol = 1e-9·(Z·G + P), five orders above that rounding, the cheap height decides, and
+    every pixel within tol of either limit is measured the exact way. So the mask is the exact one
+    (exact ties are real: a terrace of equal depth under the camera axis sits at one height).
+    """
+    us = np.arange(x0, x0 + z_box.shape[1]) - calib.cx
+    vs = np.arange(y0, y0 + z_box.shape[0]) - calib.cy
+    g_u = down[2] + down[0] * us / calib.fx
+    g_v = down[1] * vs / calib.fy
+    g_min = float(g_u.min()) + float(g_v.min()) - 1e-12
+    if g_min < 1e-6:  # a ray level with the vertical (not a camera looking down): exact everywhere
+        heights = _exact_heights(z_box, np.arange(x0, x0 + z_box.shape[1])[None, :],
+                                 np.arange(y0, y0 + z_box.shape[0])[:, None], calib, p, down)
+        exact: np.ndarray = (heights > lo_m) & (heights <= hi_m)
+        return exact
+    c = float(p[0] * down[0] + p[1] * down[1] + p[2] * down[2])
+    ray_big = 1.0 + max(abs(us[0]), abs(us[-1])) / calib.fx + max(abs(vs[0]), abs(vs[-1])) / calib.fy
+    z_near = (abs(c) + max(abs(lo_m), abs(hi_m)) + 1.0) / g_min
+    tol = 1e-9 * (z_near * ray_big + float(np.abs(p).sum()) + abs(lo_m) + abs(hi_m) + 1.0)
+    # lo < c - z·g <= hi  <=>  |z·g - mid| < half, away from the limits
+    mid, half = c - (lo_m + hi_m) / 2, (hi_m - lo_m) / 2
+    s = np.add.outer(g_v, g_u)
+    np.multiply(s, z_box, out=s)
+    s -= mid
+    np.abs(s, out=s)
+    band: np.ndarray = s < half - tol
+    near_limit = (s <= half + tol) ^ band
+    if near_limit.any():
+        rows, cols = nonzero_2d(near_limit)
+        heights = _exact_heights(z_box[rows, cols], cols + x0, rows + y0, calib, p, down)
+        band[rows, cols] = (heights > lo_m) & (heights <= hi_m)
+    return band
+
+
+def _descent(point_m: np.ndarray, down_cam: np.ndarray, depth_m: np.ndarray, calib: StereoCalibration,
+             height_m: float, descent: Descent | None) -> Descent:
+    """`descent` when it is this point's, vertical and height (validate_point shares one), else a new one."""
+    if (descent is not None and descent.depth_m is depth_m and descent.height_m == height_m
+            and np.array_equal(descent.p, np.asarray(point_m, np.float64))
+            and np.array_equal(descent.down, np.asarray(down_cam, np.float64) / np.linalg.norm(down_cam))):
+        return descent
+    return Descent(point_m, down_cam, depth_m, calib, height_m)
 
 
 def _area_mm2(z_m: np.ndarray, calib: StereoCalibration) -> float:
@@ -169,19 +290,25 @@ def check_corridor(
     calib: StereoCalibration,
     rule: CorridorRule,
     only: np.ndarray | None = None,
+    descent: Descent | None = None,
 ) -> CorridorCheck:
     """What the depth map sees inside the descent corridor above `point_m` (camera frame);
-    `only` (bool, image-sized) restricts it to those pixels (the stem mask, say)."""
-    found = _points_above(np.asarray(point_m, np.float64), down_cam, depth_m, labels, calib, rule.radius_m,
-                          rule.height_m, min(rule.other_margin_m, rule.own_margin_m), only)
-    if found is None:
+    `only` (bool, image-sized) restricts it to those pixels (the stem mask, say). `descent`: the
+    point's `Descent`, shared with its other checks (the same result, less work)."""
+    line = _descent(point_m, down_cam, depth_m, calib, rule.height_m, descent)
+    pts = line.gather(labels, rule.radius_m, min(rule.other_margin_m, rule.own_margin_m), only)
+    if pts is None:
         return CorridorCheck(0.0, 0.0)
-    pts, _ = found
     own = pts.labels == leaf_id
     hit = pts.above_m > np.where(own, rule.own_margin_m, rule.other_margin_m)
     if not hit.any():
         return CorridorCheck(0.0, 0.0)
     return CorridorCheck(_area_mm2(pts.z_m[hit], calib), float(pts.above_m[hit].max()))
+
+
+def finger_low_m(rule: FingerRule) -> float:
+    """The lowest height above the point at which anything under a finger can count."""
+    return rule.margin_m if rule.own_margin_m is None else min(rule.margin_m, rule.own_margin_m)
 
 
 def closing_axis(down_cam: np.ndarray, midrib_angle_rad: float) -> np.ndarray:
@@ -205,18 +332,19 @@ def check_fingers(
     calib: StereoCalibration,
     rule: FingerRule,
     only: np.ndarray | None = None,
+    descent: Descent | None = None,
 ) -> CorridorCheck:
     """What the depth map sees on the two fingers' paths down beside the point: surfaces other than
     the target leaf's higher than the point by `rule.margin_m` (a neighbouring leaflet there is met
     before the lamina is in the slot: it is pushed onto the target and shoves it out as the pads
     close), and the target's own above `rule.own_margin_m` when set (a leaflet the segmentation
-    merged into the target looks like its own lamina). `only` restricts it to those pixels."""
-    low = rule.margin_m if rule.own_margin_m is None else min(rule.margin_m, rule.own_margin_m)
-    found = _points_above(np.asarray(point_m, np.float64), down_cam, depth_m, labels, calib, rule.reach_m,
-                          rule.height_m, low, only)
-    if found is None:
+    merged into the target looks like its own lamina). `only` restricts it to those pixels;
+    `descent` as for `check_corridor`."""
+    line = _descent(point_m, down_cam, depth_m, calib, rule.height_m, descent)
+    pts = line.gather(labels, rule.reach_m, finger_low_m(rule), only)
+    if pts is None:
         return CorridorCheck(0.0, 0.0)
-    pts, down = found
+    down = line.down
     closing = np.asarray(closing_cam, np.float64)
     across = np.cross(down, closing)
     x = np.abs(pts.d @ closing)
@@ -298,7 +426,7 @@ def estimate_vertical(
     if ground.sum() < 200:
         return fallback
     far = ground & (z >= np.quantile(z[ground], 1.0 - far_share))
-    vv, uu = np.nonzero(far)
+    vv, uu = nonzero_2d(far)
     zk = z[vv, uu].astype(np.float64)
     pts = np.stack([(uu * step - calib.cx) * zk / calib.fx, (vv * step - calib.cy) * zk / calib.fy, zk], axis=1)
     rng = np.random.default_rng(seed)

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from services.grasp.config import GraspConfig
+from services.grasp.masks import nonzero_2d
 from shared.calibration import StereoCalibration
 
 __all__ = ["ScoreMaps", "compute_score_maps", "lamina_extent", "lamina_edge_distance_px"]
@@ -65,17 +66,21 @@ def _plane_slopes(depth_m: np.ndarray, known: np.ndarray, z_ref_m: float,
         mz = cv2.resize(z_full, (ws, hs), interpolation=cv2.INTER_AREA).astype(np.float64)
     else:
         m, mz = m_full.astype(np.float64), z_full.astype(np.float64)
-    u, v = np.meshgrid(np.arange(ws, dtype=np.float64) - ws / 2, np.arange(hs, dtype=np.float64) - hs / 2)
+    # The coarse pixel offsets as a row and a column, broadcast (each product is per pixel, so the
+    # same values as on meshgrids), and m·u, m·v formed once for the moments that share them.
+    u = (np.arange(ws, dtype=np.float64) - ws / 2)[None, :]
+    v = (np.arange(hs, dtype=np.float64) - hs / 2)[:, None]
     sigma = sigma_px / step
 
     def blur(a: np.ndarray) -> np.ndarray:
         return cv2.GaussianBlur(a, (0, 0), sigma)
 
+    m_u, m_v = m * u, m * v
     s1 = np.maximum(blur(m), 1e-9)
-    mu, mv, mean_z = blur(m * u) / s1, blur(m * v) / s1, blur(mz) / s1
-    cuu = blur(m * u * u) / s1 - mu * mu
-    cvv = blur(m * v * v) / s1 - mv * mv
-    cuv = blur(m * u * v) / s1 - mu * mv
+    mu, mv, mean_z = blur(m_u) / s1, blur(m_v) / s1, blur(mz) / s1
+    cuu = blur(m_u * u) / s1 - mu * mu
+    cvv = blur(m_v * v) / s1 - mv * mv
+    cuv = blur(m_u * v) / s1 - mu * mv
     cuz = blur(mz * u) / s1 - mu * mean_z
     cvz = blur(mz * v) / s1 - mv * mean_z
     det = cuu * cvv - cuv * cuv
@@ -87,7 +92,7 @@ def _plane_slopes(depth_m: np.ndarray, known: np.ndarray, z_ref_m: float,
         coarse = (np.where(ok, numerator / det, 0.0) / (1000.0 * step)).astype(np.float32)
         full = cv2.resize(coarse, (ws * step, hs * step), interpolation=cv2.INTER_LINEAR)[:h, :w] if step > 1 \
             else coarse
-        slopes.append(np.ascontiguousarray(full, dtype=np.float32))
+        slopes.append(full)  # a view (the padded tail cut off): the callers' arithmetic is per pixel
     return slopes[0], slopes[1]
 
 
@@ -132,7 +137,9 @@ def lamina_extent(mask: np.ndarray) -> np.ndarray:
 
 def _padded_lamina(mask: np.ndarray) -> np.ndarray:
     """`lamina_extent` with a one-pixel zero border (what the edge distance transform needs)."""
-    flood = cv2.copyMakeBorder(mask.astype(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    # A bool mask is read as the uint8 0/1 that astype would copy it to (a view: no pass over it).
+    src = np.ascontiguousarray(mask).view(np.uint8) if mask.dtype == np.bool_ else mask.astype(np.uint8)
+    flood = cv2.copyMakeBorder(src, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
     # Marks the background reached from outside 2; the leaf stays 1 and its holes 0.
     cv2.floodFill(flood, None, (0, 0), 2)
     return np.not_equal(flood, 2).view(np.uint8)
@@ -183,11 +190,18 @@ def compute_score_maps(
     # F as the paper writes it: exp(-5·|grad D|) with D the metric depth map (metres, per pixel).
     # On smooth lamina that is ≈ 1 (a 20° slope at 0.27 mm per pixel: 0.9995); it falls where the
     # surface steps. Tilt itself is scored by the approach term's leaf normal (erratum).
-    flatness = np.exp(-config.flatness_alpha * np.sqrt(dz_du * dz_du + dz_dv * dz_dv))
+    # Each formula below is written as in-place steps in its own order of operations (the same
+    # bits as the one-line expression; fewer crop-sized temporaries).
+    flatness = dz_du * dz_du
+    flatness += dz_dv * dz_dv
+    np.sqrt(flatness, out=flatness)
+    flatness *= -config.flatness_alpha
+    np.exp(flatness, out=flatness)
     z_safe = np.maximum(z, 1e-3)
-    fx_over_z = calib.fx / z_safe
+    fy_over_z = None if calib.fy == calib.fx else calib.fy / z_safe
+    fx_over_z = np.divide(calib.fx, z_safe, out=z_safe)
     gx = dz_du * fx_over_z  # dZ/dX, metres per metre: the surface normal's slope
-    gy = dz_dv * (fx_over_z if calib.fy == calib.fx else calib.fy / z_safe)
+    gy = dz_dv * (fx_over_z if fy_over_z is None else fy_over_z)
     v = np.asarray(approach_cam, np.float32)
     v = v / np.linalg.norm(v)
     # The crop's rays and pixel offsets as a row (u) and a column (v), broadcast to the crop.
@@ -196,41 +210,63 @@ def compute_score_maps(
     ray_norm_img, accessibility_img = _camera_terms(labels.shape, calib.width, calib.height, calib.fx, calib.fy,
                                                     calib.cx, calib.cy, config.accessibility_centre_share)
     ray_norm = ray_norm_img[y0:y1, x0:x1]
-    approach_ray = np.abs(rx * v[0] + ry * v[1] + v[2]) / ray_norm
+    approach_ray = rx * v[0] + ry * v[1]
+    approach_ray += v[2]
+    np.abs(approach_ray, out=approach_ray)
+    approach_ray /= ray_norm
     # |n·v| with n ∝ (dZ/dX, dZ/dY, −1), the local normal facing the camera
-    approach_normal = np.abs(gx * v[0] + gy * v[1] - v[2]) / np.sqrt(gx * gx + gy * gy + 1.0)
+    approach_normal = gx * v[0]
+    approach_normal += gy * v[1]
+    approach_normal -= v[2]
+    np.abs(approach_normal, out=approach_normal)
+    normal_len = gx * gx
+    normal_len += gy * gy
+    normal_len += 1.0
+    np.sqrt(normal_len, out=normal_len)
+    approach_normal /= normal_len
     edge_px = lamina_edge_distance_px(mask)
-    edge_mm = edge_px * z_per_fx * 1000.0
-    inscribed_radius_mm = float(edge_mm[mask].max()) if mask.any() else 0.0
+    edge_mm = edge_px * z_per_fx
+    edge_mm *= 1000.0
+    # The largest on the leaf, without gathering the leaf's pixels first (the same maximum).
+    inscribed_radius_mm = float(np.max(edge_mm, where=mask, initial=-np.inf)) if mask.any() else 0.0
     # min(1, ·) as a clip: the same values (no NaN here), at a third of np.minimum's cost.
-    edge = np.clip(edge_mm / _edge_reference_mm(inscribed_radius_mm, config), -np.inf, 1.0)
-    accessibility = accessibility_img[y0:y1, x0:x1].copy()  # a map of its own: clipped in place below
+    edge = edge_mm / _edge_reference_mm(inscribed_radius_mm, config)
+    np.clip(edge, -np.inf, 1.0, out=edge)
+    # A map of its own, clipped as it is copied out of the cached image (copy-then-clip's values).
+    accessibility = np.clip(accessibility_img[y0:y1, x0:x1], 0.0, 1.0)
     stem_crop = stem_mask[y0:y1, x0:x1]
     if stem_crop.any():
-        d_stem_px = cv2.distanceTransform((~stem_crop).astype(np.uint8), cv2.DIST_L2, 5)
+        d_stem_px = cv2.distanceTransform(np.logical_not(stem_crop).view(np.uint8), cv2.DIST_L2, 5)
     else:
         # No stem in the crop: measure to the nearest stem pixel anywhere (or treat it as far away).
         d_stem_px = np.full(mask.shape, 1e4, np.float32)
         if stem_mask.any():
-            sy, sx = np.nonzero(stem_mask[:: 4, :: 4])
+            sy, sx = nonzero_2d(stem_mask[:: 4, :: 4])
             pts = np.stack([sx * 4, sy * 4], axis=1).astype(np.float32)
             cy_, cx_ = (y0 + y1) / 2, (x0 + x1) / 2
             nearest = pts[np.argmin(np.hypot(pts[:, 0] - cx_, pts[:, 1] - cy_))]
             d_stem_px = _hypot32(np.arange(x0, x1, dtype=np.float32)[None, :] - nearest[0],
                                  np.arange(y0, y1, dtype=np.float32)[:, None] - nearest[1])
-    d_stem_mm = d_stem_px * z_per_fx * 1000.0
-    stem = 1.0 - np.exp(-config.stem_alpha_per_mm * d_stem_mm)
+    stem = d_stem_px * z_per_fx  # d_stem_mm, then the stem term in place
+    stem *= 1000.0
+    stem *= -config.stem_alpha_per_mm
+    np.exp(stem, out=stem)
+    np.subtract(1.0, stem, out=stem)
     w = config.grasp_weights
     a_share = config.approach_ray_share
-    approach = a_share * approach_ray + (1.0 - a_share) * approach_normal
+    approach = approach_ray * a_share
+    approach += approach_normal * (1.0 - a_share)
     weighted = [(w.flatness, "flatness", flatness), (w.approach, "approach", approach), (w.edge, "edge", edge),
                 (w.accessibility, "accessibility", accessibility)]
     active = [(weight, term_map) for weight, name, term_map in weighted if config.uses(name) and weight > 0]
     # Divided by the active weights' sum so S_CV stays in [0, 1] whatever the weights (the paper's sum
     # to 1); clipping instead would flatten every pixel above 1 into one plateau.
     weight_sum = sum(weight for weight, _ in active)
-    terms = sum((weight * term_map for weight, term_map in active), np.zeros_like(edge)) / max(weight_sum, 1e-9)
-    geometric = terms * (stem if config.uses("stem") else 1.0)
+    geometric = np.zeros_like(edge)
+    for weight, term_map in active:
+        geometric += weight * term_map
+    geometric /= max(weight_sum, 1e-9)
+    geometric *= stem if config.uses("stem") else 1.0
     maps = {
         "flatness": flatness,
         "approach_ray": approach_ray,
@@ -249,4 +285,6 @@ def compute_score_maps(
         np.clip(out, 0.0, 1.0, out=out)
         np.copyto(out, np.float32(0.0), where=off_leaf)
         maps[name] = out
-    return ScoreMaps(x0, y0, mask, depth, maps, edge_mm.astype(np.float32), inscribed_radius_mm, median_m)
+    # edge_mm is float32 already and nothing writes to it: returned as it is, not copied.
+    return ScoreMaps(x0, y0, mask, depth, maps, edge_mm.astype(np.float32, copy=False), inscribed_radius_mm,
+                     median_m)
