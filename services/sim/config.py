@@ -43,11 +43,12 @@ class SimSettings(ServiceSettings):
     stereo_calibration_file: Path | None = None
     render_scale: float = Field(1.0, gt=0, le=1.0, description="render at this share of the calibration's size")
     read_ahead: bool = Field(True, description="render the views a job is about to capture in a low-priority worker "
-                                               "process (the next plant after each view, a move's target over a plant, "
-                                               "the first plant on homing), so its captures find them ready")
+                                               "process (the bed's first plant at start, after a reset and on homing; "
+                                               "the next plant after each view; a move's end at a plant's imaging "
+                                               "station), so its captures find them ready")
     imaging_height_m: float | None = Field(
-        0.5, gt=0, description="camera above the soil where jobs image from (motion's imaging_height_m): the "
-                               "read-ahead's height on homing and for moves before the first view; none: no guess")
+        0.5, gt=0, description="camera above the soil where jobs image from (motion's imaging_height_m): where the "
+                               "read-ahead expects views before it has seen one; none: no guess")
 
     def resolved_gantry_link(self) -> Path:
         return self.gantry_link or self.data_dir / "sim" / "gantry"
