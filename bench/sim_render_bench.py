@@ -73,7 +73,7 @@ def run_benchmark(plants: int, height_m: float, difficulty: str = "mixed", scale
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--plants", type=int, default=4)
-    parser.add_argument("--height", type=float, default=0.5, help="camera above the soil (m); motion's imaging_height_m")
+    parser.add_argument("--height", type=float, default=kin.DEFAULT_IMAGING_HEIGHT_M, help="camera above the soil (m); motion's imaging_height_m")
     parser.add_argument("--scale", type=float, default=1.0, help="render at this share of the calibration's size")
     parser.add_argument("--hog", action="store_true", help="run one busy-loop process beside the benchmark")
     parser.add_argument("--out", type=Path, default=None)

@@ -13,7 +13,7 @@ from pydantic import Field, model_validator
 from pydantic_settings import SettingsConfigDict
 
 from shared.machine.bed import Bed, grid_bed, load_bed
-from shared.machine.kinematics import MotionCalibration, default_motion_calibration
+from shared.machine.kinematics import DEFAULT_IMAGING_HEIGHT_M, MotionCalibration, default_motion_calibration
 from shared.machine.limits import WorkspaceLimits
 from shared.settings import ServiceSettings
 
@@ -66,7 +66,7 @@ class MotionSettings(ServiceSettings):
     # geometry
     calibration_file: Path | None = Field(None, description="MotionCalibration JSON; default: the sim's")
     bed_file: Path | None = Field(None, description="Bed JSON (as GET /v1/bed); default: 2 x 4 grid on 3 x 1.5 m")
-    imaging_height_m: float = Field(0.5, gt=0, description="camera above the pot's soil surface when imaging")
+    imaging_height_m: float = Field(DEFAULT_IMAGING_HEIGHT_M, gt=0, description="camera above the pot's soil surface when imaging")
     approach_height_m: float = Field(0.08, gt=0, description="pre-grasp above the grasp point")
     envelope_xy_radius_m: float = Field(
         0.35, gt=0, description="a plan's grasp point lies at most this far (horizontally) from its plant's pot centre"

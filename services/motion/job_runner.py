@@ -77,7 +77,7 @@ class RunnerConfig:
     bed: Mapping[str, BedPlant]
     limits: WorkspaceLimits = field(default_factory=WorkspaceLimits)
     gantry_id: str = "g1"
-    imaging_height_m: float = 0.5
+    imaging_height_m: float = kin.DEFAULT_IMAGING_HEIGHT_M
     approach_height_m: float = 0.08
     grasp_depth_m: float = 0.006
     travel_feed_mm_per_min: float = 15000.0

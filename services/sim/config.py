@@ -12,7 +12,7 @@ from services.sim.scenes import DEFAULT_CALIBRATION
 from shared.calibration import StereoCalibration, load_calibration
 from shared.errors import BadInput
 from shared.machine.bed import Bed, grid_bed, load_bed
-from shared.machine.kinematics import MotionCalibration, default_motion_calibration
+from shared.machine.kinematics import DEFAULT_IMAGING_HEIGHT_M, MotionCalibration, default_motion_calibration
 from shared.settings import ServiceSettings
 
 __all__ = ["SimSettings"]
@@ -47,7 +47,7 @@ class SimSettings(ServiceSettings):
                                                "the next plant after each view; a move's end at a plant's imaging "
                                                "station), so its captures find them ready")
     imaging_height_m: float | None = Field(
-        0.5, gt=0, description="camera above the soil where jobs image from (motion's imaging_height_m): where the "
+        DEFAULT_IMAGING_HEIGHT_M, gt=0, description="camera above the soil where jobs image from (motion's imaging_height_m): where the "
                                "read-ahead expects views before it has seen one; none: no guess")
 
     def resolved_gantry_link(self) -> Path:

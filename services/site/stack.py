@@ -118,7 +118,8 @@ def _gantry_env(layout: StackLayout, index: int) -> dict[str, dict[str, str]]:
         return {"LEAFGRASP_ZENOH_CREDENTIALS": str(layout.zenoh_credentials(service, gid))}
 
     # The sim's camera reads ahead the views motion will take: from motion's imaging height.
-    imaging_height = {**os.environ, **layout.extra_env}.get("LEAFGRASP_MOTION_IMAGING_HEIGHT_M")
+    key = "LEAFGRASP_MOTION_IMAGING_HEIGHT_M"
+    imaging_height = layout.extra_env.get(key, os.environ.get(key))
     sim_extra = {} if imaging_height is None else {"LEAFGRASP_SIM_IMAGING_HEIGHT_M": imaging_height}
     return {
         "sim": {**common, "LEAFGRASP_SIM_HTTP_PORT": str(ports.sim), "LEAFGRASP_SIM_GANTRY_LINK": gantry_link,

@@ -40,6 +40,7 @@ __all__ = [
     "wrist_rotation",
     "tool_pose_in_gantry",
     "camera_pose_in_gantry",
+    "DEFAULT_IMAGING_HEIGHT_M",
     "imaging_pose",
     "machine_pose_for_tool",
     "transform_point",
@@ -161,6 +162,9 @@ def camera_pose_in_gantry(cal: MotionCalibration, machine: MachinePose) -> np.nd
     """4×4 pose of the camera in G when the machine is at `machine` (the imaging pose)."""
     pose: np.ndarray = tool_pose_in_gantry(cal, machine) @ cal.camera_to_tool.as_matrix()
     return pose
+
+
+DEFAULT_IMAGING_HEIGHT_M = 0.5  # camera above the soil where a job images a plant (motion's default; the sim expects it)
 
 
 def imaging_pose(cal: MotionCalibration, x_m: float, y_m: float, soil_z_m: float, height_m: float) -> MachinePose:
