@@ -62,6 +62,9 @@ async def site(tmp_path: Path) -> AsyncIterator[tuple[RouterProcess, zenoh.Sessi
         router.kill()
 
 
+_PLAN_WAIT_S = 15.0  # room for one scene's planning on a loaded machine before it is put again
+
+
 @pytest.mark.anyio
 async def test_recorded_scenes_replay_to_the_live_plans(
         site: tuple[RouterProcess, zenoh.Session], small_scenes: list[GeneratedScene], tmp_path: Path) -> None:
@@ -85,14 +88,16 @@ async def test_recorded_scenes_replay_to_the_live_plans(
 
         await async_wait_for(state_seen, timeout_s=10, interval_s=0.05, what="the recorder's first state")
         for scene in scenes:
-            # Until grasp plans it: a new publisher's route to grasp takes a moment.
+            # Until grasp plans it: a new publisher's route to grasp takes a moment, so a put that got
+            # no plan is put again, but only after planning's own time on a loaded machine (a re-put
+            # after 2 s, beside two busy cores, had the recorder record one scene twice).
             payload = encode_scene(scene)
 
             async def planned(sid: str = scene.info.scene_id, data: bytes = payload) -> bool:
                 if sid not in live:
                     session.put(key_for(GANTRY, Topic.PERCEPTION_SCENE), data)
                     try:
-                        plan, _ = decode((await plans.recv(timeout_s=2.0)).payload.to_bytes(), GraspPlan)
+                        plan, _ = decode((await plans.recv(timeout_s=_PLAN_WAIT_S)).payload.to_bytes(), GraspPlan)
                         live[plan.scene] = plan
                     except TimeoutError:
                         return False
