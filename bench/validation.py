@@ -13,14 +13,17 @@ output is one configuration: its success rate per set and its failures by the ph
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import pickle
 import sys
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
+
+import numpy as np
 
 from bench.judge import judge_record, physics_truth_from_scene, scene_oracle, truth_from_scene
 from bench.seeds import BENCH_SETS, VALIDATION_SEEDS
@@ -62,6 +65,9 @@ _OVERRIDES: dict[str, dict[str, Any]] = {
     "hybrid_gain_1_cap_60": {"mode": "hybrid", "cnn_cap": 0.6, "cnn_confidence_gain": 1.0},
     "hybrid_gain_1_cap_80": {"mode": "hybrid", "cnn_cap": 0.8, "cnn_confidence_gain": 1.0},
     "neural": {"mode": "neural"},
+    "hybrid_solid_90": {"mode": "hybrid", "min_leaf_solidity": 0.9},
+    "hybrid_cap_60_solid_90": {"mode": "hybrid", "cnn_cap": 0.6, "min_leaf_solidity": 0.9},
+    "neural_solid_90": {"mode": "neural", "min_leaf_solidity": 0.9},
     "no_finger_check": {"finger_check": False},
     "finger_margin_0": {"finger_margin_m": 0.0},
     "finger_margin_5": {"finger_margin_m": 0.005},
@@ -83,6 +89,21 @@ _OVERRIDES: dict[str, dict[str, Any]] = {
     "point_tilt_16": {"max_point_tilt_deg": 16.0},
     "point_tilt_14": {"max_point_tilt_deg": 14.0},
     "grasp_on_filled": {"grasp_on_filled_depth": True},
+    "solid_90_close_0": {"min_leaf_solidity": 0.9, "solidity_close_mm": 0.0},
+    "solid_90_close_4": {"min_leaf_solidity": 0.9, "solidity_close_mm": 4.0},
+    "solid_92_close_4": {"min_leaf_solidity": 0.92, "solidity_close_mm": 4.0},
+    "solid_94": {"min_leaf_solidity": 0.94},
+    "solid_95": {"min_leaf_solidity": 0.95},
+    "solid_96": {"min_leaf_solidity": 0.96},
+    "solid_94_close_4": {"min_leaf_solidity": 0.94, "solidity_close_mm": 4.0},
+    "solid_94_close_1": {"min_leaf_solidity": 0.94, "solidity_close_mm": 1.0},
+    "hybrid_solid_94": {"mode": "hybrid", "min_leaf_solidity": 0.94},
+    "hybrid_cap_60_solid_94": {"mode": "hybrid", "cnn_cap": 0.6, "min_leaf_solidity": 0.94},
+    "solid_80": {"min_leaf_solidity": 0.8},
+    "solid_85": {"min_leaf_solidity": 0.85},
+    "solid_88": {"min_leaf_solidity": 0.88},
+    "solid_90": {"min_leaf_solidity": 0.9},
+    "solid_92": {"min_leaf_solidity": 0.92},
 }
 VARIANTS: dict[str, Callable[[], GraspConfig]] = {
     name: (lambda o=overrides: GraspConfig(**{"mode": "geometric", **o})) for name, overrides in _OVERRIDES.items()
@@ -116,10 +137,20 @@ def _perceive_all(n: int, sets: list[str], perception_overrides: dict[str, Any])
             pose = generated.camera_pose if pose_reported else None
             scene = perception.perceive(generated.pair.left_bgr, generated.pair.right_bgr, generated.calibration,
                                         scene_id=generated.name, camera_pose=pose)
-            out.append(_Perceived(generated.name, set_name, generated.world.difficulty, truth,
-                                  scene_oracle(truth, physics=physics), physics, scene))
+            oracle = scene_oracle(truth, physics=physics)
+            out.append(_Perceived(generated.name, set_name, generated.world.difficulty, _slim(truth), oracle,
+                                  physics, replace(scene, left_bgr=None)))
             print(f"perceived {generated.name} ({set_name})", file=sys.stderr, flush=True)
     return out
+
+
+def _slim(truth: Any) -> Any:
+    """The ground truth without what judging a plan by the physics no longer needs once the oracle is
+    built (normals, 3D points, caches: 50 of a scene's 73 MB), so a cache of a few hundred scenes fits."""
+    slim = copy.copy(truth)  # not dataclasses.replace: __post_init__ would measure the dropped normals
+    slim.normals = slim.points_m = np.zeros((0, 0, 3), np.float32)
+    slim._cache = {}
+    return slim
 
 
 def _evaluate(scenes: list[_Perceived], config: GraspConfig, cnn: Any = None) -> dict[str, Any]:

@@ -149,6 +149,16 @@ class GraspConfig(BaseModel):
         "leaves with less lamina than this at least min_point_edge_mm inside their outline are skipped"))
     graspable_area_ref_mm2: float = Field(200.0, ge=0, description=(
         "leaf ranking: the weighted score times A/(A + ref), A the leaf's graspable area (0: off)"))
+    # Chosen on the validation twins (`python -m bench.validation --n 150 --sets compound`, 60 for
+    # mixed,crowded and tilted-without-pose; geometric mode), against off: 0.88 / 0.90 / 0.92 / 0.94 / 0.95
+    # compound 72.7 → 76.7 / 79.3 / 82.0 / 79.3 / 72.0 %; at 0.92 mixed 95.0 → 96.7, crowded 96.7 → 93.3
+    # (two merged instances passed over, four next-ranked leaves that fail on tilt, a stem, a merged
+    # neighbour), tilted-without-pose 96.7 = 96.7. Closing 1 / 4 mm instead of 2 lost on compound.
+    min_leaf_solidity: float = Field(0.92, ge=0, le=1, description=(
+        "leaves whose outline (teeth closed over) fills less of its convex hull than this are tried after "
+        "every other eligible leaf: likely several leaflets of a compound leaf merged into one instance "
+        "(leaf_selection.leaf_solidity); 0: off"))
+    solidity_close_mm: float = Field(2.0, ge=0, description="closing radius over the serration before the solidity is measured")
     grasp_on_filled_depth: bool = Field(False, description=(
         "let a candidate lie on a pixel whose depth perception filled from the leaf's fitted surface "
         "(LeafScene.depth_filled) rather than measured; off: only measured (or never-filled) pixels"))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from services.grasp.config import GraspConfig
@@ -11,7 +12,7 @@ from services.grasp.score_maps import lamina_edge_distance_px
 from shared.calibration import StereoCalibration
 from shared.scene import LeafProperties
 
-__all__ = ["LeafScore", "score_leaves", "pareto_front", "eligible", "graspable_area_mm2"]
+__all__ = ["LeafScore", "score_leaves", "pareto_front", "eligible", "graspable_area_mm2", "leaf_solidity"]
 
 
 @dataclass(frozen=True)
@@ -82,3 +83,30 @@ def graspable_area_mm2(labels: np.ndarray, leaf: LeafProperties, calib: StereoCa
     dist_px = lamina_edge_distance_px(small)
     mm_per_px = step * leaf.mean_distance_m * 1000.0 / calib.fx
     return float(np.count_nonzero(small & (dist_px * mm_per_px >= margin_mm)) * mm_per_px * mm_per_px)
+
+
+def leaf_solidity(labels: np.ndarray, leaf: LeafProperties, calib: StereoCalibration, close_mm: float,
+                  *, max_side_px: int = 160) -> float:
+    """Area over convex-hull area of `leaf`'s outline, its teeth closed over (`close_mm` on the leaf):
+    1 for a convex lamina. A leaflet of a compound leaf is convex once its serration is closed;
+    two or three leaflets the segmentation merged into one instance are not (the notches where
+    their outlines cross). On the compound validation twin the instances the planner picked that
+    cover two or more true leaflets measured 0.71–0.93, single leaflets 0.82–0.97 (mostly ≥ 0.88).
+
+    Measured on the same reduced crop as `graspable_area_mm2` (a ranking input).
+    """
+    x0, y0, x1, y1 = leaf.bbox_px
+    side = max(min(y1, labels.shape[0]) - y0, min(x1, labels.shape[1]) - x0)
+    step = max(1, int(np.ceil(side / max_side_px)))
+    mask: np.ndarray = np.ascontiguousarray(labels[y0:y1:step, x0:x1:step] == leaf.id).astype(np.uint8)
+    if not mask.any():
+        return 0.0
+    r_px = int(round(close_mm * calib.fx / (leaf.mean_distance_m * 1000.0) / step))
+    if r_px > 0:  # padded first: the closing must not glue the outline to the crop's border
+        disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_px + 1, 2 * r_px + 1))
+        mask = cv2.morphologyEx(cv2.copyMakeBorder(mask, r_px, r_px, r_px, r_px, cv2.BORDER_CONSTANT, value=0),
+                                cv2.MORPH_CLOSE, disk)
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    outline = max(contours, key=cv2.contourArea)
+    hull_area = float(cv2.contourArea(cv2.convexHull(outline)))
+    return float(cv2.contourArea(outline)) / hull_area if hull_area > 0 else 0.0

@@ -17,7 +17,14 @@ from services.grasp.corridor import VerticalEstimate, estimate_vertical
 from services.grasp.decision import decide
 from services.grasp.exploration import Explorer
 from services.grasp.kalman import PointFilter
-from services.grasp.leaf_selection import eligible, graspable_area_mm2, pareto_front, score_leaves
+from services.grasp.leaf_selection import (
+    LeafScore,
+    eligible,
+    graspable_area_mm2,
+    leaf_solidity,
+    pareto_front,
+    score_leaves,
+)
 from services.grasp.score_maps import ScoreMaps, compute_score_maps
 from services.grasp.validation import validate_point
 from shared.plan import Candidate, Grasp, GraspPlan, GraspScores, LeafSummary
@@ -104,6 +111,18 @@ class GraspPlanner:
         if cfg.graspable_area_ref_mm2 > 0:
             ref = cfg.graspable_area_ref_mm2
             ranked.sort(key=lambda s: (-s.total * room[s.leaf.id] / (room[s.leaf.id] + ref), s.leaf.id))
+        # Instances that look like several leaflets merged (not convex once the teeth are closed) go
+        # after the convex ones, in their own order: a finger lands on the merged neighbour. Measured
+        # down the ranking only until the leaves to try are found (the tail keeps its rank order).
+        if cfg.min_leaf_solidity > 0:
+            convex: list[LeafScore] = []
+            passed_over: list[LeafScore] = []
+            for s in ranked:
+                if len(convex) == cfg.leaves_to_try:
+                    break
+                solid = leaf_solidity(scene.labels, s.leaf, calib, cfg.solidity_close_mm) >= cfg.min_leaf_solidity
+                (convex if solid else passed_over).append(s)
+            ranked = convex + passed_over + ranked[len(convex) + len(passed_over):]
         plan.leaves = [LeafSummary(id=s.leaf.id, score=s.total, centroid_m=s.leaf.centroid_m, area_cm2=s.leaf.area_cm2,
                                    pixels=s.leaf.pixels, touches_border=s.leaf.touches_border, clutter=s.clutter,
                                    distance=s.distance, visibility=s.visibility) for s in ranked]

@@ -2,6 +2,7 @@
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 
@@ -178,3 +179,52 @@ def test_the_leaf_veto_moves_to_the_next_leaf_only_when_the_best_leafs_s_ml_is_b
     # The veto belongs to the hybrid: neural-only ranks by S_ML within the leaf and keeps the leaf order.
     neural = GraspPlanner(GraspConfig(mode="neural", cnn_leaf_veto=veto), _PerLeafCNN(per_leaf)).plan(scene)
     assert neural.leaf_id == 1
+
+
+def _merged_pair_and_disc():
+    """Leaf 1: two 47 × 20 mm leaflets meeting in a V, merged into one instance (notches where their
+    outlines cross), the freer one, ranked first; leaf 2: one 40 mm disc."""
+    shape = (CALIB.height, CALIB.width)
+    depth, labels = np.full(shape, np.nan, np.float32), np.zeros(shape, np.uint16)
+    pair = np.zeros(shape, np.uint8)
+    cv2.ellipse(pair, (150, 240), (70, 30), 35, 0, 360, 1, -1)
+    cv2.ellipse(pair, (230, 240), (70, 30), -35, 0, 360, 1, -1)
+    yy, xx = np.mgrid[: shape[0], : shape[1]]
+    disc = (xx - 470) ** 2 + (yy - 240) ** 2 <= 60**2
+    leaves = []
+    for leaf_id, mask, cx, clearance in ((1, pair > 0, 190, 120.0), (2, disc, 470, 60.0)):
+        depth[mask], labels[mask] = 0.4, leaf_id
+        ys, xs = np.nonzero(mask)
+        leaves.append(leaf(leaf_id, centroid=(float(cx), 240.0), clearance=clearance, extent=60.0, area=50.0)
+                      .model_copy(update={"pixels": int(mask.sum()), "valid_depth_pixels": int(mask.sum()),
+                                          "centroid_m": ((cx - CALIB.cx) * 0.4 / CALIB.fx, 0.0, 0.4),
+                                          "bbox_px": (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)}))
+    return _scene(leaves, depth, labels)
+
+
+def test_a_leaf_that_looks_like_merged_leaflets_is_tried_after_the_convex_ones():
+    from services.grasp.leaf_selection import leaf_solidity
+
+    scene = _merged_pair_and_disc()
+    pair, disc = scene.leaves
+    assert leaf_solidity(scene.labels, disc, CALIB, 2.0) > 0.97
+    assert leaf_solidity(scene.labels, pair, CALIB, 2.0) < 0.9
+    assert GraspPlanner(GraspConfig(mode="geometric", min_leaf_solidity=0.0)).plan(scene).leaf_id == 1  # off: the ranking alone
+    assert GraspPlanner(GraspConfig(mode="geometric")).plan(scene).leaf_id == 2
+    # Only the order changes: with no convex leaf left, the merged one is still planned on.
+    only_pair = _scene([pair], np.where(scene.labels == 1, scene.depth_m, np.nan), np.where(scene.labels == 1, 1, 0)
+                       .astype(np.uint16))
+    assert GraspPlanner(GraspConfig(mode="geometric")).plan(only_pair).leaf_id == 1
+
+
+def test_serration_is_closed_over_before_the_solidity_is_measured():
+    from services.grasp.leaf_selection import leaf_solidity
+
+    shape = (CALIB.height, CALIB.width)
+    yy, xx = np.mgrid[: shape[0], : shape[1]]
+    r = np.hypot(xx - 320, yy - 240)
+    teeth = 60 - 4 * (np.cos(24 * np.arctan2(yy - 240, xx - 320)) > 0)  # 24 teeth 4 px (2.7 mm) deep
+    labels = (r <= teeth).astype(np.uint16)
+    serrated = leaf(1).model_copy(update={"bbox_px": (259, 179, 381, 301)})
+    open_teeth, closed = leaf_solidity(labels, serrated, CALIB, 0.0), leaf_solidity(labels, serrated, CALIB, 5.0)
+    assert open_teeth < 0.93 and closed > 0.97
