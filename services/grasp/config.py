@@ -88,7 +88,12 @@ class GraspConfig(BaseModel):
     # against geometric 81.5 % (11 : 4, p = 0.12). The only threshold of 0.3–0.7 no worse than off on
     # every level and better on compound and crowded, by few plants: 0.45 and 0.6 lost to the veto off
     # on compound (0 : 2, 1 : 4), so the gain is small and not yet significant (BENCHMARKS.md, issue 11).
-    cnn_leaf_veto: float = Field(0.5, ge=0, le=1, description=(
+    # Off since the merged-leaflet ordering (min_leaf_solidity): the leaf a veto passes to is now more
+    # often a worse one. On the validation twins (compound and tilted-without-pose 150 each, mixed and
+    # crowded 60; `python -m bench.validation --model services/grasp/default_model`) the veto at 0.5
+    # against off: compound 115 vs 121 of 150 (2 : 8), tilted 147 vs 145 (2 : 0), mixed and crowded
+    # equal; against geometric the veto lost on compound 2 : 10 (exact p = 0.039), off 0 : 2.
+    cnn_leaf_veto: float = Field(0.0, ge=0, le=1, description=(
         "hybrid: a leaf whose best validated candidate has S_ML below this is passed over for the next "
         "ranked leaf (kept as the fallback); 0 turns the veto off"))
     gripper_clearance_radius_m: float = Field(0.015, gt=0, description="corridor radius above the point")

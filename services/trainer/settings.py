@@ -34,7 +34,7 @@ Trainer:
   judged by the grasp physics; the learning benchmark's gate set, bench/seeds.py), cached in
   ``<data_dir>/gate/physics``; 0 plants: no frozen test. ``GATE_FROZEN_TOLERANCE`` (0): how many
   fewer frozen plants the challenger may sample than the champion.
-- ``GATE_LEAF_VETO`` (the grasp service's default ``GraspConfig.cnn_leaf_veto``, 0.5): the leaf veto the gate
+- ``GATE_LEAF_VETO`` (the grasp service's default ``GraspConfig.cnn_leaf_veto``, 0: off): the leaf veto the gate
   replays the models with.
 - ``GATE_VAL_TOLERANCE`` (0.02), ``GATE_BENCH_TOLERANCE`` (0.05): the teacher-set gate's
   (`services.trainer.gate`, no longer what a job releases by).
