@@ -95,7 +95,11 @@ async def test_recorded_scenes_replay_to_the_live_plans(
 
             async def planned(sid: str = scene.info.scene_id, data: bytes = payload) -> bool:
                 if sid not in live:
-                    session.put(key_for(GANTRY, Topic.PERCEPTION_SCENE), data)
+                    # BLOCK: with Zenoh's default (DROP) the router may drop a multi-MB scene for the
+                    # recorder while grasp still gets it, beside busy cores (the recording then held
+                    # one scene of two); this test is about what a recording holds, not transport loss.
+                    session.put(key_for(GANTRY, Topic.PERCEPTION_SCENE), data,
+                                congestion_control=zenoh.CongestionControl.BLOCK)
                     try:
                         plan, _ = decode((await plans.recv(timeout_s=_PLAN_WAIT_S)).payload.to_bytes(), GraspPlan)
                         live[plan.scene] = plan

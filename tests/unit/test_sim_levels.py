@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,18 +26,38 @@ SMALL = DEFAULT_CALIBRATION.scaled(0.5)
 FIELDS = ("left_bgr", "right_bgr", "depth_m", "labels", "stem_mask", "normals", "edge_mm", "midrib_mm")
 SEEDS = range(31, 37)
 
-# sha256 over FIELDS of scenes rendered by main's code (6e9d4c6) before the wider levels were added.
-OLD_DIGESTS = {
-    ("easy", 11, 0.5): "6bd4f6502e3d4b405e7f3f05a4c4b8dd6467006f987bebd23d7eeb46eda20398",
-    ("easy", 9004, 0.5): "e87e54216b029ceb5b12bd17f62669fd2dc933f91738f9866bf29f2f613e961a",
-    ("medium", 11, 0.5): "6e2e3665289400e14bdbf4c8ce6a4c27999148bcb14d80e6efdc83e01963e25e",
-    ("medium", 9004, 0.5): "f2a97758613bedf9a0ed92ceaaa9807d05dbecf6d2c651edb074e388115fe5dd",
-    ("medium", 20260, 1.0): "cc1f6de3be705bea10f5710bce187f74832ac4770f3c48aa00c66e9e558fae1d",
-    ("hard", 11, 0.5): "c79e902296817dedeef4d183fba969cdb5b4b9acb873ed8fb743170648c17c53",
-    ("hard", 9004, 0.5): "a8747fbe7f4b3a362c57021b08e05371e31ba62c562a7edd014ffa03cab4fca1",
-    ("dense", 11, 0.5): "150de087bc48226d1b9b9cbe68c69dbeb8b16d8e3ebd08f032e39ea8ab6c7fee",
-    ("dense", 9004, 0.5): "e81fe674ffc0ca4590c1619771b612aa961913a456105274776761aa62a62865",
-}
+# The old levels' scenes as statistics per field (mean, std over finite values) and pixels per label,
+# written by `_signature` at e666be2, whose renders still matched the sha256 digests taken before the
+# wider levels were added (on CI's machine). Not a digest of the bytes any more: those differ between
+# CPUs of this machine kind (numpy's and OpenCV's SIMD paths round differently: three of nine digests
+# failed on an AVX-512 machine, same code and wheels), while a change to the generator's old levels
+# (another random draw, another default) renders another scene, whose statistics move by far more
+# than the tolerances below (`test_the_signature_tells_another_scene_apart`).
+OLD_SIGNATURES = json.loads((Path(__file__).parent.parent / "support" / "old_level_signatures.json").read_text())
+FIELD_REL_TOL = 2e-3  # of a field's mean and std (rounding moves a handful of pixels by a few levels)
+LABEL_PX_TOL = 0.005  # of a label's pixel count, at least 20 px (an outline pixel flipping)
+
+
+def _signature(scene: GeneratedScene) -> dict[str, object]:
+    sig: dict[str, object] = {}
+    for name in FIELDS:
+        a = getattr(scene.pair, name).astype(np.float64)
+        a = a[np.isfinite(a)]
+        sig[name] = (round(float(a.mean()), 6), round(float(a.std()), 6))
+    sig["label_px"] = np.bincount(scene.pair.labels.ravel()).tolist()
+    return sig
+
+
+@pytest.mark.parametrize("case", sorted(OLD_SIGNATURES))
+def test_old_levels_render_the_scenes_they_always_did(case: str) -> None:
+    level, seed, scale = case.split("-")
+    calib = DEFAULT_CALIBRATION if float(scale) == 1.0 else DEFAULT_CALIBRATION.scaled(float(scale))
+    got, want = _signature(generate_scene(int(seed), level, calib)), OLD_SIGNATURES[case]
+    for name in FIELDS:
+        assert got[name] == pytest.approx(want[name], rel=FIELD_REL_TOL, abs=1e-4), name
+    got_px, want_px = np.asarray(got["label_px"]), np.asarray(want["label_px"])
+    assert got_px.shape == want_px.shape  # the same leaves
+    assert np.all(np.abs(got_px - want_px) <= np.maximum(20, LABEL_PX_TOL * want_px)), (got_px, want_px)
 
 
 def _digest(scene: GeneratedScene) -> str:
@@ -46,10 +67,12 @@ def _digest(scene: GeneratedScene) -> str:
     return d.hexdigest()
 
 
-@pytest.mark.parametrize(("level", "seed", "scale"), sorted(OLD_DIGESTS))
-def test_old_levels_render_the_scenes_they_always_did(level: str, seed: int, scale: float) -> None:
-    calib = DEFAULT_CALIBRATION if scale == 1.0 else DEFAULT_CALIBRATION.scaled(scale)
-    assert _digest(generate_scene(seed, level, calib)) == OLD_DIGESTS[(level, seed, scale)]
+def test_the_signature_tells_another_scene_apart() -> None:
+    """The tolerances are tight enough that the neighbouring seed fails them."""
+    want = OLD_SIGNATURES["easy-11-0.5"]
+    got = _signature(generate_scene(12, "easy", SMALL))
+    close = [name for name in FIELDS if got[name] == pytest.approx(want[name], rel=FIELD_REL_TOL, abs=1e-4)]
+    assert len(close) < len(FIELDS) - 3, close
 
 
 @pytest.fixture(scope="module")
