@@ -150,6 +150,14 @@ class GraspConfig(BaseModel):
         "candidates whose local lamina (the plane fit at the point) is steeper than this against the "
         "vertical are rejected: over the 30 mm jaw opening a surface tilted θ rises 15·tanθ each side, "
         "which must stay in half the 12 mm slot: θ ≤ 21.8°"))
+    # The point's 3 mm plane fit missed laminae that tilt more across the 30 mm opening (curled or
+    # twisted leaflets): on the validation twins every such "tilt" failure but one (compound 150,
+    # mixed / crowded 60, tilted-without-pose 150) had a point tilt under 18°. At 18° (the point
+    # rule's value) compound 82.0 → 82.7, mixed 96.7 → 98.3, crowded 93.3 → 95.0, tilted 98.7 = 98.7
+    # (3 : 0 paired); 16° lost a tilted plant to no target, 20 / 21° kept the compound failure.
+    max_slot_tilt_deg: float = Field(18.0, gt=0, le=90, description=(
+        "candidates whose lamina across the slot (a plane and a bend fitted over the jaw opening × the "
+        "pad width, along the closing axis: what the pads meet) is steeper than this are rejected; 90: off"))
     min_graspable_area_mm2: float = Field(0.0, ge=0, description=(
         "leaves with less lamina than this at least min_point_edge_mm inside their outline are skipped"))
     graspable_area_ref_mm2: float = Field(200.0, ge=0, description=(

@@ -37,7 +37,7 @@ from services.grasp.masks import nonzero_2d
 from shared.calibration import StereoCalibration
 
 __all__ = ["CorridorRule", "CorridorCheck", "Descent", "FingerRule", "VerticalEstimate", "check_corridor",
-           "check_fingers", "closing_axis", "estimate_vertical", "finger_low_m"]
+           "check_fingers", "closing_axis", "estimate_vertical", "finger_low_m", "slot_tilt_deg"]
 
 VerticalSource = Literal["pose", "ground_plane", "camera_axis"]
 
@@ -359,6 +359,43 @@ def check_fingers(
     if not hit.any():
         return CorridorCheck(0.0, 0.0)
     return CorridorCheck(_area_mm2(pts.z_m[hit], calib), float(pts.above_m[hit].max()))
+
+
+def slot_tilt_deg(
+    point_m: np.ndarray,
+    down_cam: np.ndarray,
+    closing_cam: np.ndarray,
+    depth_m: np.ndarray,
+    labels: np.ndarray,
+    leaf_id: int,
+    calib: StereoCalibration,
+    half_opening_m: float,
+    half_width_m: float,
+    band_m: float,
+    descent: Descent,
+    min_pixels: int = 20,
+) -> float | None:
+    """The target lamina's tilt (degrees from level) across the slot, fitted as the grasp physics
+    judges it: height = a + b·x + c·y + d·x² over the leaf's own known depth inside the jaw opening
+    (x along the closing axis) × the pad width (y), within `band_m` of the point's height; the tilt
+    is that of the plane part (b, c) at the point. None with fewer than `min_pixels` pixels.
+
+    The point-tilt rule's 3 mm plane fit is the lamina at the point; what the pads meet is the
+    lamina over the whole 30 mm opening, which a curled or twisted leaflet tilts more."""
+    line = _descent(point_m, down_cam, depth_m, calib, descent.height_m, descent)
+    pts = line.gather(labels, float(np.hypot(half_opening_m, half_width_m)), -band_m, None)
+    if pts is None:
+        return None
+    closing = np.asarray(closing_cam, np.float64)
+    x = pts.d @ closing
+    y = pts.d @ np.cross(line.down, closing)
+    sel = (pts.labels == leaf_id) & (np.abs(x) <= half_opening_m) & (np.abs(y) <= half_width_m) & (pts.above_m <= band_m)
+    if int(sel.sum()) < min_pixels:
+        return None
+    xs, ys = x[sel], y[sel]
+    design = np.stack([np.ones(len(xs)), xs, ys, xs * xs], axis=1)
+    coef = np.linalg.lstsq(design, pts.above_m[sel], rcond=None)[0]
+    return float(np.degrees(np.arctan(np.hypot(coef[1], coef[2]))))
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

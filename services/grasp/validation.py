@@ -16,6 +16,7 @@ from services.grasp.corridor import (
     check_fingers,
     closing_axis,
     finger_low_m,
+    slot_tilt_deg,
 )
 from shared.calibration import StereoCalibration
 
@@ -96,6 +97,12 @@ def validate_point(
             if check_fingers(point_m, down, closing, depth_m, labels, -1, calib, stem_rule,
                              only=stem_mask, descent=line).blocked_mm2 > 0:
                 return "a stem under a finger's path"
+    if config.max_slot_tilt_deg < 90.0 and midrib_angle_rad is not None:
+        tilt = slot_tilt_deg(point_m, down, closing_axis(down, midrib_angle_rad), depth_m, labels, leaf_id, calib,
+                             config.gripper_clearance_radius_m, config.finger_pad_width_m / 2,
+                             config.corridor_own_margin_m, line)
+        if tilt is not None and tilt > config.max_slot_tilt_deg:
+            return f"lamina tilted {tilt:.0f}° across the slot, at most {config.max_slot_tilt_deg:g}°"
     clearance_mm = config.stem_clearance_mm + extra_margin_mm
     stems = check_corridor(point_m, down, depth_m, labels, -1, calib,
                            CorridorRule(clearance_mm / 1000.0, config.corridor_height_m,

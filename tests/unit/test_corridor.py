@@ -100,3 +100,36 @@ def test_without_a_ground_plane_the_camera_axis_stands_in() -> None:
     depth = np.full((CAL.height, CAL.width), np.nan, np.float32)
     est = estimate_vertical(depth, np.zeros(depth.shape, np.uint16), np.zeros(depth.shape, bool), CAL)
     assert est.source == "camera_axis" and np.allclose(est.down_cam, [0, 0, 1])
+
+
+def _lamina_tilt_across_the_slot(depth: np.ndarray, down: np.ndarray, closing: np.ndarray) -> float | None:
+    from services.grasp.corridor import Descent, slot_tilt_deg
+
+    point = np.array([0.0, 0.0, 0.40])
+    labels = np.ones(depth.shape, np.uint16)
+    line = Descent(point, down, depth, CAL, 0.15)
+    return slot_tilt_deg(point, down, closing, depth, labels, 1, CAL, 0.015, 0.005, 0.012, line)
+
+
+@pytest.mark.parametrize(("tilt_deg", "camera_deg"), [(0.0, 0.0), (12.0, 0.0), (25.0, 0.0), (25.0, 7.0)])
+def test_the_lamina_tilt_across_the_slot_is_the_planes_against_the_vertical(tilt_deg: float, camera_deg: float) -> None:
+    down = _tilt(camera_deg)
+    closing = np.cross(down, [1.0, 0.0, 0.0])
+    closing /= np.linalg.norm(closing)
+    # A plane through the point rising `tilt_deg` along the closing axis, against the true vertical.
+    a = np.radians(tilt_deg)
+    normal = -down * np.cos(a) + closing * np.sin(a)
+    got = _lamina_tilt_across_the_slot(_depth_of_plane(np.array([0.0, 0.0, 0.40]), normal), down, closing)
+    assert got == pytest.approx(tilt_deg, abs=0.5)
+
+
+def test_a_bend_across_the_slot_is_not_a_tilt() -> None:
+    """A lamina cupped symmetrically about the point (level there, 4 mm up at the jaws) has no tilt:
+    the fit's bend term takes it, as the physics' curl rule does."""
+    vv, uu = np.mgrid[0 : CAL.height, 0 : CAL.width].astype(np.float64)
+    x_m = (uu - CAL.cx) / CAL.fx * 0.40  # the closing axis along the image's x, the camera looking down
+    depth = (0.40 - 0.004 * (x_m / 0.015) ** 2).astype(np.float32)
+    got = _lamina_tilt_across_the_slot(depth, np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]))
+    assert got is not None and got < 1.0
+    assert _lamina_tilt_across_the_slot(np.full(depth.shape, np.nan, np.float32), np.array([0.0, 0.0, 1.0]),
+                                        np.array([1.0, 0.0, 0.0])) is None
