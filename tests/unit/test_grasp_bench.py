@@ -41,7 +41,7 @@ def test_bench_reports_the_mixed_and_the_crowded_sets_apart(tmp_path):
     for key in TABLE2:
         assert report["methods"][key]["label"] in md
     veto = GraspConfig().cnn_leaf_veto  # the report says which leaf veto its hybrid ran with
-    assert report["methods"]["hybrid"]["config"]["cnn_leaf_veto"] == veto and f"hybrid leaf veto {veto:g}" in md
+    assert report["methods"]["hybrid"]["config"]["cnn_leaf_veto"] == veto and f"hybrid leaf veto {f'{veto:g}' if veto else 'off'}" in md
     json.loads(report_json(report))  # the file it writes is valid JSON
 
 
