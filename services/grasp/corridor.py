@@ -372,7 +372,6 @@ def slot_tilt_deg(
     half_opening_m: float,
     half_width_m: float,
     band_m: float,
-    descent: Descent,
     min_pixels: int = 20,
 ) -> float | None:
     """The target lamina's tilt (degrees from level) across the slot, fitted as the grasp physics
@@ -382,19 +381,22 @@ def slot_tilt_deg(
 
     The point-tilt rule's 3 mm plane fit is the lamina at the point; what the pads meet is the
     lamina over the whole 30 mm opening, which a curled or twisted leaflet tilts more."""
-    line = _descent(point_m, down_cam, depth_m, calib, descent.height_m, descent)
-    pts = line.gather(labels, float(np.hypot(half_opening_m, half_width_m)), -band_m, None)
+    # Its own short line, from `band_m` under the point to `band_m` over it: its image box is the
+    # slot's, not the whole approach's (the corridor's line reaches 15 cm up).
+    down = _unit(np.asarray(down_cam, np.float64))
+    line = Descent(np.asarray(point_m, np.float64) + down * band_m, down, depth_m, calib, 2 * band_m)
+    pts = line.gather(labels, float(np.hypot(half_opening_m, half_width_m)), 0.0, None)
     if pts is None:
         return None
     closing = np.asarray(closing_cam, np.float64)
-    x = pts.d @ closing
-    y = pts.d @ np.cross(line.down, closing)
-    sel = (pts.labels == leaf_id) & (np.abs(x) <= half_opening_m) & (np.abs(y) <= half_width_m) & (pts.above_m <= band_m)
+    x = pts.d @ closing  # the closing axis and the one across it are level: the shifted origin leaves them
+    y = pts.d @ np.cross(down, closing)
+    sel = (pts.labels == leaf_id) & (np.abs(x) <= half_opening_m) & (np.abs(y) <= half_width_m)
     if int(sel.sum()) < min_pixels:
         return None
     xs, ys = x[sel], y[sel]
     design = np.stack([np.ones(len(xs)), xs, ys, xs * xs], axis=1)
-    coef = np.linalg.lstsq(design, pts.above_m[sel], rcond=None)[0]
+    coef = np.linalg.lstsq(design, pts.above_m[sel] - band_m, rcond=None)[0]
     return float(np.degrees(np.arctan(np.hypot(coef[1], coef[2]))))
 
 

@@ -100,7 +100,7 @@ def validate_point(
     if config.max_slot_tilt_deg < 90.0 and midrib_angle_rad is not None:
         tilt = slot_tilt_deg(point_m, down, closing_axis(down, midrib_angle_rad), depth_m, labels, leaf_id, calib,
                              config.gripper_clearance_radius_m, config.finger_pad_width_m / 2,
-                             config.corridor_own_margin_m, line)
+                             config.corridor_own_margin_m)
         if tilt is not None and tilt > config.max_slot_tilt_deg:
             return f"lamina tilted {tilt:.0f}° across the slot, at most {config.max_slot_tilt_deg:g}°"
     clearance_mm = config.stem_clearance_mm + extra_margin_mm

@@ -103,12 +103,11 @@ def test_without_a_ground_plane_the_camera_axis_stands_in() -> None:
 
 
 def _lamina_tilt_across_the_slot(depth: np.ndarray, down: np.ndarray, closing: np.ndarray) -> float | None:
-    from services.grasp.corridor import Descent, slot_tilt_deg
+    from services.grasp.corridor import slot_tilt_deg
 
     point = np.array([0.0, 0.0, 0.40])
     labels = np.ones(depth.shape, np.uint16)
-    line = Descent(point, down, depth, CAL, 0.15)
-    return slot_tilt_deg(point, down, closing, depth, labels, 1, CAL, 0.015, 0.005, 0.012, line)
+    return slot_tilt_deg(point, down, closing, depth, labels, 1, CAL, 0.015, 0.005, 0.012)
 
 
 @pytest.mark.parametrize(("tilt_deg", "camera_deg"), [(0.0, 0.0), (12.0, 0.0), (25.0, 0.0), (25.0, 7.0)])
