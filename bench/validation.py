@@ -41,6 +41,8 @@ VALIDATION_SETS: tuple[tuple[str, str | None, bool, int], ...] = tuple(
 # validation run compares against "default".
 _OVERRIDES: dict[str, dict[str, Any]] = {
     "default": {},
+    "no_merged_order": {"min_leaf_solidity": 0.0},
+    "no_slot_tilt": {"max_slot_tilt_deg": 90.0},
     "no_edge_rule": {"min_point_edge_mm": 0.0},
     "edge_6": {"min_point_edge_mm": 6.0},
     "edge_7": {"min_point_edge_mm": 7.0},
@@ -61,6 +63,7 @@ _OVERRIDES: dict[str, dict[str, Any]] = {
     "hybrid": {"mode": "hybrid"},
     "hybrid_no_veto": {"mode": "hybrid", "cnn_leaf_veto": 0.0},
     "hybrid_veto_30": {"mode": "hybrid", "cnn_leaf_veto": 0.3},
+    "hybrid_veto_50": {"mode": "hybrid", "cnn_leaf_veto": 0.5},
     "hybrid_veto_40": {"mode": "hybrid", "cnn_leaf_veto": 0.4},
     "hybrid_cap_45": {"mode": "hybrid", "cnn_cap": 0.45},
     "hybrid_cap_60": {"mode": "hybrid", "cnn_cap": 0.6},
