@@ -373,6 +373,7 @@ def slot_tilt_deg(
     half_width_m: float,
     band_m: float,
     min_pixels: int = 20,
+    step: int = 2,
 ) -> float | None:
     """The target lamina's tilt (degrees from level) across the slot, fitted as the grasp physics
     judges it: height = a + b·x + c·y + d·x² over the leaf's own known depth inside the jaw opening
@@ -383,7 +384,12 @@ def slot_tilt_deg(
     lamina over the whole 30 mm opening, which a curled or twisted leaflet tilts more."""
     # Its own short line, from `band_m` under the point to `band_m` over it: its image box is the
     # slot's, not the whole approach's (the corridor's line reaches 15 cm up).
+    # Every `step`-th pixel each way is plenty for four coefficients (a few hundred pixels at 0.4 m).
     down = _unit(np.asarray(down_cam, np.float64))
+    if step > 1:
+        depth_m, labels = depth_m[::step, ::step], labels[::step, ::step]
+        calib = calib.model_copy(update={"fx": calib.fx / step, "fy": calib.fy / step, "cx": calib.cx / step,
+                                         "cy": calib.cy / step, "width": depth_m.shape[1], "height": depth_m.shape[0]})
     line = Descent(np.asarray(point_m, np.float64) + down * band_m, down, depth_m, calib, 2 * band_m)
     pts = line.gather(labels, float(np.hypot(half_opening_m, half_width_m)), 0.0, None)
     if pts is None:
