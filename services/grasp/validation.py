@@ -1,5 +1,6 @@
-"""Pre-grasp validation: the point lies in the workspace, the fingers' corridor above it is free
-and no stem stands beside it (`services.grasp.corridor` measures both in 3D)."""
+"""Pre-grasp validation: the point lies in the workspace, the fingers' corridor above it is free,
+no stem stands beside it and the lamina across the slot is not too steep (`services.grasp.corridor`
+measures each in 3D)."""
 
 from __future__ import annotations
 
