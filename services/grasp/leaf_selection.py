@@ -65,6 +65,16 @@ def pareto_front(scores: list[LeafScore]) -> list[int]:
     return sorted(s.leaf.id for s, d in zip(scores, dominated, strict=True) if not d)
 
 
+def _reduced_crop(labels: np.ndarray, leaf: LeafProperties, max_side_px: int) -> tuple[np.ndarray, int]:
+    """`leaf`'s mask over its bounding box, every `step`-th pixel so that no side exceeds
+    `max_side_px` (only the pixels measured are compared), and that step."""
+    x0, y0, x1, y1 = leaf.bbox_px
+    side = max(min(y1, labels.shape[0]) - y0, min(x1, labels.shape[1]) - x0)
+    step = max(1, int(np.ceil(side / max_side_px)))
+    crop: np.ndarray = labels[y0:y1:step, x0:x1:step] == leaf.id
+    return crop, step
+
+
 def graspable_area_mm2(labels: np.ndarray, leaf: LeafProperties, calib: StereoCalibration, margin_mm: float,
                        *, max_side_px: int = 160) -> float:
     """Lamina of `leaf` (mm², at its mean depth) at least `margin_mm` inside its outline: where the
@@ -74,10 +84,7 @@ def graspable_area_mm2(labels: np.ndarray, leaf: LeafProperties, calib: StereoCa
     Measured on the leaf's crop at most `max_side_px` on a side (the area is a ranking input, a few
     percent of resolution do not matter; the planner measures its chosen point at full resolution).
     """
-    x0, y0, x1, y1 = leaf.bbox_px
-    side = max(min(y1, labels.shape[0]) - y0, min(x1, labels.shape[1]) - x0)
-    step = max(1, int(np.ceil(side / max_side_px)))
-    small = labels[y0:y1:step, x0:x1:step] == leaf.id  # only the pixels measured are compared
+    small, step = _reduced_crop(labels, leaf, max_side_px)
     if not small.any():
         return 0.0
     dist_px = lamina_edge_distance_px(small)
@@ -95,10 +102,8 @@ def leaf_solidity(labels: np.ndarray, leaf: LeafProperties, calib: StereoCalibra
 
     Measured on the same reduced crop as `graspable_area_mm2` (a ranking input).
     """
-    x0, y0, x1, y1 = leaf.bbox_px
-    side = max(min(y1, labels.shape[0]) - y0, min(x1, labels.shape[1]) - x0)
-    step = max(1, int(np.ceil(side / max_side_px)))
-    mask: np.ndarray = np.ascontiguousarray(labels[y0:y1:step, x0:x1:step] == leaf.id).astype(np.uint8)
+    crop, step = _reduced_crop(labels, leaf, max_side_px)
+    mask: np.ndarray = crop.astype(np.uint8)
     if not mask.any():
         return 0.0
     r_px = int(round(close_mm * calib.fx / (leaf.mean_distance_m * 1000.0) / step))

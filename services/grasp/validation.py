@@ -85,9 +85,10 @@ def validate_point(
     if corridor.blocked(rule):
         return (f"approach corridor blocked ({corridor.blocked_mm2:.0f} mm² of surface up to "
                 f"{corridor.highest_m * 1000:.0f} mm above the point)")
+    # The fingers close across the midrib: the finger and slot-tilt checks share that axis.
+    closing = None if midrib_angle_rad is None else closing_axis(down, midrib_angle_rad)
     if finger_check:
-        assert midrib_angle_rad is not None
-        closing = closing_axis(down, midrib_angle_rad)
+        assert closing is not None
         under = check_fingers(point_m, down, closing, depth_m, labels, leaf_id, calib, fingers, descent=line)
         if under.blocked(fingers):
             return (f"a finger's path blocked ({under.blocked_mm2:.0f} mm² of another surface up to "
@@ -98,8 +99,8 @@ def validate_point(
             if check_fingers(point_m, down, closing, depth_m, labels, -1, calib, stem_rule,
                              only=stem_mask, descent=line).blocked_mm2 > 0:
                 return "a stem under a finger's path"
-    if config.max_slot_tilt_deg < 90.0 and midrib_angle_rad is not None:
-        tilt = slot_tilt_deg(point_m, down, closing_axis(down, midrib_angle_rad), depth_m, labels, leaf_id, calib,
+    if config.max_slot_tilt_deg < 90.0 and closing is not None:
+        tilt = slot_tilt_deg(point_m, down, closing, depth_m, labels, leaf_id, calib,
                              config.gripper_clearance_radius_m, config.finger_pad_width_m / 2,
                              config.corridor_own_margin_m)
         if tilt is not None and tilt > config.max_slot_tilt_deg:
